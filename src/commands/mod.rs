@@ -1,0 +1,3 @@
+//! What the CLI runs: each subcommand is a function taking its own argument struct.
+
+pub mod render;

@@ -1,0 +1,3 @@
+//! Evaluation: pose errors with bop_toolkit's definitions.
+
+pub mod pose_error;

@@ -1,0 +1,16 @@
+//! Geometry: camera model, poses, and the non-learned stage 3 of iPose.
+//!
+//! * [`kabsch`]: rigid alignment of 3D–3D correspondences.
+//! * [`pnp`]: P3P (Grunert), DLT and Levenberg–Marquardt refinement of 2D–3D correspondences.
+//! * [`kdtree`] and [`icp`]: nearest neighbours and point-to-plane ICP.
+//! * [`rgb_pose`]: iPose's RGB pose (PnP hypotheses + pre-emptive RANSAC).
+//! * [`rgbd_pose`]: iPose's RGB-D pose (Kabsch hypotheses, render scoring, ICP, refinement).
+
+pub mod camera;
+pub mod icp;
+pub mod kabsch;
+pub mod kdtree;
+pub mod pnp;
+pub mod pose;
+pub mod rgb_pose;
+pub mod rgbd_pose;
