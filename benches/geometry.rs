@@ -104,8 +104,11 @@ fn bench_render() {
     let items = [RenderItem { mesh: &model.mesh, pose, label: 1 }];
     let mut r = Renderer::new();
     let mut xyz = vec![[0f32; 3]; (k.width * k.height) as usize];
+    // The pipeline culls back faces of closed, outward-oriented meshes (ObjectModel::cullable).
+    assert!(model.cullable);
+    let opts = RenderOptions { cull_back_faces: model.cullable, ..Default::default() };
     let times = time_ms(20, 200, || {
-        r.render(&items, &k, &RenderOptions::default());
+        r.render(&items, &k, &opts);
         // Resolve object coordinates for every drawn pixel (depth + XYZ).
         if let Some((x0, y0, x1, y1)) = r.touched() {
             for y in y0..y1 {
@@ -119,13 +122,13 @@ fn bench_render() {
     });
     let px = (0..k.height).flat_map(|y| (0..k.width).map(move |x| (x, y))).filter(|&(x, y)| r.depth(x, y) > 0.0).count();
     report(
-        &format!("render depth+xyz, {} tris, full frame", model.mesh.faces.len()),
+        &format!("render depth+xyz, {} tris, full frame, culled", model.mesh.faces.len()),
         &times,
         &format!("{px} object pixels"),
         "≤ 0.5 ms; pyrender ~6.7 ms",
     );
-    let times = time_ms(20, 200, || r.render(&items, &k, &RenderOptions { cull_back_faces: true, ..Default::default() }));
-    report("render depth only, back faces culled", &times, "", "-");
+    let times = time_ms(20, 200, || r.render(&items, &k, &RenderOptions::default()));
+    report("render depth only, no culling", &times, "", "-");
 }
 
 fn bench_rgbd_pose() {

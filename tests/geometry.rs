@@ -78,7 +78,7 @@ fn p3p_contains_the_true_pose() {
             std::array::from_fn(|_| Point3::new(rng.random_range(-50.0..50.0), rng.random_range(-50.0..50.0), rng.random_range(-50.0..50.0)));
         let b: [Vector3<f64>; 3] = std::array::from_fn(|i| bearing(&k, &k.project(&(gt * obj[i])).unwrap()));
         let sols = p3p(&obj, &b);
-        if sols.iter().any(|p| rotation_error_deg(p, &gt) < 1e-3 && translation_error(p, &gt) < 1e-2) {
+        if sols.iter().any(|p| rotation_error_deg(&p, &gt) < 1e-3 && translation_error(&p, &gt) < 1e-2) {
             found += 1;
         }
     }

@@ -29,7 +29,7 @@ fn builtin_objects_are_distinct_sized_and_coloured() {
         // Outward normals: normal · (v − centroid) mostly positive.
         let out = m.mesh.vertices.iter().zip(&m.mesh.normals).filter(|(v, n)| v.coords.dot(n) > 0.0).count();
         assert!(out as f64 > 0.9 * m.mesh.vertices.len() as f64);
-        assert!(m.scoring_mesh.faces.len() <= 2000 && m.scoring_mesh.faces.len() > 200);
+        assert!(m.scoring_mesh.faces.len() <= 1000 && m.scoring_mesh.faces.len() > 200);
     }
     let names: std::collections::HashSet<_> = ms.iter().map(|m| m.name.clone()).collect();
     assert_eq!(names.len(), ms.len());

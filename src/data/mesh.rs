@@ -153,6 +153,32 @@ impl Mesh {
         best.sqrt()
     }
 
+    /// Share of directed edges whose reverse edge also exists exactly once: 1 for a closed,
+    /// consistently oriented surface. Back-face culling is safe when this is close to 1 (and
+    /// the faces point outwards, see [`Mesh::signed_volume`]).
+    pub fn orientation_consistency(&self) -> f64 {
+        use std::collections::HashMap;
+        let mut edges: HashMap<(u32, u32), u32> = HashMap::with_capacity(self.faces.len() * 3);
+        for f in &self.faces {
+            for (a, b) in [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])] {
+                *edges.entry((a, b)).or_insert(0) += 1;
+            }
+        }
+        let good = edges.iter().filter(|(&(a, b), &n)| n == 1 && edges.get(&(b, a)) == Some(&1)).count();
+        good as f64 / edges.len().max(1) as f64
+    }
+
+    /// Signed volume (mm³): positive when faces are counter-clockwise seen from outside.
+    pub fn signed_volume(&self) -> f64 {
+        self.faces
+            .iter()
+            .map(|f| {
+                let [a, b, c] = f.map(|i| self.vertices[i as usize].coords);
+                a.dot(&b.cross(&c)) / 6.0
+            })
+            .sum()
+    }
+
     /// Total surface area (mm²).
     pub fn area(&self) -> f64 {
         self.faces

@@ -10,8 +10,11 @@ use serde::{Deserialize, Serialize};
 use super::mesh::{Mesh, MeshError};
 use crate::geometry::pose::{rotation_from_matrix, Pose};
 
+/// Orientation consistency above which back faces may be culled (see
+/// [`Mesh::orientation_consistency`]).
+pub const CULLABLE_CONSISTENCY: f64 = 0.98;
 /// Faces of the decimated mesh used for hypothesis scoring.
-pub const SCORING_MESH_FACES: usize = 2000;
+pub const SCORING_MESH_FACES: usize = 1000;
 /// Largest angle step (as a fraction of the diameter, bop_toolkit's `max_sym_disc_step`) when
 /// discretising continuous symmetries.
 pub const MAX_SYM_DISC_STEP: f64 = 0.01;
@@ -174,13 +177,17 @@ pub struct ObjectModel {
     pub info: ModelInfo,
     /// Decimated copy of `mesh` for fast render-based scoring.
     pub scoring_mesh: Mesh,
+    /// Whether the mesh is closed enough and outward-oriented, so that renders may cull back
+    /// faces (about 2.5× faster) without changing the visible surface.
+    pub cullable: bool,
 }
 
 impl ObjectModel {
     pub fn new(id: u32, name: impl Into<String>, mesh: Mesh, info: Option<ModelInfo>) -> Self {
         let info = info.unwrap_or_else(|| ModelInfo::from_mesh(&mesh));
         let scoring_mesh = mesh.decimated(SCORING_MESH_FACES);
-        Self { id, name: name.into(), mesh, info, scoring_mesh }
+        let cullable = mesh.orientation_consistency() > CULLABLE_CONSISTENCY && mesh.signed_volume() > 0.0;
+        Self { id, name: name.into(), mesh, info, scoring_mesh, cullable }
     }
 
     pub fn diameter(&self) -> f64 {

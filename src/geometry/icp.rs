@@ -12,6 +12,12 @@ use thiserror::Error;
 use super::kdtree::KdTree;
 use super::pose::{left_update, Pose};
 
+/// Point subsampling factor of the coarse iterations.
+const COARSE_FACTOR: usize = 4;
+/// Updates smaller than this (rad, mm) end the coarse iterations.
+const COARSE_EXIT_ROT: f64 = 2e-3;
+const COARSE_EXIT_T: f64 = 0.5;
+
 /// Fewest correspondences for a point-to-plane step (6 unknowns, with margin).
 pub const ICP_MIN_CORRESPONDENCES: usize = 12;
 
@@ -40,8 +46,10 @@ pub struct IcpParams {
     /// Stop when an update rotates less than this (radians) and moves less than `eps_t` (mm).
     pub eps_rot: f64,
     pub eps_t: f64,
-    /// At most this many source points (evenly strided) per iteration; the final error uses all.
+    /// At most this many source points (evenly strided) per iteration.
     pub max_points_per_iteration: usize,
+    /// At most this many source points (evenly strided) for the final error.
+    pub max_points_eval: usize,
 }
 
 impl Default for IcpParams {
@@ -53,6 +61,7 @@ impl Default for IcpParams {
             eps_rot: 1e-5,
             eps_t: 1e-3,
             max_points_per_iteration: 1000,
+            max_points_eval: 2000,
         }
     }
 }
@@ -110,7 +119,14 @@ pub fn icp_point_to_plane(
     if source.iter().any(|p| !p.coords.iter().all(|v| v.is_finite())) {
         return Err(IcpError::NonFinite);
     }
-    let stride = source.len().div_ceil(params.max_points_per_iteration.max(1)).max(1);
+    let fine_stride = source.len().div_ceil(params.max_points_per_iteration.max(1)).max(1);
+    // Coarse-to-fine: a quarter of the points while the updates are large.
+    let coarse_stride = if source.len() / (fine_stride * COARSE_FACTOR) >= 4 * ICP_MIN_CORRESPONDENCES {
+        fine_stride * COARSE_FACTOR
+    } else {
+        fine_stride
+    };
+    let mut stride = coarse_stride;
     let mut pose = *init;
     let mut thr = params.max_correspondence_dist;
     let mut iterations = 0;
@@ -152,11 +168,16 @@ pub fn icp_point_to_plane(
         thr = (3.0 * rmse).clamp(params.min_correspondence_dist, thr);
         let rot = Vector3::new(d[0], d[1], d[2]).norm();
         let tr = Vector3::new(d[3], d[4], d[5]).norm();
-        if rot < params.eps_rot && tr < params.eps_t {
+        if stride != fine_stride {
+            if rot < COARSE_EXIT_ROT && tr < COARSE_EXIT_T {
+                stride = fine_stride;
+            }
+        } else if rot < params.eps_rot && tr < params.eps_t {
             break;
         }
     }
-    Ok(evaluate(source, target, &pose, params.max_correspondence_dist, iterations))
+    let eval_stride = source.len().div_ceil(params.max_points_eval.max(1)).max(1);
+    Ok(evaluate_strided(source, target, &pose, params.max_correspondence_dist, iterations, eval_stride))
 }
 
 /// Scores `pose` on all source points (see [`IcpResult::error`]).
@@ -167,9 +188,21 @@ pub fn evaluate(
     max_dist: f64,
     iterations: usize,
 ) -> IcpResult {
+    evaluate_strided(source, target, pose, max_dist, iterations, 1)
+}
+
+fn evaluate_strided(
+    source: &[Point3<f64>],
+    target: &IcpTarget,
+    pose: &Pose,
+    max_dist: f64,
+    iterations: usize,
+    stride: usize,
+) -> IcpResult {
     let md2 = max_dist * max_dist;
-    let (mut inl, mut sq_in, mut trunc) = (0usize, 0.0, 0.0);
-    for s in source {
+    let (mut inl, mut sq_in, mut trunc, mut n) = (0usize, 0.0, 0.0, 0usize);
+    for s in source.iter().step_by(stride) {
+        n += 1;
         let p = pose * s;
         match target.tree.nearest_within(&p, max_dist) {
             Some((j, d2)) => {
@@ -181,7 +214,7 @@ pub fn evaluate(
             None => trunc += md2,
         }
     }
-    let n = source.len().max(1) as f64;
+    let n = n.max(1) as f64;
     IcpResult {
         pose: *pose,
         rmse: if inl > 0 { (sq_in / inl as f64).sqrt() } else { f64::INFINITY },

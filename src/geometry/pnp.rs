@@ -44,7 +44,7 @@ pub struct LmParams {
 
 impl Default for LmParams {
     fn default() -> Self {
-        Self { max_iterations: 20, rel_tolerance: 1e-10, initial_lambda: 1e-4 }
+        Self { max_iterations: 20, rel_tolerance: 1e-7, initial_lambda: 1e-4 }
     }
 }
 
@@ -57,22 +57,30 @@ pub struct PnpResult {
     pub iterations: usize,
 }
 
-/// Up to four P3P solutions.
+/// Up to four P3P solutions, as rotation matrix and translation (mm).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct P3pSolutions {
-    pub poses: [Option<Pose>; 4],
+    pub rt: [(Matrix3<f64>, Vector3<f64>); 4],
+    pub count: usize,
 }
 
 impl P3pSolutions {
-    pub fn iter(&self) -> impl Iterator<Item = &Pose> {
-        self.poses.iter().flatten()
+    /// The solutions as poses.
+    pub fn iter(&self) -> impl Iterator<Item = Pose> + '_ {
+        self.rt[..self.count].iter().map(|(r, t)| rt_to_pose(r, t))
     }
     pub fn len(&self) -> usize {
-        self.poses.iter().flatten().count()
+        self.count
     }
     pub fn is_empty(&self) -> bool {
-        self.len() == 0
+        self.count == 0
     }
+}
+
+/// A pose from an (orthonormal) rotation matrix and a translation.
+pub fn rt_to_pose(r: &Matrix3<f64>, t: &Vector3<f64>) -> Pose {
+    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r));
+    Isometry3::from_parts(Translation3::from(*t), rot)
 }
 
 /// Unit bearing vector of a pixel.
@@ -118,7 +126,6 @@ pub fn p3p(obj: &[Point3<f64>; 3], bearings: &[Vector3<f64>; 3]) -> P3pSolutions
         coef[i] += dd[i];
     }
     let (roots, nroots) = solve_quartic(coef[4], coef[3], coef[2], coef[1], coef[0]);
-    let mut slot = 0;
     for &v in &roots[..nroots] {
         let dv = d[0] + d[1] * v;
         if dv.abs() < 1e-12 {
@@ -131,16 +138,16 @@ pub fn p3p(obj: &[Point3<f64>; 3], bearings: &[Vector3<f64>; 3]) -> P3pSolutions
         }
         let s1 = (b2 / qv).sqrt();
         let pts = [bearings[0] * s1, bearings[1] * (u * s1), bearings[2] * (v * s1)];
-        if let Some(p) = pose_from_triangles(obj, &pts) {
-            out.poses[slot] = Some(p);
-            slot += 1;
+        if let Some(rt) = rt_from_triangles(obj, &pts) {
+            out.rt[out.count] = rt;
+            out.count += 1;
         }
     }
     out
 }
 
 /// The rigid transform taking triangle `p` onto the congruent triangle `q` (orthonormal frames).
-fn pose_from_triangles(p: &[Point3<f64>; 3], q: &[Vector3<f64>; 3]) -> Option<Pose> {
+fn rt_from_triangles(p: &[Point3<f64>; 3], q: &[Vector3<f64>; 3]) -> Option<(Matrix3<f64>, Vector3<f64>)> {
     let frame = |a: Vector3<f64>, b: Vector3<f64>, c: Vector3<f64>| -> Option<Matrix3<f64>> {
         let e1 = (b - a).try_normalize(1e-12)?;
         let e3 = e1.cross(&(c - a)).try_normalize(1e-12)?;
@@ -150,11 +157,9 @@ fn pose_from_triangles(p: &[Point3<f64>; 3], q: &[Vector3<f64>; 3]) -> Option<Po
     let fp = frame(p[0].coords, p[1].coords, p[2].coords)?;
     let fq = frame(q[0], q[1], q[2])?;
     let r = fq * fp.transpose();
-    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
     let cp = (p[0].coords + p[1].coords + p[2].coords) / 3.0;
     let cq = (q[0] + q[1] + q[2]) / 3.0;
-    let t = cq - rot * cp;
-    Some(Isometry3::from_parts(Translation3::from(t), rot))
+    Some((r, cq - r * cp))
 }
 
 fn poly_mul3x3(a: &[f64; 3], b: &[f64; 3]) -> [f64; 5] {
@@ -301,6 +306,46 @@ fn solve_cubic_all(a: f64, b: f64, c: f64, d: f64) -> ([f64; 3], usize) {
     }
 }
 
+/// `K·[R|t]` as a row-major 3×4 matrix: fast reprojection errors for scoring loops (a
+/// quaternion rotation per point costs about twice as much).
+#[derive(Debug, Clone, Copy)]
+pub struct Projector {
+    m: [f64; 12],
+}
+
+impl Projector {
+    pub fn new(k: &Intrinsics, r: &Matrix3<f64>, t: &Vector3<f64>) -> Self {
+        let mut m = [0.0; 12];
+        for j in 0..3 {
+            m[j] = k.fx * r[(0, j)] + k.cx * r[(2, j)];
+            m[4 + j] = k.fy * r[(1, j)] + k.cy * r[(2, j)];
+            m[8 + j] = r[(2, j)];
+        }
+        m[3] = k.fx * t.x + k.cx * t.z;
+        m[7] = k.fy * t.y + k.cy * t.z;
+        m[11] = t.z;
+        Self { m }
+    }
+
+    pub fn from_pose(k: &Intrinsics, pose: &Pose) -> Self {
+        Self::new(k, pose.rotation.to_rotation_matrix().matrix(), &pose.translation.vector)
+    }
+
+    /// Squared reprojection error (px²); infinite behind the camera.
+    #[inline(always)]
+    pub fn err_sq(&self, p: &Point3<f64>, x: &Point2<f64>) -> f64 {
+        let m = &self.m;
+        let w = m[8] * p.x + m[9] * p.y + m[10] * p.z + m[11];
+        if w <= 1e-9 {
+            return f64::INFINITY;
+        }
+        let iw = 1.0 / w;
+        let du = (m[0] * p.x + m[1] * p.y + m[2] * p.z + m[3]) * iw - x.x;
+        let dv = (m[4] * p.x + m[5] * p.y + m[6] * p.z + m[7]) * iw - x.y;
+        du * du + dv * dv
+    }
+}
+
 /// Squared reprojection error of one correspondence (px²); infinite behind the camera.
 #[inline]
 pub fn reproj_sq(k: &Intrinsics, pose: &Pose, obj: &Point3<f64>, img: &Point2<f64>) -> f64 {
@@ -402,7 +447,8 @@ pub fn refine_lm(
 ) -> Result<PnpResult, PnpError> {
     check_inputs(obj, img, 3)?;
     let err_of = |pose: &Pose| -> f64 {
-        obj.iter().zip(img).map(|(p, x)| reproj_sq(k, pose, p, x)).sum::<f64>()
+        let pr = Projector::from_pose(k, pose);
+        obj.iter().zip(img).map(|(p, x)| pr.err_sq(p, x)).sum::<f64>()
     };
     let mut pose = *init;
     let mut err = err_of(&pose);
@@ -450,6 +496,25 @@ pub fn refine_lm(
     Ok(PnpResult { pose, rmse_px: (err / obj.len() as f64).sqrt(), iterations })
 }
 
+/// `steps` plain Gauss–Newton steps on the reprojection error (no damping, no error
+/// evaluation): the cheap refinement used inside pre-emptive RANSAC rounds, where the start is
+/// already close. Returns `None` if the normal equations are singular.
+pub fn gauss_newton(k: &Intrinsics, obj: &[Point3<f64>], img: &[Point2<f64>], init: &Pose, steps: usize) -> Option<Pose> {
+    let mut pose = *init;
+    for _ in 0..steps {
+        let (mut jtj, jtr) = normal_equations(k, obj, img, &pose);
+        for i in 0..6 {
+            jtj[(i, i)] *= 1.0 + 1e-9;
+        }
+        let d = jtj.cholesky()?.solve(&(-jtr));
+        if !d.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        pose = left_update(&pose, &[d[0], d[1], d[2], d[3], d[4], d[5]]);
+    }
+    Some(pose)
+}
+
 /// JᵀJ and Jᵀr of the reprojection residuals for a left se(3) increment `[ω, v]`.
 fn normal_equations(
     k: &Intrinsics,
@@ -459,8 +524,10 @@ fn normal_equations(
 ) -> (Matrix6<f64>, Vector6<f64>) {
     let mut jtj = Matrix6::zeros();
     let mut jtr = Vector6::zeros();
+    let r = pose.rotation.to_rotation_matrix().into_inner();
+    let t = pose.translation.vector;
     for (p, x) in obj.iter().zip(img) {
-        let pc = pose * p;
+        let pc = r * p.coords + t;
         if pc.z <= 1e-9 {
             continue;
         }
@@ -542,9 +609,12 @@ fn p3p_best(k: &Intrinsics, obj: &[Point3<f64>], img: &[Point2<f64>]) -> Result<
     let bs = [bearing(k, &img[i0]), bearing(k, &img[i1]), bearing(k, &img[i2])];
     let sols = p3p(&tri, &bs);
     sols.iter()
-        .map(|p| (p, obj.iter().zip(img).map(|(o, x)| reproj_sq(k, p, o, x)).sum::<f64>()))
+        .map(|p| {
+            let e = obj.iter().zip(img).map(|(o, x)| reproj_sq(k, &p, o, x)).sum::<f64>();
+            (p, e)
+        })
         .filter(|(_, e)| e.is_finite())
         .min_by(|a, b| a.1.partial_cmp(&b.1).unwrap())
-        .map(|(p, _)| *p)
+        .map(|(p, _)| p)
         .ok_or(PnpError::NoSolution)
 }

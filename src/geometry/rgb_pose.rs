@@ -14,7 +14,7 @@ use rand::{Rng, SeedableRng};
 use thiserror::Error;
 
 use super::camera::Intrinsics;
-use super::pnp::{bearing, p3p, refine_lm, reproj_sq, LmParams, PnpError};
+use super::pnp::{bearing, gauss_newton, p3p, refine_lm, rt_to_pose, LmParams, PnpError, Projector};
 use super::pose::Pose;
 
 /// Correspondences per minimal sample (P3P + one check point).
@@ -43,8 +43,8 @@ pub struct RgbPoseParams {
     pub max_tries: usize,
     /// Correspondences scored in the first pre-emptive round (doubles every round).
     pub initial_batch: usize,
-    /// LM iterations when refining survivors inside the pre-emptive rounds.
-    pub round_lm_iterations: usize,
+    /// Gauss–Newton steps when refining survivors inside the pre-emptive rounds.
+    pub round_gn_steps: usize,
     /// Refine-on-inliers / recompute-inliers rounds for the winner.
     pub final_refinements: usize,
     pub lm: LmParams,
@@ -58,7 +58,7 @@ impl Default for RgbPoseParams {
             inlier_threshold_px: 3.0,
             max_tries: 20_000,
             initial_batch: 64,
-            round_lm_iterations: 3,
+            round_gn_steps: 1,
             final_refinements: 3,
             lm: LmParams::default(),
             seed: 0,
@@ -117,16 +117,19 @@ pub fn estimate_rgb_pose(
         let s = sample_distinct::<RGB_SAMPLE_SIZE>(&mut rng, n);
         let tri = [sobj[s[0]], sobj[s[1]], sobj[s[2]]];
         let bs = [bear[s[0]], bear[s[1]], bear[s[2]]];
-        let mut best: Option<(Pose, f64)> = None;
-        for p in p3p(&tri, &bs).iter() {
-            let e4 = reproj_sq(k, p, &sobj[s[3]], &simg[s[3]]);
-            if e4 < tau2 && best.map(|b| e4 < b.1).unwrap_or(true) {
-                best = Some((*p, e4));
+        let sols = p3p(&tri, &bs);
+        let mut best: Option<(usize, Projector, f64)> = None;
+        for (i, (r, t)) in sols.rt[..sols.count].iter().enumerate() {
+            let pr = Projector::new(k, r, t);
+            let e4 = pr.err_sq(&sobj[s[3]], &simg[s[3]]);
+            if e4 < tau2 && best.map(|b| e4 < b.2).unwrap_or(true) {
+                best = Some((i, pr, e4));
             }
         }
-        if let Some((p, _)) = best {
-            if s[..3].iter().all(|&i| reproj_sq(k, &p, &sobj[i], &simg[i]) < tau2) {
-                hyps.push(p);
+        if let Some((i, pr, _)) = best {
+            if s[..3].iter().all(|&j| pr.err_sq(&sobj[j], &simg[j]) < tau2) {
+                let (r, t) = &sols.rt[i];
+                hyps.push(rt_to_pose(r, t));
             }
         }
     }
@@ -136,7 +139,6 @@ pub fn estimate_rgb_pose(
     let hypotheses = hyps.len();
 
     // 2. Pre-emptive RANSAC.
-    let round_lm = LmParams { max_iterations: params.round_lm_iterations, ..params.lm };
     let mut batch = params.initial_batch.max(RGB_SAMPLE_SIZE);
     let mut rounds = 0;
     let mut scored: Vec<(usize, Pose)> = Vec::with_capacity(hyps.len());
@@ -147,7 +149,8 @@ pub fn estimate_rgb_pose(
         let m = batch.min(n);
         scored.clear();
         for h in &hyps {
-            let c = (0..m).filter(|&j| reproj_sq(k, h, &sobj[j], &simg[j]) < tau2).count();
+            let pr = Projector::from_pose(k, h);
+            let c = (0..m).filter(|&j| pr.err_sq(&sobj[j], &simg[j]) < tau2).count();
             scored.push((c, *h));
         }
         // Stable sort: ties keep generation order (determinism).
@@ -159,15 +162,16 @@ pub fn estimate_rgb_pose(
             if keep > 1 {
                 inl_o.clear();
                 inl_i.clear();
+                let pr = Projector::from_pose(k, &h);
                 for j in 0..m {
-                    if reproj_sq(k, &h, &sobj[j], &simg[j]) < tau2 {
+                    if pr.err_sq(&sobj[j], &simg[j]) < tau2 {
                         inl_o.push(sobj[j]);
                         inl_i.push(simg[j]);
                     }
                 }
                 if inl_o.len() >= 6 {
-                    if let Ok(r) = refine_lm(k, &inl_o, &inl_i, &h, &round_lm) {
-                        h = r.pose;
+                    if let Some(p) = gauss_newton(k, &inl_o, &inl_i, &h, params.round_gn_steps) {
+                        h = p;
                     }
                 }
             }
@@ -182,8 +186,9 @@ pub fn estimate_rgb_pose(
     for _ in 0..params.final_refinements.max(1) {
         inl_o.clear();
         inl_i.clear();
+        let pr = Projector::from_pose(k, &pose);
         for j in 0..n {
-            if reproj_sq(k, &pose, &sobj[j], &simg[j]) < tau2 {
+            if pr.err_sq(&sobj[j], &simg[j]) < tau2 {
                 inl_o.push(sobj[j]);
                 inl_i.push(simg[j]);
             }
@@ -195,8 +200,8 @@ pub fn estimate_rgb_pose(
         pose = r.pose;
         rmse = r.rmse_px;
     }
-    let inliers: Vec<usize> =
-        (0..n).filter(|&j| reproj_sq(k, &pose, &sobj[j], &simg[j]) < tau2).map(|j| order[j]).collect();
+    let pr = Projector::from_pose(k, &pose);
+    let inliers: Vec<usize> = (0..n).filter(|&j| pr.err_sq(&sobj[j], &simg[j]) < tau2).map(|j| order[j]).collect();
     Ok(RgbPoseResult { pose, inliers, rmse_px: rmse, hypotheses, tries, rounds })
 }
 

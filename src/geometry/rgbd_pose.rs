@@ -68,6 +68,9 @@ pub struct RgbdPoseParams {
     pub max_tries: usize,
     /// Scoring: rendered and observed depths agree within this fraction of the diameter (0.1).
     pub depth_fraction: f64,
+    /// Image scale of the scoring renders (depth agreement barely depends on resolution; 0.5
+    /// renders a quarter of the pixels).
+    pub scoring_scale: f64,
     /// Hypotheses refined by ICP (20).
     pub icp_top_k: usize,
     /// ICP settings; `max_correspondence_dist` is taken as `icp_dist_fraction · diameter`.
@@ -86,8 +89,9 @@ impl Default for RgbdPoseParams {
             agreement_fraction: 0.1,
             max_tries: 20_000,
             depth_fraction: 0.1,
+            scoring_scale: 0.5,
             icp_top_k: 20,
-            icp: IcpParams { max_iterations: 20, ..IcpParams::default() },
+            icp: IcpParams { max_iterations: 15, eps_rot: 1e-4, eps_t: 1e-2, max_points_per_iteration: 500, max_points_eval: 1000, ..IcpParams::default() },
             icp_dist_fraction: 0.1,
             refine_rounds: 2,
             stages: RgbdStages::default(),
@@ -206,14 +210,25 @@ pub fn estimate_rgbd_pose(
         return Err(RgbdPoseError::NoHypothesis(tries));
     }
 
-    // 2. Render-based scoring.
+    // 2. Render-based scoring, at `scoring_scale` of the image resolution.
     let dtol = (params.depth_fraction * diameter) as f32;
-    let opts = RenderOptions { window, cull_back_faces: false, ..Default::default() };
+    let ss = params.scoring_scale.clamp(0.05, 1.0);
+    let ks = k.scaled(ss);
+    let to_s = |v: u32| (((v as f64 + 0.5) * ss - 0.5).round().max(0.0)) as u32;
+    let mask_s: Vec<(u32, u32, f32)> = mask_obs.iter().map(|&(x, y, d)| (to_s(x), to_s(y), d)).collect();
+    let (sx0, sy0) = (to_s(x0.max(0) as u32) as i64 - 2, to_s(y0.max(0) as u32) as i64 - 2);
+    let (sx1, sy1) = (to_s(x1.max(0) as u32) as i64 + 3, to_s(y1.max(0) as u32) as i64 + 3);
+    let score_opts = RenderOptions {
+        window: Window::clipped(sx0, sy0, sx1, sy1, &ks),
+        cull_back_faces: model.model.cullable,
+        ..Default::default()
+    };
+    let opts = RenderOptions { window, cull_back_faces: model.model.cullable, ..Default::default() };
     let mut scored: Vec<(f64, usize)> = Vec::with_capacity(hyps.len());
     for (i, hp) in hyps.iter().enumerate() {
         let item = [RenderItem { mesh: &model.model.scoring_mesh, pose: *hp, label: 1 }];
-        renderer.render(&item, k, &opts);
-        let agree = mask_obs
+        renderer.render(&item, &ks, &score_opts);
+        let agree = mask_s
             .iter()
             .filter(|(x, y, d)| {
                 let r = renderer.depth(*x, *y);

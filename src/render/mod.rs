@@ -208,10 +208,10 @@ impl Renderer {
                 if area.abs() < 1e-12 || (opts.cull_back_faces && area > 0.0) {
                     continue;
                 }
-                let minx = a[0].min(b[0]).min(c[0]).ceil().max(wx0);
-                let maxx = a[0].max(b[0]).max(c[0]).floor().min(wx1);
-                let miny = a[1].min(b[1]).min(c[1]).ceil().max(wy0);
-                let maxy = a[1].max(b[1]).max(c[1]).floor().min(wy1);
+                let minx = fast_ceil(a[0].min(b[0]).min(c[0])).max(wx0);
+                let maxx = fast_floor(a[0].max(b[0]).max(c[0])).min(wx1);
+                let miny = fast_ceil(a[1].min(b[1]).min(c[1])).max(wy0);
+                let maxy = fast_floor(a[1].max(b[1]).max(c[1])).min(wy1);
                 if minx > maxx || miny > maxy {
                     continue;
                 }
@@ -385,6 +385,24 @@ impl Renderer {
         }
         out
     }
+}
+
+/// `floor` without a libm call (x86-64's baseline has no rounding instruction); exact for
+/// |x| < 2⁵³, which screen coordinates always are (huge values are clamped by the window).
+#[inline(always)]
+fn fast_floor(x: f64) -> f64 {
+    let x = x.clamp(-1e9, 1e9);
+    let i = x as i64 as f64;
+    if i > x {
+        i - 1.0
+    } else {
+        i
+    }
+}
+
+#[inline(always)]
+fn fast_ceil(x: f64) -> f64 {
+    -fast_floor(-x)
 }
 
 /// Coefficients `(A, B, C)` with `A·x + B·y + C` = the (area-normalised) edge function of
