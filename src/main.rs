@@ -31,6 +31,31 @@ enum Command {
         #[arg(long, default_value = "out/render")]
         out: PathBuf,
     },
+    /// Generate a synthetic BOP dataset of cluttered tabletop scenes.
+    Synth {
+        /// Dataset root to write (models/, camera.json, SPLIT/).
+        #[arg(long)]
+        out: PathBuf,
+        /// Split folder name.
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// BOP models folder (obj_XXXXXX.ply + models_info.json); default: built-in objects.
+        #[arg(long)]
+        models: Option<PathBuf>,
+        /// Folder of background photos; default: procedural textures.
+        #[arg(long)]
+        backgrounds: Option<PathBuf>,
+        /// Config (TOML); default configs/synth.toml when present.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        scenes: Option<usize>,
+        /// Images per scene.
+        #[arg(long)]
+        images: Option<usize>,
+        #[arg(long)]
+        seed: Option<u64>,
+    },
 }
 
 fn main() {
@@ -45,11 +70,29 @@ fn main() {
                 distance: (500.0, 900.0),
                 out,
             })
-            .map(|v| println!("{}", serde_json::to_string_pretty(&v).unwrap()))
+            .map(print_json)
+        }
+        Command::Synth { out, split, models, backgrounds, config, scenes, images, seed } => {
+            ipose::commands::synth::run(&ipose::commands::synth::SynthArgs {
+                out,
+                split,
+                models,
+                backgrounds,
+                config,
+                scenes,
+                images,
+                seed,
+                quiet: false,
+            })
+            .map(print_json)
         }
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
+}
+
+fn print_json(v: serde_json::Value) {
+    println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
 }

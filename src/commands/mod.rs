@@ -1,3 +1,4 @@
 //! What the CLI runs: each subcommand is a function taking its own argument struct.
 
 pub mod render;
+pub mod synth;

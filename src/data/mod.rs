@@ -1,9 +1,11 @@
 //! Data: meshes (PLY/OBJ), model metadata (BOP `models_info.json`), built-in procedural objects.
 
+pub mod bop;
 pub mod builtin;
 pub mod mesh;
 pub mod model_info;
 pub mod ply;
+pub mod synth;
 
 pub use mesh::{Mesh, MeshError};
 pub use model_info::{ModelInfo, ObjectModel};

@@ -1,0 +1,83 @@
+//! `ipose synth`: writes a synthetic BOP dataset of cluttered tabletop scenes.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+
+use crate::data::model_info::load_models;
+use crate::data::synth::{generate, Backgrounds, SynthConfig};
+
+/// Default config path, used when it exists and no `--config` is given.
+pub const DEFAULT_SYNTH_CONFIG: &str = "configs/synth.toml";
+
+#[derive(Debug, Clone, Default)]
+pub struct SynthArgs {
+    pub out: PathBuf,
+    pub split: String,
+    pub models: Option<PathBuf>,
+    pub backgrounds: Option<PathBuf>,
+    pub config: Option<PathBuf>,
+    pub scenes: Option<usize>,
+    pub images: Option<usize>,
+    pub seed: Option<u64>,
+    pub quiet: bool,
+}
+
+/// Loads `explicit` (must exist), else `default` if it exists, else the built-in defaults.
+pub fn load_config<T: Default + serde::de::DeserializeOwned>(explicit: Option<&Path>, default: &str) -> Result<T> {
+    let path = match explicit {
+        Some(p) => Some(p.to_path_buf()),
+        None => Some(PathBuf::from(default)).filter(|p| p.exists()),
+    };
+    match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(&p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))?;
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("parsing {}: {e}", p.display()))
+        }
+        None => Ok(T::default()),
+    }
+}
+
+/// A progress bar (hidden when `quiet`).
+pub fn progress_bar(total: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
+    if quiet {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(total as u64);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {per_sec} eta {eta}")
+            .unwrap()
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+pub fn run(args: &SynthArgs) -> Result<serde_json::Value> {
+    let mut cfg: SynthConfig = load_config(args.config.as_deref(), DEFAULT_SYNTH_CONFIG)?;
+    if let Some(s) = args.scenes {
+        cfg.scenes = s;
+    }
+    if let Some(i) = args.images {
+        cfg.images_per_scene = i;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    let models = load_models(args.models.as_deref())?;
+    let bgs = Backgrounds::load(args.backgrounds.as_deref())?;
+    let pb = progress_bar(cfg.scenes * cfg.images_per_scene, "synth", args.quiet);
+    let t = std::time::Instant::now();
+    let n = generate(&args.out, &args.split, &models, &bgs, &cfg, &|d, _| pb.set_position(d as u64))?;
+    pb.finish_and_clear();
+    let secs = t.elapsed().as_secs_f64();
+    Ok(serde_json::json!({
+        "out": args.out.display().to_string(),
+        "split": args.split,
+        "images": n,
+        "objects": models.iter().map(|m| &m.name).collect::<Vec<_>>(),
+        "backgrounds": if bgs.is_procedural() { "procedural".to_string() } else { "photos".to_string() },
+        "seconds": secs,
+        "images_per_second": n as f64 / secs.max(1e-9),
+    }))
+}
