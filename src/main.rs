@@ -56,6 +56,24 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// On-object occlusion histogram (20³ voxels) of one object, with and without augmentation.
+    OcclusionMap {
+        /// BOP dataset root.
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// Object name or id.
+        #[arg(long)]
+        object: String,
+        #[arg(long, default_value = "out/occlusion")]
+        out: PathBuf,
+        /// Skip the augmented histogram.
+        #[arg(long)]
+        no_augment: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 fn main() {
@@ -81,6 +99,18 @@ fn main() {
                 config,
                 scenes,
                 images,
+                seed,
+                quiet: false,
+            })
+            .map(print_json)
+        }
+        Command::OcclusionMap { dataset, split, object, out, no_augment, seed } => {
+            ipose::commands::occlusion_map::run(&ipose::commands::occlusion_map::OcclusionMapArgs {
+                dataset,
+                split,
+                object,
+                out,
+                augment: !no_augment,
                 seed,
                 quiet: false,
             })

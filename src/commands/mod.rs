@@ -1,4 +1,5 @@
 //! What the CLI runs: each subcommand is a function taking its own argument struct.
 
+pub mod occlusion_map;
 pub mod render;
 pub mod synth;

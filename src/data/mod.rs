@@ -1,5 +1,6 @@
 //! Data: meshes (PLY/OBJ), model metadata (BOP `models_info.json`), built-in procedural objects.
 
+pub mod augment;
 pub mod bop;
 pub mod builtin;
 pub mod mesh;

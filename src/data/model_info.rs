@@ -38,6 +38,14 @@ pub const LINEMOD_NAMES: [(u32, &str); 15] = [
     (15, "phone"),
 ];
 
+/// Optional file in a models folder mapping object ids to names.
+pub const NAMES_FILE: &str = "names.json";
+
+/// Finds a model by name or numeric id.
+pub fn find_model<'a>(models: &'a [ObjectModel], key: &str) -> Option<&'a ObjectModel> {
+    models.iter().find(|m| m.name == key).or_else(|| key.parse::<u32>().ok().and_then(|id| models.iter().find(|m| m.id == id)))
+}
+
 /// The eight objects of Occluded-LINEMOD.
 pub const LMO_IDS: [u32; 8] = [1, 5, 6, 8, 9, 10, 11, 12];
 
@@ -221,10 +229,22 @@ pub fn load_models_dir(dir: &Path) -> Result<Vec<ObjectModel>, MeshError> {
         return Err(MeshError::invalid(dir, "no obj_XXXXXX.ply models in this folder"));
     }
     files.sort();
+    // Optional `names.json` ({"1": "pebble", ...}, written by ipose synth) overrides names.
+    let names_path = dir.join(NAMES_FILE);
+    let names: BTreeMap<String, String> = if names_path.exists() {
+        let t = std::fs::read_to_string(&names_path).map_err(|e| MeshError::Io { path: names_path.clone(), source: e })?;
+        serde_json::from_str(&t).map_err(|e| MeshError::invalid(&names_path, format!("bad JSON: {e}")))?
+    } else {
+        BTreeMap::new()
+    };
     let mut out = Vec::new();
     for (id, path) in files {
         let mesh = Mesh::load(&path)?;
-        let name = linemod_name(id).map(str::to_string).unwrap_or_else(|| format!("obj_{id:06}"));
+        let name = names
+            .get(&id.to_string())
+            .cloned()
+            .or_else(|| linemod_name(id).map(str::to_string))
+            .unwrap_or_else(|| format!("obj_{id:06}"));
         out.push(ObjectModel::new(id, name, mesh, infos.get(&id).cloned()));
     }
     Ok(out)

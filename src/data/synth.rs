@@ -187,28 +187,50 @@ impl Backgrounds {
     }
 }
 
-/// Smooth random colour blobs plus stripes: a cheap cluttered texture.
+/// Smooth random colour waves: a cheap cluttered texture. Each wave
+/// `sin(a·x + b·y + φ)` is evaluated separably from per-column and per-row tables.
 pub fn procedural_texture(w: u32, h: u32, rng: &mut StdRng) -> RgbImage {
-    let waves: Vec<(f32, f32, f32, [f32; 3])> = (0..6)
+    struct Wave {
+        cx: Vec<(f32, f32)>,
+        cy: Vec<(f32, f32)>,
+        col: [f32; 3],
+    }
+    let waves: Vec<Wave> = (0..6)
         .map(|_| {
-            (
-                rng.random_range(0.005..0.05f32),
-                rng.random_range(0.0..std::f32::consts::TAU),
-                rng.random_range(0.0..std::f32::consts::TAU),
-                [rng.random::<f32>(), rng.random::<f32>(), rng.random::<f32>()],
-            )
+            let f = rng.random_range(0.005..0.05f32);
+            let ph = rng.random_range(0.0..std::f32::consts::TAU);
+            let dir = rng.random_range(0.0..std::f32::consts::TAU);
+            let (a, b) = (f * dir.cos(), f * dir.sin());
+            Wave {
+                cx: (0..w).map(|x| (a * x as f32).sin_cos()).collect(),
+                cy: (0..h).map(|y| (b * y as f32 + ph).sin_cos()).collect(),
+                col: [rng.random::<f32>(), rng.random::<f32>(), rng.random::<f32>()],
+            }
         })
         .collect();
-    RgbImage::from_fn(w, h, |x, y| {
-        let mut c = [0.3f32; 3];
-        for (f, ph, dir, col) in &waves {
-            let t = ((x as f32 * dir.cos() + y as f32 * dir.sin()) * f + ph).sin() * 0.5 + 0.5;
-            for k in 0..3 {
-                c[k] += 0.25 * t * col[k];
+    let mut img = RgbImage::new(w, h);
+    for (y, row) in img.rows_mut().enumerate() {
+        for (x, px) in row.enumerate() {
+            let mut c = [0.3f32; 3];
+            for wv in &waves {
+                let ((sx, cx), (sy, cy)) = (wv.cx[x], wv.cy[y]);
+                let t = (sx * cy + cx * sy) * 0.5 + 0.5;
+                for k in 0..3 {
+                    c[k] += 0.25 * t * wv.col[k];
+                }
             }
+            *px = Rgb(c.map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8));
         }
-        Rgb(c.map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8))
-    })
+    }
+    img
+}
+
+/// A cheap approximately standard-normal sample (Irwin–Hall sum of four uniforms, rescaled to
+/// unit variance): good enough for sensor noise, and ~5× cheaper than Box–Muller.
+#[inline]
+pub fn noise(rng: &mut StdRng) -> f32 {
+    let s: f32 = rng.random::<f32>() + rng.random::<f32>() + rng.random::<f32>() + rng.random::<f32>();
+    (s - 2.0) * 1.732_050_8
 }
 
 /// Standard normal sample (Box–Muller).
@@ -267,18 +289,19 @@ pub fn render_image(
     // Table plane (world z = 0) in camera coordinates: n·x = d.
     let c2w = w2c.inverse();
     let cam_center = c2w.translation.vector;
+    let c2w_r = c2w.rotation.to_rotation_matrix().into_inner();
     for y in 0..h {
         for x in 0..w {
             let i = (y * w + x) as usize;
             if out.label[i] > 0 {
                 let c = out.color[i];
-                let noise = cfg.rgb_noise;
-                let px = c.map(|v| (v * 255.0 + noise * gauss(rng) as f32).clamp(0.0, 255.0) as u8);
+                let rgb_noise = cfg.rgb_noise;
+                let px = c.map(|v| (v * 255.0 + rgb_noise * noise(rng)).clamp(0.0, 255.0) as u8);
                 rgb.put_pixel(x, y, Rgb(px));
                 depth[i] = out.depth[i];
             } else {
                 // Ray–table intersection (world frame).
-                let dir_w = c2w.rotation * k.ray(x as f64, y as f64);
+                let dir_w = c2w_r * k.ray(x as f64, y as f64);
                 if dir_w.z < -1e-9 {
                     let s = -cam_center.z / dir_w.z;
                     let p = cam_center + dir_w * s;
@@ -291,7 +314,7 @@ pub fn render_image(
     }
     if cfg.depth_noise_mm > 0.0 {
         for d in depth.iter_mut().filter(|d| **d > 0.0) {
-            *d = (*d + (cfg.depth_noise_mm * gauss(rng)) as f32).max(0.0);
+            *d = (*d + cfg.depth_noise_mm as f32 * noise(rng)).max(0.0);
         }
     }
     // Visible masks from the combined render; full masks from one render per object.
@@ -300,10 +323,7 @@ pub fn render_image(
     let mut gt = Vec::new();
     let mut info = Vec::new();
     for (i, (p, pose)) in placements.iter().zip(&poses).enumerate() {
-        let mut mv = Mask::new(w, h);
-        for (j, &l) in out.label.iter().enumerate() {
-            mv.data[j] = l == i as u16 + 1;
-        }
+        let mv = Mask { width: w, height: h, data: out.label.iter().map(|&l| l == i as u16 + 1).collect() };
         let single = [RenderItem { mesh: &models[p.model].mesh, pose: *pose, label: 1 }];
         r.render(&single, k, &RenderOptions { cull_back_faces: models[p.model].cullable, ..Default::default() });
         let mut m = Mask::new(w, h);
@@ -354,6 +374,8 @@ pub fn write_models(root: &Path, models: &[ObjectModel], k: &Intrinsics, depth_s
         infos.insert(m.id, m.info.clone());
     }
     save_models_info(&mdir.join("models_info.json"), &infos).with_context(|| format!("writing {}", mdir.display()))?;
+    let names: std::collections::BTreeMap<String, &str> = models.iter().map(|m| (m.id.to_string(), m.name.as_str())).collect();
+    crate::util::write_atomic(&mdir.join(super::model_info::NAMES_FILE), serde_json::to_string_pretty(&names)?.as_bytes())?;
     let cam = serde_json::json!({
         "cx": k.cx, "cy": k.cy, "fx": k.fx, "fy": k.fy,
         "width": k.width, "height": k.height, "depth_scale": depth_scale,
