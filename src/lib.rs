@@ -15,6 +15,7 @@ pub mod commands;
 pub mod data;
 pub mod eval;
 pub mod geometry;
+pub mod nets;
 pub mod render;
 pub mod util;
 

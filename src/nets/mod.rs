@@ -1,0 +1,7 @@
+//! Networks (candle): fast conv ops, the object-coordinate network, its optimiser and training.
+
+pub mod adam;
+pub mod coordnet;
+pub mod crops;
+pub mod ops;
+pub mod train_coord;

@@ -1,0 +1,432 @@
+//! Training of the object-coordinate network: sample pools from a BOP dataset (with the
+//! object-centric occlusion augmentation), Adam on the masked Huber loss, validation by the
+//! inlier rate (share of mask pixels predicted within 20 mm), atomic checkpoints and an exact
+//! resume.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Module, Tensor};
+use nalgebra::Point3;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::adam::{Adam, AdamParams};
+use super::coordnet::{build, init_varmap, masked_huber, CoordNet, CoordNetConfig, Modality};
+use super::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
+use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
+use crate::data::bop::BopDataset;
+use crate::data::ObjectModel;
+use crate::geometry::pose::Pose;
+use crate::render::Renderer;
+
+/// Inlier distance of the paper's coordinate metric (mm).
+pub const INLIER_MM: f32 = 20.0;
+/// Instances with fewer visible pixels are not used.
+pub const MIN_VISIBLE_PIXELS: usize = 40;
+/// Continuous symmetries are discretised to at most this many targets for the loss.
+pub const MAX_LOSS_SYMMETRIES: usize = 36;
+
+/// Optimisation and data settings (the `[train]` table of `configs/coordnet.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub batch_size: usize,
+    pub steps: u64,
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Huber threshold in normalised coordinate units.
+    pub huber_delta: f64,
+    /// Crop padding (fraction of the box side).
+    pub crop_padding: f64,
+    /// Training crops prepared up front (instances × augmentations).
+    pub pool_size: usize,
+    pub val_size: usize,
+    /// Object-centric occlusion augmentation (turn off with `--no-augment`).
+    pub augment: bool,
+    /// Share of training crops that get occluders.
+    pub augment_prob: f64,
+    pub val_every: u64,
+    pub save_every: u64,
+    /// Share of images held out for validation (the last ones of each scene).
+    pub val_fraction: f64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 16,
+            steps: 1000,
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            huber_delta: 0.05,
+            crop_padding: 0.15,
+            pool_size: 512,
+            val_size: 64,
+            augment: true,
+            augment_prob: 0.6,
+            val_every: 100,
+            save_every: 250,
+            val_fraction: 0.2,
+        }
+    }
+}
+
+/// `configs/coordnet.toml`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoordConfig {
+    pub net: CoordNetConfig,
+    pub train: TrainConfig,
+}
+
+/// One prepared crop.
+#[derive(Debug, Clone)]
+pub struct CoordSample {
+    /// `[C, S, S]`.
+    pub input: Vec<f32>,
+    /// `[K, 3, S, S]`: one normalised target per symmetry.
+    pub targets: Vec<f32>,
+    /// `[S, S]`.
+    pub mask: Vec<f32>,
+}
+
+/// Symmetry transforms used by the loss (identity first).
+pub fn loss_symmetries(model: &ObjectModel) -> Result<Vec<Pose>> {
+    let all = model.info.symmetry_transforms().map_err(|e| anyhow::anyhow!("object {}: {e}", model.name))?;
+    if all.len() <= MAX_LOSS_SYMMETRIES {
+        return Ok(all);
+    }
+    let step = all.len().div_ceil(MAX_LOSS_SYMMETRIES);
+    Ok(all.into_iter().step_by(step).collect())
+}
+
+/// Splits the instances of one object into training and validation (the last
+/// `val_fraction` of each scene's images).
+pub fn split_instances(ds: &BopDataset, insts: &[InstanceRef], val_fraction: f64) -> (Vec<InstanceRef>, Vec<InstanceRef>) {
+    let (mut tr, mut va) = (Vec::new(), Vec::new());
+    for i in insts {
+        let ids = ds.scenes[i.scene].image_ids();
+        let cut = ((ids.len() as f64) * (1.0 - val_fraction)).ceil() as usize;
+        let pos = ids.iter().position(|&x| x == i.im_id).unwrap_or(0);
+        if pos >= cut.min(ids.len().saturating_sub(1)).max(1) && val_fraction > 0.0 {
+            va.push(i.clone());
+        } else {
+            tr.push(i.clone());
+        }
+    }
+    (tr, va)
+}
+
+/// Everything a pool needs to know.
+pub struct PoolSpec<'a> {
+    pub ds: &'a BopDataset,
+    pub models: &'a [ObjectModel],
+    pub model: &'a ObjectModel,
+    pub index: &'a [InstanceRef],
+    pub modality: Modality,
+    pub size: usize,
+    pub padding: f64,
+    pub syms: &'a [Pose],
+    pub norm: CoordNorm,
+}
+
+/// Prepares `n` crops cycling over `insts`, each augmented with probability `aug_prob`.
+pub fn build_pool(spec: &PoolSpec, insts: &[InstanceRef], n: usize, aug_prob: f64, seed: u64) -> Result<Vec<CoordSample>> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut r = Renderer::new();
+    let mut out = Vec::with_capacity(n);
+    let usable: Vec<&InstanceRef> =
+        insts.iter().filter(|i| i.px_count_all == 0 || (i.px_count_all as f64 * i.visib_fract) as usize >= MIN_VISIBLE_PIXELS).collect();
+    if usable.is_empty() {
+        bail!("no instance of '{}' with at least {MIN_VISIBLE_PIXELS} visible pixels", spec.model.name);
+    }
+    let params = OcclusionParams::default();
+    let mut k = 0usize;
+    let mut misses = 0usize;
+    while out.len() < n {
+        let inst = usable[k % usable.len()];
+        k += 1;
+        let mut s = load_instance(spec.ds, inst)?;
+        if aug_prob > 0.0 && rng.random::<f64>() < aug_prob {
+            occlude(&mut s, inst, spec.ds, spec.index, spec.models, &params, &mut r, &mut rng)?;
+        }
+        if s.mask_visib.count() < MIN_VISIBLE_PIXELS {
+            misses += 1;
+            if misses > 10 * n + 100 {
+                bail!("could not prepare crops of '{}': masks too small", spec.model.name);
+            }
+            continue;
+        }
+        let Some(win) = CropWindow::from_mask(&s.mask_visib, spec.padding) else { continue };
+        let input = make_input(
+            &s.frame.rgb,
+            s.frame.depth.as_deref(),
+            Some(&s.mask_visib),
+            &win,
+            spec.size,
+            spec.modality,
+            spec.model.diameter(),
+        );
+        let coords = gt_coordinates(spec.model, &inst.pose, &s.frame.k, &s.mask_visib, &mut r);
+        let mut targets = Vec::with_capacity(spec.syms.len() * 3 * spec.size * spec.size);
+        let mut mask = Vec::new();
+        for sym in spec.syms {
+            let inv = sym.inverse();
+            let c: Vec<((u32, u32), Point3<f64>)> = coords.iter().map(|&(px, p)| (px, inv * p)).collect();
+            let (t, m) = make_target(&c, &win, spec.size, &spec.norm);
+            targets.extend(t);
+            mask = m;
+        }
+        out.push(CoordSample { input, targets, mask });
+    }
+    Ok(out)
+}
+
+/// Stacks samples into `(input [B,C,S,S], targets [B,K,3,S,S], mask [B,1,S,S])`.
+pub fn batch_tensors(samples: &[&CoordSample], c: usize, k: usize, s: usize) -> Result<(Tensor, Tensor, Tensor)> {
+    let b = samples.len();
+    let inp: Vec<f32> = samples.iter().flat_map(|x| x.input.iter().cloned()).collect();
+    let tgt: Vec<f32> = samples.iter().flat_map(|x| x.targets.iter().cloned()).collect();
+    let msk: Vec<f32> = samples.iter().flat_map(|x| x.mask.iter().cloned()).collect();
+    Ok((
+        Tensor::from_vec(inp, (b, c, s, s), &Device::Cpu)?,
+        Tensor::from_vec(tgt, (b, k, 3, s, s), &Device::Cpu)?,
+        Tensor::from_vec(msk, (b, 1, s, s), &Device::Cpu)?,
+    ))
+}
+
+/// Inlier rate (share of mask pixels within [`INLIER_MM`]) of predictions `[B,3,S,S]`
+/// against the best symmetric target per sample.
+pub fn inlier_rate(pred: &Tensor, samples: &[&CoordSample], norm: &CoordNorm, k: usize, s: usize) -> Result<(usize, usize)> {
+    let p = pred.flatten_all()?.to_vec1::<f32>()?;
+    let plane = s * s;
+    let (mut inl, mut tot) = (0usize, 0usize);
+    for (bi, smp) in samples.iter().enumerate() {
+        let pb = &p[bi * 3 * plane..(bi + 1) * 3 * plane];
+        let n = smp.mask.iter().filter(|&&m| m > 0.5).count();
+        let mut best = 0usize;
+        for kk in 0..k {
+            let t = &smp.targets[kk * 3 * plane..(kk + 1) * 3 * plane];
+            let mut c = 0usize;
+            for o in 0..plane {
+                if smp.mask[o] > 0.5 {
+                    let pm = norm.denormalize(&[pb[o], pb[plane + o], pb[2 * plane + o]]);
+                    let tm = norm.denormalize(&[t[o], t[plane + o], t[2 * plane + o]]);
+                    let d2: f32 = (0..3).map(|a| (pm[a] - tm[a]).powi(2)).sum();
+                    c += (d2 < INLIER_MM * INLIER_MM) as usize;
+                }
+            }
+            best = best.max(c);
+        }
+        inl += best;
+        tot += n;
+    }
+    Ok((inl, tot))
+}
+
+/// Sidecar of a checkpoint: what is needed to rebuild and resume.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CoordCheckpointMeta {
+    pub object: String,
+    pub obj_id: u32,
+    pub modality: Modality,
+    pub config: CoordConfig,
+    pub norm: CoordNorm,
+    pub diameter: f64,
+    pub step: u64,
+    pub seed: u64,
+    /// (step, train loss, validation inlier rate)
+    pub history: Vec<(u64, f64, Option<f64>)>,
+}
+
+/// Checkpoint file paths for an object and modality under `dir`.
+pub fn checkpoint_paths(dir: &Path, object: &str, modality: Modality) -> (PathBuf, PathBuf, PathBuf) {
+    let base = format!("{object}_{}", modality.name());
+    (dir.join(format!("{base}.safetensors")), dir.join(format!("{base}.json")), dir.join(format!("{base}.optim.safetensors")))
+}
+
+/// A trainer for one object and modality.
+pub struct CoordTrainer {
+    pub meta: CoordCheckpointMeta,
+    pub varmap: candle_nn::VarMap,
+    pub net: CoordNet,
+    pub adam: Adam,
+    pub pool: Vec<CoordSample>,
+    pub val: Vec<CoordSample>,
+    pub k: usize,
+}
+
+impl CoordTrainer {
+    pub fn new(
+        cfg: CoordConfig,
+        model: &ObjectModel,
+        modality: Modality,
+        pool: Vec<CoordSample>,
+        val: Vec<CoordSample>,
+        k: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        cfg.net.validate().map_err(anyhow::Error::msg)?;
+        let in_ch = modality.channels();
+        let varmap = init_varmap(&cfg.net, in_ch, seed)?;
+        let net = build(&cfg.net, in_ch, &varmap)?;
+        let vars: Vec<(String, candle_core::Var)> =
+            varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let t = &cfg.train;
+        let adam = Adam::new(vars, AdamParams { lr: t.lr, beta1: t.beta1, beta2: t.beta2, eps: t.eps });
+        let meta = CoordCheckpointMeta {
+            object: model.name.clone(),
+            obj_id: model.id,
+            modality,
+            config: cfg,
+            norm: CoordNorm::of(model),
+            diameter: model.diameter(),
+            step: 0,
+            seed,
+            history: Vec::new(),
+        };
+        Ok(Self { meta, varmap, net, adam, pool, val, k })
+    }
+
+    /// Batch indices of step `t`: a function of the seed and the step only (exact resume).
+    pub fn batch_indices(&self, t: u64) -> Vec<usize> {
+        let mut rng = StdRng::seed_from_u64(self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xC0FFEE);
+        (0..self.meta.config.train.batch_size).map(|_| rng.random_range(0..self.pool.len())).collect()
+    }
+
+    /// One optimisation step; returns the loss.
+    pub fn step(&mut self) -> Result<f64> {
+        let t = self.meta.step;
+        let idx = self.batch_indices(t);
+        let samples: Vec<&CoordSample> = idx.iter().map(|&i| &self.pool[i]).collect();
+        let (c, s) = (self.net.in_ch, self.meta.config.net.input_size);
+        let (x, tg, m) = batch_tensors(&samples, c, self.k, s)?;
+        let pred = self.net.forward(&x)?;
+        let loss = masked_huber(&pred, &tg, &m, self.meta.config.train.huber_delta)?;
+        let lv = loss.to_scalar::<f32>()? as f64;
+        if !lv.is_finite() {
+            bail!("training diverged at step {t}: loss is {lv}");
+        }
+        let grads = loss.backward()?;
+        self.adam.step(&grads)?;
+        self.meta.step += 1;
+        Ok(lv)
+    }
+
+    /// Validation inlier rate over the held-out crops.
+    pub fn validate(&self) -> Result<Option<f64>> {
+        if self.val.is_empty() {
+            return Ok(None);
+        }
+        let (c, s) = (self.net.in_ch, self.meta.config.net.input_size);
+        let (mut inl, mut tot) = (0, 0);
+        for chunk in self.val.chunks(16) {
+            let samples: Vec<&CoordSample> = chunk.iter().collect();
+            let (x, _, _) = batch_tensors(&samples, c, self.k, s)?;
+            let pred = self.net.forward(&x)?;
+            let (a, b) = inlier_rate(&pred, &samples, &self.meta.norm, self.k, s)?;
+            inl += a;
+            tot += b;
+        }
+        Ok(Some(inl as f64 / tot.max(1) as f64))
+    }
+
+    /// Writes weights, optimiser state and sidecar (each atomically).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let (w, j, o) = checkpoint_paths(dir, &self.meta.object, self.meta.modality);
+        let tmp = w.with_extension("tmp.safetensors");
+        self.varmap.save(&tmp)?;
+        std::fs::rename(&tmp, &w)?;
+        self.adam.save(&o)?;
+        crate::util::write_atomic(&j, serde_json::to_string_pretty(&self.meta)?.as_bytes())?;
+        Ok(())
+    }
+
+    /// Restores weights, optimiser state and step from a checkpoint written by [`save`].
+    pub fn resume(&mut self, dir: &Path) -> Result<()> {
+        let (w, j, o) = checkpoint_paths(dir, &self.meta.object, self.meta.modality);
+        let meta: CoordCheckpointMeta = serde_json::from_str(
+            &std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?,
+        )
+        .with_context(|| format!("parsing {}", j.display()))?;
+        if meta.config.net != self.meta.config.net {
+            bail!("{}: the checkpoint's network config differs from the current one", j.display());
+        }
+        self.varmap.load(&w).with_context(|| format!("loading {}", w.display()))?;
+        self.adam.load(&o)?;
+        self.meta.step = meta.step;
+        self.meta.history = meta.history;
+        Ok(())
+    }
+}
+
+/// A trained network for inference.
+pub struct CoordPredictor {
+    pub meta: CoordCheckpointMeta,
+    pub net: CoordNet,
+    _varmap: candle_nn::VarMap,
+}
+
+impl CoordPredictor {
+    /// Loads `dir/<object>_<modality>.safetensors` and its sidecar.
+    pub fn load(dir: &Path, object: &str, modality: Modality) -> Result<Self> {
+        let (w, j, _) = checkpoint_paths(dir, object, modality);
+        let meta: CoordCheckpointMeta = serde_json::from_str(
+            &std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?,
+        )
+        .with_context(|| format!("parsing {}", j.display()))?;
+        let mut vm = init_varmap(&meta.config.net, modality.channels(), 0)?;
+        vm.load(&w).with_context(|| format!("loading {}", w.display()))?;
+        let net = build(&meta.config.net, modality.channels(), &vm)?;
+        Ok(Self { meta, net, _varmap: vm })
+    }
+
+    /// Predicts normalised coordinates `[B,3,S,S]` for inputs `[B,C,S,S]`; NaNs are an error.
+    pub fn predict(&self, x: &Tensor) -> Result<Vec<f32>> {
+        let v = self.net.forward(x)?.flatten_all()?.to_vec1::<f32>()?;
+        if v.iter().any(|f| !f.is_finite()) {
+            bail!("coordinate network '{}' produced non-finite values", self.meta.object);
+        }
+        Ok(v)
+    }
+}
+
+/// Prepares pools for an object from a dataset: (train pool, validation pool, K).
+pub fn prepare_pools(
+    ds: &BopDataset,
+    models: &[ObjectModel],
+    model: &ObjectModel,
+    modality: Modality,
+    cfg: &CoordConfig,
+    seed: u64,
+) -> Result<(Vec<CoordSample>, Vec<CoordSample>, usize)> {
+    let index = index_instances(ds, models);
+    let mine: Vec<InstanceRef> = index.iter().filter(|i| i.obj_id == model.id).cloned().collect();
+    if mine.is_empty() {
+        bail!("no instances of '{}' in {}", model.name, ds.root.display());
+    }
+    let (tr, va) = split_instances(ds, &mine, cfg.train.val_fraction);
+    let syms = loss_symmetries(model)?;
+    let spec = PoolSpec {
+        ds,
+        models,
+        model,
+        index: &index,
+        modality,
+        size: cfg.net.input_size,
+        padding: cfg.train.crop_padding,
+        syms: &syms,
+        norm: CoordNorm::of(model),
+    };
+    let prob = if cfg.train.augment { cfg.train.augment_prob } else { 0.0 };
+    let pool = build_pool(&spec, if tr.is_empty() { &mine } else { &tr }, cfg.train.pool_size, prob, seed)?;
+    let val = if va.is_empty() { Vec::new() } else { build_pool(&spec, &va, cfg.train.val_size.min(va.len()), 0.0, seed ^ 1)? };
+    Ok((pool, val, syms.len()))
+}
