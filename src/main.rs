@@ -56,6 +56,39 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// Train the object-coordinate network of one object (stage 2).
+    Train {
+        /// Object name or id.
+        #[arg(long)]
+        object: String,
+        /// rgb or rgbd.
+        #[arg(long, default_value = "rgb")]
+        modality: String,
+        /// Config (TOML); default configs/coordnet.toml when present.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// BOP dataset root; default: synthesise one from the built-in objects (or --models).
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// BOP models folder used to synthesise data when no --dataset is given.
+        #[arg(long)]
+        models: Option<PathBuf>,
+        /// Total steps (overrides the config).
+        #[arg(long)]
+        steps: Option<u64>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Continue from the checkpoint in --checkpoints.
+        #[arg(long)]
+        resume: bool,
+        /// Turn off the object-centric occlusion augmentation.
+        #[arg(long)]
+        no_augment: bool,
+        #[arg(long, default_value = "checkpoints")]
+        checkpoints: PathBuf,
+    },
     /// On-object occlusion histogram (20³ voxels) of one object, with and without augmentation.
     OcclusionMap {
         /// BOP dataset root.
@@ -103,6 +136,26 @@ fn main() {
                 quiet: false,
             })
             .map(print_json)
+        }
+        Command::Train { object, modality, config, dataset, split, models, steps, seed, resume, no_augment, checkpoints } => {
+            match ipose::nets::coordnet::Modality::parse(&modality) {
+                None => Err(anyhow::anyhow!("--modality must be rgb or rgbd, got '{modality}'")),
+                Some(modality) => ipose::commands::train::run(&ipose::commands::train::TrainArgs {
+                    object,
+                    modality,
+                    config,
+                    dataset,
+                    split,
+                    models,
+                    steps,
+                    seed,
+                    resume,
+                    no_augment,
+                    checkpoints,
+                    ..Default::default()
+                })
+                .map(print_json),
+            }
         }
         Command::OcclusionMap { dataset, split, object, out, no_augment, seed } => {
             ipose::commands::occlusion_map::run(&ipose::commands::occlusion_map::OcclusionMapArgs {

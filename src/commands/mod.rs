@@ -3,3 +3,4 @@
 pub mod occlusion_map;
 pub mod render;
 pub mod synth;
+pub mod train;
