@@ -58,22 +58,29 @@ impl Adam {
         let step = (p.lr * bc2.sqrt() / bc1) as f32;
         let eps = (p.eps * bc2.sqrt()) as f32;
         use rayon::prelude::*;
-        self.vars
-            .par_iter()
-            .zip(self.m.par_iter_mut())
-            .zip(self.v.par_iter_mut())
-            .try_for_each(|(((_, var), m), v)| -> candle_core::Result<()> {
-                let Some(g) = grads.get(var.as_tensor()) else { return Ok(()) };
-                let g = g.flatten_all()?.to_vec1::<f32>()?;
-                let mut w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                for j in 0..w.len() {
-                    let gj = g[j];
-                    m[j] = b1 * m[j] + (1.0 - b1) * gj;
-                    v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
-                    w[j] -= step * m[j] / (v[j].sqrt() + eps);
-                }
-                var.set(&Tensor::from_vec(w, var.shape(), var.device())?)
-            })
+        /// Elements per parallel work item.
+        const CHUNK: usize = 1 << 15;
+        for (((_, var), m), v) in self.vars.iter().zip(self.m.iter_mut()).zip(self.v.iter_mut()) {
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let mut w = super::ops::with_f32(var.as_tensor(), "adam weight", |w| Ok(w.to_vec()))?;
+            super::ops::with_f32(g, "adam gradient", |g| {
+                w.par_chunks_mut(CHUNK)
+                    .zip(m.par_chunks_mut(CHUNK))
+                    .zip(v.par_chunks_mut(CHUNK))
+                    .zip(g.par_chunks(CHUNK))
+                    .for_each(|(((w, m), v), g)| {
+                        for j in 0..w.len() {
+                            let gj = g[j];
+                            m[j] = b1 * m[j] + (1.0 - b1) * gj;
+                            v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
+                            w[j] -= step * m[j] / (v[j].sqrt() + eps);
+                        }
+                    });
+                Ok(())
+            })?;
+            var.set(&Tensor::from_vec(w, var.shape(), var.device())?)?;
+        }
+        Ok(())
     }
 
     /// Saves the moments and the step count (safetensors, written atomically).
