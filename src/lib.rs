@@ -16,6 +16,7 @@ pub mod data;
 pub mod eval;
 pub mod geometry;
 pub mod nets;
+pub mod pipeline;
 pub mod render;
 pub mod util;
 

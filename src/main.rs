@@ -89,6 +89,52 @@ enum Command {
         #[arg(long, default_value = "checkpoints")]
         checkpoints: PathBuf,
     },
+    /// Evaluate one pipeline variant on a BOP split (results CSV, metrics, overlays, plot).
+    Eval {
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// rgb or rgbd.
+        #[arg(long, default_value = "rgbd")]
+        modality: String,
+        /// Segmentation source: gt, box or net.
+        #[arg(long, default_value = "gt")]
+        seg: String,
+        /// Coordinate source: gt or net.
+        #[arg(long, default_value = "gt")]
+        coords: String,
+        /// RGB-D stages: ransac, icp or refine.
+        #[arg(long, default_value = "refine")]
+        stages: String,
+        #[arg(long, default_value = "checkpoints")]
+        checkpoints: PathBuf,
+        #[arg(long, default_value = "out/eval")]
+        out: PathBuf,
+        /// Images to draw pose overlays for.
+        #[arg(long, default_value_t = 8)]
+        overlays: usize,
+        #[arg(long)]
+        max_images: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Run the ablation grid (segmentation × coordinates × pose stages) and print the table.
+    Ablate {
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Config (TOML); default configs/ablate.toml when present.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value = "checkpoints")]
+        checkpoints: PathBuf,
+        #[arg(long, default_value = "out/ablate")]
+        out: PathBuf,
+        #[arg(long)]
+        max_images: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// On-object occlusion histogram (20³ voxels) of one object, with and without augmentation.
     OcclusionMap {
         /// BOP dataset root.
@@ -156,6 +202,28 @@ fn main() {
                 })
                 .map(print_json),
             }
+        }
+        Command::Eval { dataset, split, modality, seg, coords, stages, checkpoints, out, overlays, max_images, seed } => {
+            (|| {
+                let modality = ipose::nets::coordnet::Modality::parse(&modality)
+                    .ok_or_else(|| anyhow::anyhow!("--modality must be rgb or rgbd, got '{modality}'"))?;
+                let seg = ipose::pipeline::SegSource::parse(&seg).ok_or_else(|| anyhow::anyhow!("--seg must be gt, box or net, got '{seg}'"))?;
+                let coords = ipose::pipeline::CoordSource::parse(&coords).ok_or_else(|| anyhow::anyhow!("--coords must be gt or net, got '{coords}'"))?;
+                let stages = match stages.as_str() {
+                    "ransac" => ipose::pipeline::Stages::Ransac,
+                    "icp" => ipose::pipeline::Stages::Icp,
+                    "refine" => ipose::pipeline::Stages::Refine,
+                    other => anyhow::bail!("--stages must be ransac, icp or refine, got '{other}'"),
+                };
+                ipose::commands::eval::run(&ipose::commands::eval::EvalArgs {
+                    dataset, split, modality, seg, coords, stages, checkpoints, out, overlays, max_images, seed, quiet: false,
+                })
+            })()
+            .map(print_json)
+        }
+        Command::Ablate { dataset, config, checkpoints, out, max_images, seed } => {
+            ipose::commands::ablate::run(&ipose::commands::ablate::AblateArgs { dataset, config, checkpoints, out, max_images, seed, quiet: false })
+                .map(|t| println!("{}", t.markdown()))
         }
         Command::OcclusionMap { dataset, split, object, out, no_augment, seed } => {
             ipose::commands::occlusion_map::run(&ipose::commands::occlusion_map::OcclusionMapArgs {

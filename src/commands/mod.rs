@@ -1,5 +1,7 @@
 //! What the CLI runs: each subcommand is a function taking its own argument struct.
 
+pub mod ablate;
+pub mod eval;
 pub mod occlusion_map;
 pub mod render;
 pub mod synth;

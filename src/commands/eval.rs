@@ -1,0 +1,146 @@
+//! `ipose eval`: runs one pipeline variant over a BOP split and writes the BOP19 results
+//! CSV, metrics (JSON and markdown), pose overlays and the accuracy-versus-occlusion plot.
+
+use std::path::PathBuf;
+
+use anyhow::{anyhow, Result};
+use image::Rgb;
+
+use crate::data::bop::BopDataset;
+use crate::eval::bop_results::{write_csv, BopResult};
+use crate::eval::draw::{bar_chart, box3d, outline};
+use crate::eval::runner::{evaluate_variant, summarize, EvalOptions, Record, Summary};
+use crate::nets::coordnet::Modality;
+use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
+use crate::render::Renderer;
+use crate::util::save_png_atomic;
+
+#[derive(Debug, Clone)]
+pub struct EvalArgs {
+    pub dataset: PathBuf,
+    pub split: String,
+    pub modality: Modality,
+    pub seg: SegSource,
+    pub coords: CoordSource,
+    pub stages: Stages,
+    pub checkpoints: PathBuf,
+    pub out: PathBuf,
+    pub overlays: usize,
+    pub max_images: Option<usize>,
+    pub seed: u64,
+    pub quiet: bool,
+}
+
+/// Markdown table of a summary.
+pub fn summary_markdown(s: &Summary) -> String {
+    let mut md = format!("## {}\n\n| object | instances | ADD(-S) | 2D proj 5px | 2D proj 10px | AR MSSD | AR MSPD | coord inliers |\n|---|---|---|---|---|---|---|---|\n", s.variant);
+    let row = |name: &str, a: &crate::eval::metrics::Accuracy| {
+        format!(
+            "| {name} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} |\n",
+            a.instances,
+            100.0 * a.add,
+            100.0 * a.proj5,
+            100.0 * a.proj10,
+            100.0 * a.ar_mssd,
+            100.0 * a.ar_mspd,
+            a.coord_inlier_rate.map(|v| format!("{:.1}", 100.0 * v)).unwrap_or("-".into())
+        )
+    };
+    for (n, a) in &s.per_object {
+        md.push_str(&row(n, a));
+    }
+    md.push_str(&row("**average**", &s.average));
+    md.push_str("\n| visib_fract | instances | ADD(-S) | 2D proj 5px |\n|---|---|---|---|\n");
+    for (lo, hi, a) in &s.by_visibility {
+        md.push_str(&format!("| {lo:.1}–{hi:.1} | {} | {:.1} | {:.1} |\n", a.instances, 100.0 * a.add, 100.0 * a.proj5));
+    }
+    md
+}
+
+pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
+    let ds = BopDataset::open(&args.dataset, &args.split)?;
+    let models = ds.models()?;
+    let mut pipe = Pipeline::new(&models, &args.checkpoints);
+    let v = Variant { seg: args.seg, coords: args.coords, modality: args.modality, stages: args.stages };
+    let opts = EvalOptions { max_images: args.max_images, seed: args.seed, ..Default::default() };
+    std::fs::create_dir_all(args.out.join("overlays"))?;
+    let n_img = args.max_images.unwrap_or(usize::MAX).min(ds.images().len());
+    let pb = super::synth::progress_bar(n_img, "eval", args.quiet);
+    let mut r = Renderer::new();
+    let mut drawn = 0usize;
+    let mut overlay_err: Option<anyhow::Error> = None;
+    let records = evaluate_variant(
+        &ds,
+        &mut pipe,
+        &v,
+        &opts,
+        &mut |d, _| pb.set_position(d as u64),
+        &mut |frame, recs: &[Record]| {
+            if drawn >= args.overlays || recs.is_empty() {
+                return;
+            }
+            let mut img = frame.rgb.clone();
+            for rec in recs {
+                let Some(m) = models.iter().find(|m| m.id == rec.obj_id) else { continue };
+                box3d(&mut img, m, &rec.gt, &frame.k, Rgb([40, 120, 255]));
+                outline(&mut img, m, &rec.gt, &frame.k, Rgb([40, 120, 255]), &mut r);
+                if let Some(p) = &rec.est {
+                    box3d(&mut img, m, p, &frame.k, Rgb([40, 230, 60]));
+                    outline(&mut img, m, p, &frame.k, Rgb([40, 230, 60]), &mut r);
+                }
+            }
+            let p = args.out.join("overlays").join(format!("{:06}_{:06}.png", recs[0].scene_id, recs[0].im_id));
+            if let Err(e) = save_png_atomic(&p, &img) {
+                overlay_err = Some(e);
+            }
+            drawn += 1;
+        },
+    )?;
+    pb.finish_and_clear();
+    if let Some(e) = overlay_err {
+        return Err(e);
+    }
+    if records.is_empty() {
+        return Err(anyhow!("no target instances (visib_fract ≥ {}) in {}", opts.min_visib, args.dataset.display()));
+    }
+    // BOP19 CSV: per-image time is the sum over its estimates.
+    let mut img_time = std::collections::HashMap::new();
+    for rec in &records {
+        *img_time.entry((rec.scene_id, rec.im_id)).or_insert(0.0) += rec.seconds;
+    }
+    let results: Vec<BopResult> = records
+        .iter()
+        .filter_map(|rec| {
+            rec.est.map(|pose| BopResult {
+                scene_id: rec.scene_id,
+                im_id: rec.im_id,
+                obj_id: rec.obj_id,
+                score: rec.score,
+                pose,
+                time: img_time[&(rec.scene_id, rec.im_id)],
+            })
+        })
+        .collect();
+    let ds_name = args.dataset.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into());
+    let csv = args.out.join(format!("ipose_{ds_name}-{}.csv", args.split));
+    write_csv(&csv, &results)?;
+    let s = summarize(&v, &records, &models);
+    let json = serde_json::json!({ "summary": s, "instances": records });
+    crate::util::write_atomic(&args.out.join("metrics.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
+    crate::util::write_atomic(&args.out.join("metrics.md"), summary_markdown(&s).as_bytes())?;
+    let labels: Vec<String> = s.by_visibility.iter().map(|(lo, _, _)| format!("{:.0}", lo * 100.0)).collect();
+    let add: Vec<Option<f64>> = s.by_visibility.iter().map(|(_, _, a)| (a.instances > 0).then_some(a.add)).collect();
+    let p5: Vec<Option<f64>> = s.by_visibility.iter().map(|(_, _, a)| (a.instances > 0).then_some(a.proj5)).collect();
+    save_png_atomic(&args.out.join("accuracy_vs_occlusion.png"), &bar_chart(&[add, p5], &labels))?;
+    if !args.quiet {
+        println!("{}", summary_markdown(&s));
+    }
+    Ok(serde_json::json!({
+        "variant": v.label(),
+        "average": s.average,
+        "failures": s.failures,
+        "results_csv": csv.display().to_string(),
+        "metrics": args.out.join("metrics.json").display().to_string(),
+        "plot": args.out.join("accuracy_vs_occlusion.png").display().to_string(),
+    }))
+}

@@ -1,0 +1,177 @@
+//! Runs a pipeline variant over a BOP split and scores every GT instance.
+
+use std::collections::BTreeMap;
+
+use anyhow::Result;
+use nalgebra::Point3;
+use serde::Serialize;
+
+use super::metrics::{correctness, visib_bin, Accuracy, Correct, ObjectScorer, PoseErrors, VISIB_BINS};
+use crate::data::bop::{BopDataset, Frame};
+use crate::data::ObjectModel;
+use crate::geometry::pose::Pose;
+use crate::pipeline::{source_mask, Pipeline, Variant};
+
+/// Model points used for the pose errors (strided vertices).
+pub const SCORE_POINTS: usize = 1000;
+
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Instances less visible than this are not targets (BOP uses 0.1).
+    pub min_visib: f64,
+    pub max_images: Option<usize>,
+    pub seed: u64,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self { min_visib: 0.1, max_images: None, seed: 0 }
+    }
+}
+
+/// One scored instance.
+#[derive(Debug, Clone, Serialize)]
+pub struct Record {
+    pub scene_id: u32,
+    pub im_id: u32,
+    pub obj_id: u32,
+    pub gt_id: usize,
+    pub visib_fract: f64,
+    #[serde(skip)]
+    pub est: Option<Pose>,
+    #[serde(skip)]
+    pub gt: Pose,
+    pub score: f64,
+    pub seconds: f64,
+    pub errors: Option<PoseErrors>,
+    pub correct: Option<Correct>,
+    pub coord_inliers: Option<(usize, usize)>,
+    pub failure: Option<String>,
+}
+
+struct Scoring {
+    points: Vec<Point3<f64>>,
+    syms: Vec<Pose>,
+}
+
+/// Evaluates `variant` on every target instance of the split. `on_image(done, total)` is
+/// called after each image; `on_frame` receives each frame with its records (overlays).
+pub fn evaluate_variant(
+    ds: &BopDataset,
+    pipe: &mut Pipeline,
+    variant: &Variant,
+    opts: &EvalOptions,
+    on_image: &mut dyn FnMut(usize, usize),
+    on_frame: &mut dyn FnMut(&Frame, &[Record]),
+) -> Result<Vec<Record>> {
+    let mut images = ds.images();
+    if let Some(m) = opts.max_images {
+        images.truncate(m);
+    }
+    let mut scoring: BTreeMap<u32, Scoring> = BTreeMap::new();
+    for m in pipe.models {
+        let stride = m.mesh.vertices.len().div_ceil(SCORE_POINTS).max(1);
+        let syms = m.info.symmetry_transforms().map_err(|e| anyhow::anyhow!("object {}: {e}", m.name))?;
+        scoring.insert(m.id, Scoring { points: m.mesh.vertices.iter().step_by(stride).cloned().collect(), syms });
+    }
+    let mut out = Vec::new();
+    let total = images.len();
+    for (done, &(si, im_id)) in images.iter().enumerate() {
+        let scene = &ds.scenes[si];
+        let frame = scene.load_frame(im_id)?;
+        let mut recs = Vec::new();
+        for (gi, g) in scene.gt.get(&im_id).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
+            let Some(info) = scene.info(im_id, gi) else { continue };
+            if info.visib_fract < opts.min_visib || !scoring.contains_key(&g.obj_id) {
+                continue;
+            }
+            let visib = scene.load_mask(im_id, gi, true)?;
+            let gt = g.pose();
+            let mask = source_mask(variant.seg, &visib, info.bbox_visib)?;
+            let seed = opts.seed ^ ((si as u64) << 40) ^ ((im_id as u64) << 16) ^ gi as u64;
+            let e = pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed);
+            let model: &ObjectModel = pipe.model(g.obj_id)?;
+            let sc = &scoring[&g.obj_id];
+            let scorer = ObjectScorer { points: &sc.points, diameter: model.diameter(), symmetric: model.info.is_symmetric(), syms: &sc.syms };
+            let (errors, correct) = match &e.pose {
+                Some(p) => {
+                    let er = scorer.errors(p, &gt, &frame.k);
+                    let c = correctness(&er, model.diameter(), frame.k.width);
+                    (Some(er), Some(c))
+                }
+                None => (None, None),
+            };
+            recs.push(Record {
+                scene_id: scene.scene_id,
+                im_id,
+                obj_id: g.obj_id,
+                gt_id: gi,
+                visib_fract: info.visib_fract,
+                est: e.pose,
+                gt,
+                score: e.score,
+                seconds: e.seconds,
+                errors,
+                correct,
+                coord_inliers: e.coord_inliers,
+                failure: e.failure,
+            });
+        }
+        on_frame(&frame, &recs);
+        out.extend(recs);
+        on_image(done + 1, total);
+    }
+    Ok(out)
+}
+
+/// Accuracies per object, averaged over objects, and by visibility.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub variant: String,
+    pub per_object: BTreeMap<String, Accuracy>,
+    /// Mean over objects of the per-object accuracies.
+    pub average: Accuracy,
+    /// Accuracy over all instances per visib_fract bin (`[lo, hi)`).
+    pub by_visibility: Vec<(f64, f64, Accuracy)>,
+    pub failures: usize,
+    pub mean_seconds: f64,
+}
+
+pub fn summarize(variant: &Variant, records: &[Record], models: &[ObjectModel]) -> Summary {
+    let mut per_object = BTreeMap::new();
+    for m in models {
+        let rs: Vec<&Record> = records.iter().filter(|r| r.obj_id == m.id).collect();
+        if rs.is_empty() {
+            continue;
+        }
+        let mut a = Accuracy::of(&rs.iter().map(|r| r.correct).collect::<Vec<_>>());
+        let (i, t) = rs.iter().filter_map(|r| r.coord_inliers).fold((0, 0), |(a, b), (c, d)| (a + c, b + d));
+        a.coord_inlier_rate = (t > 0).then(|| i as f64 / t as f64);
+        per_object.insert(m.name.clone(), a);
+    }
+    let n = per_object.len().max(1) as f64;
+    let avg = |f: &dyn Fn(&Accuracy) -> f64| per_object.values().map(f).sum::<f64>() / n;
+    let coord: Vec<f64> = per_object.values().filter_map(|a| a.coord_inlier_rate).collect();
+    let average = Accuracy {
+        instances: records.len(),
+        add: avg(&|a| a.add),
+        proj5: avg(&|a| a.proj5),
+        proj10: avg(&|a| a.proj10),
+        ar_mssd: avg(&|a| a.ar_mssd),
+        ar_mspd: avg(&|a| a.ar_mspd),
+        coord_inlier_rate: (!coord.is_empty()).then(|| coord.iter().sum::<f64>() / coord.len() as f64),
+    };
+    let mut by_visibility = Vec::new();
+    for b in 0..VISIB_BINS.len() - 1 {
+        let rs: Vec<Option<Correct>> = records.iter().filter(|r| visib_bin(r.visib_fract) == b).map(|r| r.correct).collect();
+        by_visibility.push((VISIB_BINS[b], VISIB_BINS[b + 1].min(1.0), Accuracy::of(&rs)));
+    }
+    Summary {
+        variant: variant.label(),
+        per_object,
+        average,
+        by_visibility,
+        failures: records.iter().filter(|r| r.est.is_none()).count(),
+        mean_seconds: records.iter().map(|r| r.seconds).sum::<f64>() / records.len().max(1) as f64,
+    }
+}

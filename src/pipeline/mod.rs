@@ -1,0 +1,293 @@
+//! The iPose pipeline: instance masks (stage 1) → object coordinates (stage 2) → pose
+//! (stage 3), each stage with pluggable sources for the ablation.
+//!
+//! * Segmentation: `gt` (the visible mask), `box` (the GT box as a mask: no clutter removal),
+//!   `net` (the instance segmentation network).
+//! * Coordinates: `gt` (rendered from the GT pose), `net` (the coordinate network).
+//! * Pose: RGB (PnP + pre-emptive RANSAC) or RGB-D (Kabsch + scoring, `+icp`, `+refine`).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Result};
+use candle_core::{Device, Tensor};
+use nalgebra::{Point2, Point3};
+use serde::{Deserialize, Serialize};
+
+use crate::data::bop::{Frame, Mask};
+use crate::data::ObjectModel;
+use crate::geometry::pose::Pose;
+use crate::geometry::rgb_pose::{estimate_rgb_pose, RgbPoseParams};
+use crate::geometry::rgbd_pose::{estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams, RgbdStages};
+use crate::nets::coordnet::Modality;
+use crate::nets::crops::{make_input, CropWindow};
+use crate::nets::train_coord::{CoordPredictor, INLIER_MM};
+use crate::render::{RenderItem, RenderOptions, Renderer};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SegSource {
+    Gt,
+    Box,
+    Net,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CoordSource {
+    Gt,
+    Net,
+}
+
+/// RGB-D pose stages of the ablation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stages {
+    Ransac,
+    Icp,
+    Refine,
+}
+
+impl Stages {
+    pub fn rgbd(self) -> RgbdStages {
+        match self {
+            Stages::Ransac => RgbdStages { icp: false, refine: false },
+            Stages::Icp => RgbdStages { icp: true, refine: false },
+            Stages::Refine => RgbdStages { icp: true, refine: true },
+        }
+    }
+    pub fn label(self) -> &'static str {
+        match self {
+            Stages::Ransac => "ransac",
+            Stages::Icp => "+icp",
+            Stages::Refine => "+refine",
+        }
+    }
+}
+
+impl SegSource {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "gt" => Some(Self::Gt),
+            "box" => Some(Self::Box),
+            "net" => Some(Self::Net),
+            _ => None,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Gt => "gt",
+            Self::Box => "box",
+            Self::Net => "net",
+        }
+    }
+}
+
+impl CoordSource {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "gt" => Some(Self::Gt),
+            "net" => Some(Self::Net),
+            _ => None,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Gt => "gt",
+            Self::Net => "net",
+        }
+    }
+}
+
+/// One pipeline configuration (a row of the ablation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Variant {
+    pub seg: SegSource,
+    pub coords: CoordSource,
+    pub modality: Modality,
+    /// RGB-D only.
+    pub stages: Stages,
+}
+
+impl Variant {
+    pub fn label(&self) -> String {
+        match self.modality {
+            Modality::Rgb => format!("RGB seg={} coords={}", self.seg.name(), self.coords.name()),
+            Modality::Rgbd => format!("RGB-D seg={} coords={} {}", self.seg.name(), self.coords.name(), self.stages.label()),
+        }
+    }
+}
+
+/// The result for one instance.
+#[derive(Debug, Clone)]
+pub struct Estimate {
+    pub pose: Option<Pose>,
+    pub score: f64,
+    pub seconds: f64,
+    /// (inliers within 20 mm, pixels with a true coordinate), for the coordinate metric.
+    pub coord_inliers: Option<(usize, usize)>,
+    pub failure: Option<String>,
+}
+
+/// Shared state: models, loaded networks, renderer.
+pub struct Pipeline<'a> {
+    pub models: &'a [ObjectModel],
+    rgbd_models: HashMap<u32, RgbdModel<'a>>,
+    predictors: HashMap<(u32, Modality), CoordPredictor>,
+    pub checkpoints: PathBuf,
+    renderer: Renderer,
+    pub rgb_params: RgbPoseParams,
+    pub rgbd_params: RgbdPoseParams,
+}
+
+impl<'a> Pipeline<'a> {
+    pub fn new(models: &'a [ObjectModel], checkpoints: &Path) -> Self {
+        Self {
+            models,
+            rgbd_models: HashMap::new(),
+            predictors: HashMap::new(),
+            checkpoints: checkpoints.to_path_buf(),
+            renderer: Renderer::new(),
+            rgb_params: RgbPoseParams::default(),
+            rgbd_params: RgbdPoseParams::default(),
+        }
+    }
+
+    pub fn model(&self, obj_id: u32) -> Result<&'a ObjectModel> {
+        self.models.iter().find(|m| m.id == obj_id).ok_or_else(|| anyhow!("object {obj_id} has no model"))
+    }
+
+    fn predictor(&mut self, model: &ObjectModel, modality: Modality) -> Result<&CoordPredictor> {
+        let key = (model.id, modality);
+        if !self.predictors.contains_key(&key) {
+            let p = CoordPredictor::load(&self.checkpoints, &model.name, modality).map_err(|e| {
+                anyhow!("coordinate network for '{}' ({}) not available: {e:#}; train it with `ipose train --object {} --modality {}`", model.name, modality.name(), model.name, modality.name())
+            })?;
+            self.predictors.insert(key, p);
+        }
+        Ok(&self.predictors[&key])
+    }
+
+    /// True object coordinates of `pixels` (rendered from the GT pose; `None` where the
+    /// object is not drawn).
+    pub fn gt_coords(&mut self, model: &ObjectModel, gt: &Pose, frame: &Frame, pixels: &[(u32, u32)]) -> Vec<Option<Point3<f64>>> {
+        let item = [RenderItem { mesh: &model.mesh, pose: *gt, label: 1 }];
+        self.renderer.render(&item, &frame.k, &RenderOptions { cull_back_faces: model.cullable, ..Default::default() });
+        pixels.iter().map(|&(x, y)| self.renderer.xyz(&item, x, y)).collect()
+    }
+
+    /// Predicted object coordinates of the mask pixels.
+    pub fn net_coords(&mut self, model: &ObjectModel, modality: Modality, frame: &Frame, mask: &Mask, use_mask: bool) -> Result<Vec<(u32, u32, Point3<f64>)>> {
+        let pred = self.predictor(model, modality)?;
+        let size = pred.meta.config.net.input_size;
+        let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding).ok_or_else(|| anyhow!("empty mask"))?;
+        let input = make_input(&frame.rgb, frame.depth.as_deref(), if use_mask { Some(mask) } else { None }, &win, size, modality, model.diameter());
+        let x = Tensor::from_vec(input, (1, modality.channels(), size, size), &Device::Cpu)?;
+        let out = pred.predict(&x)?;
+        let plane = size * size;
+        let norm = pred.meta.norm;
+        let mut res = Vec::new();
+        for (x, y) in mask.pixels() {
+            if let Some((i, j)) = win.to_crop(x as f64, y as f64, size) {
+                let o = j * size + i;
+                let p = norm.denormalize(&[out[o], out[plane + o], out[2 * plane + o]]);
+                res.push((x, y, Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)));
+            }
+        }
+        Ok(res)
+    }
+
+    /// Estimates the pose of one instance. `mask` is the segmentation source's mask (for
+    /// `box`, the filled box); `gt` is used only by the `gt` coordinate source and the
+    /// coordinate metric.
+    pub fn estimate(&mut self, frame: &Frame, obj_id: u32, mask: &Mask, gt: &Pose, visib: Option<&Mask>, v: &Variant, seed: u64) -> Estimate {
+        let t = std::time::Instant::now();
+        let r = self.estimate_inner(frame, obj_id, mask, gt, visib, v, seed);
+        let seconds = t.elapsed().as_secs_f64();
+        match r {
+            Ok((pose, score, ci)) => Estimate { pose: Some(pose), score, seconds, coord_inliers: ci, failure: None },
+            Err(e) => Estimate { pose: None, score: 0.0, seconds, coord_inliers: None, failure: Some(format!("{e:#}")) },
+        }
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn estimate_inner(
+        &mut self,
+        frame: &Frame,
+        obj_id: u32,
+        mask: &Mask,
+        gt: &Pose,
+        visib: Option<&Mask>,
+        v: &Variant,
+        seed: u64,
+    ) -> Result<(Pose, f64, Option<(usize, usize)>)> {
+        let model = self.model(obj_id)?;
+        let pixels = mask.pixels();
+        if pixels.len() < 4 {
+            bail!("mask has {} pixels", pixels.len());
+        }
+        let (px, coords, ci): (Vec<(u32, u32)>, Vec<Point3<f64>>, Option<(usize, usize)>) = match v.coords {
+            CoordSource::Gt => {
+                let c = self.gt_coords(model, gt, frame, &pixels);
+                let (p, c): (Vec<_>, Vec<_>) = pixels.iter().zip(c).filter_map(|(p, c)| c.map(|c| (*p, c))).unzip();
+                (p, c, None)
+            }
+            CoordSource::Net => {
+                let pred = self.net_coords(model, v.modality, frame, mask, v.seg != SegSource::Box)?;
+                // Coordinate metric against the truth on the visible pixels.
+                let truth_px: Vec<(u32, u32)> = pred.iter().map(|&(x, y, _)| (x, y)).collect();
+                let truth = self.gt_coords(model, gt, frame, &truth_px);
+                let (mut inl, mut tot) = (0, 0);
+                for ((x, y, p), t) in pred.iter().zip(&truth) {
+                    if let (Some(t), true) = (t, visib.map(|m| m.get(*x, *y)).unwrap_or(true)) {
+                        tot += 1;
+                        inl += ((p - t).norm() < INLIER_MM as f64) as usize;
+                    }
+                }
+                let (p, c) = pred.into_iter().map(|(x, y, p)| ((x, y), p)).unzip();
+                (p, c, Some((inl, tot)))
+            }
+        };
+        match v.modality {
+            Modality::Rgb => {
+                let img: Vec<Point2<f64>> = px.iter().map(|&(x, y)| Point2::new(x as f64, y as f64)).collect();
+                let params = RgbPoseParams { seed, ..self.rgb_params };
+                let r = estimate_rgb_pose(&frame.k, &coords, &img, &params)?;
+                let score = r.inliers.len() as f64 / coords.len().max(1) as f64;
+                Ok((r.pose, score, ci))
+            }
+            Modality::Rgbd => {
+                let depth = frame.depth.as_deref().ok_or_else(|| anyhow!("RGB-D pose needs a depth image"))?;
+                let models = self.models;
+                let rm = self.rgbd_models.entry(obj_id).or_insert_with(|| {
+                    RgbdModel::new(models.iter().find(|m| m.id == obj_id).expect("model exists"))
+                });
+                let obs = RgbdObservation { k: &frame.k, depth, pixels: &px, coords: &coords };
+                let params = RgbdPoseParams { seed, stages: v.stages.rgbd(), ..self.rgbd_params };
+                let r = estimate_rgbd_pose(&obs, rm, &params, &mut self.renderer)?;
+                Ok((r.pose, r.score, ci))
+            }
+        }
+    }
+}
+
+/// The mask of a segmentation source for one GT instance.
+pub fn source_mask(seg: SegSource, visib: &Mask, bbox_visib: [i64; 4]) -> Result<Mask> {
+    match seg {
+        SegSource::Gt => Ok(visib.clone()),
+        SegSource::Box => {
+            let mut m = Mask::new(visib.width, visib.height);
+            let [x, y, w, h] = bbox_visib;
+            if x < 0 {
+                return Ok(m);
+            }
+            for yy in y.max(0)..(y + h).min(visib.height as i64) {
+                for xx in x.max(0)..(x + w).min(visib.width as i64) {
+                    m.data[(yy as u32 * visib.width + xx as u32) as usize] = true;
+                }
+            }
+            Ok(m)
+        }
+        SegSource::Net => bail!("segmentation source 'net' needs the instance segmentation network (not built yet)"),
+    }
+}
