@@ -18,6 +18,10 @@ const COARSE_FACTOR: usize = 4;
 const COARSE_EXIT_ROT: f64 = 2e-3;
 const COARSE_EXIT_T: f64 = 0.5;
 
+/// Levenberg damping of the normal equations, relative to their mean diagonal: keeps steps
+/// small along directions the surface does not constrain.
+const DAMPING: f64 = 1e-6;
+
 /// Fewest correspondences for a point-to-plane step (6 unknowns, with margin).
 pub const ICP_MIN_CORRESPONDENCES: usize = 12;
 
@@ -86,6 +90,8 @@ pub struct IcpResult {
 pub struct IcpTarget {
     pub points: Vec<Point3<f64>>,
     pub normals: Vec<Vector3<f64>>,
+    /// Centroid of the points (the linearisation centre).
+    pub centroid: Point3<f64>,
     tree: KdTree,
 }
 
@@ -98,7 +104,8 @@ impl IcpTarget {
             return Err(IcpError::EmptyTarget);
         }
         let tree = KdTree::new(&points);
-        Ok(Self { points, normals, tree })
+        let centroid = Point3::from(points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / points.len() as f64);
+        Ok(Self { points, normals, centroid, tree })
     }
 
     pub fn tree(&self) -> &KdTree {
@@ -128,6 +135,9 @@ pub fn icp_point_to_plane(
     };
     let mut stride = coarse_stride;
     let mut pose = *init;
+    // Linearise about the target's centroid so that rotations turn about the surface, not the
+    // frame origin (far away for camera-frame targets): well conditioned for blob-like shapes.
+    let c = target.centroid;
     let mut thr = params.max_correspondence_dist;
     let mut iterations = 0;
     for _ in 0..params.max_iterations {
@@ -141,8 +151,8 @@ pub fn icp_point_to_plane(
             let Some((j, _)) = target.tree.nearest_within(&p, thr) else { continue };
             let n = &target.normals[j];
             let r = n.dot(&(p - target.points[j]));
-            let c = p.coords.cross(n);
-            let row = [c.x, c.y, c.z, n.x, n.y, n.z];
+            let rc = (p - c).cross(n);
+            let row = [rc.x, rc.y, rc.z, n.x, n.y, n.z];
             for a in 0..6 {
                 jtr[a] += row[a] * r;
                 for b in a..6 {
@@ -155,15 +165,18 @@ pub fn icp_point_to_plane(
         if count < ICP_MIN_CORRESPONDENCES {
             return Err(IcpError::TooFewCorrespondences);
         }
+        let damp = DAMPING * jtj.trace() / 6.0;
         for a in 0..6 {
             for b in 0..a {
                 jtj[(a, b)] = jtj[(b, a)];
             }
-            jtj[(a, a)] += 1e-9 * (1.0 + jtj[(a, a)]);
+            jtj[(a, a)] += damp + 1e-12;
         }
         let Some(ch) = jtj.cholesky() else { break };
         let d = ch.solve(&(-jtr));
-        pose = left_update(&pose, &[d[0], d[1], d[2], d[3], d[4], d[5]]);
+        // pose ← T(c) · exp(δ) · T(−c) · pose
+        let to_c = Pose::translation(c.x, c.y, c.z);
+        pose = to_c * left_update(&(to_c.inverse() * pose), &[d[0], d[1], d[2], d[3], d[4], d[5]]);
         let rmse = (sq_sum / count as f64).sqrt();
         thr = (3.0 * rmse).clamp(params.min_correspondence_dist, thr);
         let rot = Vector3::new(d[0], d[1], d[2]).norm();
