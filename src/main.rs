@@ -13,6 +13,22 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole pipeline with no files: synthesise data, train, evaluate and ablate.
+    Demo {
+        /// BOP models folder (e.g. ../shared/lmo/models); default: the built-in objects.
+        #[arg(long)]
+        models: Option<PathBuf>,
+        /// Background photos; default: procedural textures.
+        #[arg(long)]
+        backgrounds: Option<PathBuf>,
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// Training steps per coordinate network.
+        #[arg(long, default_value_t = 150)]
+        steps: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Render a mesh (built-in name or PLY/OBJ path) under a pose to colour/depth/mask/XYZ PNGs.
     Render {
         /// Built-in object (pebble, block, bottle, horn) or a mesh file.
@@ -158,6 +174,10 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo { models, backgrounds, out, steps, seed } => {
+            ipose::commands::demo::run(&ipose::commands::demo::DemoArgs { models, backgrounds, out, steps, seed, ..Default::default() })
+                .map(|t| println!("{t}"))
+        }
         Command::Render { object, rotation, translation, seed, out } => {
             ipose::commands::render::run(&ipose::commands::render::RenderArgs {
                 object,

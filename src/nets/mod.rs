@@ -4,4 +4,7 @@ pub mod adam;
 pub mod coordnet;
 pub mod crops;
 pub mod ops;
+pub mod roi;
+pub mod segnet;
 pub mod train_coord;
+pub mod train_seg;

@@ -1,0 +1,105 @@
+//! `ipose demo`: the whole pipeline on a fresh machine with no files — synthesise train and
+//! test sets of the built-in objects (or `--models`), train small coordinate networks (RGB and
+//! RGB-D) for every object, then run the ablation and print its table.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+
+use crate::data::model_info::load_models;
+use crate::data::synth::{generate, Backgrounds, SynthConfig};
+use crate::nets::coordnet::Modality;
+use crate::nets::train_coord::CoordConfig;
+
+#[derive(Debug, Clone)]
+pub struct DemoArgs {
+    pub models: Option<PathBuf>,
+    pub backgrounds: Option<PathBuf>,
+    pub out: PathBuf,
+    /// Training steps per network.
+    pub steps: u64,
+    pub train_images: usize,
+    pub test_images: usize,
+    pub seed: u64,
+    pub quiet: bool,
+}
+
+impl Default for DemoArgs {
+    fn default() -> Self {
+        Self { models: None, backgrounds: None, out: PathBuf::from("out/demo"), steps: 150, train_images: 48, test_images: 12, seed: 0, quiet: false }
+    }
+}
+
+pub fn run(args: &DemoArgs) -> Result<String> {
+    let t0 = std::time::Instant::now();
+    crate::util::tune_allocator();
+    let models = load_models(args.models.as_deref())?;
+    let bgs = Backgrounds::load(args.backgrounds.as_deref())?;
+    let data = args.out.join("data");
+    let n_obj = models.len();
+    let per_scene = n_obj.clamp(3, 8);
+    let say = |m: String| {
+        if !args.quiet {
+            eprintln!("[{:>6.1}s] {m}", t0.elapsed().as_secs_f64());
+        }
+    };
+    for (split, images, seed) in [("train", args.train_images, args.seed), ("test", args.test_images, args.seed + 1000)] {
+        let scenes = 2usize;
+        let cfg = SynthConfig {
+            scenes,
+            images_per_scene: images.div_ceil(scenes).max(1),
+            objects_per_scene: [per_scene, per_scene],
+            placement_radius_mm: 150.0 + 15.0 * n_obj as f64,
+            seed,
+            ..Default::default()
+        };
+        say(format!("synthesising {} {split} images of {n_obj} objects", cfg.scenes * cfg.images_per_scene));
+        let pb = super::synth::progress_bar(cfg.scenes * cfg.images_per_scene, split, args.quiet);
+        generate(&data, split, &models, &bgs, &cfg, &|d, _| pb.set_position(d as u64))?;
+        pb.finish_and_clear();
+    }
+    let ck = args.out.join("checkpoints");
+    let mut coord_cfg = CoordConfig::default();
+    coord_cfg.train.pool_size = 192;
+    coord_cfg.train.val_size = 32;
+    coord_cfg.train.val_every = args.steps.max(1);
+    coord_cfg.train.save_every = args.steps.max(1);
+    let cfg_path = args.out.join("coordnet_demo.toml");
+    std::fs::create_dir_all(&args.out)?;
+    crate::util::write_atomic(&cfg_path, toml::to_string(&coord_cfg)?.as_bytes())?;
+    for m in &models {
+        for modality in [Modality::Rgb, Modality::Rgbd] {
+            say(format!("training the {} coordinate network of {} ({} steps)", modality.name(), m.name, args.steps));
+            let r = super::train::run(&super::train::TrainArgs {
+                object: m.name.clone(),
+                modality,
+                config: Some(cfg_path.clone()),
+                dataset: Some(data.clone()),
+                split: "train".into(),
+                steps: Some(args.steps),
+                seed: args.seed,
+                checkpoints: ck.clone(),
+                quiet: args.quiet,
+                ..Default::default()
+            })?;
+            say(format!(
+                "  {}: loss {:.4}, held-out inlier rate {}",
+                m.name,
+                r["final_loss"].as_f64().unwrap_or(f64::NAN),
+                r["val_inlier_rate"].as_f64().map(|v| format!("{:.1}%", 100.0 * v)).unwrap_or("-".into())
+            ));
+        }
+    }
+    say("running the ablation on the test set".into());
+    let table = super::ablate::run(&super::ablate::AblateArgs {
+        dataset: data,
+        config: None,
+        checkpoints: ck,
+        out: args.out.join("ablate"),
+        max_images: None,
+        seed: args.seed,
+        quiet: args.quiet,
+    })?;
+    say(format!("done in {:.0} s; table saved to {}", t0.elapsed().as_secs_f64(), args.out.join("ablate/ablation.md").display()));
+    Ok(table.markdown())
+}

@@ -1,0 +1,383 @@
+//! Stage 1: a lightweight Mask R-CNN-style instance segmentation network.
+//!
+//! Choice of detector: anchor-free centre heatmaps (CenterNet-style: per-class centre heatmap,
+//! box size and sub-cell offset at output stride 8), because on a CPU it needs no anchor
+//! matching or region-proposal stage and trains from scratch in minutes; boxes are decoded
+//! from heatmap peaks and filtered by per-class NMS. Masks come from a Mask R-CNN head:
+//! RoIAlign (14×14, bilinear) on the backbone features → conv → transposed conv → per-class
+//! 28×28 mask logits, pasted back at full image resolution.
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::ops;
+use super::roi::{nms, roi_align, RoiBox};
+
+/// Output stride of the backbone.
+pub const STRIDE: usize = 8;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegNetConfig {
+    /// Network input size (images are resized to it; a multiple of 8).
+    pub input_width: usize,
+    pub input_height: usize,
+    /// Widths of the 3 stride-2 convolutions and the context convolution.
+    pub channels: Vec<usize>,
+    pub roi_size: usize,
+    pub mask_size: usize,
+}
+
+impl Default for SegNetConfig {
+    fn default() -> Self {
+        Self { input_width: 256, input_height: 192, channels: vec![16, 32, 64, 64], roi_size: 14, mask_size: 28 }
+    }
+}
+
+impl SegNetConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.channels.len() != 4 || self.channels.iter().any(|&c| c == 0) {
+            return Err("seg net.channels needs 4 positive widths".into());
+        }
+        if self.input_width % STRIDE != 0 || self.input_height % STRIDE != 0 || self.input_width == 0 || self.input_height == 0 {
+            return Err(format!("seg net input size must be a positive multiple of {STRIDE}"));
+        }
+        if self.mask_size != 2 * self.roi_size {
+            return Err("mask_size must be twice roi_size".into());
+        }
+        Ok(())
+    }
+    pub fn feat_size(&self) -> (usize, usize) {
+        (self.input_width / STRIDE, self.input_height / STRIDE)
+    }
+
+    /// (name, shape, fan_in) of all parameters.
+    pub fn param_specs(&self, classes: usize) -> Vec<(String, Vec<usize>, usize)> {
+        let c = &self.channels;
+        let mut v = Vec::new();
+        let mut conv = |name: &str, o: usize, i: usize, k: usize| {
+            v.push((format!("{name}.weight"), vec![o, i, k, k], i * k * k));
+            v.push((format!("{name}.bias"), vec![o], i * k * k));
+        };
+        conv("enc1", c[0], 3, 3);
+        conv("enc2", c[1], c[0], 3);
+        conv("enc3", c[2], c[1], 3);
+        conv("ctx", c[3], c[2], 3);
+        conv("head", c[3], c[3], 3);
+        conv("heat", classes, c[3], 1);
+        conv("size", 2, c[3], 1);
+        conv("offset", 2, c[3], 1);
+        conv("mask1", c[3], c[3], 3);
+        v.push(("mask2.weight".into(), vec![c[3], c[3] / 2, 4, 4], c[3] * 4));
+        v.push(("mask2.bias".into(), vec![c[3] / 2], c[3] * 4));
+        v.push(("mask3.weight".into(), vec![classes, c[3] / 2, 1, 1], c[3] / 2));
+        v.push(("mask3.bias".into(), vec![classes], c[3] / 2));
+        v
+    }
+}
+
+/// Prior probability of an object centre (initial heatmap bias, as in CenterNet/RetinaNet).
+const HEAT_PRIOR: f64 = 0.01;
+
+pub fn init_varmap(cfg: &SegNetConfig, classes: usize, seed: u64) -> Result<VarMap> {
+    let vm = VarMap::new();
+    let mut rng = StdRng::seed_from_u64(seed);
+    {
+        let mut data = vm.data().lock().unwrap();
+        for (name, shape, fan) in cfg.param_specs(classes) {
+            let n: usize = shape.iter().product();
+            let vals: Vec<f32> = if name == "heat.bias" {
+                vec![(-((1.0 - HEAT_PRIOR) / HEAT_PRIOR).ln()) as f32; n]
+            } else if name.ends_with(".bias") {
+                vec![0.0; n]
+            } else {
+                let b = (6.0 / fan.max(1) as f64).sqrt() as f32;
+                (0..n).map(|_| rng.random_range(-b..b)).collect()
+            };
+            data.insert(name, Var::from_tensor(&Tensor::from_vec(vals, shape.as_slice(), &Device::Cpu)?)?);
+        }
+    }
+    Ok(vm)
+}
+
+struct Layer {
+    w: Tensor,
+    b: Tensor,
+}
+
+pub struct SegNet {
+    pub cfg: SegNetConfig,
+    pub classes: usize,
+    l: std::collections::HashMap<String, Layer>,
+}
+
+/// Backbone features and dense head outputs for a batch.
+pub struct SegOutputs {
+    /// `[N, C4, Hf, Wf]`
+    pub features: Tensor,
+    /// `[N, classes, Hf, Wf]` logits
+    pub heat: Tensor,
+    /// `[N, 2, Hf, Wf]` log(w, h) in feature cells
+    pub size: Tensor,
+    /// `[N, 2, Hf, Wf]` sub-cell centre offset
+    pub offset: Tensor,
+}
+
+impl SegNet {
+    pub fn new(cfg: &SegNetConfig, classes: usize, vb: VarBuilder) -> Result<Self> {
+        cfg.validate().map_err(candle_core::Error::Msg)?;
+        let mut l = std::collections::HashMap::new();
+        let specs = cfg.param_specs(classes);
+        for (name, shape, _) in &specs {
+            if let Some(base) = name.strip_suffix(".weight") {
+                let bshape = &specs.iter().find(|(n, _, _)| *n == format!("{base}.bias")).unwrap().1;
+                l.insert(
+                    base.to_string(),
+                    Layer { w: vb.get(shape.as_slice(), name)?, b: vb.get(bshape.as_slice(), &format!("{base}.bias"))? },
+                );
+            }
+        }
+        Ok(Self { cfg: cfg.clone(), classes, l })
+    }
+
+    fn conv(&self, x: &Tensor, name: &str, stride: usize, relu: bool) -> Result<Tensor> {
+        let ly = &self.l[name];
+        let k = ly.w.dim(2)?;
+        ops::bias_act(&ops::conv2d(x, &ly.w, stride, k / 2)?, &ly.b, relu)
+    }
+
+    pub fn dense(&self, x: &Tensor) -> Result<SegOutputs> {
+        let h = self.conv(x, "enc1", 2, true)?;
+        let h = self.conv(&h, "enc2", 2, true)?;
+        let h = self.conv(&h, "enc3", 2, true)?;
+        let f = self.conv(&h, "ctx", 1, true)?;
+        let hd = self.conv(&f, "head", 1, true)?;
+        Ok(SegOutputs {
+            heat: self.conv(&hd, "heat", 1, false)?,
+            size: self.conv(&hd, "size", 1, false)?,
+            offset: self.conv(&hd, "offset", 1, false)?,
+            features: f,
+        })
+    }
+
+    /// Mask logits `[R, classes, M, M]` for boxes (feature coordinates) on image `n`'s features.
+    pub fn masks(&self, features: &Tensor, n: usize, boxes: &[RoiBox]) -> Result<Tensor> {
+        let f = features.get(n)?;
+        let r = roi_align(&f, boxes, self.cfg.roi_size)?;
+        let m = self.conv(&r, "mask1", 1, true)?;
+        let ly = &self.l["mask2"];
+        let m = ops::bias_act(&ops::conv_transpose2d(&m, &ly.w, 2, 1)?, &ly.b, true)?;
+        self.conv(&m, "mask3", 1, false)
+    }
+}
+
+pub fn build(cfg: &SegNetConfig, classes: usize, vm: &VarMap) -> Result<SegNet> {
+    SegNet::new(cfg, classes, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu))
+}
+
+/// A ground-truth instance at network input resolution.
+#[derive(Debug, Clone)]
+pub struct SegTarget {
+    pub class: usize,
+    /// `[x0, y0, x1, y1]` in input pixels.
+    pub bbox: [f32; 4],
+    /// Mask at input resolution (row-major, `input_width × input_height`).
+    pub mask: Vec<bool>,
+}
+
+/// Numerically stable binary cross-entropy with logits: relu(x) − x·t + log(1 + e^−|x|).
+pub fn bce_with_logits(x: &Tensor, t: &Tensor) -> Result<Tensor> {
+    let e = x.abs()?.neg()?.exp()?;
+    (x.relu()? - (x * t)?)? + (e + 1.0)?.log()?
+}
+
+/// Losses of one batch: (heatmap focal, size + offset L1, mask BCE).
+pub fn losses(net: &SegNet, x: &Tensor, targets: &[Vec<SegTarget>], rng: &mut StdRng) -> Result<(Tensor, Tensor, Tensor)> {
+    let out = net.dense(x)?;
+    let (n, c, hf, wf) = out.heat.dims4()?;
+    let cells = hf * wf;
+    // Heatmap targets: Gaussians at centres; positives at the centre cell.
+    let mut heat_t = vec![0f32; n * c * cells];
+    let mut centre_idx = Vec::new(); // (flat index into [N, cells], image)
+    let mut size_t = Vec::new();
+    let mut off_t = Vec::new();
+    for (bi, ts) in targets.iter().enumerate() {
+        for t in ts {
+            let (x0, y0, x1, y1) = (t.bbox[0] / STRIDE as f32, t.bbox[1] / STRIDE as f32, t.bbox[2] / STRIDE as f32, t.bbox[3] / STRIDE as f32);
+            let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+            let (ix, iy) = ((cx.floor() as usize).min(wf - 1), (cy.floor() as usize).min(hf - 1));
+            let sigma = ((x1 - x0).min(y1 - y0) / 6.0).max(0.7);
+            let plane = &mut heat_t[(bi * c + t.class) * cells..(bi * c + t.class + 1) * cells];
+            for yy in 0..hf {
+                for xx in 0..wf {
+                    let d2 = ((xx as f32 - ix as f32).powi(2) + (yy as f32 - iy as f32).powi(2)) / (2.0 * sigma * sigma);
+                    let v = (-d2).exp();
+                    let cell = &mut plane[yy * wf + xx];
+                    *cell = cell.max(v);
+                }
+            }
+            plane[iy * wf + ix] = 1.0;
+            centre_idx.push((bi * cells + iy * wf + ix) as u32);
+            size_t.push([(x1 - x0).max(0.1).ln(), (y1 - y0).max(0.1).ln()]);
+            off_t.push([cx - ix as f32, cy - iy as f32]);
+        }
+    }
+    let dev = &Device::Cpu;
+    let y = Tensor::from_vec(heat_t, (n, c, hf, wf), dev)?;
+    let pos = y.ge(0.999)?.to_dtype(DType::F32)?;
+    let neg = (1.0 - &pos)?;
+    let p = candle_nn::ops::sigmoid(&out.heat)?.clamp(1e-4, 1.0 - 1e-4)?;
+    let pos_l = ((1.0 - &p)?.sqr()? * p.log()? * &pos)?;
+    let neg_w = (1.0 - &y)?.powf(4.0)?;
+    let neg_l = (p.sqr()? * (1.0 - &p)?.log()? * neg_w * neg)?;
+    let npos = centre_idx.len().max(1) as f64;
+    let focal = ((pos_l + neg_l)?.sum_all()? * (-1.0 / npos))?;
+    // Size and offset at the centre cells.
+    let reg = if centre_idx.is_empty() {
+        Tensor::zeros((), DType::F32, dev)?
+    } else {
+        let k = centre_idx.len();
+        let ids = Tensor::from_vec(centre_idx.clone(), k, dev)?;
+        let gather = |t: &Tensor| -> Result<Tensor> { t.permute((1, 0, 2, 3))?.reshape((2, n * cells))?.index_select(&ids, 1) };
+        let st = Tensor::from_vec(size_t.iter().flat_map(|v| *v).collect::<Vec<f32>>(), (k, 2), dev)?.t()?;
+        let ot = Tensor::from_vec(off_t.iter().flat_map(|v| *v).collect::<Vec<f32>>(), (k, 2), dev)?.t()?;
+        let ls = (gather(&out.size)? - st)?.abs()?.mean_all()?;
+        let lo = (gather(&out.offset)? - ot)?.abs()?.mean_all()?;
+        (ls + lo)?
+    };
+    // Masks on jittered GT boxes.
+    let ms = net.cfg.mask_size;
+    let (iw, ih) = (net.cfg.input_width, net.cfg.input_height);
+    let mut mask_losses = Vec::new();
+    for (bi, ts) in targets.iter().enumerate() {
+        if ts.is_empty() {
+            continue;
+        }
+        let mut boxes = Vec::new();
+        let mut mt = Vec::new();
+        let mut sel = Vec::new();
+        for (ri, t) in ts.iter().enumerate() {
+            let (w, h) = (t.bbox[2] - t.bbox[0], t.bbox[3] - t.bbox[1]);
+            let j = |r: &mut StdRng, s: f32| r.random_range(-0.08f32..0.08) * s;
+            let b = [t.bbox[0] + j(rng, w), t.bbox[1] + j(rng, h), t.bbox[2] + j(rng, w), t.bbox[3] + j(rng, h)];
+            boxes.push(b.map(|v| v / STRIDE as f32));
+            for yy in 0..ms {
+                for xx in 0..ms {
+                    let px = (b[0] + (xx as f32 + 0.5) * (b[2] - b[0]) / ms as f32).round();
+                    let py = (b[1] + (yy as f32 + 0.5) * (b[3] - b[1]) / ms as f32).round();
+                    let inside = px >= 0.0 && py >= 0.0 && (px as usize) < iw && (py as usize) < ih;
+                    mt.push(if inside && t.mask[py as usize * iw + px as usize] { 1f32 } else { 0.0 });
+                }
+            }
+            sel.push((ri * c + t.class) as u32);
+        }
+        let r = boxes.len();
+        let logits = net.masks(&out.features, bi, &boxes)?.reshape((r * c, ms * ms))?;
+        let picked = logits.index_select(&Tensor::from_vec(sel, r, dev)?, 0)?;
+        let tgt = Tensor::from_vec(mt, (r, ms * ms), dev)?;
+        mask_losses.push(bce_with_logits(&picked, &tgt)?.mean_all()?);
+    }
+    let mask = if mask_losses.is_empty() {
+        Tensor::zeros((), DType::F32, dev)?
+    } else {
+        (Tensor::stack(&mask_losses, 0)?.mean_all())?
+    };
+    Ok((focal, reg, mask))
+}
+
+/// One detected instance at full image resolution.
+#[derive(Debug, Clone, Serialize)]
+pub struct Instance {
+    pub class: usize,
+    pub score: f32,
+    /// `[x0, y0, x1, y1]` in image pixels.
+    pub bbox: [f32; 4],
+    #[serde(skip)]
+    pub mask: Vec<bool>,
+    pub mask_pixels: usize,
+}
+
+/// Decodes detections for image `n` of a batch; masks pasted at `full_w × full_h`.
+#[allow(clippy::too_many_arguments)]
+pub fn detect(net: &SegNet, out: &SegOutputs, n: usize, full_w: u32, full_h: u32, score_thr: f32, nms_iou: f32, max_det: usize) -> Result<Vec<Instance>> {
+    let (_, c, hf, wf) = out.heat.dims4()?;
+    let heat = candle_nn::ops::sigmoid(&out.heat.get(n)?)?.flatten_all()?.to_vec1::<f32>()?;
+    let size = out.size.get(n)?.flatten_all()?.to_vec1::<f32>()?;
+    let off = out.offset.get(n)?.flatten_all()?.to_vec1::<f32>()?;
+    let cells = hf * wf;
+    let mut boxes = Vec::new();
+    let mut scores = Vec::new();
+    let mut classes = Vec::new();
+    for cl in 0..c {
+        let plane = &heat[cl * cells..(cl + 1) * cells];
+        for y in 0..hf {
+            for x in 0..wf {
+                let v = plane[y * wf + x];
+                if v < score_thr {
+                    continue;
+                }
+                let mut peak = true;
+                for dy in -1i64..=1 {
+                    for dx in -1i64..=1 {
+                        let (xx, yy) = (x as i64 + dx, y as i64 + dy);
+                        if (dx != 0 || dy != 0) && xx >= 0 && yy >= 0 && (xx as usize) < wf && (yy as usize) < hf && plane[yy as usize * wf + xx as usize] > v {
+                            peak = false;
+                        }
+                    }
+                }
+                if !peak {
+                    continue;
+                }
+                let i = y * wf + x;
+                let (cx, cy) = (x as f32 + off[i], y as f32 + off[cells + i]);
+                let (w, h) = (size[i].clamp(-3.0, 5.0).exp(), size[cells + i].clamp(-3.0, 5.0).exp());
+                boxes.push([cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0]);
+                scores.push(v);
+                classes.push(cl);
+            }
+        }
+    }
+    let mut keep = nms(&boxes, &scores, &classes, nms_iou);
+    keep.truncate(max_det);
+    if keep.is_empty() {
+        return Ok(Vec::new());
+    }
+    let kb: Vec<RoiBox> = keep.iter().map(|&i| boxes[i]).collect();
+    let logits = net.masks(&out.features, n, &kb)?;
+    let ms = net.cfg.mask_size;
+    let probs = candle_nn::ops::sigmoid(&logits)?.flatten_all()?.to_vec1::<f32>()?;
+    let sx = full_w as f32 / net.cfg.input_width as f32;
+    let sy = full_h as f32 / net.cfg.input_height as f32;
+    let mut res = Vec::new();
+    for (r, &i) in keep.iter().enumerate() {
+        let fb = boxes[i];
+        // Feature cells → input pixels → image pixels.
+        let bb = [fb[0] * STRIDE as f32 * sx, fb[1] * STRIDE as f32 * sy, fb[2] * STRIDE as f32 * sx, fb[3] * STRIDE as f32 * sy];
+        let m = &probs[(r * c + classes[i]) * ms * ms..(r * c + classes[i] + 1) * ms * ms];
+        let mut mask = vec![false; (full_w * full_h) as usize];
+        let (bw, bh) = ((bb[2] - bb[0]).max(1e-3), (bb[3] - bb[1]).max(1e-3));
+        let (x0, y0) = (bb[0].floor().max(0.0) as u32, bb[1].floor().max(0.0) as u32);
+        let (x1, y1) = ((bb[2].ceil().max(0.0) as u32).min(full_w), (bb[3].ceil().max(0.0) as u32).min(full_h));
+        let mut count = 0;
+        for y in y0..y1 {
+            for x in x0..x1 {
+                // Bilinear lookup in the M×M mask (bin centres at (i + 0.5)·bw/M).
+                let u = ((x as f32 - bb[0]) / bw * ms as f32 - 0.5).clamp(0.0, (ms - 1) as f32);
+                let v = ((y as f32 - bb[1]) / bh * ms as f32 - 0.5).clamp(0.0, (ms - 1) as f32);
+                let (u0, v0) = (u.floor() as usize, v.floor() as usize);
+                let (u1, v1) = ((u0 + 1).min(ms - 1), (v0 + 1).min(ms - 1));
+                let (fu, fv) = (u - u0 as f32, v - v0 as f32);
+                let p = (m[v0 * ms + u0] * (1.0 - fu) + m[v0 * ms + u1] * fu) * (1.0 - fv) + (m[v1 * ms + u0] * (1.0 - fu) + m[v1 * ms + u1] * fu) * fv;
+                if p > 0.5 {
+                    mask[(y * full_w + x) as usize] = true;
+                    count += 1;
+                }
+            }
+        }
+        res.push(Instance { class: classes[i], score: scores[i], bbox: bb, mask, mask_pixels: count });
+    }
+    Ok(res)
+}

@@ -1,0 +1,374 @@
+//! Training and evaluation of the instance segmentation network: samples from a BOP dataset
+//! (scene images) plus paste-on-background composites, Adam, box and mask AP at IoU 0.5 on
+//! held-out images, atomic checkpoints and exact resume.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::adam::{Adam, AdamParams};
+use super::segnet::{build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget};
+use crate::data::augment::{paste_on_background, Cutout};
+use crate::data::bop::{BopDataset, Mask};
+use crate::data::synth::procedural_texture;
+use crate::eval::metrics::average_precision_by;
+
+/// Instances with fewer visible pixels are not GT targets.
+pub const MIN_INSTANCE_PIXELS: usize = 60;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegTrainConfig {
+    pub batch_size: usize,
+    pub steps: u64,
+    pub lr: f64,
+    /// Scene images used (the rest of the pool is paste-on-background composites).
+    pub pool_size: usize,
+    pub paste_fraction: f64,
+    pub paste_objects: usize,
+    pub val_images: usize,
+    pub val_fraction: f64,
+    pub val_every: u64,
+    pub save_every: u64,
+    pub score_threshold: f32,
+    pub nms_iou: f32,
+    pub max_detections: usize,
+    pub mask_weight: f64,
+    pub reg_weight: f64,
+}
+
+impl Default for SegTrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 4,
+            steps: 600,
+            lr: 2e-3,
+            pool_size: 192,
+            paste_fraction: 0.4,
+            paste_objects: 5,
+            val_images: 24,
+            val_fraction: 0.2,
+            val_every: 100,
+            save_every: 200,
+            score_threshold: 0.3,
+            nms_iou: 0.5,
+            max_detections: 20,
+            mask_weight: 1.0,
+            reg_weight: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegConfig {
+    pub net: SegNetConfig,
+    pub train: SegTrainConfig,
+}
+
+/// A training image at network resolution.
+#[derive(Debug, Clone)]
+pub struct SegSample {
+    /// `[3, H, W]` normalised.
+    pub input: Vec<f32>,
+    pub targets: Vec<SegTarget>,
+}
+
+/// A held-out image at full resolution with its GT instances (class, mask).
+#[derive(Debug, Clone)]
+pub struct SegVal {
+    pub rgb: RgbImage,
+    pub gts: Vec<(usize, Mask)>,
+}
+
+/// Resizes an image to the network input, normalised `[3, H, W]`.
+pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
+    let (iw, ih) = rgb.dimensions();
+    let plane = w * h;
+    let mut out = vec![0f32; 3 * plane];
+    for y in 0..h {
+        for x in 0..w {
+            let sx = (((x as f64 + 0.5) * iw as f64 / w as f64) as u32).min(iw - 1);
+            let sy = (((y as f64 + 0.5) * ih as f64 / h as f64) as u32).min(ih - 1);
+            let p = rgb.get_pixel(sx, sy).0;
+            for c in 0..3 {
+                out[c * plane + y * w + x] = (p[c] as f32 / 255.0 - 0.5) / 0.25;
+            }
+        }
+    }
+    out
+}
+
+fn target_of(mask: &Mask, class: usize, w: usize, h: usize) -> Option<SegTarget> {
+    let (mw, mh) = (mask.width as f64, mask.height as f64);
+    let mut m = vec![false; w * h];
+    let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+    for y in 0..h {
+        for x in 0..w {
+            let sx = (((x as f64 + 0.5) * mw / w as f64) as u32).min(mask.width - 1);
+            let sy = (((y as f64 + 0.5) * mh / h as f64) as u32).min(mask.height - 1);
+            if mask.get(sx, sy) {
+                m[y * w + x] = true;
+                x0 = x0.min(x as f32);
+                y0 = y0.min(y as f32);
+                x1 = x1.max(x as f32 + 1.0);
+                y1 = y1.max(y as f32 + 1.0);
+            }
+        }
+    }
+    (x1 > x0).then_some(SegTarget { class, bbox: [x0, y0, x1, y1], mask: m })
+}
+
+/// Prepares the training pool and validation images of a dataset.
+pub fn prepare(ds: &BopDataset, obj_ids: &[u32], cfg: &SegConfig, seed: u64) -> Result<(Vec<SegSample>, Vec<SegVal>)> {
+    let (w, h) = (cfg.net.input_width, cfg.net.input_height);
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut train = Vec::new();
+    let mut val = Vec::new();
+    let mut cutouts = Vec::new();
+    for s in &ds.scenes {
+        let ids = s.image_ids();
+        let cut = ((ids.len() as f64) * (1.0 - cfg.train.val_fraction)).ceil() as usize;
+        for (pos, &im) in ids.iter().enumerate() {
+            let is_val = pos >= cut.min(ids.len().saturating_sub(1)).max(1) && cfg.train.val_fraction > 0.0;
+            if !is_val && train.len() >= cfg.train.pool_size {
+                continue;
+            }
+            if is_val && val.len() >= cfg.train.val_images {
+                continue;
+            }
+            let frame = s.load_frame(im)?;
+            let mut gts = Vec::new();
+            for (gi, g) in s.gt.get(&im).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
+                let Some(cls) = obj_ids.iter().position(|&o| o == g.obj_id) else { continue };
+                let m = s.load_mask(im, gi, true)?;
+                if m.count() < MIN_INSTANCE_PIXELS {
+                    continue;
+                }
+                if !is_val && s.info(im, gi).map(|i| i.visib_fract > 0.8).unwrap_or(false) {
+                    if let Some(c) = Cutout::from_instance(&frame, &m, cls as u32, MIN_INSTANCE_PIXELS) {
+                        cutouts.push(c);
+                    }
+                }
+                gts.push((cls, m));
+            }
+            if is_val {
+                val.push(SegVal { rgb: frame.rgb, gts });
+            } else {
+                let targets = gts.iter().filter_map(|(c, m)| target_of(m, *c, w, h)).collect();
+                train.push(SegSample { input: image_input(&frame.rgb, w, h), targets });
+            }
+        }
+    }
+    if train.is_empty() {
+        bail!("no training images in {}", ds.root.display());
+    }
+    let n_paste = (train.len() as f64 * cfg.train.paste_fraction / (1.0 - cfg.train.paste_fraction).max(1e-3)).round() as usize;
+    let (fw, fh) = ds.scenes[0].load_frame(ds.scenes[0].image_ids()[0])?.rgb.dimensions();
+    for _ in 0..n_paste.min(4 * cfg.train.pool_size) {
+        if cutouts.is_empty() {
+            break;
+        }
+        let bg = procedural_texture(fw, fh, &mut rng);
+        let s = paste_on_background(bg, &cutouts, cfg.train.paste_objects, (0.7, 1.3), MIN_INSTANCE_PIXELS, &mut rng);
+        let targets = s.masks.iter().zip(&s.obj_ids).filter_map(|(m, &c)| target_of(m, c as usize, w, h)).collect();
+        train.push(SegSample { input: image_input(&s.rgb, w, h), targets });
+    }
+    Ok((train, val))
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SegCheckpointMeta {
+    pub obj_ids: Vec<u32>,
+    pub names: Vec<String>,
+    pub config: SegConfig,
+    pub step: u64,
+    pub seed: u64,
+    /// (step, loss, box AP50, mask AP50)
+    pub history: Vec<(u64, f64, Option<f64>, Option<f64>)>,
+}
+
+pub fn seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    (dir.join("segnet.safetensors"), dir.join("segnet.json"), dir.join("segnet.optim.safetensors"))
+}
+
+/// Box and mask AP@0.5 per class, and their means over classes present.
+#[derive(Debug, Clone, Serialize)]
+pub struct SegMetrics {
+    pub box_ap50: Vec<Option<f64>>,
+    pub mask_ap50: Vec<Option<f64>>,
+    pub mean_box_ap50: f64,
+    pub mean_mask_ap50: f64,
+}
+
+fn mask_iou(a: &[bool], b: &Mask) -> f64 {
+    let (mut i, mut u) = (0usize, 0usize);
+    for (x, y) in a.iter().zip(&b.data) {
+        i += (*x && *y) as usize;
+        u += (*x || *y) as usize;
+    }
+    if u == 0 {
+        0.0
+    } else {
+        i as f64 / u as f64
+    }
+}
+
+/// Scores detections against the validation images.
+pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetrics {
+    let (mut box_ap, mut mask_ap) = (Vec::new(), Vec::new());
+    for c in 0..classes {
+        let mut dets = Vec::new();
+        let mut refs = Vec::new();
+        for (im, p) in preds.iter().enumerate() {
+            for d in p.iter().filter(|d| d.class == c) {
+                dets.push((im, d.score as f64));
+                refs.push(d);
+            }
+        }
+        let gts: Vec<Vec<&Mask>> = val.iter().map(|v| v.gts.iter().filter(|(k, _)| *k == c).map(|(_, m)| m).collect()).collect();
+        let counts: Vec<usize> = gts.iter().map(|g| g.len()).collect();
+        if counts.iter().sum::<usize>() == 0 {
+            box_ap.push(None);
+            mask_ap.push(None);
+            continue;
+        }
+        let b = average_precision_by(
+            &dets,
+            &counts,
+            |di, gj| {
+                let d = refs[di];
+                let [x, y, w, h] = gts[dets[di].0][gj].bbox();
+                let db = [d.bbox[0] as f64, d.bbox[1] as f64, (d.bbox[2] - d.bbox[0]) as f64, (d.bbox[3] - d.bbox[1]) as f64];
+                crate::eval::metrics::box_iou(&db, &[x as f64, y as f64, w as f64, h as f64])
+            },
+            0.5,
+        );
+        let m = average_precision_by(&dets, &counts, |di, gj| mask_iou(&refs[di].mask, gts[dets[di].0][gj]), 0.5);
+        box_ap.push(Some(b));
+        mask_ap.push(Some(m));
+    }
+    let mean = |v: &[Option<f64>]| {
+        let x: Vec<f64> = v.iter().flatten().cloned().collect();
+        x.iter().sum::<f64>() / x.len().max(1) as f64
+    };
+    SegMetrics { mean_box_ap50: mean(&box_ap), mean_mask_ap50: mean(&mask_ap), box_ap50: box_ap, mask_ap50: mask_ap }
+}
+
+pub struct SegTrainer {
+    pub meta: SegCheckpointMeta,
+    pub varmap: candle_nn::VarMap,
+    pub net: SegNet,
+    pub adam: Adam,
+    pub pool: Vec<SegSample>,
+    pub val: Vec<SegVal>,
+}
+
+impl SegTrainer {
+    pub fn new(cfg: SegConfig, obj_ids: Vec<u32>, names: Vec<String>, pool: Vec<SegSample>, val: Vec<SegVal>, seed: u64) -> Result<Self> {
+        cfg.net.validate().map_err(anyhow::Error::msg)?;
+        let varmap = init_varmap(&cfg.net, obj_ids.len(), seed)?;
+        let net = build(&cfg.net, obj_ids.len(), &varmap)?;
+        let vars = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let adam = Adam::new(vars, AdamParams { lr: cfg.train.lr, ..Default::default() });
+        let meta = SegCheckpointMeta { obj_ids, names, config: cfg, step: 0, seed, history: Vec::new() };
+        Ok(Self { meta, varmap, net, adam, pool, val })
+    }
+
+    /// One step; returns (total, focal, regression, mask) losses.
+    pub fn step(&mut self) -> Result<(f64, f64, f64, f64)> {
+        let t = self.meta.step;
+        let mut rng = StdRng::seed_from_u64(self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5E6);
+        let b = self.meta.config.train.batch_size;
+        let idx: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.pool.len())).collect();
+        let (w, h) = (self.meta.config.net.input_width, self.meta.config.net.input_height);
+        let x: Vec<f32> = idx.iter().flat_map(|&i| self.pool[i].input.iter().cloned()).collect();
+        let x = Tensor::from_vec(x, (b, 3, h, w), &Device::Cpu)?;
+        let targets: Vec<Vec<SegTarget>> = idx.iter().map(|&i| self.pool[i].targets.clone()).collect();
+        let (f, r, m) = losses(&self.net, &x, &targets, &mut rng)?;
+        let tc = &self.meta.config.train;
+        let total = ((&f + (&r * tc.reg_weight)?)? + (&m * tc.mask_weight)?)?;
+        let sc = |t: &Tensor| -> Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
+        let v = (sc(&total)?, sc(&f)?, sc(&r)?, sc(&m)?);
+        if !v.0.is_finite() {
+            bail!("segmentation training diverged at step {t}");
+        }
+        let g = total.backward()?;
+        self.adam.step(&g)?;
+        self.meta.step += 1;
+        Ok(v)
+    }
+
+    pub fn predict(&self, rgb: &RgbImage) -> Result<Vec<Instance>> {
+        predict(&self.net, &self.meta.config, rgb)
+    }
+
+    pub fn validate(&self) -> Result<Option<SegMetrics>> {
+        if self.val.is_empty() {
+            return Ok(None);
+        }
+        let preds = self.val.iter().map(|v| self.predict(&v.rgb)).collect::<Result<Vec<_>>>()?;
+        Ok(Some(ap50(&preds, &self.val, self.meta.obj_ids.len())))
+    }
+
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let (w, j, o) = seg_paths(dir);
+        let tmp = w.with_extension("tmp.safetensors");
+        self.varmap.save(&tmp)?;
+        std::fs::rename(&tmp, &w)?;
+        self.adam.save(&o)?;
+        crate::util::write_atomic(&j, serde_json::to_string_pretty(&self.meta)?.as_bytes())?;
+        Ok(())
+    }
+
+    pub fn resume(&mut self, dir: &Path) -> Result<()> {
+        let (w, j, o) = seg_paths(dir);
+        let meta: SegCheckpointMeta = serde_json::from_str(&std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?)
+            .with_context(|| format!("parsing {}", j.display()))?;
+        if meta.config.net != self.meta.config.net || meta.obj_ids != self.meta.obj_ids {
+            bail!("{}: checkpoint network or classes differ from the current run", j.display());
+        }
+        self.varmap.load(&w).with_context(|| format!("loading {}", w.display()))?;
+        self.adam.load(&o)?;
+        self.meta.step = meta.step;
+        self.meta.history = meta.history;
+        Ok(())
+    }
+}
+
+/// Runs the network on one full-resolution image.
+pub fn predict(net: &SegNet, cfg: &SegConfig, rgb: &RgbImage) -> Result<Vec<Instance>> {
+    let (w, h) = (cfg.net.input_width, cfg.net.input_height);
+    let x = Tensor::from_vec(image_input(rgb, w, h), (1, 3, h, w), &Device::Cpu)?;
+    let out = net.dense(&x)?;
+    let t = &cfg.train;
+    Ok(detect(net, &out, 0, rgb.width(), rgb.height(), t.score_threshold, t.nms_iou, t.max_detections)?)
+}
+
+/// A trained segmentation network for inference.
+pub struct SegPredictor {
+    pub meta: SegCheckpointMeta,
+    pub net: SegNet,
+    _vm: candle_nn::VarMap,
+}
+
+impl SegPredictor {
+    pub fn load(dir: &Path) -> Result<Self> {
+        let (w, j, _) = seg_paths(dir);
+        let meta: SegCheckpointMeta = serde_json::from_str(&std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?)
+            .with_context(|| format!("parsing {}", j.display()))?;
+        let mut vm = init_varmap(&meta.config.net, meta.obj_ids.len(), 0)?;
+        vm.load(&w).with_context(|| format!("loading {}", w.display()))?;
+        let net = build(&meta.config.net, meta.obj_ids.len(), &vm)?;
+        Ok(Self { meta, net, _vm: vm })
+    }
+    pub fn predict(&self, rgb: &RgbImage) -> Result<Vec<Instance>> {
+        predict(&self.net, &self.meta.config, rgb)
+    }
+}
