@@ -105,6 +105,38 @@ enum Command {
         #[arg(long, default_value = "checkpoints")]
         checkpoints: PathBuf,
     },
+    /// Train the instance segmentation network (stage 1).
+    TrainSeg {
+        /// Objects (names or ids, comma-separated); default: all models of the dataset.
+        #[arg(long, value_delimiter = ',')]
+        objects: Vec<String>,
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        #[arg(long)]
+        models: Option<PathBuf>,
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// Config (TOML); default configs/segnet.toml when present.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        steps: Option<u64>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        resume: bool,
+        #[arg(long, default_value = "checkpoints")]
+        checkpoints: PathBuf,
+    },
+    /// Segment one image: a mask PNG per instance, an overlay PNG, instances as JSON.
+    Segment {
+        #[arg(long)]
+        image: PathBuf,
+        #[arg(long, default_value = "checkpoints")]
+        checkpoints: PathBuf,
+        #[arg(long, default_value = "out/segment")]
+        out: PathBuf,
+    },
     /// Evaluate one pipeline variant on a BOP split (results CSV, metrics, overlays, plot).
     Eval {
         #[arg(long)]
@@ -223,6 +255,11 @@ fn main() {
                 .map(print_json),
             }
         }
+        Command::TrainSeg { objects, dataset, models, split, config, steps, seed, resume, checkpoints } => {
+            ipose::commands::seg::train(&ipose::commands::seg::TrainSegArgs { objects, dataset, models, split, config, steps, seed, resume, checkpoints, quiet: false })
+                .map(print_json)
+        }
+        Command::Segment { image, checkpoints, out } => ipose::commands::seg::segment(&image, &checkpoints, &out).map(print_json),
         Command::Eval { dataset, split, modality, seg, coords, stages, checkpoints, out, overlays, max_images, seed } => {
             (|| {
                 let modality = ipose::nets::coordnet::Modality::parse(&modality)

@@ -27,7 +27,7 @@ pub struct AblateConfig {
 impl Default for AblateConfig {
     fn default() -> Self {
         Self {
-            seg: vec![SegSource::Gt, SegSource::Box],
+            seg: vec![SegSource::Gt, SegSource::Box, SegSource::Net],
             coords: vec![CoordSource::Gt, CoordSource::Net],
             rgbd_stages: vec![Stages::Ransac, Stages::Icp, Stages::Refine],
             rgb: true,
@@ -123,8 +123,8 @@ pub fn run(args: &AblateArgs) -> Result<AblationTable> {
         } else {
             Vec::new()
         };
-        let unavailable = if v.seg == SegSource::Net {
-            Some("the segmentation network is not available yet".to_string())
+        let unavailable = if v.seg == SegSource::Net && !crate::nets::train_seg::seg_paths(&args.checkpoints).0.exists() {
+            Some(format!("no segmentation network in {} (ipose train-seg)", args.checkpoints.display()))
         } else if !missing.is_empty() {
             Some(format!("no {} coordinate network for {} in {}", v.modality.name(), missing.join(", "), args.checkpoints.display()))
         } else {

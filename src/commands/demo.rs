@@ -1,6 +1,7 @@
 //! `ipose demo`: the whole pipeline on a fresh machine with no files — synthesise train and
 //! test sets of the built-in objects (or `--models`), train small coordinate networks (RGB and
-//! RGB-D) for every object, then run the ablation and print its table.
+//! RGB-D) for every object and the segmentation network, then run the ablation and print its
+//! table.
 
 use std::path::PathBuf;
 
@@ -16,8 +17,10 @@ pub struct DemoArgs {
     pub models: Option<PathBuf>,
     pub backgrounds: Option<PathBuf>,
     pub out: PathBuf,
-    /// Training steps per network.
+    /// Training steps per coordinate network.
     pub steps: u64,
+    /// Training steps of the segmentation network.
+    pub seg_steps: u64,
     pub train_images: usize,
     pub test_images: usize,
     pub seed: u64,
@@ -26,7 +29,7 @@ pub struct DemoArgs {
 
 impl Default for DemoArgs {
     fn default() -> Self {
-        Self { models: None, backgrounds: None, out: PathBuf::from("out/demo"), steps: 150, train_images: 48, test_images: 12, seed: 0, quiet: false }
+        Self { models: None, backgrounds: None, out: PathBuf::from("out/demo"), steps: 150, seg_steps: 400, train_images: 48, test_images: 12, seed: 0, quiet: false }
     }
 }
 
@@ -90,6 +93,25 @@ pub fn run(args: &DemoArgs) -> Result<String> {
             ));
         }
     }
+    say(format!("training the segmentation network on all {n_obj} objects ({} steps)", args.seg_steps));
+    let sr = super::seg::train(&super::seg::TrainSegArgs {
+        dataset: Some(data.clone()),
+        steps: Some(args.seg_steps),
+        seed: args.seed,
+        checkpoints: ck.clone(),
+        quiet: args.quiet,
+        ..Default::default()
+    })?;
+    say(format!(
+        "  segmentation: held-out box AP50 {}, mask AP50 {}",
+        sr["validation"]["mean_box_ap50"].as_f64().map(|v| format!("{:.1}%", 100.0 * v)).unwrap_or("-".into()),
+        sr["validation"]["mean_mask_ap50"].as_f64().map(|v| format!("{:.1}%", 100.0 * v)).unwrap_or("-".into())
+    ));
+    let test = crate::data::bop::BopDataset::open(&data, "test")?;
+    let test_models = test.models()?;
+    let mut pipe = crate::pipeline::Pipeline::new(&test_models, &ck);
+    let det = crate::eval::runner::detection_ap(&test, &mut pipe, &Default::default())?;
+    say(format!("  segmentation on the test set: box mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%", 100.0 * det.mean_box_ap50, 100.0 * det.mean_mask_ap50));
     say("running the ablation on the test set".into());
     let table = super::ablate::run(&super::ablate::AblateArgs {
         dataset: data,
@@ -101,5 +123,10 @@ pub fn run(args: &DemoArgs) -> Result<String> {
         quiet: args.quiet,
     })?;
     say(format!("done in {:.0} s; table saved to {}", t0.elapsed().as_secs_f64(), args.out.join("ablate/ablation.md").display()));
-    Ok(table.markdown())
+    Ok(format!(
+        "segmentation (test set): box mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%\n\n{}",
+        100.0 * det.mean_box_ap50,
+        100.0 * det.mean_mask_ap50,
+        table.markdown()
+    ))
 }

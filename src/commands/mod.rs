@@ -5,5 +5,6 @@ pub mod demo;
 pub mod eval;
 pub mod occlusion_map;
 pub mod render;
+pub mod seg;
 pub mod synth;
 pub mod train;

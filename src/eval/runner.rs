@@ -10,7 +10,10 @@ use super::metrics::{correctness, visib_bin, Accuracy, Correct, ObjectScorer, Po
 use crate::data::bop::{BopDataset, Frame};
 use crate::data::ObjectModel;
 use crate::geometry::pose::Pose;
-use crate::pipeline::{source_mask, Pipeline, Variant};
+use crate::pipeline::{match_detection, source_mask, Pipeline, SegSource, Variant};
+
+/// A `net` detection is assigned to a GT instance when their masks overlap at least this much.
+pub const MATCH_IOU: f64 = 0.5;
 
 /// Model points used for the pose errors (strided vertices).
 pub const SCORE_POINTS: usize = 1000;
@@ -79,6 +82,7 @@ pub fn evaluate_variant(
     for (done, &(si, im_id)) in images.iter().enumerate() {
         let scene = &ds.scenes[si];
         let frame = scene.load_frame(im_id)?;
+        let dets = if variant.seg == SegSource::Net { Some(pipe.segment(&frame)?) } else { None };
         let mut recs = Vec::new();
         for (gi, g) in scene.gt.get(&im_id).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
             let Some(info) = scene.info(im_id, gi) else { continue };
@@ -87,9 +91,23 @@ pub fn evaluate_variant(
             }
             let visib = scene.load_mask(im_id, gi, true)?;
             let gt = g.pose();
-            let mask = source_mask(variant.seg, &visib, info.bbox_visib)?;
             let seed = opts.seed ^ ((si as u64) << 40) ^ ((im_id as u64) << 16) ^ gi as u64;
-            let e = pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed);
+            let e = match &dets {
+                Some(d) => match match_detection(d, g.obj_id, &visib, MATCH_IOU) {
+                    Some((mask, _)) => pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed),
+                    None => crate::pipeline::Estimate {
+                        pose: None,
+                        score: 0.0,
+                        seconds: 0.0,
+                        coord_inliers: None,
+                        failure: Some("not detected by the segmentation network".into()),
+                    },
+                },
+                None => {
+                    let mask = source_mask(variant.seg, &visib, info.bbox_visib)?;
+                    pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed)
+                }
+            };
             let model: &ObjectModel = pipe.model(g.obj_id)?;
             let sc = &scoring[&g.obj_id];
             let scorer = ObjectScorer { points: &sc.points, diameter: model.diameter(), symmetric: model.info.is_symmetric(), syms: &sc.syms };
@@ -174,4 +192,39 @@ pub fn summarize(variant: &Variant, records: &[Record], models: &[ObjectModel]) 
         failures: records.iter().filter(|r| r.est.is_none()).count(),
         mean_seconds: records.iter().map(|r| r.seconds).sum::<f64>() / records.len().max(1) as f64,
     }
+}
+
+/// Box and mask AP@0.5 of the segmentation network on a split (object classes are the
+/// network's classes; GT instances below `min_visib` are not targets).
+pub fn detection_ap(ds: &BopDataset, pipe: &mut Pipeline, opts: &EvalOptions) -> Result<crate::nets::train_seg::SegMetrics> {
+    let mut images = ds.images();
+    if let Some(m) = opts.max_images {
+        images.truncate(m);
+    }
+    let ids: Vec<u32> = pipe.models.iter().map(|m| m.id).collect();
+    let mut preds = Vec::new();
+    let mut vals = Vec::new();
+    for &(si, im) in &images {
+        let scene = &ds.scenes[si];
+        let frame = scene.load_frame(im)?;
+        let dets = pipe.segment(&frame)?;
+        let mut gts = Vec::new();
+        for (gi, g) in scene.gt.get(&im).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
+            let vis = scene.info(im, gi).map(|i| i.visib_fract).unwrap_or(1.0);
+            let Some(c) = ids.iter().position(|&o| o == g.obj_id) else { continue };
+            if vis >= opts.min_visib {
+                gts.push((c, scene.load_mask(im, gi, true)?));
+            }
+        }
+        preds.push(
+            dets.into_iter()
+                .filter_map(|(oid, mut d)| ids.iter().position(|&o| o == oid).map(|c| {
+                    d.class = c;
+                    d
+                }))
+                .collect::<Vec<_>>(),
+        );
+        vals.push(crate::nets::train_seg::SegVal { rgb: image::RgbImage::new(0, 0), gts });
+    }
+    Ok(crate::nets::train_seg::ap50(&preds, &vals, ids.len()))
 }

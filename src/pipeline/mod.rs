@@ -21,7 +21,9 @@ use crate::geometry::rgb_pose::{estimate_rgb_pose, RgbPoseParams};
 use crate::geometry::rgbd_pose::{estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams, RgbdStages};
 use crate::nets::coordnet::Modality;
 use crate::nets::crops::{make_input, CropWindow};
+use crate::nets::segnet::Instance;
 use crate::nets::train_coord::{CoordPredictor, INLIER_MM};
+use crate::nets::train_seg::SegPredictor;
 use crate::render::{RenderItem, RenderOptions, Renderer};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -134,6 +136,7 @@ pub struct Pipeline<'a> {
     pub models: &'a [ObjectModel],
     rgbd_models: HashMap<u32, RgbdModel<'a>>,
     predictors: HashMap<(u32, Modality), CoordPredictor>,
+    segnet: Option<SegPredictor>,
     pub checkpoints: PathBuf,
     renderer: Renderer,
     pub rgb_params: RgbPoseParams,
@@ -146,6 +149,7 @@ impl<'a> Pipeline<'a> {
             models,
             rgbd_models: HashMap::new(),
             predictors: HashMap::new(),
+            segnet: None,
             checkpoints: checkpoints.to_path_buf(),
             renderer: Renderer::new(),
             rgb_params: RgbPoseParams::default(),
@@ -166,6 +170,20 @@ impl<'a> Pipeline<'a> {
             self.predictors.insert(key, p);
         }
         Ok(&self.predictors[&key])
+    }
+
+    /// Runs the segmentation network (loaded from the checkpoints folder on first use) on a
+    /// frame: instances with their object ids.
+    pub fn segment(&mut self, frame: &Frame) -> Result<Vec<(u32, Instance)>> {
+        if self.segnet.is_none() {
+            let p = SegPredictor::load(&self.checkpoints).map_err(|e| {
+                anyhow!("segmentation network not available in {}: {e:#}; train it with `ipose train-seg`", self.checkpoints.display())
+            })?;
+            self.segnet = Some(p);
+        }
+        let p = self.segnet.as_ref().expect("loaded");
+        let dets = p.predict(&frame.rgb)?;
+        Ok(dets.into_iter().map(|d| (p.meta.obj_ids[d.class], d)).collect())
     }
 
     /// True object coordinates of `pixels` (rendered from the GT pose; `None` where the
@@ -288,6 +306,27 @@ pub fn source_mask(seg: SegSource, visib: &Mask, bbox_visib: [i64; 4]) -> Result
             }
             Ok(m)
         }
-        SegSource::Net => bail!("segmentation source 'net' needs the instance segmentation network (not built yet)"),
+        SegSource::Net => bail!("segmentation source 'net' takes its masks from Pipeline::segment, not from the GT"),
     }
+}
+
+/// The detection of `obj_id` that best overlaps the GT visible mask (mask IoU ≥ `min_iou`), as
+/// a mask: how a `net` segmentation is assigned to a GT instance for scoring.
+pub fn match_detection(dets: &[(u32, Instance)], obj_id: u32, visib: &Mask, min_iou: f64) -> Option<(Mask, f64)> {
+    let mut best: Option<(f64, &Instance)> = None;
+    for (id, d) in dets {
+        if *id != obj_id || d.mask.len() != visib.data.len() {
+            continue;
+        }
+        let (mut i, mut u) = (0usize, 0usize);
+        for (a, b) in d.mask.iter().zip(&visib.data) {
+            i += (*a && *b) as usize;
+            u += (*a || *b) as usize;
+        }
+        let iou = if u > 0 { i as f64 / u as f64 } else { 0.0 };
+        if iou >= min_iou && best.map(|b| iou > b.0).unwrap_or(true) {
+            best = Some((iou, d));
+        }
+    }
+    best.map(|(iou, d)| (Mask { width: visib.width, height: visib.height, data: d.mask.clone() }, iou))
 }
