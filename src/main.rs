@@ -26,6 +26,9 @@ enum Command {
         /// Training steps per coordinate network.
         #[arg(long, default_value_t = 150)]
         steps: u64,
+        /// Training steps of the segmentation network.
+        #[arg(long, default_value_t = 1200)]
+        seg_steps: u64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -206,8 +209,8 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo { models, backgrounds, out, steps, seed } => {
-            ipose::commands::demo::run(&ipose::commands::demo::DemoArgs { models, backgrounds, out, steps, seed, ..Default::default() })
+        Command::Demo { models, backgrounds, out, steps, seg_steps, seed } => {
+            ipose::commands::demo::run(&ipose::commands::demo::DemoArgs { models, backgrounds, out, steps, seg_steps, seed, ..Default::default() })
                 .map(|t| println!("{t}"))
         }
         Command::Render { object, rotation, translation, seed, out } => {

@@ -29,7 +29,7 @@ pub struct DemoArgs {
 
 impl Default for DemoArgs {
     fn default() -> Self {
-        Self { models: None, backgrounds: None, out: PathBuf::from("out/demo"), steps: 150, seg_steps: 400, train_images: 48, test_images: 12, seed: 0, quiet: false }
+        Self { models: None, backgrounds: None, out: PathBuf::from("out/demo"), steps: 150, seg_steps: 1200, train_images: 48, test_images: 12, seed: 0, quiet: false }
     }
 }
 
