@@ -12,20 +12,40 @@ use rand::{Rng, SeedableRng};
 
 fn rand_t(rng: &mut StdRng, shape: &[usize], lo: f32, hi: f32) -> Tensor {
     let n: usize = shape.iter().product();
-    Tensor::from_vec((0..n).map(|_| rng.random_range(lo..hi)).collect::<Vec<f32>>(), shape, &Device::Cpu).unwrap()
+    Tensor::from_vec(
+        (0..n)
+            .map(|_| rng.random_range(lo..hi))
+            .collect::<Vec<f32>>(),
+        shape,
+        &Device::Cpu,
+    )
+    .unwrap()
 }
 
 fn train_speed(size: usize, batch: usize, fast: bool, reps: usize) -> f64 {
-    let cfg = CoordNetConfig { input_size: size, ..Default::default() };
+    let cfg = CoordNetConfig {
+        input_size: size,
+        ..Default::default()
+    };
     let vm = init_varmap(&cfg, 3, 0).unwrap();
     let mut net = build(&cfg, 3, &vm).unwrap();
     net.fast = fast;
-    let vars = vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    let vars = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     let mut adam = Adam::new(vars, AdamParams::default());
     let mut rng = StdRng::seed_from_u64(1);
     let x = rand_t(&mut rng, &[batch, 3, size, size], -1.0, 1.0);
     let t = rand_t(&mut rng, &[batch, 1, 3, size, size], 0.0, 1.0);
-    let m = rand_t(&mut rng, &[batch, 1, size, size], 0.0, 1.0).ge(0.5).unwrap().to_dtype(candle_core::DType::F32).unwrap();
+    let m = rand_t(&mut rng, &[batch, 1, size, size], 0.0, 1.0)
+        .ge(0.5)
+        .unwrap()
+        .to_dtype(candle_core::DType::F32)
+        .unwrap();
     ipose::nets::ops::PROFILE.lock().unwrap().clear();
     let times = time_ms(1, reps, || {
         let y = ipose::nets::ops::timed("forward", || net.forward(&x).unwrap());
@@ -35,20 +55,33 @@ fn train_speed(size: usize, batch: usize, fast: bool, reps: usize) -> f64 {
     });
     if fast && std::env::var("IPOSE_PROFILE").is_ok() {
         for (n, ns, c) in ipose::nets::ops::PROFILE.lock().unwrap().iter() {
-            println!("  {n:<10} {:>8.2} ms/step ({} calls/step)", *ns as f64 / 1e6 / (reps + 1) as f64, c / (reps as u64 + 1));
+            println!(
+                "  {n:<10} {:>8.2} ms/step ({} calls/step)",
+                *ns as f64 / 1e6 / (reps + 1) as f64,
+                c / (reps as u64 + 1)
+            );
         }
     }
     batch as f64 * 1e3 / median(&times)
 }
 
 fn infer_speed(size: usize, batch: usize) -> f64 {
-    let cfg = CoordNetConfig { input_size: size, ..Default::default() };
+    let cfg = CoordNetConfig {
+        input_size: size,
+        ..Default::default()
+    };
     let vm = init_varmap(&cfg, 3, 0).unwrap();
     let net = build(&cfg, 3, &vm).unwrap();
     let mut rng = StdRng::seed_from_u64(1);
     let x = rand_t(&mut rng, &[batch, 3, size, size], -1.0, 1.0);
     let times = time_ms(2, 10, || {
-        let _ = net.forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let _ = net
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
     });
     batch as f64 * 1e3 / median(&times)
 }
@@ -73,5 +106,8 @@ fn main() {
             println!("train fwd+bwd+Adam {size}×{size} batch {batch}: candle ops {slow:.1} images/s (speed-up {:.1}×)", fast / slow);
         }
     }
-    println!("inference 64×64 batch 32: {:.1} crops/s", infer_speed(64, 32));
+    println!(
+        "inference 64×64 batch 32: {:.1} crops/s",
+        infer_speed(64, 32)
+    );
 }

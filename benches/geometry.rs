@@ -27,19 +27,32 @@ fn bench_rgb_pose() {
         let mut obj = Vec::new();
         let mut img = Vec::new();
         while obj.len() < 2000 {
-            let x = Point3::new(rng.random_range(-50.0..50.0), rng.random_range(-50.0..50.0), rng.random_range(-50.0..50.0));
+            let x = Point3::new(
+                rng.random_range(-50.0..50.0),
+                rng.random_range(-50.0..50.0),
+                rng.random_range(-50.0..50.0),
+            );
             let u = k.project(&(gt * x)).unwrap();
             let o = if obj.len() % 2 == 0 {
                 x
             } else {
-                Point3::new(rng.random_range(-50.0..50.0), rng.random_range(-50.0..50.0), rng.random_range(-50.0..50.0))
+                Point3::new(
+                    rng.random_range(-50.0..50.0),
+                    rng.random_range(-50.0..50.0),
+                    rng.random_range(-50.0..50.0),
+                )
             };
             obj.push(o);
             img.push(Point2::new(u.x + gauss(&mut rng), u.y + gauss(&mut rng)));
         }
-        let params = RgbPoseParams { seed: p, ..Default::default() };
+        let params = RgbPoseParams {
+            seed: p,
+            ..Default::default()
+        };
         let mut res = None;
-        let t = time_ms(1, 5, || res = Some(estimate_rgb_pose(&k, &obj, &img, &params).unwrap()));
+        let t = time_ms(1, 5, || {
+            res = Some(estimate_rgb_pose(&k, &obj, &img, &params).unwrap())
+        });
         times.push(median(&t));
         let r = res.unwrap();
         rerr.push(rotation_error_deg(&r.pose, &gt));
@@ -64,13 +77,27 @@ fn bench_icp() {
     let (mut rerr, mut terr) = (Vec::new(), Vec::new());
     for _ in 0..20 {
         let gt = random_pose(&mut rng, (350.0, 450.0), 0.05);
-        let obs = observe(&[RenderItem { mesh: &model.mesh, pose: gt, label: 1 }], 1, &k);
+        let obs = observe(
+            &[RenderItem {
+                mesh: &model.mesh,
+                pose: gt,
+                label: 1,
+            }],
+            1,
+            &k,
+        );
         let stride = obs.pixels.len().div_ceil(3000).max(1);
         let cloud: Vec<Point3<f64>> = obs
             .pixels
             .iter()
             .step_by(stride)
-            .map(|&(x, y)| k.backproject(x as f64, y as f64, obs.depth[(y * k.width + x) as usize] as f64))
+            .map(|&(x, y)| {
+                k.backproject(
+                    x as f64,
+                    y as f64,
+                    obs.depth[(y * k.width + x) as usize] as f64,
+                )
+            })
             .take(3000)
             .collect();
         let axis = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)).normalize();
@@ -79,9 +106,14 @@ fn bench_icp() {
             (gt.translation.vector + dir * 15.0).into(),
             UnitQuaternion::from_scaled_axis(axis * 15f64.to_radians()) * gt.rotation,
         );
-        let params = IcpParams { max_correspondence_dist: 0.3 * model.diameter(), ..Default::default() };
+        let params = IcpParams {
+            max_correspondence_dist: 0.3 * model.diameter(),
+            ..Default::default()
+        };
         let mut res = None;
-        let t = time_ms(1, 5, || res = Some(icp_point_to_plane(&cloud, &target, &start.inverse(), &params).unwrap()));
+        let t = time_ms(1, 5, || {
+            res = Some(icp_point_to_plane(&cloud, &target, &start.inverse(), &params).unwrap())
+        });
         times.push(median(&t));
         let est = res.unwrap().pose.inverse();
         rerr.push(rotation_error_deg(&est, &gt));
@@ -89,7 +121,10 @@ fn bench_icp() {
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     report(
-        &format!("icp point-to-plane (3000 obs, {} model pts)", model.mesh.vertices.len()),
+        &format!(
+            "icp point-to-plane (3000 obs, {} model pts)",
+            model.mesh.vertices.len()
+        ),
         &times,
         &format!("err median {:.3}° / {:.3} mm", median(&rerr), median(&terr)),
         "≤ 2 ms; Open3D ~14 ms",
@@ -100,13 +135,23 @@ fn bench_render() {
     let k = Intrinsics::linemod();
     let model = builtin_model_detailed("bottle", 70, 72).unwrap();
     let mut rng = StdRng::seed_from_u64(3);
-    let pose = Isometry3::from_parts(Vector3::new(0.0, 0.0, 700.0).into(), random_rotation(&mut rng));
-    let items = [RenderItem { mesh: &model.mesh, pose, label: 1 }];
+    let pose = Isometry3::from_parts(
+        Vector3::new(0.0, 0.0, 700.0).into(),
+        random_rotation(&mut rng),
+    );
+    let items = [RenderItem {
+        mesh: &model.mesh,
+        pose,
+        label: 1,
+    }];
     let mut r = Renderer::new();
     let mut xyz = vec![[0f32; 3]; (k.width * k.height) as usize];
     // The pipeline culls back faces of closed, outward-oriented meshes (ObjectModel::cullable).
     assert!(model.cullable);
-    let opts = RenderOptions { cull_back_faces: model.cullable, ..Default::default() };
+    let opts = RenderOptions {
+        cull_back_faces: model.cullable,
+        ..Default::default()
+    };
     let times = time_ms(20, 200, || {
         r.render(&items, &k, &opts);
         // Resolve object coordinates for every drawn pixel (depth + XYZ).
@@ -120,9 +165,15 @@ fn bench_render() {
             }
         }
     });
-    let px = (0..k.height).flat_map(|y| (0..k.width).map(move |x| (x, y))).filter(|&(x, y)| r.depth(x, y) > 0.0).count();
+    let px = (0..k.height)
+        .flat_map(|y| (0..k.width).map(move |x| (x, y)))
+        .filter(|&(x, y)| r.depth(x, y) > 0.0)
+        .count();
     report(
-        &format!("render depth+xyz, {} tris, full frame, culled", model.mesh.faces.len()),
+        &format!(
+            "render depth+xyz, {} tris, full frame, culled",
+            model.mesh.faces.len()
+        ),
         &times,
         &format!("{px} object pixels"),
         "≤ 0.5 ms; pyrender ~6.7 ms",
@@ -141,7 +192,15 @@ fn bench_rgbd_pose() {
     let mut adds = Vec::new();
     for s in 0..10 {
         let gt = random_pose(&mut rng, (600.0, 1000.0), 0.08);
-        let mut obs = observe(&[RenderItem { mesh: &model.mesh, pose: gt, label: 1 }], 1, &k);
+        let mut obs = observe(
+            &[RenderItem {
+                mesh: &model.mesh,
+                pose: gt,
+                label: 1,
+            }],
+            1,
+            &k,
+        );
         for c in obs.coords.iter_mut() {
             if rng.random::<f64>() < 0.3 {
                 *c += Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * 40.0;
@@ -149,18 +208,36 @@ fn bench_rgbd_pose() {
                 *c += Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng));
             }
         }
-        let o = RgbdObservation { k: &k, depth: &obs.depth, pixels: &obs.pixels, coords: &obs.coords };
-        let p = RgbdPoseParams { seed: s, ..Default::default() };
+        let o = RgbdObservation {
+            k: &k,
+            depth: &obs.depth,
+            pixels: &obs.pixels,
+            coords: &obs.coords,
+        };
+        let p = RgbdPoseParams {
+            seed: s,
+            ..Default::default()
+        };
         let mut res = None;
-        let t = time_ms(1, 3, || res = Some(estimate_rgbd_pose(&o, &rm, &p, &mut renderer).unwrap()));
+        let t = time_ms(1, 3, || {
+            res = Some(estimate_rgbd_pose(&o, &rm, &p, &mut renderer).unwrap())
+        });
         times.push(median(&t));
-        adds.push(ipose::eval::pose_error::add(&res.unwrap().pose, &gt, &model.mesh.vertices));
+        adds.push(ipose::eval::pose_error::add(
+            &res.unwrap().pose,
+            &gt,
+            &model.mesh.vertices,
+        ));
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     report(
         "rgbd pose (210 hyps scored, 20 ICP, refine)",
         &times,
-        &format!("ADD median {:.3} mm (d = {:.0} mm)", median(&adds), model.diameter()),
+        &format!(
+            "ADD median {:.3} mm (d = {:.0} mm)",
+            median(&adds),
+            model.diameter()
+        ),
         "≤ 50 ms",
     );
 }

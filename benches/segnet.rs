@@ -19,12 +19,22 @@ fn main() {
     let (w, h) = (cfg.input_width, cfg.input_height);
     let mut rng = StdRng::seed_from_u64(0);
     let batch = 4;
-    let x = Tensor::from_vec((0..batch * 3 * w * h).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>(), (batch, 3, h, w), &Device::Cpu).unwrap();
+    let x = Tensor::from_vec(
+        (0..batch * 3 * w * h)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect::<Vec<_>>(),
+        (batch, 3, h, w),
+        &Device::Cpu,
+    )
+    .unwrap();
     let targets: Vec<Vec<SegTarget>> = (0..batch)
         .map(|_| {
             (0..4)
                 .map(|i| {
-                    let (x0, y0) = (rng.random_range(0.0..180.0f32), rng.random_range(0.0..120.0f32));
+                    let (x0, y0) = (
+                        rng.random_range(0.0..180.0f32),
+                        rng.random_range(0.0..120.0f32),
+                    );
                     let b = [x0, y0, x0 + 50.0, y0 + 50.0];
                     let mut mask = vec![false; w * h];
                     for y in y0 as usize..(y0 + 50.0) as usize {
@@ -32,12 +42,22 @@ fn main() {
                             mask[y * w + x] = true;
                         }
                     }
-                    SegTarget { class: i % classes, bbox: b, mask }
+                    SegTarget {
+                        class: i % classes,
+                        bbox: b,
+                        mask,
+                    }
                 })
                 .collect()
         })
         .collect();
-    let vars = vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    let vars = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     let mut adam = Adam::new(vars, AdamParams::default());
     let t = time_ms(1, 8, || {
         let (f, r, m) = losses(&net, &x, &targets, &mut rng).unwrap();
@@ -45,11 +65,17 @@ fn main() {
         let g = l.backward().unwrap();
         adam.step(&g).unwrap();
     });
-    println!("segnet train fwd+bwd+Adam {w}×{h} batch {batch}: {:.1} images/s", batch as f64 * 1e3 / median(&t));
+    println!(
+        "segnet train fwd+bwd+Adam {w}×{h} batch {batch}: {:.1} images/s",
+        batch as f64 * 1e3 / median(&t)
+    );
     let x1 = x.narrow(0, 0, 1).unwrap();
     let t = time_ms(2, 20, || {
         let out = net.dense(&x1).unwrap();
         let _ = detect(&net, &out, 0, 640, 480, 0.0, 0.5, 10).unwrap();
     });
-    println!("segnet inference (10 detections, masks at 640×480): median {:.1} ms per image", median(&t));
+    println!(
+        "segnet inference (10 detections, masks at 640×480): median {:.1} ms per image",
+        median(&t)
+    );
 }

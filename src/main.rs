@@ -5,7 +5,11 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "ipose", version, about = "iPose: 6D pose estimation of partly occluded objects, on CPU")]
+#[command(
+    name = "ipose",
+    version,
+    about = "iPose: 6D pose estimation of partly occluded objects, on CPU"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -209,83 +213,186 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo { models, backgrounds, out, steps, seg_steps, seed } => {
-            ipose::commands::demo::run(&ipose::commands::demo::DemoArgs { models, backgrounds, out, steps, seg_steps, seed, ..Default::default() })
-                .map(|t| println!("{t}"))
-        }
-        Command::Render { object, rotation, translation, seed, out } => {
-            ipose::commands::render::run(&ipose::commands::render::RenderArgs {
+        Command::Demo {
+            models,
+            backgrounds,
+            out,
+            steps,
+            seg_steps,
+            seed,
+        } => ipose::commands::demo::run(&ipose::commands::demo::DemoArgs {
+            models,
+            backgrounds,
+            out,
+            steps,
+            seg_steps,
+            seed,
+            ..Default::default()
+        })
+        .map(|t| println!("{t}")),
+        Command::Render {
+            object,
+            rotation,
+            translation,
+            seed,
+            out,
+        } => ipose::commands::render::run(&ipose::commands::render::RenderArgs {
+            object,
+            rotation,
+            translation,
+            seed,
+            distance: (500.0, 900.0),
+            out,
+        })
+        .map(print_json),
+        Command::Synth {
+            out,
+            split,
+            models,
+            backgrounds,
+            config,
+            scenes,
+            images,
+            seed,
+        } => ipose::commands::synth::run(&ipose::commands::synth::SynthArgs {
+            out,
+            split,
+            models,
+            backgrounds,
+            config,
+            scenes,
+            images,
+            seed,
+            quiet: false,
+        })
+        .map(print_json),
+        Command::Train {
+            object,
+            modality,
+            config,
+            dataset,
+            split,
+            models,
+            steps,
+            seed,
+            resume,
+            no_augment,
+            checkpoints,
+        } => match ipose::nets::coordnet::Modality::parse(&modality) {
+            None => Err(anyhow::anyhow!(
+                "--modality must be rgb or rgbd, got '{modality}'"
+            )),
+            Some(modality) => ipose::commands::train::run(&ipose::commands::train::TrainArgs {
                 object,
-                rotation,
-                translation,
-                seed,
-                distance: (500.0, 900.0),
-                out,
-            })
-            .map(print_json)
-        }
-        Command::Synth { out, split, models, backgrounds, config, scenes, images, seed } => {
-            ipose::commands::synth::run(&ipose::commands::synth::SynthArgs {
-                out,
+                modality,
+                config,
+                dataset,
                 split,
                 models,
-                backgrounds,
-                config,
-                scenes,
-                images,
+                steps,
+                seed,
+                resume,
+                no_augment,
+                checkpoints,
+                ..Default::default()
+            })
+            .map(print_json),
+        },
+        Command::TrainSeg {
+            objects,
+            dataset,
+            models,
+            split,
+            config,
+            steps,
+            seed,
+            resume,
+            checkpoints,
+        } => ipose::commands::seg::train(&ipose::commands::seg::TrainSegArgs {
+            objects,
+            dataset,
+            models,
+            split,
+            config,
+            steps,
+            seed,
+            resume,
+            checkpoints,
+            quiet: false,
+        })
+        .map(print_json),
+        Command::Segment {
+            image,
+            checkpoints,
+            out,
+        } => ipose::commands::seg::segment(&image, &checkpoints, &out).map(print_json),
+        Command::Eval {
+            dataset,
+            split,
+            modality,
+            seg,
+            coords,
+            stages,
+            checkpoints,
+            out,
+            overlays,
+            max_images,
+            seed,
+        } => (|| {
+            let modality = ipose::nets::coordnet::Modality::parse(&modality).ok_or_else(|| {
+                anyhow::anyhow!("--modality must be rgb or rgbd, got '{modality}'")
+            })?;
+            let seg = ipose::pipeline::SegSource::parse(&seg)
+                .ok_or_else(|| anyhow::anyhow!("--seg must be gt, box or net, got '{seg}'"))?;
+            let coords = ipose::pipeline::CoordSource::parse(&coords)
+                .ok_or_else(|| anyhow::anyhow!("--coords must be gt or net, got '{coords}'"))?;
+            let stages = match stages.as_str() {
+                "ransac" => ipose::pipeline::Stages::Ransac,
+                "icp" => ipose::pipeline::Stages::Icp,
+                "refine" => ipose::pipeline::Stages::Refine,
+                other => anyhow::bail!("--stages must be ransac, icp or refine, got '{other}'"),
+            };
+            ipose::commands::eval::run(&ipose::commands::eval::EvalArgs {
+                dataset,
+                split,
+                modality,
+                seg,
+                coords,
+                stages,
+                checkpoints,
+                out,
+                overlays,
+                max_images,
                 seed,
                 quiet: false,
             })
-            .map(print_json)
-        }
-        Command::Train { object, modality, config, dataset, split, models, steps, seed, resume, no_augment, checkpoints } => {
-            match ipose::nets::coordnet::Modality::parse(&modality) {
-                None => Err(anyhow::anyhow!("--modality must be rgb or rgbd, got '{modality}'")),
-                Some(modality) => ipose::commands::train::run(&ipose::commands::train::TrainArgs {
-                    object,
-                    modality,
-                    config,
-                    dataset,
-                    split,
-                    models,
-                    steps,
-                    seed,
-                    resume,
-                    no_augment,
-                    checkpoints,
-                    ..Default::default()
-                })
-                .map(print_json),
-            }
-        }
-        Command::TrainSeg { objects, dataset, models, split, config, steps, seed, resume, checkpoints } => {
-            ipose::commands::seg::train(&ipose::commands::seg::TrainSegArgs { objects, dataset, models, split, config, steps, seed, resume, checkpoints, quiet: false })
-                .map(print_json)
-        }
-        Command::Segment { image, checkpoints, out } => ipose::commands::seg::segment(&image, &checkpoints, &out).map(print_json),
-        Command::Eval { dataset, split, modality, seg, coords, stages, checkpoints, out, overlays, max_images, seed } => {
-            (|| {
-                let modality = ipose::nets::coordnet::Modality::parse(&modality)
-                    .ok_or_else(|| anyhow::anyhow!("--modality must be rgb or rgbd, got '{modality}'"))?;
-                let seg = ipose::pipeline::SegSource::parse(&seg).ok_or_else(|| anyhow::anyhow!("--seg must be gt, box or net, got '{seg}'"))?;
-                let coords = ipose::pipeline::CoordSource::parse(&coords).ok_or_else(|| anyhow::anyhow!("--coords must be gt or net, got '{coords}'"))?;
-                let stages = match stages.as_str() {
-                    "ransac" => ipose::pipeline::Stages::Ransac,
-                    "icp" => ipose::pipeline::Stages::Icp,
-                    "refine" => ipose::pipeline::Stages::Refine,
-                    other => anyhow::bail!("--stages must be ransac, icp or refine, got '{other}'"),
-                };
-                ipose::commands::eval::run(&ipose::commands::eval::EvalArgs {
-                    dataset, split, modality, seg, coords, stages, checkpoints, out, overlays, max_images, seed, quiet: false,
-                })
-            })()
-            .map(print_json)
-        }
-        Command::Ablate { dataset, config, checkpoints, out, max_images, seed } => {
-            ipose::commands::ablate::run(&ipose::commands::ablate::AblateArgs { dataset, config, checkpoints, out, max_images, seed, quiet: false })
-                .map(|t| println!("{}", t.markdown()))
-        }
-        Command::OcclusionMap { dataset, split, object, out, no_augment, seed } => {
+        })()
+        .map(print_json),
+        Command::Ablate {
+            dataset,
+            config,
+            checkpoints,
+            out,
+            max_images,
+            seed,
+        } => ipose::commands::ablate::run(&ipose::commands::ablate::AblateArgs {
+            dataset,
+            config,
+            checkpoints,
+            out,
+            max_images,
+            seed,
+            quiet: false,
+        })
+        .map(|t| println!("{}", t.markdown())),
+        Command::OcclusionMap {
+            dataset,
+            split,
+            object,
+            out,
+            no_augment,
+            seed,
+        } => {
             ipose::commands::occlusion_map::run(&ipose::commands::occlusion_map::OcclusionMapArgs {
                 dataset,
                 split,

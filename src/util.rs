@@ -56,7 +56,10 @@ pub fn shared_or_skip(rel: &str) -> Option<PathBuf> {
     if p.exists() {
         return Some(p);
     }
-    if std::env::var("IPOSE_REQUIRE_SHARED").map(|v| v == "1").unwrap_or(false) {
+    if std::env::var("IPOSE_REQUIRE_SHARED")
+        .map(|v| v == "1")
+        .unwrap_or(false)
+    {
         panic!("IPOSE_REQUIRE_SHARED=1 but {} is missing", p.display());
     }
     eprintln!("skipped: {} not found", p.display());

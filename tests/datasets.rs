@@ -4,7 +4,8 @@ use std::path::PathBuf;
 
 use image::{ImageBuffer, Luma, Rgb, RgbImage};
 use ipose::data::augment::{
-    ground_of, index_instances, load_instance, occlude, paste_on_background, solid, Cutout, OcclusionParams,
+    ground_of, index_instances, load_instance, occlude, paste_on_background, solid, Cutout,
+    OcclusionParams,
 };
 use ipose::data::bop::{BopDataset, BopScene, Mask};
 use ipose::data::builtin::builtin_models;
@@ -24,7 +25,12 @@ fn tmp(name: &str) -> PathBuf {
 
 fn synth(name: &str, scenes: usize, images: usize, seed: u64) -> PathBuf {
     let root = tmp(name);
-    let cfg = SynthConfig { scenes, images_per_scene: images, seed, ..Default::default() };
+    let cfg = SynthConfig {
+        scenes,
+        images_per_scene: images,
+        seed,
+        ..Default::default()
+    };
     let bgs = Backgrounds::load(None).unwrap();
     generate(&root, "train", &builtin_models(), &bgs, &cfg, &|_, _| {}).unwrap();
     root
@@ -35,7 +41,10 @@ fn synth_round_trip_rerenders_masks_and_depth() {
     let root = synth("rt", 1, 4, 1);
     let ds = BopDataset::open(&root, "train").unwrap();
     let models = ds.models().unwrap();
-    assert_eq!(models.iter().map(|m| m.name.as_str()).collect::<Vec<_>>(), ["pebble", "block", "bottle", "horn"]);
+    assert_eq!(
+        models.iter().map(|m| m.name.as_str()).collect::<Vec<_>>(),
+        ["pebble", "block", "bottle", "horn"]
+    );
     let scene = &ds.scenes[0];
     assert_eq!(scene.image_ids().len(), 4);
     let mut r = Renderer::new();
@@ -50,7 +59,11 @@ fn synth_round_trip_rerenders_masks_and_depth() {
             .enumerate()
             .map(|(i, g)| {
                 let m = models.iter().find(|m| m.id == g.obj_id).unwrap();
-                RenderItem { mesh: &m.mesh, pose: g.pose(), label: i as u16 + 1 }
+                RenderItem {
+                    mesh: &m.mesh,
+                    pose: g.pose(),
+                    label: i as u16 + 1,
+                }
             })
             .collect();
         r.render(&items, &frame.k, &RenderOptions::default());
@@ -74,7 +87,10 @@ fn synth_round_trip_rerenders_masks_and_depth() {
             let iou = re.iou(&mv);
             assert!(iou >= 0.99, "image {im} instance {gi}: IoU {iou}");
             let mad = dsum / dn as f64;
-            assert!(mad < 2.0, "image {im} instance {gi}: mean depth difference {mad} mm");
+            assert!(
+                mad < 2.0,
+                "image {im} instance {gi}: mean depth difference {mad} mm"
+            );
             assert_eq!(info.px_count_visib as usize, mv.count());
             assert!(info.visib_fract <= 1.0 && info.visib_fract > 0.0);
             checked += 1;
@@ -82,7 +98,14 @@ fn synth_round_trip_rerenders_masks_and_depth() {
     }
     assert!(checked >= 8);
     // Some occlusion happens between objects.
-    let occluded = scene.gt_info.as_ref().unwrap().values().flatten().filter(|i| i.visib_fract < 0.95).count();
+    let occluded = scene
+        .gt_info
+        .as_ref()
+        .unwrap()
+        .values()
+        .flatten()
+        .filter(|i| i.visib_fract < 0.95)
+        .count();
     assert!(occluded > 0, "no instance is occluded");
 }
 
@@ -90,7 +113,13 @@ fn synth_round_trip_rerenders_masks_and_depth() {
 fn synth_is_deterministic() {
     let a = synth("det_a", 1, 2, 7);
     let b = synth("det_b", 1, 2, 7);
-    for f in ["scene_gt.json", "scene_camera.json", "scene_gt_info.json", "rgb/000001.png", "depth/000001.png"] {
+    for f in [
+        "scene_gt.json",
+        "scene_camera.json",
+        "scene_gt_info.json",
+        "rgb/000001.png",
+        "depth/000001.png",
+    ] {
         let fa = std::fs::read(a.join("train/000000").join(f)).unwrap();
         let fb = std::fs::read(b.join("train/000000").join(f)).unwrap();
         assert!(fa == fb, "{f} differs between two runs with the same seed");
@@ -124,14 +153,23 @@ fn hand_written_bop_scene_loads_with_the_right_units() {
     )
     .unwrap();
     let (w, h) = (8u32, 6u32);
-    RgbImage::from_pixel(w, h, Rgb([10, 20, 30])).save(sd.join("rgb/000000.png")).unwrap();
-    let depth: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_fn(w, h, |x, _| Luma([7000 + x as u16]));
+    RgbImage::from_pixel(w, h, Rgb([10, 20, 30]))
+        .save(sd.join("rgb/000000.png"))
+        .unwrap();
+    let depth: ImageBuffer<Luma<u16>, Vec<u16>> =
+        ImageBuffer::from_fn(w, h, |x, _| Luma([7000 + x as u16]));
     depth.save(sd.join("depth/000000.png")).unwrap();
     for (g, (x0, y0)) in [(1u32, 1u32), (4, 4)].iter().enumerate() {
-        let m: ImageBuffer<Luma<u8>, Vec<u8>> =
-            ImageBuffer::from_fn(w, h, |x, y| Luma([if x >= *x0 && x < x0 + 2 && y >= *y0 && y < y0 + 2 { 255 } else { 0 }]));
+        let m: ImageBuffer<Luma<u8>, Vec<u8>> = ImageBuffer::from_fn(w, h, |x, y| {
+            Luma([if x >= *x0 && x < x0 + 2 && y >= *y0 && y < y0 + 2 {
+                255
+            } else {
+                0
+            }])
+        });
         m.save(sd.join(format!("mask/000000_{g:06}.png"))).unwrap();
-        m.save(sd.join(format!("mask_visib/000000_{g:06}.png"))).unwrap();
+        m.save(sd.join(format!("mask_visib/000000_{g:06}.png")))
+            .unwrap();
     }
     let ds = BopDataset::open(&root, "test").unwrap();
     let s = &ds.scenes[0];
@@ -140,7 +178,11 @@ fn hand_written_bop_scene_loads_with_the_right_units() {
     assert_eq!((f.k.width, f.k.height), (8, 6));
     assert!((f.k.fx - 572.4114).abs() < 1e-9 && (f.k.cy - 242.04899).abs() < 1e-9);
     let d = f.depth.unwrap();
-    assert!((d[0] - 700.0).abs() < 1e-3, "depth 7000 × 0.1 = 700 mm, got {}", d[0]);
+    assert!(
+        (d[0] - 700.0).abs() < 1e-3,
+        "depth 7000 × 0.1 = 700 mm, got {}",
+        d[0]
+    );
     assert!((d[3] - 700.3).abs() < 1e-3);
     let gts = &s.gt[&0];
     assert_eq!(gts.len(), 2);
@@ -148,7 +190,10 @@ fn hand_written_bop_scene_loads_with_the_right_units() {
     let p = gts[1].pose();
     assert!((p.translation.z - 850.25).abs() < 1e-9);
     let x = p * nalgebra::Point3::new(1.0, 0.0, 0.0);
-    assert!((x.y - (-10.0 + 1.0)).abs() < 1e-9, "row-major R: x axis maps to +y");
+    assert!(
+        (x.y - (-10.0 + 1.0)).abs() < 1e-9,
+        "row-major R: x axis maps to +y"
+    );
     assert_eq!(s.info(0, 1).unwrap().px_count_visib, 2);
     assert_eq!(s.load_mask(0, 1, true).unwrap().count(), 4);
     // Corrupt files: errors name the file.
@@ -157,8 +202,15 @@ fn hand_written_bop_scene_loads_with_the_right_units() {
     assert!(e.contains("depth/000000.png"), "{e}");
     std::fs::write(sd.join("scene_gt.json"), b"{\"0\": [{\"obj_id\": 1}]}").unwrap();
     let e = BopScene::load(&sd).unwrap_err().to_string();
-    assert!(e.contains("scene_gt.json") && e.contains("cam_R_m2c"), "{e}");
-    std::fs::write(sd.join("scene_camera.json"), r#"{"0": {"cam_K": [1,0,0,0,1,0,0,0,1], "depth_scale": 0}}"#).unwrap();
+    assert!(
+        e.contains("scene_gt.json") && e.contains("cam_R_m2c"),
+        "{e}"
+    );
+    std::fs::write(
+        sd.join("scene_camera.json"),
+        r#"{"0": {"cam_K": [1,0,0,0,1,0,0,0,1], "depth_scale": 0}}"#,
+    )
+    .unwrap();
     let e = BopScene::load(&sd).unwrap_err().to_string();
     assert!(e.contains("depth_scale"), "{e}");
 }
@@ -177,28 +229,45 @@ fn object_centric_occlusion_is_physically_plausible() {
         tried += 1;
         let mut s = load_instance(&ds, target).unwrap();
         let before = s.clone();
-        let placed = occlude(&mut s, target, &ds, &index, &models, &params, &mut r, &mut rng).unwrap();
+        let placed = occlude(
+            &mut s, target, &ds, &index, &models, &params, &mut r, &mut rng,
+        )
+        .unwrap();
         if placed.iter().all(|p| p.hidden_pixels == 0) {
             continue;
         }
         with_occluder += 1;
-        assert!(s.visib_fract() < before.visib_fract(), "visib_fract must drop");
+        assert!(
+            s.visib_fract() < before.visib_fract(),
+            "visib_fract must drop"
+        );
         let d0 = before.frame.depth.as_ref().unwrap();
         let d1 = s.frame.depth.as_ref().unwrap();
         for i in 0..before.mask_visib.data.len() {
             if before.mask_visib.data[i] && !s.mask_visib.data[i] {
-                assert!(d1[i] < d0[i], "an occluder pixel is behind the target ({} ≥ {})", d1[i], d0[i]);
+                assert!(
+                    d1[i] < d0[i],
+                    "an occluder pixel is behind the target ({} ≥ {})",
+                    d1[i],
+                    d0[i]
+                );
             }
         }
         let (b, n) = ground_of(&models[target.model], &target.pose);
         for p in &placed {
             let off = n.dot(&(p.base - b)).abs();
-            assert!(off < 3.0, "occluder base {off:.2} mm off the target's ground plane");
+            assert!(
+                off < 3.0,
+                "occluder base {off:.2} mm off the target's ground plane"
+            );
             // In front: nearer to the camera than the target base.
             assert!(p.base.coords.norm() < b.coords.norm());
         }
     }
-    assert!(with_occluder * 2 >= tried, "only {with_occluder}/{tried} targets got an occluder");
+    assert!(
+        with_occluder * 2 >= tried,
+        "only {with_occluder}/{tried} targets got an occluder"
+    );
 }
 
 #[test]
@@ -218,13 +287,31 @@ fn augmentation_makes_the_occlusion_histogram_more_uniform() {
         let k = Intrinsics::from_k(&s.camera[&inst.im_id].cam_k, mask.width, mask.height);
         base.add(target, &inst.pose, &mask, &k, &mut r);
         let mut smp = load_instance(&ds, inst).unwrap();
-        occlude(&mut smp, inst, &ds, &index, &models, &OcclusionParams::default(), &mut r, &mut rng).unwrap();
+        occlude(
+            &mut smp,
+            inst,
+            &ds,
+            &index,
+            &models,
+            &OcclusionParams::default(),
+            &mut r,
+            &mut rng,
+        )
+        .unwrap();
         aug.add(target, &inst.pose, &smp.mask_visib, &k, &mut r);
     }
     let (sb, sa) = (base.stats(), aug.stats());
     assert!(sb.voxels > 100);
-    assert!(sa.mean_rate > sb.mean_rate, "augmentation must add occlusion: {sa:?} vs {sb:?}");
-    assert!(sa.cv < sb.cv, "augmented CV {} must be below base CV {}", sa.cv, sb.cv);
+    assert!(
+        sa.mean_rate > sb.mean_rate,
+        "augmentation must add occlusion: {sa:?} vs {sb:?}"
+    );
+    assert!(
+        sa.cv < sb.cv,
+        "augmented CV {} must be below base CV {}",
+        sa.cv,
+        sb.cv
+    );
 }
 
 #[test]
@@ -234,20 +321,45 @@ fn paste_on_background_keeps_masks_disjoint() {
     let s = &ds.scenes[0];
     let f = s.load_frame(0).unwrap();
     let cutouts: Vec<Cutout> = (0..s.gt[&0].len())
-        .filter_map(|g| Cutout::from_instance(&f, &s.load_mask(0, g, true).unwrap(), s.gt[&0][g].obj_id, 50))
+        .filter_map(|g| {
+            Cutout::from_instance(
+                &f,
+                &s.load_mask(0, g, true).unwrap(),
+                s.gt[&0][g].obj_id,
+                50,
+            )
+        })
         .collect();
     assert!(cutouts.len() >= 2);
     let mut rng = StdRng::seed_from_u64(2);
-    let smp = paste_on_background(solid(640, 480, [0, 0, 255]), &cutouts, 6, (0.8, 1.2), 30, &mut rng);
+    let smp = paste_on_background(
+        solid(640, 480, [0, 0, 255]),
+        &cutouts,
+        6,
+        (0.8, 1.2),
+        30,
+        &mut rng,
+    );
     assert!(smp.masks.len() >= 3);
     assert_eq!(smp.masks.len(), smp.obj_ids.len());
     for i in 0..smp.masks.len() {
         for j in i + 1..smp.masks.len() {
-            assert!(smp.masks[i].data.iter().zip(&smp.masks[j].data).all(|(a, b)| !(a & b)), "masks {i} and {j} overlap");
+            assert!(
+                smp.masks[i]
+                    .data
+                    .iter()
+                    .zip(&smp.masks[j].data)
+                    .all(|(a, b)| !(a & b)),
+                "masks {i} and {j} overlap"
+            );
         }
         // Masked pixels were overwritten (background is pure blue).
         let m = &smp.masks[i];
-        let non_bg = m.pixels().iter().filter(|&&(x, y)| *smp.rgb.get_pixel(x, y) != Rgb([0, 0, 255])).count();
+        let non_bg = m
+            .pixels()
+            .iter()
+            .filter(|&&(x, y)| *smp.rgb.get_pixel(x, y) != Rgb([0, 0, 255]))
+            .count();
         assert!(non_bg * 10 >= m.count() * 9);
     }
 }

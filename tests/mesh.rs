@@ -22,12 +22,22 @@ fn builtin_objects_are_distinct_sized_and_coloured() {
         assert!((60.0..=250.0).contains(&d), "{}: diameter {d}", m.name);
         assert!(m.mesh.faces.len() >= 2000 && m.mesh.faces.len() <= 20000);
         let c0 = m.mesh.colors[0];
-        assert!(m.mesh.colors.iter().any(|c| (c[0] - c0[0]).abs() + (c[1] - c0[1]).abs() > 0.2));
+        assert!(m
+            .mesh
+            .colors
+            .iter()
+            .any(|c| (c[0] - c0[0]).abs() + (c[1] - c0[1]).abs() > 0.2));
         // Box-centred.
         let bb = m.mesh.aabb();
         assert!(bb.center().coords.norm() < 1e-6);
         // Outward normals: normal · (v − centroid) mostly positive.
-        let out = m.mesh.vertices.iter().zip(&m.mesh.normals).filter(|(v, n)| v.coords.dot(n) > 0.0).count();
+        let out = m
+            .mesh
+            .vertices
+            .iter()
+            .zip(&m.mesh.normals)
+            .filter(|(v, n)| v.coords.dot(n) > 0.0)
+            .count();
         assert!(out as f64 > 0.9 * m.mesh.vertices.len() as f64);
         assert!(m.scoring_mesh.faces.len() <= 1000 && m.scoring_mesh.faces.len() > 200);
     }
@@ -43,9 +53,19 @@ fn ply_round_trip() {
     let back = Mesh::load(&p).unwrap();
     assert_eq!(back.vertices.len(), m.vertices.len());
     assert_eq!(back.faces, m.faces);
-    let err = back.vertices.iter().zip(&m.vertices).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
+    let err = back
+        .vertices
+        .iter()
+        .zip(&m.vertices)
+        .map(|(a, b)| (a - b).norm())
+        .fold(0.0, f64::max);
     assert!(err < 1e-3, "{err}");
-    let cerr = back.colors.iter().zip(&m.colors).map(|(a, b)| (a[0] - b[0]).abs()).fold(0.0, f32::max);
+    let cerr = back
+        .colors
+        .iter()
+        .zip(&m.colors)
+        .map(|(a, b)| (a[0] - b[0]).abs())
+        .fold(0.0, f32::max);
     assert!(cerr <= 0.5 / 255.0 + 1e-6);
 }
 
@@ -53,7 +73,12 @@ fn ply_round_trip() {
 fn binary_and_ascii_ply_and_quads() {
     // Binary little-endian with a quad face and an extra element.
     let mut b = b"ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nelement edge 1\nproperty int a\nend_header\n".to_vec();
-    for v in [[0f32, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]] {
+    for v in [
+        [0f32, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [1.0, 1.0, 0.0],
+        [0.0, 1.0, 0.0],
+    ] {
         for c in v {
             b.extend_from_slice(&c.to_le_bytes());
         }
@@ -88,13 +113,20 @@ fn bad_ply_files_give_errors_naming_file_and_problem() {
         let msg = e.to_string();
         assert!(msg.contains(name) && msg.contains(want), "{name}: {msg}");
     }
-    assert!(matches!(Mesh::load(&d.join("missing.ply")).unwrap_err(), MeshError::Io { .. }));
+    assert!(matches!(
+        Mesh::load(&d.join("missing.ply")).unwrap_err(),
+        MeshError::Io { .. }
+    ));
 }
 
 #[test]
 fn obj_loads_via_tobj() {
     let p = tmp("obj").join("tri.obj");
-    std::fs::write(&p, "v 0 0 0\nv 10 0 0\nv 0 10 0\nv 0 0 10\nf 1 2 3\nf 1 3 4\n").unwrap();
+    std::fs::write(
+        &p,
+        "v 0 0 0\nv 10 0 0\nv 0 10 0\nv 0 0 10\nf 1 2 3\nf 1 3 4\n",
+    )
+    .unwrap();
     let m = Mesh::load(&p).unwrap();
     assert_eq!(m.faces.len(), 2);
     assert_eq!(m.vertices.len(), 4);
@@ -102,15 +134,34 @@ fn obj_loads_via_tobj() {
 
 #[test]
 fn lmo_models_load_with_info() {
-    let Some(dir) = ipose::util::shared_or_skip("lmo/models") else { return };
+    let Some(dir) = ipose::util::shared_or_skip("lmo/models") else {
+        return;
+    };
     let models = load_models_dir(&dir).unwrap();
     assert_eq!(models.len(), 8);
     let names: Vec<_> = models.iter().map(|m| m.name.as_str()).collect();
-    assert_eq!(names, ["ape", "can", "cat", "driller", "duck", "eggbox", "glue", "holepuncher"]);
+    assert_eq!(
+        names,
+        [
+            "ape",
+            "can",
+            "cat",
+            "driller",
+            "duck",
+            "eggbox",
+            "glue",
+            "holepuncher"
+        ]
+    );
     for m in &models {
         // models_info diameters agree with the meshes (within 1%).
         let d = m.mesh.diameter();
-        assert!((d - m.info.diameter).abs() < 0.01 * m.info.diameter, "{}: {d} vs {}", m.name, m.info.diameter);
+        assert!(
+            (d - m.info.diameter).abs() < 0.01 * m.info.diameter,
+            "{}: {d} vs {}",
+            m.name,
+            m.info.diameter
+        );
     }
     let eggbox = &models[5];
     assert!(eggbox.info.is_symmetric());

@@ -18,7 +18,11 @@ fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
     let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert_eq!(a.len(), b.len());
     let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
-    a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max) / scale
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+        / scale
 }
 
 /// Forward and both gradients of `fast` and `reference` on the same inputs agree.
@@ -34,12 +38,19 @@ fn compare(
     let yf = fast(x.as_tensor(), w.as_tensor());
     let yr = reference(x.as_tensor(), w.as_tensor());
     assert_eq!(yf.dims(), yr.dims());
-    assert!(max_rel(&yf, &yr) < 1e-5, "forward differs: {}", max_rel(&yf, &yr));
+    assert!(
+        max_rel(&yf, &yr) < 1e-5,
+        "forward differs: {}",
+        max_rel(&yf, &yr)
+    );
     let r = rand_t(&mut rng, yf.dims());
     let gf = (yf * &r).unwrap().sum_all().unwrap().backward().unwrap();
     let gr = (yr * &r).unwrap().sum_all().unwrap().backward().unwrap();
     for (name, v) in [("input", &x), ("weight", &w)] {
-        let e = max_rel(gf.get(v.as_tensor()).unwrap(), gr.get(v.as_tensor()).unwrap());
+        let e = max_rel(
+            gf.get(v.as_tensor()).unwrap(),
+            gr.get(v.as_tensor()).unwrap(),
+        );
         assert!(e < 1e-4, "{name} gradient differs from candle's: {e}");
     }
 }
@@ -52,14 +63,28 @@ fn conv2d_matches_candle() {
         ([1, 4, 8, 8], [3, 4, 1, 1], 1, 0),
         ([2, 2, 10, 10], [3, 2, 4, 4], 2, 1),
     ] {
-        compare(&x, &w, |x, w| conv2d(x, w, s, p).unwrap(), |x, w| x.conv2d(w, p, s, 1, 1).unwrap());
+        compare(
+            &x,
+            &w,
+            |x, w| conv2d(x, w, s, p).unwrap(),
+            |x, w| x.conv2d(w, p, s, 1, 1).unwrap(),
+        );
     }
 }
 
 #[test]
 fn conv_transpose2d_matches_candle() {
-    for (x, w, s, p) in [([2, 6, 4, 4], [6, 3, 4, 4], 2, 1), ([3, 4, 5, 3], [4, 5, 4, 4], 2, 1), ([1, 3, 6, 6], [3, 2, 3, 3], 1, 1)] {
-        compare(&x, &w, |x, w| conv_transpose2d(x, w, s, p).unwrap(), |x, w| x.conv_transpose2d(w, p, 0, s, 1).unwrap());
+    for (x, w, s, p) in [
+        ([2, 6, 4, 4], [6, 3, 4, 4], 2, 1),
+        ([3, 4, 5, 3], [4, 5, 4, 4], 2, 1),
+        ([1, 3, 6, 6], [3, 2, 3, 3], 1, 1),
+    ] {
+        compare(
+            &x,
+            &w,
+            |x, w| conv_transpose2d(x, w, s, p).unwrap(),
+            |x, w| x.conv_transpose2d(w, p, 0, s, 1).unwrap(),
+        );
     }
 }
 
@@ -89,11 +114,27 @@ fn conv_gradients_match_finite_differences() {
     let w0 = rand_t(&mut rng, &[2, 3, 4, 4]);
     let r = rand_t(&mut rng, &[1, 3, 12, 12]);
     let f = |x: &Tensor, w: &Tensor| -> f64 {
-        (conv_transpose2d(x, w, 2, 1).unwrap() * &r).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() as f64
+        (conv_transpose2d(x, w, 2, 1).unwrap() * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64
     };
     let w = Var::from_tensor(&w0).unwrap();
-    let g = (conv_transpose2d(&x0, w.as_tensor(), 2, 1).unwrap() * &r).unwrap().sum_all().unwrap().backward().unwrap();
-    let gw = g.get(w.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let g = (conv_transpose2d(&x0, w.as_tensor(), 2, 1).unwrap() * &r)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let gw = g
+        .get(w.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let wv = w0.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let eps = 1e-2f32;
     for idx in [0usize, 7, 19, 40, 77, 95] {
@@ -101,22 +142,40 @@ fn conv_gradients_match_finite_differences() {
         plus[idx] += eps;
         let mut minus = wv.clone();
         minus[idx] -= eps;
-        let fp = f(&x0, &Tensor::from_vec(plus, (2, 3, 4, 4), &Device::Cpu).unwrap());
-        let fm = f(&x0, &Tensor::from_vec(minus, (2, 3, 4, 4), &Device::Cpu).unwrap());
+        let fp = f(
+            &x0,
+            &Tensor::from_vec(plus, (2, 3, 4, 4), &Device::Cpu).unwrap(),
+        );
+        let fm = f(
+            &x0,
+            &Tensor::from_vec(minus, (2, 3, 4, 4), &Device::Cpu).unwrap(),
+        );
         let fd = (fp - fm) / (2.0 * eps as f64);
-        assert!((fd - gw[idx] as f64).abs() < 1e-2 * (1.0 + fd.abs()), "weight {idx}: fd {fd} vs {}", gw[idx]);
+        assert!(
+            (fd - gw[idx] as f64).abs() < 1e-2 * (1.0 + fd.abs()),
+            "weight {idx}: fd {fd} vs {}",
+            gw[idx]
+        );
     }
 }
 
 #[test]
 fn network_fast_path_matches_reference_path() {
-    let cfg = CoordNetConfig { input_size: 32, channels: vec![4, 6, 8, 8, 8], fc: 16 };
+    let cfg = CoordNetConfig {
+        input_size: 32,
+        channels: vec![4, 6, 8, 8, 8],
+        fc: 16,
+    };
     let vm = init_varmap(&cfg, 4, 3).unwrap();
     let mut net = build(&cfg, 4, &vm).unwrap();
     let mut rng = StdRng::seed_from_u64(4);
     let x = rand_t(&mut rng, &[2, 4, 32, 32]);
     let tg = rand_t(&mut rng, &[2, 2, 3, 32, 32]).abs().unwrap();
-    let mask = rand_t(&mut rng, &[2, 1, 32, 32]).ge(0.0).unwrap().to_dtype(DType::F32).unwrap();
+    let mask = rand_t(&mut rng, &[2, 1, 32, 32])
+        .ge(0.0)
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap();
     let run = |net: &ipose::nets::coordnet::CoordNet| {
         let y = net.forward(&x).unwrap();
         let l = masked_huber(&y, &tg, &mask, 0.05).unwrap();
@@ -127,7 +186,10 @@ fn network_fast_path_matches_reference_path() {
     let (yr, gr) = run(&net);
     assert!(max_rel(&yf, &yr) < 1e-4, "{}", max_rel(&yf, &yr));
     for (name, v) in vm.data().lock().unwrap().iter() {
-        let e = max_rel(gf.get(v.as_tensor()).unwrap(), gr.get(v.as_tensor()).unwrap());
+        let e = max_rel(
+            gf.get(v.as_tensor()).unwrap(),
+            gr.get(v.as_tensor()).unwrap(),
+        );
         assert!(e < 1e-3, "{name}: gradient differs by {e}");
     }
 }
@@ -137,12 +199,35 @@ fn masked_huber_gradient_matches_finite_differences() {
     let mut rng = StdRng::seed_from_u64(5);
     let p0 = rand_t(&mut rng, &[2, 3, 4, 4]);
     let tg = rand_t(&mut rng, &[2, 2, 3, 4, 4]);
-    let mask = rand_t(&mut rng, &[2, 1, 4, 4]).ge(-0.3).unwrap().to_dtype(DType::F32).unwrap();
+    let mask = rand_t(&mut rng, &[2, 1, 4, 4])
+        .ge(-0.3)
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap();
     let p = Var::from_tensor(&p0).unwrap();
-    let g = masked_huber(p.as_tensor(), &tg, &mask, 0.3).unwrap().backward().unwrap();
-    let gv = g.get(p.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let g = masked_huber(p.as_tensor(), &tg, &mask, 0.3)
+        .unwrap()
+        .backward()
+        .unwrap();
+    let gv = g
+        .get(p.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let pv = p0.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let f = |v: Vec<f32>| masked_huber(&Tensor::from_vec(v, (2, 3, 4, 4), &Device::Cpu).unwrap(), &tg, &mask, 0.3).unwrap().to_scalar::<f32>().unwrap() as f64;
+    let f = |v: Vec<f32>| {
+        masked_huber(
+            &Tensor::from_vec(v, (2, 3, 4, 4), &Device::Cpu).unwrap(),
+            &tg,
+            &mask,
+            0.3,
+        )
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap() as f64
+    };
     let eps = 1e-3;
     for idx in (0..pv.len()).step_by(7) {
         let mut a = pv.clone();
@@ -150,6 +235,10 @@ fn masked_huber_gradient_matches_finite_differences() {
         let mut b = pv.clone();
         b[idx] -= eps;
         let fd = (f(a) - f(b)) / (2.0 * eps as f64);
-        assert!((fd - gv[idx] as f64).abs() < 2e-3, "element {idx}: fd {fd} vs {}", gv[idx]);
+        assert!(
+            (fd - gv[idx] as f64).abs() < 2e-3,
+            "element {idx}: fd {fd} vs {}",
+            gv[idx]
+        );
     }
 }

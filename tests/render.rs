@@ -10,7 +10,13 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 /// Nearest ray hit (Möller–Trumbore) through pixel centre (u, v): (z, model point).
-fn ray_hit(mesh: &Mesh, pose: &ipose::Pose, k: &Intrinsics, u: f64, v: f64) -> Option<(f64, Point3<f64>)> {
+fn ray_hit(
+    mesh: &Mesh,
+    pose: &ipose::Pose,
+    k: &Intrinsics,
+    u: f64,
+    v: f64,
+) -> Option<(f64, Point3<f64>)> {
     let dir = k.ray(u, v);
     let mut best: Option<(f64, Point3<f64>)> = None;
     for f in &mesh.faces {
@@ -46,7 +52,11 @@ fn check_against_rays(model: &ObjectModel, seed: u64) {
     let k = Intrinsics::linemod();
     let mut rng = StdRng::seed_from_u64(seed);
     let pose = random_pose(&mut rng, (450.0, 800.0), 0.05);
-    let items = [RenderItem { mesh: &model.mesh, pose, label: 1 }];
+    let items = [RenderItem {
+        mesh: &model.mesh,
+        pose,
+        label: 1,
+    }];
     let mut r = Renderer::new();
     r.render(&items, &k, &RenderOptions::default());
     let (x0, y0, x1, y1) = r.touched().expect("object visible");
@@ -60,21 +70,37 @@ fn check_against_rays(model: &ObjectModel, seed: u64) {
         let d = r.depth(x, y);
         match reference {
             Some((z, m)) => {
-                assert!(d > 0.0, "{}: pixel ({x},{y}) hit by the ray but not rendered", model.name);
+                assert!(
+                    d > 0.0,
+                    "{}: pixel ({x},{y}) hit by the ray but not rendered",
+                    model.name
+                );
                 max_dz = max_dz.max((d as f64 - z).abs());
                 let p = r.xyz(&items, x, y).unwrap();
                 max_dxyz = max_dxyz.max((p - m).norm());
                 hits += 1;
             }
             None => {
-                assert_eq!(d, 0.0, "{}: pixel ({x},{y}) rendered but missed by the ray", model.name);
+                assert_eq!(
+                    d, 0.0,
+                    "{}: pixel ({x},{y}) rendered but missed by the ray",
+                    model.name
+                );
                 misses += 1;
             }
         }
     }
-    assert!(hits > 50 && misses > 5, "{}: {hits} hits, {misses} misses", model.name);
+    assert!(
+        hits > 50 && misses > 5,
+        "{}: {hits} hits, {misses} misses",
+        model.name
+    );
     assert!(max_dz < 0.01, "{}: depth error {max_dz} mm", model.name);
-    assert!(max_dxyz < 0.01, "{}: object-coordinate error {max_dxyz} mm", model.name);
+    assert!(
+        max_dxyz < 0.01,
+        "{}: object-coordinate error {max_dxyz} mm",
+        model.name
+    );
 }
 
 #[test]
@@ -86,7 +112,9 @@ fn renderer_matches_ray_casting_on_builtin_objects() {
 
 #[test]
 fn renderer_matches_ray_casting_on_lmo_ape() {
-    let Some(p) = ipose::util::shared_or_skip("lmo/models/obj_000001.ply") else { return };
+    let Some(p) = ipose::util::shared_or_skip("lmo/models/obj_000001.ply") else {
+        return;
+    };
     let mesh = Mesh::load(&p).unwrap();
     let model = ObjectModel::new(1, "ape", mesh, None);
     check_against_rays(&model, 3);
@@ -98,15 +126,42 @@ fn window_and_culling_give_the_same_pixels() {
     let model = &builtin_models()[1];
     let mut rng = StdRng::seed_from_u64(5);
     let pose = random_pose(&mut rng, (500.0, 700.0), 0.05);
-    let items = [RenderItem { mesh: &model.mesh, pose, label: 7 }];
+    let items = [RenderItem {
+        mesh: &model.mesh,
+        pose,
+        label: 7,
+    }];
     let mut full = Renderer::new();
     full.render(&items, &k, &RenderOptions::default());
     let (x0, y0, x1, y1) = full.touched().unwrap();
-    let win = Window::clipped(x0 as i64 + 10, y0 as i64 + 5, x1 as i64 - 10, y1 as i64 - 5, &k).unwrap();
+    let win = Window::clipped(
+        x0 as i64 + 10,
+        y0 as i64 + 5,
+        x1 as i64 - 10,
+        y1 as i64 - 5,
+        &k,
+    )
+    .unwrap();
     let mut part = Renderer::new();
     // Render something else first so that the dirty-region clearing is exercised.
-    part.render(&[RenderItem { mesh: &builtin_models()[0].mesh, pose, label: 1 }], &k, &RenderOptions::default());
-    part.render(&items, &k, &RenderOptions { window: Some(win), cull_back_faces: true, ..Default::default() });
+    part.render(
+        &[RenderItem {
+            mesh: &builtin_models()[0].mesh,
+            pose,
+            label: 1,
+        }],
+        &k,
+        &RenderOptions::default(),
+    );
+    part.render(
+        &items,
+        &k,
+        &RenderOptions {
+            window: Some(win),
+            cull_back_faces: true,
+            ..Default::default()
+        },
+    );
     let mut n = 0;
     for y in 0..k.height {
         for x in 0..k.width {
@@ -129,8 +184,16 @@ fn occlusion_between_items_follows_depth() {
     let near = nalgebra::Isometry3::translation(0.0, 0.0, 500.0);
     let far = nalgebra::Isometry3::translation(10.0, 0.0, 800.0);
     let items = [
-        RenderItem { mesh: &ms[3].mesh, pose: far, label: 2 },
-        RenderItem { mesh: &ms[0].mesh, pose: near, label: 1 },
+        RenderItem {
+            mesh: &ms[3].mesh,
+            pose: far,
+            label: 2,
+        },
+        RenderItem {
+            mesh: &ms[0].mesh,
+            pose: near,
+            label: 1,
+        },
     ];
     let mut r = Renderer::new();
     r.render(&items, &k, &RenderOptions::default());
@@ -140,7 +203,10 @@ fn occlusion_between_items_follows_depth() {
     // Far object still visible to the side.
     let side = (0..k.width).filter(|&x| r.label(x, cy) == 2).count();
     assert!(side > 10);
-    let light = ipose::render::Shading { light_dir: Vector3::new(0.0, 0.0, -1.0), ..Default::default() };
+    let light = ipose::render::Shading {
+        light_dir: Vector3::new(0.0, 0.0, -1.0),
+        ..Default::default()
+    };
     let c = r.color(&items, cx, cy, &light).unwrap();
     assert!(c.iter().any(|&v| v > 0.05));
 }

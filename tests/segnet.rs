@@ -16,15 +16,19 @@ fn bilinear(f: &[f32], w: usize, h: usize, x: f32, y: f32) -> f32 {
     let (x0, y0) = (x.floor() as usize, y.floor() as usize);
     let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
     let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    (f[y0 * w + x0] * (1.0 - fx) + f[y0 * w + x1] * fx) * (1.0 - fy) + (f[y1 * w + x0] * (1.0 - fx) + f[y1 * w + x1] * fx) * fy
+    (f[y0 * w + x0] * (1.0 - fx) + f[y0 * w + x1] * fx) * (1.0 - fy)
+        + (f[y1 * w + x0] * (1.0 - fx) + f[y1 * w + x1] * fx) * fy
 }
 
 #[test]
 fn roi_align_matches_direct_bilinear_and_finite_differences() {
     let (c, h, w) = (3, 9, 11);
     let mut rng = StdRng::seed_from_u64(1);
-    let vals: Vec<f32> = (0..c * h * w).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let feat = Var::from_tensor(&Tensor::from_vec(vals.clone(), (c, h, w), &Device::Cpu).unwrap()).unwrap();
+    let vals: Vec<f32> = (0..c * h * w)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let feat = Var::from_tensor(&Tensor::from_vec(vals.clone(), (c, h, w), &Device::Cpu).unwrap())
+        .unwrap();
     let boxes = [[1.3f32, 0.7, 6.2, 5.9], [0.0, 2.0, 10.0, 8.5]];
     let out = roi_align(feat.as_tensor(), &boxes, 4).unwrap();
     assert_eq!(out.dims(), &[2, 3, 4, 4]);
@@ -37,7 +41,10 @@ fn roi_align_matches_direct_bilinear_and_finite_differences() {
                     let y = b[1] + (j as f32 + 0.5) * (b[3] - b[1]) / 4.0;
                     let want = bilinear(&vals[ch * h * w..(ch + 1) * h * w], w, h, x, y);
                     let got = o[((bi * c + ch) * 4 + j) * 4 + i];
-                    assert!((want - got).abs() < 1e-5, "box {bi} ch {ch} ({i},{j}): {got} vs {want}");
+                    assert!(
+                        (want - got).abs() < 1e-5,
+                        "box {bi} ch {ch} ({i},{j}): {got} vs {want}"
+                    );
                 }
             }
         }
@@ -46,10 +53,21 @@ fn roi_align_matches_direct_bilinear_and_finite_differences() {
     let r: Vec<f32> = (0..o.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
     let rt = Tensor::from_vec(r, out.dims(), &Device::Cpu).unwrap();
     let g = (out * &rt).unwrap().sum_all().unwrap().backward().unwrap();
-    let gv = g.get(feat.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let gv = g
+        .get(feat.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let f = |v: Vec<f32>| {
         let t = Tensor::from_vec(v, (c, h, w), &Device::Cpu).unwrap();
-        (roi_align(&t, &boxes, 4).unwrap() * &rt).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() as f64
+        (roi_align(&t, &boxes, 4).unwrap() * &rt)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64
     };
     for idx in [0usize, 13, 25, 40, 57, 120, 200, 290] {
         let mut a = vals.clone();
@@ -57,13 +75,23 @@ fn roi_align_matches_direct_bilinear_and_finite_differences() {
         let mut b = vals.clone();
         b[idx] -= 1e-2;
         let fd = (f(a) - f(b)) / 2e-2;
-        assert!((fd - gv[idx] as f64).abs() < 1e-3, "feature {idx}: fd {fd} vs {}", gv[idx]);
+        assert!(
+            (fd - gv[idx] as f64).abs() < 1e-3,
+            "feature {idx}: fd {fd} vs {}",
+            gv[idx]
+        );
     }
 }
 
 #[test]
 fn nms_on_hand_made_boxes() {
-    let boxes = [[0.0f32, 0.0, 10.0, 10.0], [1.0, 1.0, 11.0, 11.0], [20.0, 20.0, 30.0, 30.0], [0.5, 0.5, 10.5, 10.5], [1.0, 0.0, 11.0, 10.0]];
+    let boxes = [
+        [0.0f32, 0.0, 10.0, 10.0],
+        [1.0, 1.0, 11.0, 11.0],
+        [20.0, 20.0, 30.0, 30.0],
+        [0.5, 0.5, 10.5, 10.5],
+        [1.0, 0.0, 11.0, 10.0],
+    ];
     let scores = [0.9f32, 0.8, 0.7, 0.95, 0.6];
     let classes = [0usize, 0, 0, 0, 1];
     // Box 3 (best) suppresses 0 and 1 (IoU > 0.5); box 2 is far; box 4 is another class.
@@ -77,14 +105,41 @@ fn tiny_segmentation_training_run_learns() {
     ipose::util::tune_allocator();
     let root = std::env::temp_dir().join(format!("ipose-seg-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
-    let scfg = SynthConfig { scenes: 1, images_per_scene: 10, objects_per_scene: [4, 4], seed: 4, ..Default::default() };
-    generate(&root, "train", &builtin_models(), &Backgrounds::load(None).unwrap(), &scfg, &|_, _| {}).unwrap();
+    let scfg = SynthConfig {
+        scenes: 1,
+        images_per_scene: 10,
+        objects_per_scene: [4, 4],
+        seed: 4,
+        ..Default::default()
+    };
+    generate(
+        &root,
+        "train",
+        &builtin_models(),
+        &Backgrounds::load(None).unwrap(),
+        &scfg,
+        &|_, _| {},
+    )
+    .unwrap();
     let ds = BopDataset::open(&root, "train").unwrap();
     let models = ds.models().unwrap();
     let ids: Vec<u32> = models.iter().map(|m| m.id).collect();
     let cfg = SegConfig {
-        net: SegNetConfig { input_width: 160, input_height: 120, channels: vec![16, 32, 48, 48], ..Default::default() },
-        train: SegTrainConfig { batch_size: 4, pool_size: 10, paste_fraction: 0.3, val_fraction: 0.0, lr: 3e-3, score_threshold: 0.2, ..Default::default() },
+        net: SegNetConfig {
+            input_width: 160,
+            input_height: 120,
+            channels: vec![16, 32, 48, 48],
+            ..Default::default()
+        },
+        train: SegTrainConfig {
+            batch_size: 4,
+            pool_size: 10,
+            paste_fraction: 0.3,
+            val_fraction: 0.0,
+            lr: 3e-3,
+            score_threshold: 0.2,
+            ..Default::default()
+        },
     };
     let (pool, _) = prepare(&ds, &ids, &cfg, 0).unwrap();
     // Evaluate on the training scene images themselves.
@@ -97,25 +152,61 @@ fn tiny_segmentation_training_run_learns() {
             gts: (0..s.gt[&im].len())
                 .filter_map(|g| {
                     let m = s.load_mask(im, g, true).unwrap();
-                    (m.count() >= 60).then(|| (ids.iter().position(|&o| o == s.gt[&im][g].obj_id).unwrap(), m))
+                    (m.count() >= 60).then(|| {
+                        (
+                            ids.iter().position(|&o| o == s.gt[&im][g].obj_id).unwrap(),
+                            m,
+                        )
+                    })
                 })
                 .collect(),
         })
         .collect();
-    let mut tr = SegTrainer::new(cfg, ids.clone(), models.iter().map(|m| m.name.clone()).collect(), pool, own.clone(), 3).unwrap();
+    let mut tr = SegTrainer::new(
+        cfg,
+        ids.clone(),
+        models.iter().map(|m| m.name.clone()).collect(),
+        pool,
+        own.clone(),
+        3,
+    )
+    .unwrap();
     let mut hist = Vec::new();
     for _ in 0..250 {
         hist.push(tr.step().unwrap());
     }
-    let avg = |r: std::ops::Range<usize>, f: fn(&(f64, f64, f64, f64)) -> f64| hist[r.clone()].iter().map(f).sum::<f64>() / r.len() as f64;
+    let avg = |r: std::ops::Range<usize>, f: fn(&(f64, f64, f64, f64)) -> f64| {
+        hist[r.clone()].iter().map(f).sum::<f64>() / r.len() as f64
+    };
     let n = hist.len();
-    for (name, f) in [("focal", (|h: &(f64, f64, f64, f64)| h.1) as fn(&(f64, f64, f64, f64)) -> f64), ("box", |h| h.2), ("mask", |h| h.3)] {
+    for (name, f) in [
+        (
+            "focal",
+            (|h: &(f64, f64, f64, f64)| h.1) as fn(&(f64, f64, f64, f64)) -> f64,
+        ),
+        ("box", |h| h.2),
+        ("mask", |h| h.3),
+    ] {
         let (a, b) = (avg(0..20, f), avg(n - 20..n, f));
         assert!(b < 0.7 * a, "{name} loss {a:.3} → {b:.3} did not drop");
     }
     let preds: Vec<_> = own.iter().map(|v| tr.predict(&v.rgb).unwrap()).collect();
     let m = ap50(&preds, &own, ids.len());
-    eprintln!("losses first/last: {:?} / {:?}; box mAP {:.3}, mask mAP {:.3}", hist[0], hist[n - 1], m.mean_box_ap50, m.mean_mask_ap50);
-    assert!(m.mean_box_ap50 > 0.5, "box mAP@0.5 on its training images {:.3}", m.mean_box_ap50);
-    assert!(m.mean_mask_ap50 > 0.4, "mask mAP@0.5 on its training images {:.3}", m.mean_mask_ap50);
+    eprintln!(
+        "losses first/last: {:?} / {:?}; box mAP {:.3}, mask mAP {:.3}",
+        hist[0],
+        hist[n - 1],
+        m.mean_box_ap50,
+        m.mean_mask_ap50
+    );
+    assert!(
+        m.mean_box_ap50 > 0.5,
+        "box mAP@0.5 on its training images {:.3}",
+        m.mean_box_ap50
+    );
+    assert!(
+        m.mean_mask_ap50 > 0.4,
+        "mask mAP@0.5 on its training images {:.3}",
+        m.mean_mask_ap50
+    );
 }

@@ -9,20 +9,49 @@ use ipose::data::builtin::builtin_models;
 use ipose::data::model_info::find_model;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::coordnet::{CoordNetConfig, Modality};
-use ipose::nets::train_coord::{batch_tensors, prepare_pools, CoordConfig, CoordPredictor, CoordTrainer, TrainConfig};
+use ipose::nets::train_coord::{
+    batch_tensors, prepare_pools, CoordConfig, CoordPredictor, CoordTrainer, TrainConfig,
+};
 
 fn dataset(name: &str) -> PathBuf {
     let root = std::env::temp_dir().join(format!("ipose-train-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
-    let cfg = SynthConfig { scenes: 2, images_per_scene: 6, objects_per_scene: [4, 4], seed: 11, ..Default::default() };
-    generate(&root, "train", &builtin_models(), &Backgrounds::load(None).unwrap(), &cfg, &|_, _| {}).unwrap();
+    let cfg = SynthConfig {
+        scenes: 2,
+        images_per_scene: 6,
+        objects_per_scene: [4, 4],
+        seed: 11,
+        ..Default::default()
+    };
+    generate(
+        &root,
+        "train",
+        &builtin_models(),
+        &Backgrounds::load(None).unwrap(),
+        &cfg,
+        &|_, _| {},
+    )
+    .unwrap();
     root
 }
 
 fn tiny_config() -> CoordConfig {
     CoordConfig {
-        net: CoordNetConfig { input_size: 32, channels: vec![8, 16, 16, 32, 32], fc: 32 },
-        train: TrainConfig { batch_size: 8, steps: 120, lr: 2e-3, pool_size: 48, val_size: 16, augment_prob: 0.5, val_fraction: 0.35, ..Default::default() },
+        net: CoordNetConfig {
+            input_size: 32,
+            channels: vec![8, 16, 16, 32, 32],
+            fc: 32,
+        },
+        train: TrainConfig {
+            batch_size: 8,
+            steps: 120,
+            lr: 2e-3,
+            pool_size: 48,
+            val_size: 16,
+            augment_prob: 0.5,
+            val_fraction: 0.35,
+            ..Default::default()
+        },
     }
 }
 
@@ -50,8 +79,14 @@ fn tiny_training_run_learns() {
         let v1 = tr.validate().unwrap().unwrap();
         let first = losses[..10].iter().sum::<f64>() / 10.0;
         let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
-        assert!(last < 0.5 * first, "{modality:?}: loss {first:.4} → {last:.4} did not halve");
-        assert!(v1 > v0 + 0.1, "{modality:?}: inlier rate {v0:.3} → {v1:.3} did not rise");
+        assert!(
+            last < 0.5 * first,
+            "{modality:?}: loss {first:.4} → {last:.4} did not halve"
+        );
+        assert!(
+            v1 > v0 + 0.1,
+            "{modality:?}: inlier rate {v0:.3} → {v1:.3} did not rise"
+        );
     }
 }
 
@@ -80,11 +115,20 @@ fn checkpoint_round_trip_and_exact_resume() {
     let p = CoordPredictor::load(&ck, "block", Modality::Rgb).unwrap();
     let samples: Vec<_> = c.val.iter().take(4).collect();
     let (x, _, _) = batch_tensors(&samples, 3, c.k, 32).unwrap();
-    let y1 = c.net.forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let y1 = c
+        .net
+        .forward(&x)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let y2 = p.predict(&x).unwrap();
     assert_eq!(y1, y2, "loaded network predicts differently");
     // A corrupt checkpoint is an error naming the file.
     std::fs::write(ck.join("block_rgb.safetensors"), b"garbage").unwrap();
-    let e = CoordPredictor::load(&ck, "block", Modality::Rgb).err().unwrap();
+    let e = CoordPredictor::load(&ck, "block", Modality::Rgb)
+        .err()
+        .unwrap();
     assert!(format!("{e:#}").contains("block_rgb.safetensors"), "{e:#}");
 }

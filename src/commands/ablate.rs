@@ -67,27 +67,50 @@ pub struct AblationTable {
 
 impl AblationTable {
     pub fn markdown(&self) -> String {
-        let mut s = format!("| variant | metric | {} |\n|---|---|{}\n", self.columns.join(" | "), "---|".repeat(self.columns.len()));
+        let mut s = format!(
+            "| variant | metric | {} |\n|---|---|{}\n",
+            self.columns.join(" | "),
+            "---|".repeat(self.columns.len())
+        );
         for r in &self.rows {
-            let vals: Vec<String> = r.values.iter().map(|v| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "n/a".into())).collect();
-            s.push_str(&format!("| {} | {} | {} |\n", r.variant, r.metric, vals.join(" | ")));
+            let vals: Vec<String> = r
+                .values
+                .iter()
+                .map(|v| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "n/a".into()))
+                .collect();
+            s.push_str(&format!(
+                "| {} | {} | {} |\n",
+                r.variant,
+                r.metric,
+                vals.join(" | ")
+            ));
         }
         for r in self.rows.iter().filter(|r| r.note.is_some()) {
-            s.push_str(&format!("\n* {}: {}", r.variant, r.note.as_deref().unwrap_or("")));
+            s.push_str(&format!(
+                "\n* {}: {}",
+                r.variant,
+                r.note.as_deref().unwrap_or("")
+            ));
         }
         s
     }
 }
 
 pub fn run(args: &AblateArgs) -> Result<AblationTable> {
-    let mut cfg: AblateConfig = super::synth::load_config(args.config.as_deref(), DEFAULT_ABLATE_CONFIG)?;
+    let mut cfg: AblateConfig =
+        super::synth::load_config(args.config.as_deref(), DEFAULT_ABLATE_CONFIG)?;
     if args.max_images.is_some() {
         cfg.max_images = args.max_images;
     }
     let ds = BopDataset::open(&args.dataset, &cfg.split)?;
     let models = ds.models()?;
-    let present: std::collections::BTreeSet<u32> = ds.scenes.iter().flat_map(|s| s.gt.values().flatten().map(|g| g.obj_id)).collect();
-    let objects: Vec<&crate::data::ObjectModel> = models.iter().filter(|m| present.contains(&m.id)).collect();
+    let present: std::collections::BTreeSet<u32> = ds
+        .scenes
+        .iter()
+        .flat_map(|s| s.gt.values().flatten().map(|g| g.obj_id))
+        .collect();
+    let objects: Vec<&crate::data::ObjectModel> =
+        models.iter().filter(|m| present.contains(&m.id)).collect();
     if objects.is_empty() {
         return Err(anyhow!("{}: no annotated objects", args.dataset.display()));
     }
@@ -97,15 +120,29 @@ pub fn run(args: &AblateArgs) -> Result<AblationTable> {
     for &seg in &cfg.seg {
         for &coords in &cfg.coords {
             for &st in &cfg.rgbd_stages {
-                variants.push(Variant { seg, coords, modality: Modality::Rgbd, stages: st });
+                variants.push(Variant {
+                    seg,
+                    coords,
+                    modality: Modality::Rgbd,
+                    stages: st,
+                });
             }
             if cfg.rgb {
-                variants.push(Variant { seg, coords, modality: Modality::Rgb, stages: Stages::Refine });
+                variants.push(Variant {
+                    seg,
+                    coords,
+                    modality: Modality::Rgb,
+                    stages: Stages::Refine,
+                });
             }
         }
     }
     let mut pipe = Pipeline::new(&models, &args.checkpoints);
-    let opts = EvalOptions { max_images: cfg.max_images, seed: args.seed, ..Default::default() };
+    let opts = EvalOptions {
+        max_images: cfg.max_images,
+        seed: args.seed,
+        ..Default::default()
+    };
     let n_img = cfg.max_images.unwrap_or(usize::MAX).min(ds.images().len());
     let mut rows = Vec::new();
     let pb = super::synth::progress_bar(variants.len() * n_img, "ablate", args.quiet);
@@ -123,30 +160,74 @@ pub fn run(args: &AblateArgs) -> Result<AblationTable> {
         } else {
             Vec::new()
         };
-        let unavailable = if v.seg == SegSource::Net && !crate::nets::train_seg::seg_paths(&args.checkpoints).0.exists() {
-            Some(format!("no segmentation network in {} (ipose train-seg)", args.checkpoints.display()))
+        let unavailable = if v.seg == SegSource::Net
+            && !crate::nets::train_seg::seg_paths(&args.checkpoints)
+                .0
+                .exists()
+        {
+            Some(format!(
+                "no segmentation network in {} (ipose train-seg)",
+                args.checkpoints.display()
+            ))
         } else if !missing.is_empty() {
-            Some(format!("no {} coordinate network for {} in {}", v.modality.name(), missing.join(", "), args.checkpoints.display()))
+            Some(format!(
+                "no {} coordinate network for {} in {}",
+                v.modality.name(),
+                missing.join(", "),
+                args.checkpoints.display()
+            ))
         } else {
             None
         };
         if let Some(note) = unavailable {
-            rows.push(AblationRow { variant: v.label(), metric: metric.into(), values: vec![None; columns.len()], note: Some(note), summary: None });
+            rows.push(AblationRow {
+                variant: v.label(),
+                metric: metric.into(),
+                values: vec![None; columns.len()],
+                note: Some(note),
+                summary: None,
+            });
             pb.set_position(((vi + 1) * n_img) as u64);
             continue;
         }
         let base = vi * n_img;
-        let recs = evaluate_variant(&ds, &mut pipe, v, &opts, &mut |d, _| pb.set_position((base + d) as u64), &mut |_, _| {})?;
+        let recs = evaluate_variant(
+            &ds,
+            &mut pipe,
+            v,
+            &opts,
+            &mut |d, _| pb.set_position((base + d) as u64),
+            &mut |_, _| {},
+        )?;
         let s = summarize(v, &recs, &models);
-        let pick = |a: &crate::eval::metrics::Accuracy| 100.0 * if v.modality == Modality::Rgbd { a.add } else { a.proj5 };
-        let mut values: Vec<Option<f64>> = objects.iter().map(|m| s.per_object.get(&m.name).map(pick)).collect();
+        let pick = |a: &crate::eval::metrics::Accuracy| {
+            100.0
+                * if v.modality == Modality::Rgbd {
+                    a.add
+                } else {
+                    a.proj5
+                }
+        };
+        let mut values: Vec<Option<f64>> = objects
+            .iter()
+            .map(|m| s.per_object.get(&m.name).map(pick))
+            .collect();
         values.push(Some(pick(&s.average)));
-        rows.push(AblationRow { variant: v.label(), metric: metric.into(), values, note: None, summary: Some(s) });
+        rows.push(AblationRow {
+            variant: v.label(),
+            metric: metric.into(),
+            values,
+            note: None,
+            summary: Some(s),
+        });
     }
     pb.finish_and_clear();
     let table = AblationTable { columns, rows };
     std::fs::create_dir_all(&args.out)?;
     crate::util::write_atomic(&args.out.join("ablation.md"), table.markdown().as_bytes())?;
-    crate::util::write_atomic(&args.out.join("ablation.json"), serde_json::to_string_pretty(&table)?.as_bytes())?;
+    crate::util::write_atomic(
+        &args.out.join("ablation.json"),
+        serde_json::to_string_pretty(&table)?.as_bytes(),
+    )?;
     Ok(table)
 }

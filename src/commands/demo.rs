@@ -29,7 +29,17 @@ pub struct DemoArgs {
 
 impl Default for DemoArgs {
     fn default() -> Self {
-        Self { models: None, backgrounds: None, out: PathBuf::from("out/demo"), steps: 150, seg_steps: 1200, train_images: 48, test_images: 12, seed: 0, quiet: false }
+        Self {
+            models: None,
+            backgrounds: None,
+            out: PathBuf::from("out/demo"),
+            steps: 150,
+            seg_steps: 1200,
+            train_images: 48,
+            test_images: 12,
+            seed: 0,
+            quiet: false,
+        }
     }
 }
 
@@ -46,7 +56,10 @@ pub fn run(args: &DemoArgs) -> Result<String> {
             eprintln!("[{:>6.1}s] {m}", t0.elapsed().as_secs_f64());
         }
     };
-    for (split, images, seed) in [("train", args.train_images, args.seed), ("test", args.test_images, args.seed + 1000)] {
+    for (split, images, seed) in [
+        ("train", args.train_images, args.seed),
+        ("test", args.test_images, args.seed + 1000),
+    ] {
         let scenes = 2usize;
         let cfg = SynthConfig {
             scenes,
@@ -56,9 +69,14 @@ pub fn run(args: &DemoArgs) -> Result<String> {
             seed,
             ..Default::default()
         };
-        say(format!("synthesising {} {split} images of {n_obj} objects", cfg.scenes * cfg.images_per_scene));
+        say(format!(
+            "synthesising {} {split} images of {n_obj} objects",
+            cfg.scenes * cfg.images_per_scene
+        ));
         let pb = super::synth::progress_bar(cfg.scenes * cfg.images_per_scene, split, args.quiet);
-        generate(&data, split, &models, &bgs, &cfg, &|d, _| pb.set_position(d as u64))?;
+        generate(&data, split, &models, &bgs, &cfg, &|d, _| {
+            pb.set_position(d as u64)
+        })?;
         pb.finish_and_clear();
     }
     let ck = args.out.join("checkpoints");
@@ -72,7 +90,12 @@ pub fn run(args: &DemoArgs) -> Result<String> {
     crate::util::write_atomic(&cfg_path, toml::to_string(&coord_cfg)?.as_bytes())?;
     for m in &models {
         for modality in [Modality::Rgb, Modality::Rgbd] {
-            say(format!("training the {} coordinate network of {} ({} steps)", modality.name(), m.name, args.steps));
+            say(format!(
+                "training the {} coordinate network of {} ({} steps)",
+                modality.name(),
+                m.name,
+                args.steps
+            ));
             let r = super::train::run(&super::train::TrainArgs {
                 object: m.name.clone(),
                 modality,
@@ -89,11 +112,17 @@ pub fn run(args: &DemoArgs) -> Result<String> {
                 "  {}: loss {:.4}, held-out inlier rate {}",
                 m.name,
                 r["final_loss"].as_f64().unwrap_or(f64::NAN),
-                r["val_inlier_rate"].as_f64().map(|v| format!("{:.1}%", 100.0 * v)).unwrap_or("-".into())
+                r["val_inlier_rate"]
+                    .as_f64()
+                    .map(|v| format!("{:.1}%", 100.0 * v))
+                    .unwrap_or("-".into())
             ));
         }
     }
-    say(format!("training the segmentation network on all {n_obj} objects ({} steps)", args.seg_steps));
+    say(format!(
+        "training the segmentation network on all {n_obj} objects ({} steps)",
+        args.seg_steps
+    ));
     let sr = super::seg::train(&super::seg::TrainSegArgs {
         dataset: Some(data.clone()),
         steps: Some(args.seg_steps),
@@ -104,14 +133,24 @@ pub fn run(args: &DemoArgs) -> Result<String> {
     })?;
     say(format!(
         "  segmentation: held-out box AP50 {}, mask AP50 {}",
-        sr["validation"]["mean_box_ap50"].as_f64().map(|v| format!("{:.1}%", 100.0 * v)).unwrap_or("-".into()),
-        sr["validation"]["mean_mask_ap50"].as_f64().map(|v| format!("{:.1}%", 100.0 * v)).unwrap_or("-".into())
+        sr["validation"]["mean_box_ap50"]
+            .as_f64()
+            .map(|v| format!("{:.1}%", 100.0 * v))
+            .unwrap_or("-".into()),
+        sr["validation"]["mean_mask_ap50"]
+            .as_f64()
+            .map(|v| format!("{:.1}%", 100.0 * v))
+            .unwrap_or("-".into())
     ));
     let test = crate::data::bop::BopDataset::open(&data, "test")?;
     let test_models = test.models()?;
     let mut pipe = crate::pipeline::Pipeline::new(&test_models, &ck);
     let det = crate::eval::runner::detection_ap(&test, &mut pipe, &Default::default())?;
-    say(format!("  segmentation on the test set: box mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%", 100.0 * det.mean_box_ap50, 100.0 * det.mean_mask_ap50));
+    say(format!(
+        "  segmentation on the test set: box mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%",
+        100.0 * det.mean_box_ap50,
+        100.0 * det.mean_mask_ap50
+    ));
     say("running the ablation on the test set".into());
     let table = super::ablate::run(&super::ablate::AblateArgs {
         dataset: data,
@@ -122,7 +161,11 @@ pub fn run(args: &DemoArgs) -> Result<String> {
         seed: args.seed,
         quiet: args.quiet,
     })?;
-    say(format!("done in {:.0} s; table saved to {}", t0.elapsed().as_secs_f64(), args.out.join("ablate/ablation.md").display()));
+    say(format!(
+        "done in {:.0} s; table saved to {}",
+        t0.elapsed().as_secs_f64(),
+        args.out.join("ablate/ablation.md").display()
+    ));
     Ok(format!(
         "segmentation (test set): box mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%\n\n{}",
         100.0 * det.mean_box_ap50,

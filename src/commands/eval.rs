@@ -43,7 +43,9 @@ pub fn summary_markdown(s: &Summary) -> String {
             100.0 * a.proj10,
             100.0 * a.ar_mssd,
             100.0 * a.ar_mspd,
-            a.coord_inlier_rate.map(|v| format!("{:.1}", 100.0 * v)).unwrap_or("-".into())
+            a.coord_inlier_rate
+                .map(|v| format!("{:.1}", 100.0 * v))
+                .unwrap_or("-".into())
         )
     };
     for (n, a) in &s.per_object {
@@ -52,7 +54,12 @@ pub fn summary_markdown(s: &Summary) -> String {
     md.push_str(&row("**average**", &s.average));
     md.push_str("\n| visib_fract | instances | ADD(-S) | 2D proj 5px |\n|---|---|---|---|\n");
     for (lo, hi, a) in &s.by_visibility {
-        md.push_str(&format!("| {lo:.1}–{hi:.1} | {} | {:.1} | {:.1} |\n", a.instances, 100.0 * a.add, 100.0 * a.proj5));
+        md.push_str(&format!(
+            "| {lo:.1}–{hi:.1} | {} | {:.1} | {:.1} |\n",
+            a.instances,
+            100.0 * a.add,
+            100.0 * a.proj5
+        ));
     }
     md
 }
@@ -61,8 +68,17 @@ pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
     let ds = BopDataset::open(&args.dataset, &args.split)?;
     let models = ds.models()?;
     let mut pipe = Pipeline::new(&models, &args.checkpoints);
-    let v = Variant { seg: args.seg, coords: args.coords, modality: args.modality, stages: args.stages };
-    let opts = EvalOptions { max_images: args.max_images, seed: args.seed, ..Default::default() };
+    let v = Variant {
+        seg: args.seg,
+        coords: args.coords,
+        modality: args.modality,
+        stages: args.stages,
+    };
+    let opts = EvalOptions {
+        max_images: args.max_images,
+        seed: args.seed,
+        ..Default::default()
+    };
     std::fs::create_dir_all(args.out.join("overlays"))?;
     let n_img = args.max_images.unwrap_or(usize::MAX).min(ds.images().len());
     let pb = super::synth::progress_bar(n_img, "eval", args.quiet);
@@ -81,7 +97,9 @@ pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
             }
             let mut img = frame.rgb.clone();
             for rec in recs {
-                let Some(m) = models.iter().find(|m| m.id == rec.obj_id) else { continue };
+                let Some(m) = models.iter().find(|m| m.id == rec.obj_id) else {
+                    continue;
+                };
                 box3d(&mut img, m, &rec.gt, &frame.k, Rgb([40, 120, 255]));
                 outline(&mut img, m, &rec.gt, &frame.k, Rgb([40, 120, 255]), &mut r);
                 if let Some(p) = &rec.est {
@@ -89,7 +107,10 @@ pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
                     outline(&mut img, m, p, &frame.k, Rgb([40, 230, 60]), &mut r);
                 }
             }
-            let p = args.out.join("overlays").join(format!("{:06}_{:06}.png", recs[0].scene_id, recs[0].im_id));
+            let p = args
+                .out
+                .join("overlays")
+                .join(format!("{:06}_{:06}.png", recs[0].scene_id, recs[0].im_id));
             if let Err(e) = save_png_atomic(&p, &img) {
                 overlay_err = Some(e);
             }
@@ -101,7 +122,11 @@ pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
         return Err(e);
     }
     if records.is_empty() {
-        return Err(anyhow!("no target instances (visib_fract ≥ {}) in {}", opts.min_visib, args.dataset.display()));
+        return Err(anyhow!(
+            "no target instances (visib_fract ≥ {}) in {}",
+            opts.min_visib,
+            args.dataset.display()
+        ));
     }
     // BOP19 CSV: per-image time is the sum over its estimates.
     let mut img_time = std::collections::HashMap::new();
@@ -121,17 +146,42 @@ pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
             })
         })
         .collect();
-    let ds_name = args.dataset.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into());
+    let ds_name = args
+        .dataset
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "dataset".into());
     let csv = args.out.join(format!("ipose_{ds_name}-{}.csv", args.split));
     write_csv(&csv, &results)?;
     let s = summarize(&v, &records, &models);
     let json = serde_json::json!({ "summary": s, "instances": records });
-    crate::util::write_atomic(&args.out.join("metrics.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
-    crate::util::write_atomic(&args.out.join("metrics.md"), summary_markdown(&s).as_bytes())?;
-    let labels: Vec<String> = s.by_visibility.iter().map(|(lo, _, _)| format!("{:.0}", lo * 100.0)).collect();
-    let add: Vec<Option<f64>> = s.by_visibility.iter().map(|(_, _, a)| (a.instances > 0).then_some(a.add)).collect();
-    let p5: Vec<Option<f64>> = s.by_visibility.iter().map(|(_, _, a)| (a.instances > 0).then_some(a.proj5)).collect();
-    save_png_atomic(&args.out.join("accuracy_vs_occlusion.png"), &bar_chart(&[add, p5], &labels))?;
+    crate::util::write_atomic(
+        &args.out.join("metrics.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )?;
+    crate::util::write_atomic(
+        &args.out.join("metrics.md"),
+        summary_markdown(&s).as_bytes(),
+    )?;
+    let labels: Vec<String> = s
+        .by_visibility
+        .iter()
+        .map(|(lo, _, _)| format!("{:.0}", lo * 100.0))
+        .collect();
+    let add: Vec<Option<f64>> = s
+        .by_visibility
+        .iter()
+        .map(|(_, _, a)| (a.instances > 0).then_some(a.add))
+        .collect();
+    let p5: Vec<Option<f64>> = s
+        .by_visibility
+        .iter()
+        .map(|(_, _, a)| (a.instances > 0).then_some(a.proj5))
+        .collect();
+    save_png_atomic(
+        &args.out.join("accuracy_vs_occlusion.png"),
+        &bar_chart(&[add, p5], &labels),
+    )?;
     if !args.quiet {
         println!("{}", summary_markdown(&s));
     }

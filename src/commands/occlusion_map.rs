@@ -33,23 +33,41 @@ pub struct OcclusionMapArgs {
 
 /// Renders a mesh from the front and the back, side by side (640×240).
 pub fn two_views(mesh: &Mesh, diameter: f64) -> RgbImage {
-    let k = Intrinsics { fx: 300.0, fy: 300.0, cx: 159.5, cy: 119.5, width: 320, height: 240 };
+    let k = Intrinsics {
+        fx: 300.0,
+        fy: 300.0,
+        cx: 159.5,
+        cy: 119.5,
+        width: 320,
+        height: 240,
+    };
     let mut img = RgbImage::from_pixel(640, 240, Rgb([255, 255, 255]));
     let d = diameter * 1.6;
     for (vi, az) in [-90f64, 90.0].iter().enumerate() {
         let a = az.to_radians();
         let eye = Point3::new(a.cos() * d * 0.9, a.sin() * d * 0.9, d * 0.45);
         let pose = look_at(&eye, &Point3::origin(), &Vector3::z());
-        let item = [RenderItem { mesh, pose, label: 1 }];
+        let item = [RenderItem {
+            mesh,
+            pose,
+            label: 1,
+        }];
         let mut r = Renderer::new();
         r.render(&item, &k, &RenderOptions::default());
-        let sh = Shading { ambient: 0.55, ..Default::default() };
+        let sh = Shading {
+            ambient: 0.55,
+            ..Default::default()
+        };
         let out = r.output(&item, &k, &sh);
         for y in 0..240 {
             for x in 0..320 {
                 let i = out.index(x, y);
                 if out.label[i] > 0 {
-                    img.put_pixel(x + 320 * vi as u32, y, Rgb(out.color[i].map(|v| (v * 255.0) as u8)));
+                    img.put_pixel(
+                        x + 320 * vi as u32,
+                        y,
+                        Rgb(out.color[i].map(|v| (v * 255.0) as u8)),
+                    );
                 }
             }
         }
@@ -65,13 +83,25 @@ pub fn run(args: &OcclusionMapArgs) -> Result<serde_json::Value> {
             "object '{}' is not in {} (known: {})",
             args.object,
             args.dataset.join("models").display(),
-            models.iter().map(|m| m.name.as_str()).collect::<Vec<_>>().join(", ")
+            models
+                .iter()
+                .map(|m| m.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         )
     })?;
     let index = index_instances(&ds, &models);
-    let mine: Vec<_> = index.iter().filter(|i| i.obj_id == target.id).cloned().collect();
+    let mine: Vec<_> = index
+        .iter()
+        .filter(|i| i.obj_id == target.id)
+        .cloned()
+        .collect();
     if mine.is_empty() {
-        return Err(anyhow!("no instances of '{}' in {}", target.name, args.dataset.display()));
+        return Err(anyhow!(
+            "no instances of '{}' in {}",
+            target.name,
+            args.dataset.display()
+        ));
     }
     let mut r = Renderer::new();
     let mut base = OcclusionHistogram::new(target);
@@ -88,7 +118,16 @@ pub fn run(args: &OcclusionMapArgs) -> Result<serde_json::Value> {
         base.add(target, &inst.pose, &mask, &k, &mut r);
         if args.augment {
             let mut sample = load_instance(&ds, inst)?;
-            let occ = occlude(&mut sample, inst, &ds, &index, &models, &params, &mut r, &mut rng)?;
+            let occ = occlude(
+                &mut sample,
+                inst,
+                &ds,
+                &index,
+                &models,
+                &params,
+                &mut r,
+                &mut rng,
+            )?;
             pasted += occ.len();
             aug.add(target, &inst.pose, &sample.mask_visib, &k, &mut r);
         }
@@ -98,7 +137,9 @@ pub fn run(args: &OcclusionMapArgs) -> Result<serde_json::Value> {
     std::fs::create_dir_all(&args.out)?;
     let sb = base.stats();
     let sa = aug.stats();
-    let max_rate = sb.max_rate.max(if args.augment { sa.max_rate } else { 0.0 });
+    let max_rate = sb
+        .max_rate
+        .max(if args.augment { sa.max_rate } else { 0.0 });
     let mut files = Vec::new();
     let mut write = |name: &str, h: &OcclusionHistogram| -> Result<()> {
         let m = h.colored_mesh(&target.mesh, max_rate);

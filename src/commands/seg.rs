@@ -51,7 +51,14 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
         cfg.train.steps = s;
     }
     cfg.net.validate().map_err(|e| anyhow!("config: {e}"))?;
-    let targs = super::train::TrainArgs { dataset: args.dataset.clone(), models: args.models.clone(), split: args.split.clone(), seed: args.seed, quiet: args.quiet, ..Default::default() };
+    let targs = super::train::TrainArgs {
+        dataset: args.dataset.clone(),
+        models: args.models.clone(),
+        split: args.split.clone(),
+        seed: args.seed,
+        quiet: args.quiet,
+        ..Default::default()
+    };
     let (root, split) = super::train::ensure_dataset(&targs)?;
     let ds = BopDataset::open(&root, &split)?;
     let models = ds.models()?;
@@ -60,7 +67,11 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
     } else {
         args.objects
             .iter()
-            .map(|o| find_model(&models, o).ok_or_else(|| anyhow!("object '{o}' is not in {}", root.join("models").display())))
+            .map(|o| {
+                find_model(&models, o).ok_or_else(|| {
+                    anyhow!("object '{o}' is not in {}", root.join("models").display())
+                })
+            })
             .collect::<Result<_>>()?
     };
     let ids: Vec<u32> = chosen.iter().map(|m| m.id).collect();
@@ -69,7 +80,10 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
     let mut tr = SegTrainer::new(cfg.clone(), ids, names.clone(), pool, val, args.seed)?;
     if args.resume {
         if !seg_paths(&args.checkpoints).0.exists() {
-            bail!("--resume: no segmentation checkpoint in {}", args.checkpoints.display());
+            bail!(
+                "--resume: no segmentation checkpoint in {}",
+                args.checkpoints.display()
+            );
         }
         tr.resume(&args.checkpoints)?;
     }
@@ -85,11 +99,20 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
         last = tr.step()?;
         let ms = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
-        let m = if s % cfg.train.val_every == 0 || s == total { tr.validate()? } else { None };
+        let m = if s % cfg.train.val_every == 0 || s == total {
+            tr.validate()?
+        } else {
+            None
+        };
         if let Some(m) = &m {
             last_m = Some(m.clone());
         }
-        tr.meta.history.push((s, last.0, m.as_ref().map(|m| m.mean_box_ap50), m.as_ref().map(|m| m.mean_mask_ap50)));
+        tr.meta.history.push((
+            s,
+            last.0,
+            m.as_ref().map(|m| m.mean_box_ap50),
+            m.as_ref().map(|m| m.mean_mask_ap50),
+        ));
         pb.set_position(s);
         pb.set_message(format!(
             "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {ms:.0} ms/step{}",
@@ -97,7 +120,13 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
             last.1,
             last.2,
             last.3,
-            last_m.as_ref().map(|m| format!(" box AP50 {:.2} mask AP50 {:.2}", m.mean_box_ap50, m.mean_mask_ap50)).unwrap_or_default()
+            last_m
+                .as_ref()
+                .map(|m| format!(
+                    " box AP50 {:.2} mask AP50 {:.2}",
+                    m.mean_box_ap50, m.mean_mask_ap50
+                ))
+                .unwrap_or_default()
         ));
         if s % cfg.train.save_every == 0 || s == total {
             tr.save(&args.checkpoints)?;
@@ -119,7 +148,16 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
     }))
 }
 
-const PALETTE: [[u8; 3]; 8] = [[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180], [70, 240, 240], [240, 50, 230]];
+const PALETTE: [[u8; 3]; 8] = [
+    [230, 25, 75],
+    [60, 180, 75],
+    [255, 225, 25],
+    [0, 130, 200],
+    [245, 130, 48],
+    [145, 30, 180],
+    [70, 240, 240],
+    [240, 50, 230],
+];
 
 pub fn segment(image: &Path, checkpoints: &Path, out: &Path) -> Result<serde_json::Value> {
     let rgb: RgbImage = load_image(image)?.to_rgb8();
@@ -131,7 +169,11 @@ pub fn segment(image: &Path, checkpoints: &Path, out: &Path) -> Result<serde_jso
     let mut list = Vec::new();
     for (i, d) in dets.iter().enumerate() {
         let c = PALETTE[i % PALETTE.len()];
-        let m = Mask { width: w, height: h, data: d.mask.clone() };
+        let m = Mask {
+            width: w,
+            height: h,
+            data: d.mask.clone(),
+        };
         let mp = out.join(format!("mask_{i:03}.png"));
         save_png_atomic(&mp, &m.to_image())?;
         for y in 0..h {
@@ -145,10 +187,27 @@ pub fn segment(image: &Path, checkpoints: &Path, out: &Path) -> Result<serde_jso
             }
         }
         let b = d.bbox;
-        for (a, bb) in [((b[0], b[1]), (b[2], b[1])), ((b[2], b[1]), (b[2], b[3])), ((b[2], b[3]), (b[0], b[3])), ((b[0], b[3]), (b[0], b[1]))] {
-            crate::eval::draw::line(&mut overlay, (a.0 as f64, a.1 as f64), (bb.0 as f64, bb.1 as f64), Rgb(c));
+        for (a, bb) in [
+            ((b[0], b[1]), (b[2], b[1])),
+            ((b[2], b[1]), (b[2], b[3])),
+            ((b[2], b[3]), (b[0], b[3])),
+            ((b[0], b[3]), (b[0], b[1])),
+        ] {
+            crate::eval::draw::line(
+                &mut overlay,
+                (a.0 as f64, a.1 as f64),
+                (bb.0 as f64, bb.1 as f64),
+                Rgb(c),
+            );
         }
-        crate::eval::draw::text(&mut overlay, &format!("{}", p.meta.obj_ids[d.class]), b[0].max(0.0) as u32, (b[1] - 12.0).max(0.0) as u32, 2, Rgb(c));
+        crate::eval::draw::text(
+            &mut overlay,
+            &format!("{}", p.meta.obj_ids[d.class]),
+            b[0].max(0.0) as u32,
+            (b[1] - 12.0).max(0.0) as u32,
+            2,
+            Rgb(c),
+        );
         list.push(serde_json::json!({
             "object": p.meta.names[d.class],
             "obj_id": p.meta.obj_ids[d.class],
@@ -160,5 +219,7 @@ pub fn segment(image: &Path, checkpoints: &Path, out: &Path) -> Result<serde_jso
     }
     let ov = out.join("overlay.png");
     save_png_atomic(&ov, &overlay)?;
-    Ok(serde_json::json!({ "image": image.display().to_string(), "instances": list, "overlay": ov.display().to_string() }))
+    Ok(
+        serde_json::json!({ "image": image.display().to_string(), "instances": list, "overlay": ov.display().to_string() }),
+    )
 }

@@ -24,14 +24,18 @@ pub struct SynthArgs {
 }
 
 /// Loads `explicit` (must exist), else `default` if it exists, else the built-in defaults.
-pub fn load_config<T: Default + serde::de::DeserializeOwned>(explicit: Option<&Path>, default: &str) -> Result<T> {
+pub fn load_config<T: Default + serde::de::DeserializeOwned>(
+    explicit: Option<&Path>,
+    default: &str,
+) -> Result<T> {
     let path = match explicit {
         Some(p) => Some(p.to_path_buf()),
         None => Some(PathBuf::from(default)).filter(|p| p.exists()),
     };
     match path {
         Some(p) => {
-            let text = std::fs::read_to_string(&p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))?;
+            let text = std::fs::read_to_string(&p)
+                .map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))?;
             toml::from_str(&text).map_err(|e| anyhow::anyhow!("parsing {}: {e}", p.display()))
         }
         None => Ok(T::default()),
@@ -45,9 +49,11 @@ pub fn progress_bar(total: usize, what: &str, quiet: bool) -> indicatif::Progres
     }
     let pb = indicatif::ProgressBar::new(total as u64);
     pb.set_style(
-        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {per_sec} eta {eta}")
-            .unwrap()
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{msg:>12} [{bar:40}] {pos}/{len} {per_sec} eta {eta}",
+        )
+        .unwrap()
+        .progress_chars("=> "),
     );
     pb.set_message(what.to_string());
     pb
@@ -68,7 +74,9 @@ pub fn run(args: &SynthArgs) -> Result<serde_json::Value> {
     let bgs = Backgrounds::load(args.backgrounds.as_deref())?;
     let pb = progress_bar(cfg.scenes * cfg.images_per_scene, "synth", args.quiet);
     let t = std::time::Instant::now();
-    let n = generate(&args.out, &args.split, &models, &bgs, &cfg, &|d, _| pb.set_position(d as u64))?;
+    let n = generate(&args.out, &args.split, &models, &bgs, &cfg, &|d, _| {
+        pb.set_position(d as u64)
+    })?;
     pb.finish_and_clear();
     let secs = t.elapsed().as_secs_f64();
     Ok(serde_json::json!({

@@ -69,17 +69,29 @@ pub fn ensure_dataset(args: &TrainArgs) -> Result<(PathBuf, String)> {
         ..Default::default()
     };
     if !args.quiet {
-        eprintln!("no --dataset: synthesising {} images into {}", cfg.scenes * cfg.images_per_scene, root.display());
+        eprintln!(
+            "no --dataset: synthesising {} images into {}",
+            cfg.scenes * cfg.images_per_scene,
+            root.display()
+        );
     }
     let pb = super::synth::progress_bar(cfg.scenes * cfg.images_per_scene, "synth", args.quiet);
-    generate(root, "train", &models, &Backgrounds::load(None)?, &cfg, &|d, _| pb.set_position(d as u64))?;
+    generate(
+        root,
+        "train",
+        &models,
+        &Backgrounds::load(None)?,
+        &cfg,
+        &|d, _| pb.set_position(d as u64),
+    )?;
     pb.finish_and_clear();
     Ok((root.clone(), "train".into()))
 }
 
 pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
     crate::util::tune_allocator();
-    let mut cfg: CoordConfig = super::synth::load_config(args.config.as_deref(), DEFAULT_COORD_CONFIG)?;
+    let mut cfg: CoordConfig =
+        super::synth::load_config(args.config.as_deref(), DEFAULT_COORD_CONFIG)?;
     if let Some(s) = args.steps {
         cfg.train.steps = s;
     }
@@ -95,7 +107,11 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
             "object '{}' is not in {} (known: {})",
             args.object,
             root.join("models").display(),
-            models.iter().map(|m| m.name.as_str()).collect::<Vec<_>>().join(", ")
+            models
+                .iter()
+                .map(|m| m.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         )
     })?;
     let t0 = std::time::Instant::now();
@@ -107,7 +123,8 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
         if !w.exists() {
             bail!("--resume: no checkpoint at {}", w.display());
         }
-        tr.resume(&args.checkpoints).with_context(|| format!("resuming from {}", args.checkpoints.display()))?;
+        tr.resume(&args.checkpoints)
+            .with_context(|| format!("resuming from {}", args.checkpoints.display()))?;
     }
     let total = cfg.train.steps;
     let pb = super::synth::progress_bar(total as usize, "train", args.quiet);
@@ -121,7 +138,11 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
         last_loss = tr.step()?;
         let ms = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
-        let val = if s % cfg.train.val_every == 0 || s == total { tr.validate()? } else { None };
+        let val = if s % cfg.train.val_every == 0 || s == total {
+            tr.validate()?
+        } else {
+            None
+        };
         if val.is_some() {
             last_val = val;
         }
@@ -129,7 +150,9 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
         pb.set_position(s);
         pb.set_message(format!(
             "loss {last_loss:.4} {ms:.0} ms/step{}",
-            last_val.map(|v| format!(" val {:.1}%", v * 100.0)).unwrap_or_default()
+            last_val
+                .map(|v| format!(" val {:.1}%", v * 100.0))
+                .unwrap_or_default()
         ));
         if s % cfg.train.save_every == 0 || s == total {
             tr.save(&args.checkpoints)?;

@@ -56,7 +56,9 @@ pub fn index_instances(ds: &BopDataset, models: &[ObjectModel]) -> Vec<InstanceR
     for (si, s) in ds.scenes.iter().enumerate() {
         for (&im_id, gts) in &s.gt {
             for (gi, g) in gts.iter().enumerate() {
-                let Some(mi) = models.iter().position(|m| m.id == g.obj_id) else { continue };
+                let Some(mi) = models.iter().position(|m| m.id == g.obj_id) else {
+                    continue;
+                };
                 let pose = g.pose();
                 let (base, normal) = ground_of(&models[mi], &pose);
                 let info = s.info(im_id, gi);
@@ -142,7 +144,13 @@ pub fn load_instance(ds: &BopDataset, inst: &InstanceRef) -> Result<InstanceSamp
     let s = &ds.scenes[inst.scene];
     let frame = s.load_frame(inst.im_id)?;
     let mask_visib = s.load_mask(inst.im_id, inst.gt_id, true)?;
-    Ok(InstanceSample { frame, mask_visib, obj_id: inst.obj_id, pose: inst.pose, px_count_all: inst.px_count_all })
+    Ok(InstanceSample {
+        frame,
+        mask_visib,
+        obj_id: inst.obj_id,
+        pose: inst.pose,
+        px_count_all: inst.px_count_all,
+    })
 }
 
 /// An occluder composited into a sample.
@@ -163,7 +171,12 @@ pub struct PlacedOccluder {
 /// (δz = 0, so `b`'s depth and pixels stay exact) that puts `b`'s base in `a`'s surface of
 /// interest. Points of `a`'s plane at `b`'s depth form a line; a point of it is drawn inside
 /// the cone and the allowed distance band.
-fn place_in_front(a: &InstanceRef, b: &InstanceRef, p: &OcclusionParams, rng: &mut StdRng) -> Option<Vector3<f64>> {
+fn place_in_front(
+    a: &InstanceRef,
+    b: &InstanceRef,
+    p: &OcclusionParams,
+    rng: &mut StdRng,
+) -> Option<Vector3<f64>> {
     if a.normal.angle(&b.normal).to_degrees() > p.max_normal_angle_deg {
         return None;
     }
@@ -227,7 +240,12 @@ pub fn occlude(
     if tb[0] < 0 {
         return Ok(placed);
     }
-    let tbox = (tb[0] as f64, tb[1] as f64, (tb[0] + tb[2]) as f64, (tb[1] + tb[3]) as f64);
+    let tbox = (
+        tb[0] as f64,
+        tb[1] as f64,
+        (tb[0] + tb[2]) as f64,
+        (tb[1] + tb[3]) as f64,
+    );
     let tarea = (tb[2] * tb[3]) as f64;
     for _ in 0..params.max_occluders {
         if cands.is_empty() {
@@ -242,14 +260,22 @@ pub fn occlude(
             if let Some(d) = place_in_front(target, b, params, rng) {
                 // Keep clear of already pasted occluders.
                 let nb = Point3::from(b.base.coords + d);
-                let pose = Isometry3::from_parts(Translation3::from(d), nalgebra::UnitQuaternion::identity()) * b.pose;
-                let Some(r) = projected_box(&models[b.model], &pose, &k) else { continue };
+                let pose = Isometry3::from_parts(
+                    Translation3::from(d),
+                    nalgebra::UnitQuaternion::identity(),
+                ) * b.pose;
+                let Some(r) = projected_box(&models[b.model], &pose, &k) else {
+                    continue;
+                };
                 let ox = (r.2.min(tbox.2) - r.0.max(tbox.0)).max(0.0);
                 let oy = (r.3.min(tbox.3) - r.1.max(tbox.1)).max(0.0);
                 if ox * oy < params.min_box_overlap * tarea {
                     continue;
                 }
-                if placed.iter().all(|p| (p.base - nb).norm() > b.radius + p.radius) {
+                if placed
+                    .iter()
+                    .all(|p| (p.base - nb).norm() > b.radius + p.radius)
+                {
                     found = Some((b, d));
                     break;
                 }
@@ -262,10 +288,26 @@ pub fn occlude(
             continue;
         }
         let src_mask = src_scene.load_mask(b.im_id, b.gt_id, true)?;
-        let new_pose = Isometry3::from_parts(Translation3::from(delta), nalgebra::UnitQuaternion::identity()) * b.pose;
-        let item = [RenderItem { mesh: &models[b.model].mesh, pose: new_pose, label: 1 }];
-        renderer.render(&item, &k, &RenderOptions { cull_back_faces: models[b.model].cullable, ..Default::default() });
-        let Some((x0, y0, x1, y1)) = renderer.touched() else { continue };
+        let new_pose = Isometry3::from_parts(
+            Translation3::from(delta),
+            nalgebra::UnitQuaternion::identity(),
+        ) * b.pose;
+        let item = [RenderItem {
+            mesh: &models[b.model].mesh,
+            pose: new_pose,
+            label: 1,
+        }];
+        renderer.render(
+            &item,
+            &k,
+            &RenderOptions {
+                cull_back_faces: models[b.model].cullable,
+                ..Default::default()
+            },
+        );
+        let Some((x0, y0, x1, y1)) = renderer.touched() else {
+            continue;
+        };
         let mut hidden = 0usize;
         let mut any = false;
         for y in y0..y1 {
@@ -324,9 +366,18 @@ pub fn occlude(
 }
 
 /// Image rectangle (x0, y0, x1, y1) of a model's projected 3D box; `None` if behind the camera.
-fn projected_box(m: &ObjectModel, pose: &Pose, k: &crate::geometry::camera::Intrinsics) -> Option<(f64, f64, f64, f64)> {
+fn projected_box(
+    m: &ObjectModel,
+    pose: &Pose,
+    k: &crate::geometry::camera::Intrinsics,
+) -> Option<(f64, f64, f64, f64)> {
     let (mn, sz) = (m.info.min(), m.info.size());
-    let mut r = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+    let mut r = (
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    );
     for c in 0..8 {
         let p = Point3::new(
             mn.x + sz.x * (c & 1) as f64,
@@ -350,15 +401,27 @@ pub struct Cutout {
 
 impl Cutout {
     /// Cuts instance `gt_id` out of a frame by its visible mask (`None` when too small).
-    pub fn from_instance(frame: &Frame, mask: &Mask, obj_id: u32, min_pixels: usize) -> Option<Self> {
+    pub fn from_instance(
+        frame: &Frame,
+        mask: &Mask,
+        obj_id: u32,
+        min_pixels: usize,
+    ) -> Option<Self> {
         if mask.count() < min_pixels {
             return None;
         }
         let [x, y, bw, bh] = mask.bbox();
         let (x, y, bw, bh) = (x as u32, y as u32, bw as u32, bh as u32);
         let rgb = RgbImage::from_fn(bw, bh, |i, j| *frame.rgb.get_pixel(x + i, y + j));
-        let m = (0..bh).flat_map(|j| (0..bw).map(move |i| (i, j))).map(|(i, j)| mask.get(x + i, y + j)).collect();
-        Some(Self { obj_id, rgb, mask: m })
+        let m = (0..bh)
+            .flat_map(|j| (0..bw).map(move |i| (i, j)))
+            .map(|(i, j)| mask.get(x + i, y + j))
+            .collect();
+        Some(Self {
+            obj_id,
+            rgb,
+            mask: m,
+        })
     }
 }
 
@@ -385,13 +448,20 @@ pub fn paste_on_background(
     let mut masks: Vec<Mask> = Vec::new();
     let mut ids = Vec::new();
     if cutouts.is_empty() {
-        return SegSample { rgb, masks, obj_ids: ids };
+        return SegSample {
+            rgb,
+            masks,
+            obj_ids: ids,
+        };
     }
     for _ in 0..n {
         let c = &cutouts[rng.random_range(0..cutouts.len())];
         let s = rng.random_range(scale.0..=scale.1);
         let (cw, ch) = c.rgb.dimensions();
-        let (tw, th) = (((cw as f64 * s).round() as u32).max(1), ((ch as f64 * s).round() as u32).max(1));
+        let (tw, th) = (
+            ((cw as f64 * s).round() as u32).max(1),
+            ((ch as f64 * s).round() as u32).max(1),
+        );
         if tw >= w || th >= h {
             continue;
         }
@@ -419,9 +489,23 @@ pub fn paste_on_background(
         ids.push(c.obj_id);
     }
     let keep: Vec<bool> = masks.iter().map(|m| m.count() >= min_pixels).collect();
-    let masks = masks.into_iter().zip(&keep).filter(|(_, &k)| k).map(|(m, _)| m).collect();
-    let ids = ids.into_iter().zip(&keep).filter(|(_, &k)| k).map(|(i, _)| i).collect();
-    SegSample { rgb, masks, obj_ids: ids }
+    let masks = masks
+        .into_iter()
+        .zip(&keep)
+        .filter(|(_, &k)| k)
+        .map(|(m, _)| m)
+        .collect();
+    let ids = ids
+        .into_iter()
+        .zip(&keep)
+        .filter(|(_, &k)| k)
+        .map(|(i, _)| i)
+        .collect();
+    SegSample {
+        rgb,
+        masks,
+        obj_ids: ids,
+    }
 }
 
 /// Fills an image with a colour (helper for tests and procedural backgrounds).

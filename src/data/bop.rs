@@ -22,14 +22,20 @@ use crate::util::{save_png_atomic, write_atomic};
 #[derive(Debug, Error)]
 pub enum BopError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: {msg}")]
     Invalid { path: PathBuf, msg: String },
 }
 
 impl BopError {
     fn invalid(path: &Path, msg: impl Into<String>) -> Self {
-        BopError::Invalid { path: path.to_path_buf(), msg: msg.into() }
+        BopError::Invalid {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        }
     }
 }
 
@@ -62,7 +68,11 @@ pub struct GtInstance {
 impl GtInstance {
     pub fn new(obj_id: u32, pose: &Pose) -> Self {
         let (r, t) = pose_to_rt(pose);
-        Self { obj_id, cam_r_m2c: r, cam_t_m2c: t }
+        Self {
+            obj_id,
+            cam_r_m2c: r,
+            cam_t_m2c: t,
+        }
     }
     pub fn pose(&self) -> Pose {
         pose_from_rt(&self.cam_r_m2c, &self.cam_t_m2c)
@@ -101,7 +111,11 @@ pub struct Mask {
 
 impl Mask {
     pub fn new(width: u32, height: u32) -> Self {
-        Self { width, height, data: vec![false; (width * height) as usize] }
+        Self {
+            width,
+            height,
+            data: vec![false; (width * height) as usize],
+        }
     }
     pub fn count(&self) -> usize {
         self.data.iter().filter(|&&b| b).count()
@@ -113,14 +127,22 @@ impl Mask {
     /// Pixels set, row-major order.
     pub fn pixels(&self) -> Vec<(u32, u32)> {
         let w = self.width;
-        self.data.iter().enumerate().filter(|(_, &b)| b).map(|(i, _)| (i as u32 % w, i as u32 / w)).collect()
+        self.data
+            .iter()
+            .enumerate()
+            .filter(|(_, &b)| b)
+            .map(|(i, _)| (i as u32 % w, i as u32 / w))
+            .collect()
     }
     /// BOP bbox [x, y, w, h] or [-1, -1, -1, -1].
     pub fn bbox(&self) -> [i64; 4] {
         let (mut x0, mut y0, mut x1, mut y1) = (i64::MAX, i64::MAX, -1i64, -1i64);
         for (i, &b) in self.data.iter().enumerate() {
             if b {
-                let (x, y) = ((i as u32 % self.width) as i64, (i as u32 / self.width) as i64);
+                let (x, y) = (
+                    (i as u32 % self.width) as i64,
+                    (i as u32 / self.width) as i64,
+                );
                 x0 = x0.min(x);
                 y0 = y0.min(y);
                 x1 = x1.max(x);
@@ -147,24 +169,34 @@ impl Mask {
         }
     }
     pub fn to_image(&self) -> GrayImage {
-        ImageBuffer::from_fn(self.width, self.height, |x, y| Luma([if self.get(x, y) { 255 } else { 0 }]))
+        ImageBuffer::from_fn(self.width, self.height, |x, y| {
+            Luma([if self.get(x, y) { 255 } else { 0 }])
+        })
     }
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, BopError> {
-    let text = std::fs::read_to_string(path).map_err(|e| BopError::Io { path: path.to_path_buf(), source: e })?;
+    let text = std::fs::read_to_string(path).map_err(|e| BopError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
     serde_json::from_str(&text).map_err(|e| BopError::invalid(path, format!("bad JSON: {e}")))
 }
 
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), BopError> {
     let text = serde_json::to_string_pretty(v).expect("serialisable");
-    write_atomic(path, text.as_bytes()).map_err(|e| BopError::Io { path: path.to_path_buf(), source: e })
+    write_atomic(path, text.as_bytes()).map_err(|e| BopError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })
 }
 
 fn keyed<T>(path: &Path, raw: BTreeMap<String, T>) -> Result<BTreeMap<u32, T>, BopError> {
     raw.into_iter()
         .map(|(k, v)| {
-            k.parse::<u32>().map(|id| (id, v)).map_err(|_| BopError::invalid(path, format!("key '{k}' is not an image id")))
+            k.parse::<u32>()
+                .map(|id| (id, v))
+                .map_err(|_| BopError::invalid(path, format!("key '{k}' is not an image id")))
         })
         .collect()
 }
@@ -172,10 +204,18 @@ fn keyed<T>(path: &Path, raw: BTreeMap<String, T>) -> Result<BTreeMap<u32, T>, B
 /// Loads an image file, with an error naming the file.
 pub fn load_image(path: &Path) -> Result<image::DynamicImage, BopError> {
     let reader = image::ImageReader::open(path)
-        .map_err(|e| BopError::Io { path: path.to_path_buf(), source: e })?
+        .map_err(|e| BopError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?
         .with_guessed_format()
-        .map_err(|e| BopError::Io { path: path.to_path_buf(), source: e })?;
-    reader.decode().map_err(|e| BopError::invalid(path, format!("cannot decode image: {e}")))
+        .map_err(|e| BopError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+    reader
+        .decode()
+        .map_err(|e| BopError::invalid(path, format!("cannot decode image: {e}")))
 }
 
 /// One BOP scene folder.
@@ -199,18 +239,30 @@ impl BopScene {
         let camera: BTreeMap<u32, SceneCamera> = keyed(&cam_path, read_json(&cam_path)?)?;
         for (id, c) in &camera {
             if !(c.depth_scale.is_finite() && c.depth_scale > 0.0) {
-                return Err(BopError::invalid(&cam_path, format!("image {id}: depth_scale {} is not positive", c.depth_scale)));
+                return Err(BopError::invalid(
+                    &cam_path,
+                    format!("image {id}: depth_scale {} is not positive", c.depth_scale),
+                ));
             }
             if c.cam_k[0] <= 0.0 || c.cam_k[4] <= 0.0 {
-                return Err(BopError::invalid(&cam_path, format!("image {id}: cam_K has non-positive focal lengths")));
+                return Err(BopError::invalid(
+                    &cam_path,
+                    format!("image {id}: cam_K has non-positive focal lengths"),
+                ));
             }
         }
         let gt_path = dir.join("scene_gt.json");
-        let gt: BTreeMap<u32, Vec<GtInstance>> =
-            if gt_path.exists() { keyed(&gt_path, read_json(&gt_path)?)? } else { BTreeMap::new() };
+        let gt: BTreeMap<u32, Vec<GtInstance>> = if gt_path.exists() {
+            keyed(&gt_path, read_json(&gt_path)?)?
+        } else {
+            BTreeMap::new()
+        };
         for id in gt.keys() {
             if !camera.contains_key(id) {
-                return Err(BopError::invalid(&gt_path, format!("image {id} has no entry in scene_camera.json")));
+                return Err(BopError::invalid(
+                    &gt_path,
+                    format!("image {id} has no entry in scene_camera.json"),
+                ));
             }
         }
         let info_path = dir.join("scene_gt_info.json");
@@ -219,14 +271,23 @@ impl BopScene {
             for (id, v) in &m {
                 let n = gt.get(id).map(|g| g.len()).unwrap_or(0);
                 if v.len() != n {
-                    return Err(BopError::invalid(&info_path, format!("image {id}: {} entries, scene_gt has {n}", v.len())));
+                    return Err(BopError::invalid(
+                        &info_path,
+                        format!("image {id}: {} entries, scene_gt has {n}", v.len()),
+                    ));
                 }
             }
             Some(m)
         } else {
             None
         };
-        Ok(Self { dir: dir.to_path_buf(), scene_id, camera, gt, gt_info })
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            scene_id,
+            camera,
+            gt,
+            gt_info,
+        })
     }
 
     pub fn image_ids(&self) -> Vec<u32> {
@@ -244,15 +305,20 @@ impl BopScene {
         if gray.exists() {
             return Ok(gray);
         }
-        Err(BopError::invalid(&self.dir.join("rgb"), format!("no image {im_id:06}.png or .jpg")))
+        Err(BopError::invalid(
+            &self.dir.join("rgb"),
+            format!("no image {im_id:06}.png or .jpg"),
+        ))
     }
 
     /// Loads the colour image and (when present) the depth image in mm.
     pub fn load_frame(&self, im_id: u32) -> Result<Frame, BopError> {
-        let cam = self
-            .camera
-            .get(&im_id)
-            .ok_or_else(|| BopError::invalid(&self.dir.join("scene_camera.json"), format!("no image {im_id}")))?;
+        let cam = self.camera.get(&im_id).ok_or_else(|| {
+            BopError::invalid(
+                &self.dir.join("scene_camera.json"),
+                format!("no image {im_id}"),
+            )
+        })?;
         let rgb_path = self.rgb_path(im_id)?;
         let rgb = load_image(&rgb_path)?.to_rgb8();
         let (w, h) = rgb.dimensions();
@@ -265,12 +331,18 @@ impl BopScene {
                 other => {
                     return Err(BopError::invalid(
                         &dpath,
-                        format!("depth must be a 16-bit single-channel PNG, found {:?}", other.color()),
+                        format!(
+                            "depth must be a 16-bit single-channel PNG, found {:?}",
+                            other.color()
+                        ),
                     ))
                 }
             };
             if d16.dimensions() != (w, h) {
-                return Err(BopError::invalid(&dpath, format!("depth is {:?}, colour image is {w}×{h}", d16.dimensions())));
+                return Err(BopError::invalid(
+                    &dpath,
+                    format!("depth is {:?}, colour image is {w}×{h}", d16.dimensions()),
+                ));
             }
             let s = cam.depth_scale as f32;
             Some(d16.into_raw().into_iter().map(|v| v as f32 * s).collect())
@@ -283,10 +355,17 @@ impl BopScene {
     /// Loads `mask/` (full) or `mask_visib/` (visible) of instance `gt_id` in image `im_id`.
     pub fn load_mask(&self, im_id: u32, gt_id: usize, visib: bool) -> Result<Mask, BopError> {
         let folder = if visib { "mask_visib" } else { "mask" };
-        let p = self.dir.join(folder).join(format!("{im_id:06}_{gt_id:06}.png"));
+        let p = self
+            .dir
+            .join(folder)
+            .join(format!("{im_id:06}_{gt_id:06}.png"));
         let img = load_image(&p)?.to_luma8();
         let (width, height) = img.dimensions();
-        Ok(Mask { width, height, data: img.into_raw().into_iter().map(|v| v > 127).collect() })
+        Ok(Mask {
+            width,
+            height,
+            data: img.into_raw().into_iter().map(|v| v > 127).collect(),
+        })
     }
 
     pub fn info(&self, im_id: u32, gt_id: usize) -> Option<&GtInfo> {
@@ -306,7 +385,10 @@ impl BopDataset {
     /// Opens `root/split`; `split` may also be the path of a single scene folder's parent.
     pub fn open(root: &Path, split: &str) -> Result<Self, BopError> {
         let sdir = root.join(split);
-        let rd = std::fs::read_dir(&sdir).map_err(|e| BopError::Io { path: sdir.clone(), source: e })?;
+        let rd = std::fs::read_dir(&sdir).map_err(|e| BopError::Io {
+            path: sdir.clone(),
+            source: e,
+        })?;
         let mut dirs: Vec<PathBuf> = rd
             .filter_map(|e| e.ok())
             .map(|e| e.path())
@@ -314,10 +396,20 @@ impl BopDataset {
             .collect();
         dirs.sort();
         if dirs.is_empty() {
-            return Err(BopError::invalid(&sdir, "no scene folders with a scene_camera.json"));
+            return Err(BopError::invalid(
+                &sdir,
+                "no scene folders with a scene_camera.json",
+            ));
         }
-        let scenes = dirs.iter().map(|d| BopScene::load(d)).collect::<Result<Vec<_>, _>>()?;
-        Ok(Self { root: root.to_path_buf(), split: split.to_string(), scenes })
+        let scenes = dirs
+            .iter()
+            .map(|d| BopScene::load(d))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            root: root.to_path_buf(),
+            split: split.to_string(),
+            scenes,
+        })
     }
 
     /// The models under `root/models`.
@@ -328,7 +420,11 @@ impl BopDataset {
 
     /// All (scene index, image id) pairs.
     pub fn images(&self) -> Vec<(usize, u32)> {
-        self.scenes.iter().enumerate().flat_map(|(si, s)| s.image_ids().into_iter().map(move |i| (si, i))).collect()
+        self.scenes
+            .iter()
+            .enumerate()
+            .flat_map(|(si, s)| s.image_ids().into_iter().map(move |i| (si, i)))
+            .collect()
     }
 }
 
@@ -362,7 +458,12 @@ impl SceneWriter {
             let p = dir.join(sub);
             std::fs::create_dir_all(&p).map_err(|e| BopError::Io { path: p, source: e })?;
         }
-        Ok(Self { dir, camera: BTreeMap::new(), gt: BTreeMap::new(), info: BTreeMap::new() })
+        Ok(Self {
+            dir,
+            camera: BTreeMap::new(),
+            gt: BTreeMap::new(),
+            info: BTreeMap::new(),
+        })
     }
 
     /// Writes the image files and records the annotations.
@@ -420,7 +521,10 @@ fn sorted<T: Serialize + Clone>(m: &BTreeMap<String, T>) -> serde_json::Value {
     v.sort_by_key(|e| e.0);
     let mut obj = serde_json::Map::new();
     for (k, t) in v {
-        obj.insert(k.to_string(), serde_json::to_value(t).expect("serialisable"));
+        obj.insert(
+            k.to_string(),
+            serde_json::to_value(t).expect("serialisable"),
+        );
     }
     serde_json::Value::Object(obj)
 }

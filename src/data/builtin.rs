@@ -37,7 +37,11 @@ const SHAPES: [Shape; 4] = [
         exponent: 2.2,
         taper: 0.15,
         bend: 0.0,
-        bumps: &[([1.0, 0.5, 0.4], 9.0, 0.35), ([-0.3, -1.0, 0.6], 6.0, 0.3), ([0.0, 0.2, 1.0], 5.0, 0.4)],
+        bumps: &[
+            ([1.0, 0.5, 0.4], 9.0, 0.35),
+            ([-0.3, -1.0, 0.6], 6.0, 0.3),
+            ([0.0, 0.2, 1.0], 5.0, 0.4),
+        ],
         hue: (0.02, 0.12),
     },
     Shape {
@@ -46,7 +50,11 @@ const SHAPES: [Shape; 4] = [
         exponent: 6.0,
         taper: 0.2,
         bend: 0.0,
-        bumps: &[([0.7, 0.7, 0.0], -14.0, 0.35), ([-1.0, 0.0, 0.6], 10.0, 0.3), ([0.2, -0.5, 1.0], 8.0, 0.3)],
+        bumps: &[
+            ([0.7, 0.7, 0.0], -14.0, 0.35),
+            ([-1.0, 0.0, 0.6], 10.0, 0.3),
+            ([0.2, -0.5, 1.0], 8.0, 0.3),
+        ],
         hue: (0.58, 0.15),
     },
     Shape {
@@ -64,7 +72,11 @@ const SHAPES: [Shape; 4] = [
         exponent: 2.4,
         taper: 0.0,
         bend: 0.0035,
-        bumps: &[([1.0, 0.0, 0.0], -20.0, 0.3), ([-0.6, 0.8, 0.3], 9.0, 0.25), ([0.1, 0.0, 1.0], 6.0, 0.3)],
+        bumps: &[
+            ([1.0, 0.0, 0.0], -20.0, 0.3),
+            ([-0.6, 0.8, 0.3], 9.0, 0.25),
+            ([0.1, 0.0, 1.0], 6.0, 0.3),
+        ],
         hue: (0.80, 0.2),
     },
 ];
@@ -79,7 +91,14 @@ pub fn builtin_models() -> Vec<ObjectModel> {
     SHAPES
         .iter()
         .enumerate()
-        .map(|(i, s)| ObjectModel::new(i as u32 + 1, s.name, build(s, LAT_RINGS, LON_SEGMENTS), None))
+        .map(|(i, s)| {
+            ObjectModel::new(
+                i as u32 + 1,
+                s.name,
+                build(s, LAT_RINGS, LON_SEGMENTS),
+                None,
+            )
+        })
         .collect()
 }
 
@@ -92,7 +111,12 @@ pub fn builtin_model(name: &str) -> Option<ObjectModel> {
 /// (about `2·rings·segments` triangles), for benchmarks at a chosen mesh size.
 pub fn builtin_model_detailed(name: &str, rings: usize, segments: usize) -> Option<ObjectModel> {
     let (i, s) = SHAPES.iter().enumerate().find(|(_, s)| s.name == name)?;
-    Some(ObjectModel::new(i as u32 + 1, s.name, build(s, rings.max(3), segments.max(3)), None))
+    Some(ObjectModel::new(
+        i as u32 + 1,
+        s.name,
+        build(s, rings.max(3), segments.max(3)),
+        None,
+    ))
 }
 
 fn hsv(h: f32, s: f32, v: f32) -> [f32; 3] {
@@ -116,7 +140,11 @@ fn build(s: &Shape, lat_rings: usize, lon_segments: usize) -> Mesh {
     let push = |d: Vector3<f64>, verts: &mut Vec<Point3<f64>>, colors: &mut Vec<[f32; 3]>| {
         let p = s.exponent;
         let r = (d.x.abs().powf(p) + d.y.abs().powf(p) + d.z.abs().powf(p)).powf(-1.0 / p);
-        let mut q = Vector3::new(d.x * r * s.axes[0], d.y * r * s.axes[1], d.z * r * s.axes[2]);
+        let mut q = Vector3::new(
+            d.x * r * s.axes[0],
+            d.y * r * s.axes[1],
+            d.z * r * s.axes[2],
+        );
         for (dir, amp, w) in s.bumps {
             let c = Vector3::from(*dir).normalize();
             let g = (-(d - c).norm_squared() / (w * w)).exp();
@@ -131,10 +159,16 @@ fn build(s: &Shape, lat_rings: usize, lon_segments: usize) -> Mesh {
         // Colour: hue varies around and along the object; stripes and a spot break symmetry.
         let phi = d.y.atan2(d.x) as f32;
         let th = d.z.clamp(-1.0, 1.0).acos() as f32;
-        let hue = s.hue.0 + s.hue.1 * (phi.sin() + 0.6 * (2.0 * th).cos() + 0.3 * (3.0 * phi + th).sin());
+        let hue =
+            s.hue.0 + s.hue.1 * (phi.sin() + 0.6 * (2.0 * th).cos() + 0.3 * (3.0 * phi + th).sin());
         let stripe = 0.55 + 0.45 * ((5.0 * th + 2.0 * phi).sin() > 0.0) as i32 as f32;
-        let spot = (-(d - Vector3::new(0.0, -0.7, 0.7).normalize()).norm_squared() / 0.08).exp() as f32;
-        let mut c = hsv(hue, 0.75 - 0.5 * spot, stripe * (1.0 - 0.3 * spot) + 0.3 * spot);
+        let spot =
+            (-(d - Vector3::new(0.0, -0.7, 0.7).normalize()).norm_squared() / 0.08).exp() as f32;
+        let mut c = hsv(
+            hue,
+            0.75 - 0.5 * spot,
+            stripe * (1.0 - 0.3 * spot) + 0.3 * spot,
+        );
         if d.x > 0.85 {
             c = [c[0] * 0.5, c[1] * 0.5, c[2] * 0.5 + 0.4];
         }
@@ -145,7 +179,11 @@ fn build(s: &Shape, lat_rings: usize, lon_segments: usize) -> Mesh {
         let th = std::f64::consts::PI * i as f64 / lat_rings as f64;
         for j in 0..lon_segments {
             let ph = std::f64::consts::TAU * j as f64 / lon_segments as f64;
-            push(Vector3::new(th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos()), &mut verts, &mut colors);
+            push(
+                Vector3::new(th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos()),
+                &mut verts,
+                &mut colors,
+            );
         }
     }
     push(Vector3::new(0.0, 0.0, -1.0), &mut verts, &mut colors);
@@ -158,7 +196,12 @@ fn build(s: &Shape, lat_rings: usize, lon_segments: usize) -> Mesh {
     }
     for i in 1..lat_rings - 1 {
         for j in 0..lon_segments {
-            let (a, b, c, d) = (ring(i, j), ring(i, j + 1), ring(i + 1, j), ring(i + 1, j + 1));
+            let (a, b, c, d) = (
+                ring(i, j),
+                ring(i, j + 1),
+                ring(i + 1, j),
+                ring(i + 1, j + 1),
+            );
             faces.push([a, c, b]);
             faces.push([b, c, d]);
         }

@@ -13,14 +13,20 @@ const DIAMETER_EXACT_LIMIT: usize = 3000;
 #[derive(Debug, Error)]
 pub enum MeshError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: {msg}")]
     Invalid { path: PathBuf, msg: String },
 }
 
 impl MeshError {
     pub fn invalid(path: &Path, msg: impl Into<String>) -> Self {
-        MeshError::Invalid { path: path.to_path_buf(), msg: msg.into() }
+        MeshError::Invalid {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        }
     }
 }
 
@@ -69,7 +75,10 @@ impl Mesh {
         if let Some(f) = faces.iter().find(|f| f.iter().any(|&i| i as usize >= n)) {
             return Err(format!("face {f:?} indexes past the {n} vertices"));
         }
-        if vertices.iter().any(|v| !v.coords.iter().all(|c| c.is_finite())) {
+        if vertices
+            .iter()
+            .any(|v| !v.coords.iter().all(|c| c.is_finite()))
+        {
             return Err("a vertex coordinate is not finite".into());
         }
         let colors = match colors {
@@ -77,7 +86,12 @@ impl Mesh {
             Some(c) => return Err(format!("{} colours for {n} vertices", c.len())),
             None => vec![[0.7, 0.7, 0.7]; n],
         };
-        let mut mesh = Mesh { vertices, faces, colors, normals: Vec::new() };
+        let mut mesh = Mesh {
+            vertices,
+            faces,
+            colors,
+            normals: Vec::new(),
+        };
         mesh.normals = match normals {
             Some(nr) if nr.len() == n && nr.iter().all(|v| v.iter().all(|c| c.is_finite())) => nr
                 .into_iter()
@@ -98,7 +112,9 @@ impl Mesh {
                 acc[i as usize] += n;
             }
         }
-        acc.into_iter().map(|v| v.try_normalize(1e-12).unwrap_or_else(Vector3::zeros)).collect()
+        acc.into_iter()
+            .map(|v| v.try_normalize(1e-12).unwrap_or_else(Vector3::zeros))
+            .collect()
     }
 
     pub fn aabb(&self) -> Aabb {
@@ -125,7 +141,11 @@ impl Mesh {
             for k in 0..DIAMETER_DIRECTIONS {
                 let y = 1.0 - 2.0 * (k as f64 + 0.5) / DIAMETER_DIRECTIONS as f64;
                 let r = (1.0 - y * y).sqrt();
-                let d = Vector3::new(r * (golden * k as f64).cos(), y, r * (golden * k as f64).sin());
+                let d = Vector3::new(
+                    r * (golden * k as f64).cos(),
+                    y,
+                    r * (golden * k as f64).sin(),
+                );
                 let (mut imin, mut imax) = (0, 0);
                 let (mut vmin, mut vmax) = (f64::INFINITY, f64::NEG_INFINITY);
                 for (i, v) in self.vertices.iter().enumerate() {
@@ -164,7 +184,10 @@ impl Mesh {
                 *edges.entry((a, b)).or_insert(0) += 1;
             }
         }
-        let good = edges.iter().filter(|(&(a, b), &n)| n == 1 && edges.get(&(b, a)) == Some(&1)).count();
+        let good = edges
+            .iter()
+            .filter(|(&(a, b), &n)| n == 1 && edges.get(&(b, a)) == Some(&1))
+            .count();
         good as f64 / edges.len().max(1) as f64
     }
 
@@ -233,7 +256,10 @@ impl Mesh {
         }
         let vertices = acc.iter().map(|a| Point3::from(a.0 / a.3)).collect();
         let colors = acc.iter().map(|a| a.1.map(|c| c / a.3 as f32)).collect();
-        let normals = acc.iter().map(|a| a.2.try_normalize(1e-12).unwrap_or_else(Vector3::zeros)).collect();
+        let normals = acc
+            .iter()
+            .map(|a| a.2.try_normalize(1e-12).unwrap_or_else(Vector3::zeros))
+            .collect();
         let mut seen = std::collections::HashSet::new();
         let mut faces = Vec::new();
         for f in &self.faces {
@@ -246,7 +272,12 @@ impl Mesh {
                 }
             }
         }
-        Mesh { vertices, faces, colors, normals }
+        Mesh {
+            vertices,
+            faces,
+            colors,
+            normals,
+        }
     }
 
     /// Vertices and normals, subsampled to at most `max_points` by a fixed stride (ICP targets).
@@ -259,19 +290,31 @@ impl Mesh {
 
     /// Loads a PLY or OBJ file (by extension).
     pub fn load(path: &Path) -> Result<Mesh, MeshError> {
-        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or("")
+            .to_ascii_lowercase();
         match ext.as_str() {
             "ply" => super::ply::read_ply(path),
             "obj" => load_obj(path),
-            _ => Err(MeshError::invalid(path, "unknown mesh format (expected .ply or .obj)")),
+            _ => Err(MeshError::invalid(
+                path,
+                "unknown mesh format (expected .ply or .obj)",
+            )),
         }
     }
 }
 
 /// Loads a Wavefront OBJ (via tobj), triangulated; all its objects merged into one mesh.
 pub fn load_obj(path: &Path) -> Result<Mesh, MeshError> {
-    let opts = tobj::LoadOptions { triangulate: true, single_index: true, ..Default::default() };
-    let (models, _) = tobj::load_obj(path, &opts).map_err(|e| MeshError::invalid(path, format!("OBJ: {e}")))?;
+    let opts = tobj::LoadOptions {
+        triangulate: true,
+        single_index: true,
+        ..Default::default()
+    };
+    let (models, _) =
+        tobj::load_obj(path, &opts).map_err(|e| MeshError::invalid(path, format!("OBJ: {e}")))?;
     let mut vertices = Vec::new();
     let mut faces = Vec::new();
     let mut colors = Vec::new();
@@ -288,7 +331,11 @@ pub fn load_obj(path: &Path) -> Result<Mesh, MeshError> {
                 mesh.positions[3 * i + 2] as f64,
             ));
             if mesh.vertex_color.len() == 3 * nv {
-                colors.push([mesh.vertex_color[3 * i], mesh.vertex_color[3 * i + 1], mesh.vertex_color[3 * i + 2]]);
+                colors.push([
+                    mesh.vertex_color[3 * i],
+                    mesh.vertex_color[3 * i + 1],
+                    mesh.vertex_color[3 * i + 2],
+                ]);
             } else {
                 colors.push([0.7, 0.7, 0.7]);
             }
@@ -306,6 +353,11 @@ pub fn load_obj(path: &Path) -> Result<Mesh, MeshError> {
             faces.push([base + f[0], base + f[1], base + f[2]]);
         }
     }
-    Mesh::new(vertices, faces, Some(colors), if have_normals { Some(normals) } else { None })
-        .map_err(|m| MeshError::invalid(path, m))
+    Mesh::new(
+        vertices,
+        faces,
+        Some(colors),
+        if have_normals { Some(normals) } else { None },
+    )
+    .map_err(|m| MeshError::invalid(path, m))
 }

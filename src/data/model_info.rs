@@ -43,7 +43,11 @@ pub const NAMES_FILE: &str = "names.json";
 
 /// Finds a model by name or numeric id.
 pub fn find_model<'a>(models: &'a [ObjectModel], key: &str) -> Option<&'a ObjectModel> {
-    models.iter().find(|m| m.name == key).or_else(|| key.parse::<u32>().ok().and_then(|id| models.iter().find(|m| m.id == id)))
+    models.iter().find(|m| m.name == key).or_else(|| {
+        key.parse::<u32>()
+            .ok()
+            .and_then(|id| models.iter().find(|m| m.id == id))
+    })
 }
 
 /// The eight objects of Occluded-LINEMOD.
@@ -51,12 +55,18 @@ pub const LMO_IDS: [u32; 8] = [1, 5, 6, 8, 9, 10, 11, 12];
 
 /// Name of a LINEMOD object id, if it is one.
 pub fn linemod_name(id: u32) -> Option<&'static str> {
-    LINEMOD_NAMES.iter().find(|(i, _)| *i == id).map(|(_, n)| *n)
+    LINEMOD_NAMES
+        .iter()
+        .find(|(i, _)| *i == id)
+        .map(|(_, n)| *n)
 }
 
 /// Id of a LINEMOD object name (`"ape"` → 1).
 pub fn linemod_id(name: &str) -> Option<u32> {
-    LINEMOD_NAMES.iter().find(|(_, n)| *n == name).map(|(i, _)| *i)
+    LINEMOD_NAMES
+        .iter()
+        .find(|(_, n)| *n == name)
+        .map(|(i, _)| *i)
 }
 
 /// A continuous symmetry: rotation about `axis` through `offset` (mm).
@@ -121,7 +131,10 @@ impl ModelInfo {
         let mut disc = vec![Pose::identity()];
         for (i, m) in self.symmetries_discrete.iter().enumerate() {
             if m.len() != 16 {
-                return Err(format!("symmetries_discrete[{i}] has {} values, expected 16", m.len()));
+                return Err(format!(
+                    "symmetries_discrete[{i}] has {} values, expected 16",
+                    m.len()
+                ));
             }
             let m4 = Matrix4::from_row_slice(m);
             let r: Matrix3<f64> = m4.fixed_view::<3, 3>(0, 0).into();
@@ -135,7 +148,9 @@ impl ModelInfo {
                 return Err("continuous symmetry with a zero axis".into());
             };
             let offset = Vector3::from(s.offset);
-            let steps = (std::f64::consts::PI / (MAX_SYM_DISC_STEP).asin()).ceil().max(1.0) as usize;
+            let steps = (std::f64::consts::PI / (MAX_SYM_DISC_STEP).asin())
+                .ceil()
+                .max(1.0) as usize;
             for k in 1..steps {
                 let ang = std::f64::consts::TAU * k as f64 / steps as f64;
                 let rot = UnitQuaternion::from_scaled_axis(axis * ang);
@@ -155,14 +170,22 @@ impl ModelInfo {
 
 /// Reads `models_info.json` (keys are string object ids).
 pub fn load_models_info(path: &Path) -> Result<BTreeMap<u32, ModelInfo>, MeshError> {
-    let text = std::fs::read_to_string(path).map_err(|e| MeshError::Io { path: path.to_path_buf(), source: e })?;
-    let raw: BTreeMap<String, ModelInfo> =
-        serde_json::from_str(&text).map_err(|e| MeshError::invalid(path, format!("models_info: {e}")))?;
+    let text = std::fs::read_to_string(path).map_err(|e| MeshError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let raw: BTreeMap<String, ModelInfo> = serde_json::from_str(&text)
+        .map_err(|e| MeshError::invalid(path, format!("models_info: {e}")))?;
     let mut out = BTreeMap::new();
     for (k, v) in raw {
-        let id: u32 = k.parse().map_err(|_| MeshError::invalid(path, format!("object id '{k}' is not a number")))?;
+        let id: u32 = k
+            .parse()
+            .map_err(|_| MeshError::invalid(path, format!("object id '{k}' is not a number")))?;
         if !(v.diameter.is_finite() && v.diameter > 0.0) {
-            return Err(MeshError::invalid(path, format!("object {id}: diameter {} is not positive", v.diameter)));
+            return Err(MeshError::invalid(
+                path,
+                format!("object {id}: diameter {} is not positive", v.diameter),
+            ));
         }
         out.insert(id, v);
     }
@@ -194,8 +217,16 @@ impl ObjectModel {
     pub fn new(id: u32, name: impl Into<String>, mesh: Mesh, info: Option<ModelInfo>) -> Self {
         let info = info.unwrap_or_else(|| ModelInfo::from_mesh(&mesh));
         let scoring_mesh = mesh.decimated(SCORING_MESH_FACES);
-        let cullable = mesh.orientation_consistency() > CULLABLE_CONSISTENCY && mesh.signed_volume() > 0.0;
-        Self { id, name: name.into(), mesh, info, scoring_mesh, cullable }
+        let cullable =
+            mesh.orientation_consistency() > CULLABLE_CONSISTENCY && mesh.signed_volume() > 0.0;
+        Self {
+            id,
+            name: name.into(),
+            mesh,
+            info,
+            scoring_mesh,
+            cullable,
+        }
     }
 
     pub fn diameter(&self) -> f64 {
@@ -216,24 +247,41 @@ pub fn load_models_dir(dir: &Path) -> Result<Vec<ObjectModel>, MeshError> {
     } else {
         BTreeMap::new()
     };
-    let rd = std::fs::read_dir(dir).map_err(|e| MeshError::Io { path: dir.to_path_buf(), source: e })?;
+    let rd = std::fs::read_dir(dir).map_err(|e| MeshError::Io {
+        path: dir.to_path_buf(),
+        source: e,
+    })?;
     let mut files: Vec<(u32, PathBuf)> = Vec::new();
     for entry in rd {
-        let entry = entry.map_err(|e| MeshError::Io { path: dir.to_path_buf(), source: e })?;
+        let entry = entry.map_err(|e| MeshError::Io {
+            path: dir.to_path_buf(),
+            source: e,
+        })?;
         let name = entry.file_name().to_string_lossy().into_owned();
-        if let Some(id) = name.strip_prefix("obj_").and_then(|s| s.strip_suffix(".ply")).and_then(|s| s.parse().ok()) {
+        if let Some(id) = name
+            .strip_prefix("obj_")
+            .and_then(|s| s.strip_suffix(".ply"))
+            .and_then(|s| s.parse().ok())
+        {
             files.push((id, entry.path()));
         }
     }
     if files.is_empty() {
-        return Err(MeshError::invalid(dir, "no obj_XXXXXX.ply models in this folder"));
+        return Err(MeshError::invalid(
+            dir,
+            "no obj_XXXXXX.ply models in this folder",
+        ));
     }
     files.sort();
     // Optional `names.json` ({"1": "pebble", ...}, written by ipose synth) overrides names.
     let names_path = dir.join(NAMES_FILE);
     let names: BTreeMap<String, String> = if names_path.exists() {
-        let t = std::fs::read_to_string(&names_path).map_err(|e| MeshError::Io { path: names_path.clone(), source: e })?;
-        serde_json::from_str(&t).map_err(|e| MeshError::invalid(&names_path, format!("bad JSON: {e}")))?
+        let t = std::fs::read_to_string(&names_path).map_err(|e| MeshError::Io {
+            path: names_path.clone(),
+            source: e,
+        })?;
+        serde_json::from_str(&t)
+            .map_err(|e| MeshError::invalid(&names_path, format!("bad JSON: {e}")))?
     } else {
         BTreeMap::new()
     };

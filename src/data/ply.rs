@@ -75,7 +75,10 @@ enum Format {
 
 /// Reads a PLY mesh; every error names the file and the problem.
 pub fn read_ply(path: &Path) -> Result<Mesh, MeshError> {
-    let bytes = std::fs::read(path).map_err(|e| MeshError::Io { path: path.to_path_buf(), source: e })?;
+    let bytes = std::fs::read(path).map_err(|e| MeshError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
     parse_ply(&bytes).map_err(|m| MeshError::invalid(path, m))
 }
 
@@ -85,8 +88,16 @@ pub fn parse_ply(bytes: &[u8]) -> Result<Mesh, String> {
     let body = &bytes[body_start..];
     let mut reader: Box<dyn ValueReader + '_> = match format {
         Format::Ascii => Box::new(AsciiReader::new(body)?),
-        Format::BinLe => Box::new(BinReader { data: body, pos: 0, le: true }),
-        Format::BinBe => Box::new(BinReader { data: body, pos: 0, le: false }),
+        Format::BinLe => Box::new(BinReader {
+            data: body,
+            pos: 0,
+            le: true,
+        }),
+        Format::BinBe => Box::new(BinReader {
+            data: body,
+            pos: 0,
+            le: false,
+        }),
     };
     let mut vertices = Vec::new();
     let mut normals = Vec::new();
@@ -99,7 +110,11 @@ pub fn parse_ply(bytes: &[u8]) -> Result<Mesh, String> {
         match el.name.as_str() {
             "vertex" => {
                 seen_vertex = true;
-                let find = |n: &str| el.props.iter().position(|p| p.name == n && p.list.is_none());
+                let find = |n: &str| {
+                    el.props
+                        .iter()
+                        .position(|p| p.name == n && p.list.is_none())
+                };
                 let (ix, iy, iz) = match (find("x"), find("y"), find("z")) {
                     (Some(a), Some(b), Some(c)) => (a, b, c),
                     _ => return Err("element 'vertex' lacks one of the properties x, y, z".into()),
@@ -130,8 +145,16 @@ pub fn parse_ply(bytes: &[u8]) -> Result<Mesh, String> {
                         normals.push(Vector3::new(vals[a], vals[b], vals[c]));
                     }
                     if let Some((a, b, c)) = cidx {
-                        let s = if el.props[a].ty.is_float() { 1.0 } else { 1.0 / 255.0 };
-                        colors.push([(vals[a] * s) as f32, (vals[b] * s) as f32, (vals[c] * s) as f32]);
+                        let s = if el.props[a].ty.is_float() {
+                            1.0
+                        } else {
+                            1.0 / 255.0
+                        };
+                        colors.push([
+                            (vals[a] * s) as f32,
+                            (vals[b] * s) as f32,
+                            (vals[c] * s) as f32,
+                        ]);
                     }
                 }
             }
@@ -139,7 +162,9 @@ pub fn parse_ply(bytes: &[u8]) -> Result<Mesh, String> {
                 let li = el
                     .props
                     .iter()
-                    .position(|p| p.list.is_some() && (p.name == "vertex_indices" || p.name == "vertex_index"))
+                    .position(|p| {
+                        p.list.is_some() && (p.name == "vertex_indices" || p.name == "vertex_index")
+                    })
                     .ok_or("element 'face' lacks a 'vertex_indices' list property")?;
                 faces.reserve(el.count);
                 let mut poly = Vec::with_capacity(8);
@@ -152,7 +177,8 @@ pub fn parse_ply(bytes: &[u8]) -> Result<Mesh, String> {
                             }
                             poly.clear();
                             for _ in 0..n as usize {
-                                let v = reader.scalar(p.ty).map_err(|e| format!("face {fi}: {e}"))?;
+                                let v =
+                                    reader.scalar(p.ty).map_err(|e| format!("face {fi}: {e}"))?;
                                 if k == li {
                                     if v < 0.0 {
                                         return Err(format!("face {fi}: negative vertex index"));
@@ -178,12 +204,18 @@ pub fn parse_ply(bytes: &[u8]) -> Result<Mesh, String> {
                 for i in 0..el.count {
                     for p in &el.props {
                         if let Some(ct) = p.list {
-                            let n = reader.scalar(ct).map_err(|e| format!("{} {i}: {e}", el.name))?;
+                            let n = reader
+                                .scalar(ct)
+                                .map_err(|e| format!("{} {i}: {e}", el.name))?;
                             for _ in 0..n.max(0.0) as usize {
-                                reader.scalar(p.ty).map_err(|e| format!("{} {i}: {e}", el.name))?;
+                                reader
+                                    .scalar(p.ty)
+                                    .map_err(|e| format!("{} {i}: {e}", el.name))?;
                             }
                         } else {
-                            reader.scalar(p.ty).map_err(|e| format!("{} {i}: {e}", el.name))?;
+                            reader
+                                .scalar(p.ty)
+                                .map_err(|e| format!("{} {i}: {e}", el.name))?;
                         }
                     }
                 }
@@ -231,31 +263,51 @@ fn parse_header(bytes: &[u8]) -> Result<(Format, Vec<Element>, usize), String> {
                     Some("ascii") => Format::Ascii,
                     Some("binary_little_endian") => Format::BinLe,
                     Some("binary_big_endian") => Format::BinBe,
-                    other => return Err(format!("header line {}: unknown format {other:?}", ln + 1)),
+                    other => {
+                        return Err(format!("header line {}: unknown format {other:?}", ln + 1))
+                    }
                 })
             }
             Some("element") => {
                 let (Some(name), Some(count)) = (toks.get(1), toks.get(2)) else {
                     return Err(format!("header line {}: malformed element", ln + 1));
                 };
-                let count = count.parse().map_err(|_| format!("header line {}: bad element count", ln + 1))?;
-                elements.push(Element { name: name.to_string(), count, props: Vec::new() });
+                let count = count
+                    .parse()
+                    .map_err(|_| format!("header line {}: bad element count", ln + 1))?;
+                elements.push(Element {
+                    name: name.to_string(),
+                    count,
+                    props: Vec::new(),
+                });
             }
             Some("property") => {
-                let el = elements.last_mut().ok_or(format!("header line {}: property before element", ln + 1))?;
+                let el = elements
+                    .last_mut()
+                    .ok_or(format!("header line {}: property before element", ln + 1))?;
                 let bad = || format!("header line {}: malformed property '{line}'", ln + 1);
                 if toks.get(1) == Some(&"list") {
                     let ct = toks.get(2).and_then(|s| Scalar::parse(s)).ok_or_else(bad)?;
                     let ty = toks.get(3).and_then(|s| Scalar::parse(s)).ok_or_else(bad)?;
                     let name = toks.get(4).ok_or_else(bad)?;
-                    el.props.push(Property { name: name.to_string(), list: Some(ct), ty });
+                    el.props.push(Property {
+                        name: name.to_string(),
+                        list: Some(ct),
+                        ty,
+                    });
                 } else {
                     let ty = toks.get(1).and_then(|s| Scalar::parse(s)).ok_or_else(bad)?;
                     let name = toks.get(2).ok_or_else(bad)?;
-                    el.props.push(Property { name: name.to_string(), list: None, ty });
+                    el.props.push(Property {
+                        name: name.to_string(),
+                        list: None,
+                        ty,
+                    });
                 }
             }
-            Some(other) => return Err(format!("header line {}: unknown keyword '{other}'", ln + 1)),
+            Some(other) => {
+                return Err(format!("header line {}: unknown keyword '{other}'", ln + 1))
+            }
         }
     }
     let format = format.ok_or("PLY header has no 'format' line")?;
@@ -307,7 +359,9 @@ struct AsciiReader<'a> {
 impl<'a> AsciiReader<'a> {
     fn new(body: &'a [u8]) -> Result<Self, String> {
         let s = std::str::from_utf8(body).map_err(|_| "ascii PLY body is not text".to_string())?;
-        Ok(Self { toks: s.split_ascii_whitespace() })
+        Ok(Self {
+            toks: s.split_ascii_whitespace(),
+        })
     }
 }
 
@@ -343,11 +397,22 @@ pub fn write_ply(path: &Path, mesh: &Mesh) -> Result<(), MeshError> {
         let _ = writeln!(
             w,
             "{} {} {} {} {} {} {} {} {}",
-            v.x as f32, v.y as f32, v.z as f32, n.x as f32, n.y as f32, n.z as f32, q(c[0]), q(c[1]), q(c[2])
+            v.x as f32,
+            v.y as f32,
+            v.z as f32,
+            n.x as f32,
+            n.y as f32,
+            n.z as f32,
+            q(c[0]),
+            q(c[1]),
+            q(c[2])
         );
     }
     for f in &mesh.faces {
         let _ = writeln!(w, "3 {} {} {}", f[0], f[1], f[2]);
     }
-    crate::util::write_atomic(path, &out).map_err(|e| MeshError::Io { path: path.to_path_buf(), source: e })
+    crate::util::write_atomic(path, &out).map_err(|e| MeshError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })
 }

@@ -78,7 +78,8 @@ impl Default for SynthConfig {
 impl SynthConfig {
     /// Reads a TOML config; missing keys take their defaults.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
     }
 }
@@ -92,11 +93,20 @@ pub struct Placement {
 
 /// Horizontal radius (mm) of a model's footprint about its z axis.
 pub fn footprint_radius(m: &ObjectModel) -> f64 {
-    m.mesh.vertices.iter().map(|v| (v.x * v.x + v.y * v.y).sqrt()).fold(0.0, f64::max)
+    m.mesh
+        .vertices
+        .iter()
+        .map(|v| (v.x * v.x + v.y * v.y).sqrt())
+        .fold(0.0, f64::max)
 }
 
 /// Places `n` distinct models upright on the table without footprint overlap.
-pub fn place_objects(models: &[ObjectModel], n: usize, cfg: &SynthConfig, rng: &mut StdRng) -> Vec<Placement> {
+pub fn place_objects(
+    models: &[ObjectModel],
+    n: usize,
+    cfg: &SynthConfig,
+    rng: &mut StdRng,
+) -> Vec<Placement> {
     let mut ids: Vec<usize> = (0..models.len()).collect();
     for i in (1..ids.len()).rev() {
         ids.swap(i, rng.random_range(0..=i));
@@ -108,7 +118,9 @@ pub fn place_objects(models: &[ObjectModel], n: usize, cfg: &SynthConfig, rng: &
             let rad = cfg.placement_radius_mm * rng.random::<f64>().sqrt();
             let ang = rng.random::<f64>() * std::f64::consts::TAU;
             let (x, y) = (rad * ang.cos(), rad * ang.sin());
-            if out.iter().all(|(_, ox, oy, orad)| ((x - ox).powi(2) + (y - oy).powi(2)).sqrt() > r + orad + cfg.min_gap_mm) {
+            if out.iter().all(|(_, ox, oy, orad)| {
+                ((x - ox).powi(2) + (y - oy).powi(2)).sqrt() > r + orad + cfg.min_gap_mm
+            }) {
                 let yaw = rng.random::<f64>() * std::f64::consts::TAU;
                 let world = Isometry3::from_parts(
                     Translation3::new(x, y, -models[mi].info.min_z),
@@ -124,7 +136,9 @@ pub fn place_objects(models: &[ObjectModel], n: usize, cfg: &SynthConfig, rng: &
 
 /// A random camera (world-to-camera pose) on the hemisphere around the table.
 pub fn random_camera(cfg: &SynthConfig, rng: &mut StdRng) -> Pose {
-    let el = rng.random_range(cfg.elevation_deg[0]..=cfg.elevation_deg[1]).to_radians();
+    let el = rng
+        .random_range(cfg.elevation_deg[0]..=cfg.elevation_deg[1])
+        .to_radians();
     let az = rng.random::<f64>() * std::f64::consts::TAU;
     let d = rng.random_range(cfg.distance_mm[0]..=cfg.distance_mm[1]);
     let j = cfg.look_at_jitter_mm;
@@ -147,7 +161,11 @@ impl Backgrounds {
                 .with_context(|| format!("reading {}", d.display()))?
                 .filter_map(|e| e.ok().map(|e| e.path()))
                 .filter(|p| {
-                    let e = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+                    let e = p
+                        .extension()
+                        .and_then(|e| e.to_str())
+                        .unwrap_or("")
+                        .to_ascii_lowercase();
                     e == "jpg" || e == "jpeg" || e == "png"
                 })
                 .collect();
@@ -204,7 +222,11 @@ pub fn procedural_texture(w: u32, h: u32, rng: &mut StdRng) -> RgbImage {
             Wave {
                 cx: (0..w).map(|x| (a * x as f32).sin_cos()).collect(),
                 cy: (0..h).map(|y| (b * y as f32 + ph).sin_cos()).collect(),
-                col: [rng.random::<f32>(), rng.random::<f32>(), rng.random::<f32>()],
+                col: [
+                    rng.random::<f32>(),
+                    rng.random::<f32>(),
+                    rng.random::<f32>(),
+                ],
             }
         })
         .collect();
@@ -229,7 +251,8 @@ pub fn procedural_texture(w: u32, h: u32, rng: &mut StdRng) -> RgbImage {
 /// unit variance): good enough for sensor noise, and ~5× cheaper than Box–Muller.
 #[inline]
 pub fn noise(rng: &mut StdRng) -> f32 {
-    let s: f32 = rng.random::<f32>() + rng.random::<f32>() + rng.random::<f32>() + rng.random::<f32>();
+    let s: f32 =
+        rng.random::<f32>() + rng.random::<f32>() + rng.random::<f32>() + rng.random::<f32>();
     (s - 2.0) * 1.732_050_8
 }
 
@@ -268,11 +291,16 @@ pub fn render_image(
         .iter()
         .zip(&poses)
         .enumerate()
-        .map(|(i, (p, pose))| RenderItem { mesh: &models[p.model].mesh, pose: *pose, label: i as u16 + 1 })
+        .map(|(i, (p, pose))| RenderItem {
+            mesh: &models[p.model].mesh,
+            pose: *pose,
+            label: i as u16 + 1,
+        })
         .collect();
     // Random light from the upper half seen from the camera.
     let up_cam = w2c.rotation * Vector3::z();
-    let ld = (up_cam * rng.random_range(0.3..1.0) + Vector3::new(gauss(rng), gauss(rng), -1.5 - rng.random::<f64>()) * 0.5)
+    let ld = (up_cam * rng.random_range(0.3..1.0)
+        + Vector3::new(gauss(rng), gauss(rng), -1.5 - rng.random::<f64>()) * 0.5)
         .normalize();
     let shading = Shading {
         light_dir: ld,
@@ -280,7 +308,10 @@ pub fn render_image(
         intensity: rng.random_range(cfg.intensity[0]..=cfg.intensity[1]),
     };
     let cull = placements.iter().all(|p| models[p.model].cullable);
-    let opts = RenderOptions { cull_back_faces: cull, ..Default::default() };
+    let opts = RenderOptions {
+        cull_back_faces: cull,
+        ..Default::default()
+    };
     let mut r = Renderer::new();
     r.render(&items, k, &opts);
     let out = r.output(&items, k, &shading);
@@ -323,9 +354,24 @@ pub fn render_image(
     let mut gt = Vec::new();
     let mut info = Vec::new();
     for (i, (p, pose)) in placements.iter().zip(&poses).enumerate() {
-        let mv = Mask { width: w, height: h, data: out.label.iter().map(|&l| l == i as u16 + 1).collect() };
-        let single = [RenderItem { mesh: &models[p.model].mesh, pose: *pose, label: 1 }];
-        r.render(&single, k, &RenderOptions { cull_back_faces: models[p.model].cullable, ..Default::default() });
+        let mv = Mask {
+            width: w,
+            height: h,
+            data: out.label.iter().map(|&l| l == i as u16 + 1).collect(),
+        };
+        let single = [RenderItem {
+            mesh: &models[p.model].mesh,
+            pose: *pose,
+            label: 1,
+        }];
+        r.render(
+            &single,
+            k,
+            &RenderOptions {
+                cull_back_faces: models[p.model].cullable,
+                ..Default::default()
+            },
+        );
         let mut m = Mask::new(w, h);
         if let Some((x0, y0, x1, y1)) = r.touched() {
             for y in y0..y1 {
@@ -337,7 +383,12 @@ pub fn render_image(
             }
         }
         let all = m.count() as u64;
-        let valid = m.data.iter().zip(&depth).filter(|(b, d)| **b && **d > 0.0).count() as u64;
+        let valid = m
+            .data
+            .iter()
+            .zip(&depth)
+            .filter(|(b, d)| **b && **d > 0.0)
+            .count() as u64;
         let vis = mv.count() as u64;
         info.push(GtInfo {
             bbox_obj: m.bbox(),
@@ -345,27 +396,51 @@ pub fn render_image(
             px_count_all: all,
             px_count_valid: valid,
             px_count_visib: vis,
-            visib_fract: if all > 0 { vis as f64 / all as f64 } else { 0.0 },
+            visib_fract: if all > 0 {
+                vis as f64 / all as f64
+            } else {
+                0.0
+            },
         });
         gt.push(GtInstance::new(models[p.model].id, pose));
         masks.push(m);
         masks_visib.push(mv);
     }
     let (r9, t3) = crate::geometry::pose::pose_to_rt(w2c);
-    let camera = SceneCamera { cam_k: k.k_row_major(), depth_scale: cfg.depth_scale, cam_r_w2c: Some(r9), cam_t_w2c: Some(t3) };
-    SynthImage { camera, rgb, depth, gt, info, masks, masks_visib }
+    let camera = SceneCamera {
+        cam_k: k.k_row_major(),
+        depth_scale: cfg.depth_scale,
+        cam_r_w2c: Some(r9),
+        cam_t_w2c: Some(t3),
+    };
+    SynthImage {
+        camera,
+        rgb,
+        depth,
+        gt,
+        info,
+        masks,
+        masks_visib,
+    }
 }
 
 /// Seed of one image, independent of generation order (so threads do not change results).
 fn image_seed(seed: u64, scene: usize, im: usize) -> u64 {
-    let mut x = seed ^ 0x9E37_79B9_7F4A_7C15u64.wrapping_mul(scene as u64 + 1) ^ (im as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    let mut x = seed
+        ^ 0x9E37_79B9_7F4A_7C15u64.wrapping_mul(scene as u64 + 1)
+        ^ (im as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     x ^= x >> 31;
     x = x.wrapping_mul(0x94D0_49BB_1331_11EB);
     x ^ (x >> 29)
 }
 
 /// Writes `models/` (PLY + models_info.json) and `camera.json` at the dataset root.
-pub fn write_models(root: &Path, models: &[ObjectModel], k: &Intrinsics, depth_scale: f64) -> Result<()> {
+pub fn write_models(
+    root: &Path,
+    models: &[ObjectModel],
+    k: &Intrinsics,
+    depth_scale: f64,
+) -> Result<()> {
     let mdir = root.join("models");
     std::fs::create_dir_all(&mdir).with_context(|| format!("creating {}", mdir.display()))?;
     let mut infos = std::collections::BTreeMap::new();
@@ -373,14 +448,24 @@ pub fn write_models(root: &Path, models: &[ObjectModel], k: &Intrinsics, depth_s
         write_ply(&mdir.join(format!("obj_{:06}.ply", m.id)), &m.mesh)?;
         infos.insert(m.id, m.info.clone());
     }
-    save_models_info(&mdir.join("models_info.json"), &infos).with_context(|| format!("writing {}", mdir.display()))?;
-    let names: std::collections::BTreeMap<String, &str> = models.iter().map(|m| (m.id.to_string(), m.name.as_str())).collect();
-    crate::util::write_atomic(&mdir.join(super::model_info::NAMES_FILE), serde_json::to_string_pretty(&names)?.as_bytes())?;
+    save_models_info(&mdir.join("models_info.json"), &infos)
+        .with_context(|| format!("writing {}", mdir.display()))?;
+    let names: std::collections::BTreeMap<String, &str> = models
+        .iter()
+        .map(|m| (m.id.to_string(), m.name.as_str()))
+        .collect();
+    crate::util::write_atomic(
+        &mdir.join(super::model_info::NAMES_FILE),
+        serde_json::to_string_pretty(&names)?.as_bytes(),
+    )?;
     let cam = serde_json::json!({
         "cx": k.cx, "cy": k.cy, "fx": k.fx, "fy": k.fy,
         "width": k.width, "height": k.height, "depth_scale": depth_scale,
     });
-    crate::util::write_atomic(&root.join("camera.json"), serde_json::to_string_pretty(&cam)?.as_bytes())?;
+    crate::util::write_atomic(
+        &root.join("camera.json"),
+        serde_json::to_string_pretty(&cam)?.as_bytes(),
+    )?;
     Ok(())
 }
 
@@ -402,7 +487,10 @@ pub fn generate(
     let split_dir = root.join(split);
     let total = cfg.scenes * cfg.images_per_scene;
     let done = AtomicUsize::new(0);
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(8);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(8);
     for scene in 0..cfg.scenes {
         let mut srng = StdRng::seed_from_u64(image_seed(cfg.seed, scene, usize::MAX));
         let lo = cfg.objects_per_scene[0].max(1).min(models.len());
@@ -422,7 +510,8 @@ pub fn generate(
                     }
                     let mut rng = StdRng::seed_from_u64(image_seed(cfg.seed, scene, im));
                     let w2c = random_camera(cfg, &mut rng);
-                    let img = render_image(models, &placements, &w2c, &k, backgrounds, cfg, &mut rng);
+                    let img =
+                        render_image(models, &placements, &w2c, &k, backgrounds, cfg, &mut rng);
                     let rec = ImageRecord {
                         im_id: im as u32,
                         camera: img.camera,

@@ -27,13 +27,23 @@ pub fn to_csv(results: &[BopResult]) -> String {
         let (rm, t) = pose_to_rt(&r.pose);
         let rs: Vec<String> = rm.iter().map(|v| format!("{v:.8}")).collect();
         let ts: Vec<String> = t.iter().map(|v| format!("{v:.6}")).collect();
-        s.push_str(&format!("{},{},{},{:.6},{},{},{:.6}\n", r.scene_id, r.im_id, r.obj_id, r.score, rs.join(" "), ts.join(" "), r.time));
+        s.push_str(&format!(
+            "{},{},{},{:.6},{},{},{:.6}\n",
+            r.scene_id,
+            r.im_id,
+            r.obj_id,
+            r.score,
+            rs.join(" "),
+            ts.join(" "),
+            r.time
+        ));
     }
     s
 }
 
 pub fn write_csv(path: &Path, results: &[BopResult]) -> Result<()> {
-    crate::util::write_atomic(path, to_csv(results).as_bytes()).with_context(|| format!("writing {}", path.display()))
+    crate::util::write_atomic(path, to_csv(results).as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Parses a results CSV by the format's rules; errors name the line.
@@ -53,19 +63,42 @@ pub fn parse_csv(text: &str) -> Result<Vec<BopResult>> {
         if f.len() != 7 {
             bail!("line {ln}: {} fields, expected 7", f.len());
         }
-        let num = |s: &str, what: &str| -> Result<f64> { s.trim().parse::<f64>().with_context(|| format!("line {ln}: bad {what} '{s}'")) };
+        let num = |s: &str, what: &str| -> Result<f64> {
+            s.trim()
+                .parse::<f64>()
+                .with_context(|| format!("line {ln}: bad {what} '{s}'"))
+        };
         let ids: Vec<u32> = f[..3]
             .iter()
-            .map(|s| s.trim().parse::<u32>().with_context(|| format!("line {ln}: bad id '{s}'")))
+            .map(|s| {
+                s.trim()
+                    .parse::<u32>()
+                    .with_context(|| format!("line {ln}: bad id '{s}'"))
+            })
             .collect::<Result<_>>()?;
-        let r: Vec<f64> = f[4].split_whitespace().map(|v| num(v, "R")).collect::<Result<_>>()?;
-        let t: Vec<f64> = f[5].split_whitespace().map(|v| num(v, "t")).collect::<Result<_>>()?;
+        let r: Vec<f64> = f[4]
+            .split_whitespace()
+            .map(|v| num(v, "R"))
+            .collect::<Result<_>>()?;
+        let t: Vec<f64> = f[5]
+            .split_whitespace()
+            .map(|v| num(v, "t"))
+            .collect::<Result<_>>()?;
         if r.len() != 9 || t.len() != 3 {
-            bail!("line {ln}: R needs 9 and t 3 values, got {} and {}", r.len(), t.len());
+            bail!(
+                "line {ln}: R needs 9 and t 3 values, got {} and {}",
+                r.len(),
+                t.len()
+            );
         }
         let rr: [f64; 9] = r.try_into().unwrap();
         let m = nalgebra::Matrix3::from_row_slice(&rr);
-        if ((m * m.transpose()) - nalgebra::Matrix3::identity()).abs().max() > 1e-4 || (m.determinant() - 1.0).abs() > 1e-4 {
+        if ((m * m.transpose()) - nalgebra::Matrix3::identity())
+            .abs()
+            .max()
+            > 1e-4
+            || (m.determinant() - 1.0).abs() > 1e-4
+        {
             bail!("line {ln}: R is not a rotation");
         }
         out.push(BopResult {

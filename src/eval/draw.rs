@@ -14,7 +14,10 @@ pub fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
     let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).clamp(1, 4000);
     for i in 0..=n {
         let t = i as f64 / n as f64;
-        let (x, y) = ((a.0 + (b.0 - a.0) * t).round() as i64, (a.1 + (b.1 - a.1) * t).round() as i64);
+        let (x, y) = (
+            (a.0 + (b.0 - a.0) * t).round() as i64,
+            (a.1 + (b.1 - a.1) * t).round() as i64,
+        );
         if x >= 0 && y >= 0 && x < w && y < h {
             img.put_pixel(x as u32, y as u32, c);
         }
@@ -24,8 +27,16 @@ pub fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
 /// The model's 3D bounding box projected under `pose`.
 pub fn box3d(img: &mut RgbImage, m: &ObjectModel, pose: &Pose, k: &Intrinsics, c: Rgb<u8>) {
     let (mn, sz) = (m.info.min(), m.info.size());
-    let corner = |i: usize| Point3::new(mn.x + sz.x * (i & 1) as f64, mn.y + sz.y * ((i >> 1) & 1) as f64, mn.z + sz.z * ((i >> 2) & 1) as f64);
-    let pts: Vec<Option<(f64, f64)>> = (0..8).map(|i| k.project(&(pose * corner(i))).map(|p| (p.x, p.y))).collect();
+    let corner = |i: usize| {
+        Point3::new(
+            mn.x + sz.x * (i & 1) as f64,
+            mn.y + sz.y * ((i >> 1) & 1) as f64,
+            mn.z + sz.z * ((i >> 2) & 1) as f64,
+        )
+    };
+    let pts: Vec<Option<(f64, f64)>> = (0..8)
+        .map(|i| k.project(&(pose * corner(i))).map(|p| (p.x, p.y)))
+        .collect();
     for a in 0..8usize {
         for bit in [1usize, 2, 4] {
             let b = a | bit;
@@ -39,19 +50,41 @@ pub fn box3d(img: &mut RgbImage, m: &ObjectModel, pose: &Pose, k: &Intrinsics, c
 }
 
 /// The silhouette outline of the model rendered under `pose`.
-pub fn outline(img: &mut RgbImage, m: &ObjectModel, pose: &Pose, k: &Intrinsics, c: Rgb<u8>, r: &mut Renderer) {
-    let item = [RenderItem { mesh: &m.mesh, pose: *pose, label: 1 }];
-    r.render(&item, k, &RenderOptions { cull_back_faces: m.cullable, ..Default::default() });
-    let Some((x0, y0, x1, y1)) = r.touched() else { return };
+pub fn outline(
+    img: &mut RgbImage,
+    m: &ObjectModel,
+    pose: &Pose,
+    k: &Intrinsics,
+    c: Rgb<u8>,
+    r: &mut Renderer,
+) {
+    let item = [RenderItem {
+        mesh: &m.mesh,
+        pose: *pose,
+        label: 1,
+    }];
+    r.render(
+        &item,
+        k,
+        &RenderOptions {
+            cull_back_faces: m.cullable,
+            ..Default::default()
+        },
+    );
+    let Some((x0, y0, x1, y1)) = r.touched() else {
+        return;
+    };
     for y in y0..y1 {
         for x in x0..x1 {
             if r.label(x, y) == 0 {
                 continue;
             }
-            let edge = [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)].iter().any(|(dx, dy)| {
-                let (xx, yy) = (x as i64 + dx, y as i64 + dy);
-                xx < 0 || yy < 0 || r.label(xx as u32, yy as u32) == 0
-            });
+            let edge = [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)]
+                .iter()
+                .any(|(dx, dy)| {
+                    let (xx, yy) = (x as i64 + dx, y as i64 + dy);
+                    xx < 0 || yy < 0 || r.label(xx as u32, yy as u32) == 0
+                });
             if edge && x < img.width() && y < img.height() {
                 img.put_pixel(x, y, c);
             }
@@ -108,14 +141,31 @@ pub fn text(img: &mut RgbImage, s: &str, x: u32, y: u32, scale: u32, c: Rgb<u8>)
 /// A bar chart of values in [0, 1] (one group of bars per bin, one colour per series), with
 /// percentages above the bars and the bin's lower edge (in %) below.
 pub fn bar_chart(series: &[Vec<Option<f64>>], bin_labels: &[String]) -> RgbImage {
-    let colors = [Rgb([40, 110, 220]), Rgb([230, 120, 30]), Rgb([40, 170, 80]), Rgb([200, 40, 60])];
+    let colors = [
+        Rgb([40, 110, 220]),
+        Rgb([230, 120, 30]),
+        Rgb([40, 170, 80]),
+        Rgb([200, 40, 60]),
+    ];
     let (w, h) = (120 + 110 * bin_labels.len() as u32, 360u32);
     let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
     let (x0, y0, y1) = (60u32, 40u32, 300u32);
     for g in 0..=4 {
         let y = y1 - (y1 - y0) * g / 4;
-        line(&mut img, (x0 as f64, y as f64), ((w - 20) as f64, y as f64), Rgb([220, 220, 220]));
-        text(&mut img, &format!("{}", g * 25), 10, y - 7, 3, Rgb([80, 80, 80]));
+        line(
+            &mut img,
+            (x0 as f64, y as f64),
+            ((w - 20) as f64, y as f64),
+            Rgb([220, 220, 220]),
+        );
+        text(
+            &mut img,
+            &format!("{}", g * 25),
+            10,
+            y - 7,
+            3,
+            Rgb([80, 80, 80]),
+        );
     }
     let nb = series.len().max(1) as u32;
     let bw = 80 / nb;
@@ -130,7 +180,14 @@ pub fn bar_chart(series: &[Vec<Option<f64>>], bin_labels: &[String]) -> RgbImage
                         img.put_pixel(x, y, colors[si % colors.len()]);
                     }
                 }
-                text(&mut img, &format!("{:.0}", v * 100.0), bx, top.saturating_sub(14), 2, Rgb([0, 0, 0]));
+                text(
+                    &mut img,
+                    &format!("{:.0}", v * 100.0),
+                    bx,
+                    top.saturating_sub(14),
+                    2,
+                    Rgb([0, 0, 0]),
+                );
             }
         }
         text(&mut img, label, gx, y1 + 12, 3, Rgb([0, 0, 0]));

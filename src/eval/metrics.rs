@@ -40,7 +40,11 @@ impl ObjectScorer<'_> {
     pub fn errors(&self, est: &Pose, gt: &Pose, k: &Intrinsics) -> PoseErrors {
         let (re, te) = super::pose_error::re_te(est, gt);
         PoseErrors {
-            add: if self.symmetric { adi(est, gt, self.points) } else { add(est, gt, self.points) },
+            add: if self.symmetric {
+                adi(est, gt, self.points)
+            } else {
+                add(est, gt, self.points)
+            },
             proj_px: proj(est, gt, self.points, k),
             mssd: mssd(est, gt, self.points, self.syms),
             mspd: mspd(est, gt, self.points, self.syms, k),
@@ -62,7 +66,12 @@ pub struct Correct {
 }
 
 pub fn correctness(e: &PoseErrors, diameter: f64, image_width: u32) -> Correct {
-    let r = |v: f64, base: f64| (1..=BOP_STEPS).filter(|&i| v < base * i as f64 / BOP_STEPS as f64).count() as f64 / BOP_STEPS as f64;
+    let r = |v: f64, base: f64| {
+        (1..=BOP_STEPS)
+            .filter(|&i| v < base * i as f64 / BOP_STEPS as f64)
+            .count() as f64
+            / BOP_STEPS as f64
+    };
     Correct {
         add: e.add < ADD_FRACTION * diameter,
         proj5: e.proj_px < PROJ_THRESHOLDS_PX[0],
@@ -91,7 +100,13 @@ impl Accuracy {
         if n == 0 {
             return Self::default();
         }
-        let mean = |f: &dyn Fn(&Correct) -> f64| items.iter().map(|c| c.as_ref().map(f).unwrap_or(0.0)).sum::<f64>() / n as f64;
+        let mean = |f: &dyn Fn(&Correct) -> f64| {
+            items
+                .iter()
+                .map(|c| c.as_ref().map(f).unwrap_or(0.0))
+                .sum::<f64>()
+                / n as f64
+        };
         Self {
             instances: n,
             add: mean(&|c| c.add as u8 as f64),
@@ -106,7 +121,9 @@ impl Accuracy {
 
 /// Index of the visib_fract bin.
 pub fn visib_bin(v: f64) -> usize {
-    (0..VISIB_BINS.len() - 1).find(|&i| v >= VISIB_BINS[i] && v < VISIB_BINS[i + 1]).unwrap_or(VISIB_BINS.len() - 2)
+    (0..VISIB_BINS.len() - 1)
+        .find(|&i| v >= VISIB_BINS[i] && v < VISIB_BINS[i + 1])
+        .unwrap_or(VISIB_BINS.len() - 2)
 }
 
 /// A detection of one class in one image, matched against ground-truth boxes by IoU.
@@ -133,18 +150,34 @@ pub fn box_iou(a: &[f64; 4], b: &[f64; 4]) -> f64 {
 pub fn average_precision(dets: &[Detection], gts: &[Vec<[f64; 4]>], iou_thr: f64) -> f64 {
     let scored: Vec<(usize, f64)> = dets.iter().map(|d| (d.image, d.score)).collect();
     let counts: Vec<usize> = gts.iter().map(|g| g.len()).collect();
-    average_precision_by(&scored, &counts, |di, gj| box_iou(&dets[di].bbox, &gts[dets[di].image][gj]), iou_thr)
+    average_precision_by(
+        &scored,
+        &counts,
+        |di, gj| box_iou(&dets[di].bbox, &gts[dets[di].image][gj]),
+        iou_thr,
+    )
 }
 
 /// AP with any overlap measure (box or mask IoU): `dets[i] = (image, score)`, `gt_counts[image]`
 /// GT instances per image, `iou(det index, gt index within the det's image)`.
-pub fn average_precision_by(dets: &[(usize, f64)], gt_counts: &[usize], iou: impl Fn(usize, usize) -> f64, iou_thr: f64) -> f64 {
+pub fn average_precision_by(
+    dets: &[(usize, f64)],
+    gt_counts: &[usize],
+    iou: impl Fn(usize, usize) -> f64,
+    iou_thr: f64,
+) -> f64 {
     let n_gt: usize = gt_counts.iter().sum();
     if n_gt == 0 {
         return if dets.is_empty() { 1.0 } else { 0.0 };
     }
     let mut order: Vec<usize> = (0..dets.len()).collect();
-    order.sort_by(|&a, &b| dets[b].1.partial_cmp(&dets[a].1).unwrap_or(std::cmp::Ordering::Equal).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| {
+        dets[b]
+            .1
+            .partial_cmp(&dets[a].1)
+            .unwrap_or(std::cmp::Ordering::Equal)
+            .then(a.cmp(&b))
+    });
     let mut used: Vec<Vec<bool>> = gt_counts.iter().map(|&n| vec![false; n]).collect();
     let (mut tp, mut fp) = (0usize, 0usize);
     let mut prec = Vec::with_capacity(dets.len());
@@ -152,7 +185,9 @@ pub fn average_precision_by(dets: &[(usize, f64)], gt_counts: &[usize], iou: imp
     for &i in &order {
         let img = dets[i].0;
         let n = gt_counts.get(img).copied().unwrap_or(0);
-        let best = (0..n).map(|j| (j, iou(i, j))).max_by(|a, b| a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal));
+        let best = (0..n)
+            .map(|j| (j, iou(i, j)))
+            .max_by(|a, b| a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal));
         match best {
             Some((j, v)) if v >= iou_thr && !used[img][j] => {
                 used[img][j] = true;

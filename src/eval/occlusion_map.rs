@@ -42,7 +42,13 @@ pub struct OcclusionStats {
 impl OcclusionHistogram {
     pub fn new(model: &ObjectModel) -> Self {
         let n = OCCLUSION_VOXELS.pow(3);
-        Self { min: model.info.min(), size: model.info.size(), seen: vec![0; n], occluded: vec![0; n], instances: 0 }
+        Self {
+            min: model.info.min(),
+            size: model.info.size(),
+            seen: vec![0; n],
+            occluded: vec![0; n],
+            instances: 0,
+        }
     }
 
     /// Voxel of a model-frame point (clamped to the box).
@@ -54,10 +60,30 @@ impl OcclusionHistogram {
     }
 
     /// Adds one instance: renders the full mask under `pose` and compares with `visib`.
-    pub fn add(&mut self, model: &ObjectModel, pose: &Pose, visib: &Mask, k: &Intrinsics, r: &mut Renderer) {
-        let item = [RenderItem { mesh: &model.mesh, pose: *pose, label: 1 }];
-        r.render(&item, k, &RenderOptions { cull_back_faces: model.cullable, ..Default::default() });
-        let Some((x0, y0, x1, y1)) = r.touched() else { return };
+    pub fn add(
+        &mut self,
+        model: &ObjectModel,
+        pose: &Pose,
+        visib: &Mask,
+        k: &Intrinsics,
+        r: &mut Renderer,
+    ) {
+        let item = [RenderItem {
+            mesh: &model.mesh,
+            pose: *pose,
+            label: 1,
+        }];
+        r.render(
+            &item,
+            k,
+            &RenderOptions {
+                cull_back_faces: model.cullable,
+                ..Default::default()
+            },
+        );
+        let Some((x0, y0, x1, y1)) = r.touched() else {
+            return;
+        };
         self.instances += 1;
         for y in y0..y1.min(visib.height) {
             for x in x0..x1.min(visib.width) {
@@ -85,7 +111,11 @@ impl OcclusionHistogram {
             instances: self.instances,
             voxels: rates.len(),
             mean_rate: mean,
-            cv: if mean > 0.0 { var.sqrt() / mean } else { f64::INFINITY },
+            cv: if mean > 0.0 {
+                var.sqrt() / mean
+            } else {
+                f64::INFINITY
+            },
             max_rate: rates.iter().cloned().fold(0.0, f64::max),
         }
     }

@@ -22,7 +22,13 @@ pub fn adi(est: &Pose, gt: &Pose, pts: &[Point3<f64>]) -> f64 {
     }
     let est_pts: Vec<Point3<f64>> = pts.iter().map(|p| est * p).collect();
     let tree = KdTree::new(&est_pts);
-    pts.iter().map(|p| tree.nearest(&(gt * p)).map(|(_, d2)| d2.sqrt()).unwrap_or(f64::NAN)).sum::<f64>()
+    pts.iter()
+        .map(|p| {
+            tree.nearest(&(gt * p))
+                .map(|(_, d2)| d2.sqrt())
+                .unwrap_or(f64::NAN)
+        })
+        .sum::<f64>()
         / pts.len() as f64
 }
 
@@ -53,7 +59,9 @@ pub fn mssd(est: &Pose, gt: &Pose, pts: &[Point3<f64>], syms: &[Pose]) -> f64 {
     syms.iter()
         .map(|s| {
             let g = gt * s;
-            pts.iter().map(|p| (est * p - g * p).norm()).fold(0.0, f64::max)
+            pts.iter()
+                .map(|p| (est * p - g * p).norm())
+                .fold(0.0, f64::max)
         })
         .fold(f64::INFINITY, f64::min)
 }

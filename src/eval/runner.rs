@@ -6,7 +6,9 @@ use anyhow::Result;
 use nalgebra::Point3;
 use serde::Serialize;
 
-use super::metrics::{correctness, visib_bin, Accuracy, Correct, ObjectScorer, PoseErrors, VISIB_BINS};
+use super::metrics::{
+    correctness, visib_bin, Accuracy, Correct, ObjectScorer, PoseErrors, VISIB_BINS,
+};
 use crate::data::bop::{BopDataset, Frame};
 use crate::data::ObjectModel;
 use crate::geometry::pose::Pose;
@@ -28,7 +30,11 @@ pub struct EvalOptions {
 
 impl Default for EvalOptions {
     fn default() -> Self {
-        Self { min_visib: 0.1, max_images: None, seed: 0 }
+        Self {
+            min_visib: 0.1,
+            max_images: None,
+            seed: 0,
+        }
     }
 }
 
@@ -74,18 +80,40 @@ pub fn evaluate_variant(
     let mut scoring: BTreeMap<u32, Scoring> = BTreeMap::new();
     for m in pipe.models {
         let stride = m.mesh.vertices.len().div_ceil(SCORE_POINTS).max(1);
-        let syms = m.info.symmetry_transforms().map_err(|e| anyhow::anyhow!("object {}: {e}", m.name))?;
-        scoring.insert(m.id, Scoring { points: m.mesh.vertices.iter().step_by(stride).cloned().collect(), syms });
+        let syms = m
+            .info
+            .symmetry_transforms()
+            .map_err(|e| anyhow::anyhow!("object {}: {e}", m.name))?;
+        scoring.insert(
+            m.id,
+            Scoring {
+                points: m.mesh.vertices.iter().step_by(stride).cloned().collect(),
+                syms,
+            },
+        );
     }
     let mut out = Vec::new();
     let total = images.len();
     for (done, &(si, im_id)) in images.iter().enumerate() {
         let scene = &ds.scenes[si];
         let frame = scene.load_frame(im_id)?;
-        let dets = if variant.seg == SegSource::Net { Some(pipe.segment(&frame)?) } else { None };
+        let dets = if variant.seg == SegSource::Net {
+            Some(pipe.segment(&frame)?)
+        } else {
+            None
+        };
         let mut recs = Vec::new();
-        for (gi, g) in scene.gt.get(&im_id).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
-            let Some(info) = scene.info(im_id, gi) else { continue };
+        for (gi, g) in scene
+            .gt
+            .get(&im_id)
+            .map(|v| v.as_slice())
+            .unwrap_or(&[])
+            .iter()
+            .enumerate()
+        {
+            let Some(info) = scene.info(im_id, gi) else {
+                continue;
+            };
             if info.visib_fract < opts.min_visib || !scoring.contains_key(&g.obj_id) {
                 continue;
             }
@@ -94,7 +122,9 @@ pub fn evaluate_variant(
             let seed = opts.seed ^ ((si as u64) << 40) ^ ((im_id as u64) << 16) ^ gi as u64;
             let e = match &dets {
                 Some(d) => match match_detection(d, g.obj_id, &visib, MATCH_IOU) {
-                    Some((mask, _)) => pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed),
+                    Some((mask, _)) => {
+                        pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed)
+                    }
                     None => crate::pipeline::Estimate {
                         pose: None,
                         score: 0.0,
@@ -110,7 +140,12 @@ pub fn evaluate_variant(
             };
             let model: &ObjectModel = pipe.model(g.obj_id)?;
             let sc = &scoring[&g.obj_id];
-            let scorer = ObjectScorer { points: &sc.points, diameter: model.diameter(), symmetric: model.info.is_symmetric(), syms: &sc.syms };
+            let scorer = ObjectScorer {
+                points: &sc.points,
+                diameter: model.diameter(),
+                symmetric: model.info.is_symmetric(),
+                syms: &sc.syms,
+            };
             let (errors, correct) = match &e.pose {
                 Some(p) => {
                     let er = scorer.errors(p, &gt, &frame.k);
@@ -163,13 +198,19 @@ pub fn summarize(variant: &Variant, records: &[Record], models: &[ObjectModel]) 
             continue;
         }
         let mut a = Accuracy::of(&rs.iter().map(|r| r.correct).collect::<Vec<_>>());
-        let (i, t) = rs.iter().filter_map(|r| r.coord_inliers).fold((0, 0), |(a, b), (c, d)| (a + c, b + d));
+        let (i, t) = rs
+            .iter()
+            .filter_map(|r| r.coord_inliers)
+            .fold((0, 0), |(a, b), (c, d)| (a + c, b + d));
         a.coord_inlier_rate = (t > 0).then(|| i as f64 / t as f64);
         per_object.insert(m.name.clone(), a);
     }
     let n = per_object.len().max(1) as f64;
     let avg = |f: &dyn Fn(&Accuracy) -> f64| per_object.values().map(f).sum::<f64>() / n;
-    let coord: Vec<f64> = per_object.values().filter_map(|a| a.coord_inlier_rate).collect();
+    let coord: Vec<f64> = per_object
+        .values()
+        .filter_map(|a| a.coord_inlier_rate)
+        .collect();
     let average = Accuracy {
         instances: records.len(),
         add: avg(&|a| a.add),
@@ -177,11 +218,16 @@ pub fn summarize(variant: &Variant, records: &[Record], models: &[ObjectModel]) 
         proj10: avg(&|a| a.proj10),
         ar_mssd: avg(&|a| a.ar_mssd),
         ar_mspd: avg(&|a| a.ar_mspd),
-        coord_inlier_rate: (!coord.is_empty()).then(|| coord.iter().sum::<f64>() / coord.len() as f64),
+        coord_inlier_rate: (!coord.is_empty())
+            .then(|| coord.iter().sum::<f64>() / coord.len() as f64),
     };
     let mut by_visibility = Vec::new();
     for b in 0..VISIB_BINS.len() - 1 {
-        let rs: Vec<Option<Correct>> = records.iter().filter(|r| visib_bin(r.visib_fract) == b).map(|r| r.correct).collect();
+        let rs: Vec<Option<Correct>> = records
+            .iter()
+            .filter(|r| visib_bin(r.visib_fract) == b)
+            .map(|r| r.correct)
+            .collect();
         by_visibility.push((VISIB_BINS[b], VISIB_BINS[b + 1].min(1.0), Accuracy::of(&rs)));
     }
     Summary {
@@ -196,7 +242,11 @@ pub fn summarize(variant: &Variant, records: &[Record], models: &[ObjectModel]) 
 
 /// Box and mask AP@0.5 of the segmentation network on a split (object classes are the
 /// network's classes; GT instances below `min_visib` are not targets).
-pub fn detection_ap(ds: &BopDataset, pipe: &mut Pipeline, opts: &EvalOptions) -> Result<crate::nets::train_seg::SegMetrics> {
+pub fn detection_ap(
+    ds: &BopDataset,
+    pipe: &mut Pipeline,
+    opts: &EvalOptions,
+) -> Result<crate::nets::train_seg::SegMetrics> {
     let mut images = ds.images();
     if let Some(m) = opts.max_images {
         images.truncate(m);
@@ -209,22 +259,36 @@ pub fn detection_ap(ds: &BopDataset, pipe: &mut Pipeline, opts: &EvalOptions) ->
         let frame = scene.load_frame(im)?;
         let dets = pipe.segment(&frame)?;
         let mut gts = Vec::new();
-        for (gi, g) in scene.gt.get(&im).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
+        for (gi, g) in scene
+            .gt
+            .get(&im)
+            .map(|v| v.as_slice())
+            .unwrap_or(&[])
+            .iter()
+            .enumerate()
+        {
             let vis = scene.info(im, gi).map(|i| i.visib_fract).unwrap_or(1.0);
-            let Some(c) = ids.iter().position(|&o| o == g.obj_id) else { continue };
+            let Some(c) = ids.iter().position(|&o| o == g.obj_id) else {
+                continue;
+            };
             if vis >= opts.min_visib {
                 gts.push((c, scene.load_mask(im, gi, true)?));
             }
         }
         preds.push(
             dets.into_iter()
-                .filter_map(|(oid, mut d)| ids.iter().position(|&o| o == oid).map(|c| {
-                    d.class = c;
-                    d
-                }))
+                .filter_map(|(oid, mut d)| {
+                    ids.iter().position(|&o| o == oid).map(|c| {
+                        d.class = c;
+                        d
+                    })
+                })
                 .collect::<Vec<_>>(),
         );
-        vals.push(crate::nets::train_seg::SegVal { rgb: image::RgbImage::new(0, 0), gts });
+        vals.push(crate::nets::train_seg::SegVal {
+            rgb: image::RgbImage::new(0, 0),
+            gts,
+        });
     }
     Ok(crate::nets::train_seg::ap50(&preds, &vals, ids.len()))
 }

@@ -46,7 +46,14 @@ impl Intrinsics {
 
     /// From a row-major 3×3 `K` (BOP `cam_K`), ignoring skew.
     pub fn from_k(k: &[f64; 9], width: u32, height: u32) -> Self {
-        Self { fx: k[0], fy: k[4], cx: k[2], cy: k[5], width, height }
+        Self {
+            fx: k[0],
+            fy: k[4],
+            cx: k[2],
+            cy: k[5],
+            width,
+            height,
+        }
     }
 
     /// Row-major 3×3 `K`.
@@ -64,7 +71,10 @@ impl Intrinsics {
         if p.z <= 0.0 {
             return None;
         }
-        Some(Point2::new(self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy))
+        Some(Point2::new(
+            self.fx * p.x / p.z + self.cx,
+            self.fy * p.y / p.z + self.cy,
+        ))
     }
 
     /// Back-projects pixel `(u, v)` with depth `z` (mm, along the optical axis) to a camera point.

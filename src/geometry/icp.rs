@@ -104,8 +104,15 @@ impl IcpTarget {
             return Err(IcpError::EmptyTarget);
         }
         let tree = KdTree::new(&points);
-        let centroid = Point3::from(points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / points.len() as f64);
-        Ok(Self { points, normals, centroid, tree })
+        let centroid = Point3::from(
+            points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / points.len() as f64,
+        );
+        Ok(Self {
+            points,
+            normals,
+            centroid,
+            tree,
+        })
     }
 
     pub fn tree(&self) -> &KdTree {
@@ -123,16 +130,23 @@ pub fn icp_point_to_plane(
     if source.len() < ICP_MIN_CORRESPONDENCES {
         return Err(IcpError::TooFewSourcePoints);
     }
-    if source.iter().any(|p| !p.coords.iter().all(|v| v.is_finite())) {
+    if source
+        .iter()
+        .any(|p| !p.coords.iter().all(|v| v.is_finite()))
+    {
         return Err(IcpError::NonFinite);
     }
-    let fine_stride = source.len().div_ceil(params.max_points_per_iteration.max(1)).max(1);
+    let fine_stride = source
+        .len()
+        .div_ceil(params.max_points_per_iteration.max(1))
+        .max(1);
     // Coarse-to-fine: a quarter of the points while the updates are large.
-    let coarse_stride = if source.len() / (fine_stride * COARSE_FACTOR) >= 4 * ICP_MIN_CORRESPONDENCES {
-        fine_stride * COARSE_FACTOR
-    } else {
-        fine_stride
-    };
+    let coarse_stride =
+        if source.len() / (fine_stride * COARSE_FACTOR) >= 4 * ICP_MIN_CORRESPONDENCES {
+            fine_stride * COARSE_FACTOR
+        } else {
+            fine_stride
+        };
     let mut stride = coarse_stride;
     let mut pose = *init;
     // Linearise about the target's centroid so that rotations turn about the surface, not the
@@ -148,7 +162,9 @@ pub fn icp_point_to_plane(
         let mut sq_sum = 0.0;
         for s in source.iter().step_by(stride) {
             let p = pose * s;
-            let Some((j, _)) = target.tree.nearest_within(&p, thr) else { continue };
+            let Some((j, _)) = target.tree.nearest_within(&p, thr) else {
+                continue;
+            };
             let n = &target.normals[j];
             let r = n.dot(&(p - target.points[j]));
             let rc = (p - c).cross(n);
@@ -176,7 +192,11 @@ pub fn icp_point_to_plane(
         let d = ch.solve(&(-jtr));
         // pose ← T(c) · exp(δ) · T(−c) · pose
         let to_c = Pose::translation(c.x, c.y, c.z);
-        pose = to_c * left_update(&(to_c.inverse() * pose), &[d[0], d[1], d[2], d[3], d[4], d[5]]);
+        pose = to_c
+            * left_update(
+                &(to_c.inverse() * pose),
+                &[d[0], d[1], d[2], d[3], d[4], d[5]],
+            );
         let rmse = (sq_sum / count as f64).sqrt();
         thr = (3.0 * rmse).clamp(params.min_correspondence_dist, thr);
         let rot = Vector3::new(d[0], d[1], d[2]).norm();
@@ -190,7 +210,14 @@ pub fn icp_point_to_plane(
         }
     }
     let eval_stride = source.len().div_ceil(params.max_points_eval.max(1)).max(1);
-    Ok(evaluate_strided(source, target, &pose, params.max_correspondence_dist, iterations, eval_stride))
+    Ok(evaluate_strided(
+        source,
+        target,
+        &pose,
+        params.max_correspondence_dist,
+        iterations,
+        eval_stride,
+    ))
 }
 
 /// Scores `pose` on all source points (see [`IcpResult::error`]).
@@ -230,7 +257,11 @@ fn evaluate_strided(
     let n = n.max(1) as f64;
     IcpResult {
         pose: *pose,
-        rmse: if inl > 0 { (sq_in / inl as f64).sqrt() } else { f64::INFINITY },
+        rmse: if inl > 0 {
+            (sq_in / inl as f64).sqrt()
+        } else {
+            f64::INFINITY
+        },
         inlier_fraction: inl as f64 / n,
         error: (trunc / n).sqrt(),
         iterations,

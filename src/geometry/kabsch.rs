@@ -77,5 +77,8 @@ pub fn kabsch(src: &[Point3<f64>], dst: &[Point3<f64>]) -> Result<KabschResult, 
     for (s, d) in src.iter().zip(dst) {
         sq += (pose * s - d).norm_squared();
     }
-    Ok(KabschResult { pose, rmse: (sq / n as f64).sqrt() })
+    Ok(KabschResult {
+        pose,
+        rmse: (sq / n as f64).sqrt(),
+    })
 }

@@ -84,7 +84,11 @@ impl KdTree {
         if d < best.1 {
             *best = (mid, d);
         }
-        let (near, far) = if diff < 0.0 { ((lo, mid), (mid + 1, hi)) } else { ((mid + 1, hi), (lo, mid)) };
+        let (near, far) = if diff < 0.0 {
+            ((lo, mid), (mid + 1, hi))
+        } else {
+            ((mid + 1, hi), (lo, mid))
+        };
         self.search(q, near.0, near.1, best);
         if diff * diff < best.1 {
             self.search(q, far.0, far.1, best);
@@ -104,11 +108,15 @@ fn build(pts: &mut [[f64; 3]], idx: &mut [u32], axis: &mut [u8], lo: usize, hi: 
             mx[a] = mx[a].max(p[a]);
         }
     }
-    let ax = (0..3).max_by(|&a, &b| (mx[a] - mn[a]).partial_cmp(&(mx[b] - mn[b])).unwrap()).unwrap();
+    let ax = (0..3)
+        .max_by(|&a, &b| (mx[a] - mn[a]).partial_cmp(&(mx[b] - mn[b])).unwrap())
+        .unwrap();
     let mid = (lo + hi) / 2;
     // Select the median on `ax`, permuting indices alongside.
     let mut order: Vec<usize> = (lo..hi).collect();
-    order.select_nth_unstable_by(mid - lo, |&a, &b| pts[a][ax].partial_cmp(&pts[b][ax]).unwrap());
+    order.select_nth_unstable_by(mid - lo, |&a, &b| {
+        pts[a][ax].partial_cmp(&pts[b][ax]).unwrap()
+    });
     let sp: Vec<[f64; 3]> = order.iter().map(|&i| pts[i]).collect();
     let si: Vec<u32> = order.iter().map(|&i| idx[i]).collect();
     pts[lo..hi].copy_from_slice(&sp);

@@ -44,7 +44,11 @@ pub struct LmParams {
 
 impl Default for LmParams {
     fn default() -> Self {
-        Self { max_iterations: 20, rel_tolerance: 1e-7, initial_lambda: 1e-4 }
+        Self {
+            max_iterations: 20,
+            rel_tolerance: 1e-7,
+            initial_lambda: 1e-4,
+        }
     }
 }
 
@@ -137,7 +141,11 @@ pub fn p3p(obj: &[Point3<f64>; 3], bearings: &[Vector3<f64>; 3]) -> P3pSolutions
             continue;
         }
         let s1 = (b2 / qv).sqrt();
-        let pts = [bearings[0] * s1, bearings[1] * (u * s1), bearings[2] * (v * s1)];
+        let pts = [
+            bearings[0] * s1,
+            bearings[1] * (u * s1),
+            bearings[2] * (v * s1),
+        ];
         if let Some(rt) = rt_from_triangles(obj, &pts) {
             out.rt[out.count] = rt;
             out.count += 1;
@@ -147,7 +155,10 @@ pub fn p3p(obj: &[Point3<f64>; 3], bearings: &[Vector3<f64>; 3]) -> P3pSolutions
 }
 
 /// The rigid transform taking triangle `p` onto the congruent triangle `q` (orthonormal frames).
-fn rt_from_triangles(p: &[Point3<f64>; 3], q: &[Vector3<f64>; 3]) -> Option<(Matrix3<f64>, Vector3<f64>)> {
+fn rt_from_triangles(
+    p: &[Point3<f64>; 3],
+    q: &[Vector3<f64>; 3],
+) -> Option<(Matrix3<f64>, Vector3<f64>)> {
     let frame = |a: Vector3<f64>, b: Vector3<f64>, c: Vector3<f64>| -> Option<Matrix3<f64>> {
         let e1 = (b - a).try_normalize(1e-12)?;
         let e3 = e1.cross(&(c - a)).try_normalize(1e-12)?;
@@ -222,7 +233,10 @@ pub fn solve_quartic(a: f64, b: f64, c: f64, d: f64, e: f64) -> ([f64; 4], usize
         let m = largest_cubic_root(p, p * p / 4.0 - r, -q * q / 8.0);
         if m > 0.0 {
             let s = (2.0 * m).sqrt();
-            for (sign, cst) in [(-1.0, p / 2.0 + m + q / (2.0 * s)), (1.0, p / 2.0 + m - q / (2.0 * s))] {
+            for (sign, cst) in [
+                (-1.0, p / 2.0 + m + q / (2.0 * s)),
+                (1.0, p / 2.0 + m - q / (2.0 * s)),
+            ] {
                 // y² + sign·s·y + cst = 0
                 let disc = s * s - 4.0 * cst;
                 if disc >= 0.0 {
@@ -328,7 +342,11 @@ impl Projector {
     }
 
     pub fn from_pose(k: &Intrinsics, pose: &Pose) -> Self {
-        Self::new(k, pose.rotation.to_rotation_matrix().matrix(), &pose.translation.vector)
+        Self::new(
+            k,
+            pose.rotation.to_rotation_matrix().matrix(),
+            &pose.translation.vector,
+        )
     }
 
     /// Squared reprojection error (px²); infinite behind the camera.
@@ -363,7 +381,10 @@ fn check_inputs(obj: &[Point3<f64>], img: &[Point2<f64>], need: usize) -> Result
         return Err(PnpError::LengthMismatch(obj.len(), img.len()));
     }
     if obj.len() < need {
-        return Err(PnpError::TooFewPoints { need, got: obj.len() });
+        return Err(PnpError::TooFewPoints {
+            need,
+            got: obj.len(),
+        });
     }
     let finite = obj.iter().all(|p| p.coords.iter().all(|v| v.is_finite()))
         && img.iter().all(|p| p.coords.iter().all(|v| v.is_finite()));
@@ -379,7 +400,12 @@ pub fn dlt(k: &Intrinsics, obj: &[Point3<f64>], img: &[Point2<f64>]) -> Result<P
     check_inputs(obj, img, DLT_MIN_POINTS)?;
     let n = obj.len() as f64;
     let c = obj.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
-    let s = (obj.iter().map(|p| (p.coords - c).norm_squared()).sum::<f64>() / n).sqrt();
+    let s = (obj
+        .iter()
+        .map(|p| (p.coords - c).norm_squared())
+        .sum::<f64>()
+        / n)
+        .sqrt();
     if s < 1e-9 {
         return Err(PnpError::Degenerate);
     }
@@ -387,8 +413,34 @@ pub fn dlt(k: &Intrinsics, obj: &[Point3<f64>], img: &[Point2<f64>]) -> Result<P
     for (p, x) in obj.iter().zip(img) {
         let q = (p.coords - c) / s;
         let m = k.normalize(x.x, x.y);
-        let r1 = [q.x, q.y, q.z, 1.0, 0.0, 0.0, 0.0, 0.0, -m.x * q.x, -m.x * q.y, -m.x * q.z, -m.x];
-        let r2 = [0.0, 0.0, 0.0, 0.0, q.x, q.y, q.z, 1.0, -m.y * q.x, -m.y * q.y, -m.y * q.z, -m.y];
+        let r1 = [
+            q.x,
+            q.y,
+            q.z,
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            -m.x * q.x,
+            -m.x * q.y,
+            -m.x * q.z,
+            -m.x,
+        ];
+        let r2 = [
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            q.x,
+            q.y,
+            q.z,
+            1.0,
+            -m.y * q.x,
+            -m.y * q.y,
+            -m.y * q.z,
+            -m.y,
+        ];
         for i in 0..12 {
             for j in i..12 {
                 ata[(i, j)] += r1[i] * r1[j] + r2[i] * r2[j];
@@ -448,7 +500,10 @@ pub fn refine_lm(
     check_inputs(obj, img, 3)?;
     let err_of = |pose: &Pose| -> f64 {
         let pr = Projector::from_pose(k, pose);
-        obj.iter().zip(img).map(|(p, x)| pr.err_sq(p, x)).sum::<f64>()
+        obj.iter()
+            .zip(img)
+            .map(|(p, x)| pr.err_sq(p, x))
+            .sum::<f64>()
     };
     let mut pose = *init;
     let mut err = err_of(&pose);
@@ -471,7 +526,10 @@ pub fn refine_lm(
                 continue;
             };
             let delta = ch.solve(&(-jtr));
-            let cand = left_update(&pose, &[delta[0], delta[1], delta[2], delta[3], delta[4], delta[5]]);
+            let cand = left_update(
+                &pose,
+                &[delta[0], delta[1], delta[2], delta[3], delta[4], delta[5]],
+            );
             let e = err_of(&cand);
             if e.is_finite() && e <= err {
                 let rel = (err - e) / err.max(1e-300);
@@ -480,7 +538,11 @@ pub fn refine_lm(
                 lambda = (lambda * 0.3).max(1e-12);
                 improved = true;
                 if rel < params.rel_tolerance {
-                    return Ok(PnpResult { pose, rmse_px: (err / obj.len() as f64).sqrt(), iterations });
+                    return Ok(PnpResult {
+                        pose,
+                        rmse_px: (err / obj.len() as f64).sqrt(),
+                        iterations,
+                    });
                 }
                 break;
             }
@@ -493,13 +555,23 @@ pub fn refine_lm(
     if !err.is_finite() {
         return Err(PnpError::NoSolution);
     }
-    Ok(PnpResult { pose, rmse_px: (err / obj.len() as f64).sqrt(), iterations })
+    Ok(PnpResult {
+        pose,
+        rmse_px: (err / obj.len() as f64).sqrt(),
+        iterations,
+    })
 }
 
 /// `steps` plain Gauss–Newton steps on the reprojection error (no damping, no error
 /// evaluation): the cheap refinement used inside pre-emptive RANSAC rounds, where the start is
 /// already close. Returns `None` if the normal equations are singular.
-pub fn gauss_newton(k: &Intrinsics, obj: &[Point3<f64>], img: &[Point2<f64>], init: &Pose, steps: usize) -> Option<Pose> {
+pub fn gauss_newton(
+    k: &Intrinsics,
+    obj: &[Point3<f64>],
+    img: &[Point2<f64>],
+    init: &Pose,
+    steps: usize,
+) -> Option<Pose> {
     let mut pose = *init;
     for _ in 0..steps {
         let (mut jtj, jtr) = normal_equations(k, obj, img, &pose);
@@ -596,21 +668,33 @@ fn p3p_best(k: &Intrinsics, obj: &[Point3<f64>], img: &[Point2<f64>]) -> Result<
             da.partial_cmp(&db).unwrap()
         })
         .unwrap();
-    let dir = (obj[i1] - obj[i0]).try_normalize(1e-9).ok_or(PnpError::Degenerate)?;
+    let dir = (obj[i1] - obj[i0])
+        .try_normalize(1e-9)
+        .ok_or(PnpError::Degenerate)?;
     let off = |i: usize| {
         let v = obj[i] - obj[i0];
         (v - dir * v.dot(&dir)).norm()
     };
-    let i2 = (0..obj.len()).max_by(|&a, &b| off(a).partial_cmp(&off(b)).unwrap()).unwrap();
+    let i2 = (0..obj.len())
+        .max_by(|&a, &b| off(a).partial_cmp(&off(b)).unwrap())
+        .unwrap();
     if off(i2) < 1e-6 {
         return Err(PnpError::Degenerate);
     }
     let tri = [obj[i0], obj[i1], obj[i2]];
-    let bs = [bearing(k, &img[i0]), bearing(k, &img[i1]), bearing(k, &img[i2])];
+    let bs = [
+        bearing(k, &img[i0]),
+        bearing(k, &img[i1]),
+        bearing(k, &img[i2]),
+    ];
     let sols = p3p(&tri, &bs);
     sols.iter()
         .map(|p| {
-            let e = obj.iter().zip(img).map(|(o, x)| reproj_sq(k, &p, o, x)).sum::<f64>();
+            let e = obj
+                .iter()
+                .zip(img)
+                .map(|(o, x)| reproj_sq(k, &p, o, x))
+                .sum::<f64>();
             (p, e)
         })
         .filter(|(_, e)| e.is_finite())

@@ -10,7 +10,10 @@ pub type Pose = Isometry3<f64>;
 /// (`cam_t_m2c`). The rotation is re-orthonormalised (BOP files hold ~6 digits).
 pub fn pose_from_rt(r: &[f64; 9], t: &[f64; 3]) -> Pose {
     let m = Matrix3::from_row_slice(r);
-    Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), rotation_from_matrix(&m))
+    Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        rotation_from_matrix(&m),
+    )
 }
 
 /// Row-major rotation and translation (mm) of a pose, as BOP writes them.

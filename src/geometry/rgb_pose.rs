@@ -14,7 +14,9 @@ use rand::{Rng, SeedableRng};
 use thiserror::Error;
 
 use super::camera::Intrinsics;
-use super::pnp::{bearing, gauss_newton, p3p, refine_lm, rt_to_pose, LmParams, PnpError, Projector};
+use super::pnp::{
+    bearing, gauss_newton, p3p, refine_lm, rt_to_pose, LmParams, PnpError, Projector,
+};
 use super::pose::Pose;
 
 /// Correspondences per minimal sample (P3P + one check point).
@@ -95,7 +97,13 @@ pub fn estimate_rgb_pose(
     let mut rng = StdRng::seed_from_u64(params.seed);
     // Valid correspondences, shuffled once so that every scoring batch is a contiguous prefix.
     let mut order: Vec<usize> = (0..obj.len())
-        .filter(|&i| obj[i].coords.iter().chain(img[i].coords.iter()).all(|v| v.is_finite()))
+        .filter(|&i| {
+            obj[i]
+                .coords
+                .iter()
+                .chain(img[i].coords.iter())
+                .all(|v| v.is_finite())
+        })
         .collect();
     let n = order.len();
     if n < RGB_SAMPLE_SIZE {
@@ -134,7 +142,10 @@ pub fn estimate_rgb_pose(
         }
     }
     if hyps.is_empty() {
-        return Err(RgbPoseError::NoHypothesis(params.inlier_threshold_px, tries));
+        return Err(RgbPoseError::NoHypothesis(
+            params.inlier_threshold_px,
+            tries,
+        ));
     }
     let hypotheses = hyps.len();
 
@@ -150,7 +161,9 @@ pub fn estimate_rgb_pose(
         scored.clear();
         for h in &hyps {
             let pr = Projector::from_pose(k, h);
-            let c = (0..m).filter(|&j| pr.err_sq(&sobj[j], &simg[j]) < tau2).count();
+            let c = (0..m)
+                .filter(|&j| pr.err_sq(&sobj[j], &simg[j]) < tau2)
+                .count();
             scored.push((c, *h));
         }
         // Stable sort: ties keep generation order (determinism).
@@ -201,8 +214,18 @@ pub fn estimate_rgb_pose(
         rmse = r.rmse_px;
     }
     let pr = Projector::from_pose(k, &pose);
-    let inliers: Vec<usize> = (0..n).filter(|&j| pr.err_sq(&sobj[j], &simg[j]) < tau2).map(|j| order[j]).collect();
-    Ok(RgbPoseResult { pose, inliers, rmse_px: rmse, hypotheses, tries, rounds })
+    let inliers: Vec<usize> = (0..n)
+        .filter(|&j| pr.err_sq(&sobj[j], &simg[j]) < tau2)
+        .map(|j| order[j])
+        .collect();
+    Ok(RgbPoseResult {
+        pose,
+        inliers,
+        rmse_px: rmse,
+        hypotheses,
+        tries,
+        rounds,
+    })
 }
 
 /// `K` distinct indices in `0..n` (n ≥ K).

@@ -55,7 +55,10 @@ pub struct RgbdStages {
 
 impl Default for RgbdStages {
     fn default() -> Self {
-        Self { icp: true, refine: true }
+        Self {
+            icp: true,
+            refine: true,
+        }
     }
 }
 
@@ -91,7 +94,14 @@ impl Default for RgbdPoseParams {
             depth_fraction: 0.1,
             scoring_scale: 0.5,
             icp_top_k: 20,
-            icp: IcpParams { max_iterations: 15, eps_rot: 1e-4, eps_t: 1e-2, max_points_per_iteration: 500, max_points_eval: 1000, ..IcpParams::default() },
+            icp: IcpParams {
+                max_iterations: 15,
+                eps_rot: 1e-4,
+                eps_t: 1e-2,
+                max_points_per_iteration: 500,
+                max_points_eval: 1000,
+                ..IcpParams::default()
+            },
             icp_dist_fraction: 0.1,
             refine_rounds: 2,
             stages: RgbdStages::default(),
@@ -147,10 +157,17 @@ pub fn estimate_rgbd_pose(
     let k = obs.k;
     let (w, h) = (k.width as usize, k.height as usize);
     if obs.depth.len() != w * h {
-        return Err(RgbdPoseError::Shape(format!("depth has {} values for {w}×{h}", obs.depth.len())));
+        return Err(RgbdPoseError::Shape(format!(
+            "depth has {} values for {w}×{h}",
+            obs.depth.len()
+        )));
     }
     if obs.pixels.len() != obs.coords.len() {
-        return Err(RgbdPoseError::Shape(format!("{} pixels, {} coordinates", obs.pixels.len(), obs.coords.len())));
+        return Err(RgbdPoseError::Shape(format!(
+            "{} pixels, {} coordinates",
+            obs.pixels.len(),
+            obs.coords.len()
+        )));
     }
     if obs.pixels.len() < RGBD_MIN_PIXELS {
         return Err(RgbdPoseError::MaskTooSmall(obs.pixels.len()));
@@ -164,10 +181,17 @@ pub fn estimate_rgbd_pose(
     let mut mask_obs: Vec<(u32, u32, f32)> = Vec::with_capacity(obs.pixels.len());
     for (&(x, y), c) in obs.pixels.iter().zip(obs.coords) {
         if x as usize >= w || y as usize >= h {
-            return Err(RgbdPoseError::Shape(format!("mask pixel ({x}, {y}) outside {w}×{h}")));
+            return Err(RgbdPoseError::Shape(format!(
+                "mask pixel ({x}, {y}) outside {w}×{h}"
+            )));
         }
         let d = obs.depth[y as usize * w + x as usize];
-        (x0, y0, x1, y1) = (x0.min(x as i64), y0.min(y as i64), x1.max(x as i64), y1.max(y as i64));
+        (x0, y0, x1, y1) = (
+            x0.min(x as i64),
+            y0.min(y as i64),
+            x1.max(x as i64),
+            y1.max(y as i64),
+        );
         if !(d.is_finite() && d > 0.0) {
             continue;
         }
@@ -215,18 +239,35 @@ pub fn estimate_rgbd_pose(
     let ss = params.scoring_scale.clamp(0.05, 1.0);
     let ks = k.scaled(ss);
     let to_s = |v: u32| (((v as f64 + 0.5) * ss - 0.5).round().max(0.0)) as u32;
-    let mask_s: Vec<(u32, u32, f32)> = mask_obs.iter().map(|&(x, y, d)| (to_s(x), to_s(y), d)).collect();
-    let (sx0, sy0) = (to_s(x0.max(0) as u32) as i64 - 2, to_s(y0.max(0) as u32) as i64 - 2);
-    let (sx1, sy1) = (to_s(x1.max(0) as u32) as i64 + 3, to_s(y1.max(0) as u32) as i64 + 3);
+    let mask_s: Vec<(u32, u32, f32)> = mask_obs
+        .iter()
+        .map(|&(x, y, d)| (to_s(x), to_s(y), d))
+        .collect();
+    let (sx0, sy0) = (
+        to_s(x0.max(0) as u32) as i64 - 2,
+        to_s(y0.max(0) as u32) as i64 - 2,
+    );
+    let (sx1, sy1) = (
+        to_s(x1.max(0) as u32) as i64 + 3,
+        to_s(y1.max(0) as u32) as i64 + 3,
+    );
     let score_opts = RenderOptions {
         window: Window::clipped(sx0, sy0, sx1, sy1, &ks),
         cull_back_faces: model.model.cullable,
         ..Default::default()
     };
-    let opts = RenderOptions { window, cull_back_faces: model.model.cullable, ..Default::default() };
+    let opts = RenderOptions {
+        window,
+        cull_back_faces: model.model.cullable,
+        ..Default::default()
+    };
     let mut scored: Vec<(f64, usize)> = Vec::with_capacity(hyps.len());
     for (i, hp) in hyps.iter().enumerate() {
-        let item = [RenderItem { mesh: &model.model.scoring_mesh, pose: *hp, label: 1 }];
+        let item = [RenderItem {
+            mesh: &model.model.scoring_mesh,
+            pose: *hp,
+            label: 1,
+        }];
         renderer.render(&item, &ks, &score_opts);
         let agree = mask_s
             .iter()
@@ -242,12 +283,17 @@ pub fn estimate_rgbd_pose(
     let mut pose = hyps[best_i];
 
     // 3. ICP of the top hypotheses: observed cloud → model; keep the lowest error.
-    let icp_params = IcpParams { max_correspondence_dist: params.icp_dist_fraction * diameter, ..params.icp };
+    let icp_params = IcpParams {
+        max_correspondence_dist: params.icp_dist_fraction * diameter,
+        ..params.icp
+    };
     if params.stages.icp {
         let mut best: Option<(f64, Pose)> = None;
         for &(_, i) in scored.iter().take(params.icp_top_k.max(1)) {
             let init = hyps[i].inverse();
-            let Ok(r) = icp_point_to_plane(&cloud, &model.target, &init, &icp_params) else { continue };
+            let Ok(r) = icp_point_to_plane(&cloud, &model.target, &init, &icp_params) else {
+                continue;
+            };
             if best.map(|b| r.error < b.0).unwrap_or(true) {
                 best = Some((r.error, r.pose.inverse()));
             }
@@ -260,12 +306,18 @@ pub fn estimate_rgbd_pose(
     // 4. Rendering-based refinement on the visible surface inside the mask.
     if params.stages.refine {
         for _ in 0..params.refine_rounds {
-            let item = [RenderItem { mesh: &model.model.mesh, pose, label: 1 }];
+            let item = [RenderItem {
+                mesh: &model.model.mesh,
+                pose,
+                label: 1,
+            }];
             renderer.render(&item, k, &opts);
             let mut pts = Vec::new();
             let mut nrm = Vec::new();
             for &(x, y) in obs.pixels {
-                if let (Some(p), Some(n)) = (renderer.xyz(&item, x, y), renderer.normal(&item, x, y)) {
+                if let (Some(p), Some(n)) =
+                    (renderer.xyz(&item, x, y), renderer.normal(&item, x, y))
+                {
                     pts.push(pose * p);
                     nrm.push(pose.rotation * n);
                 }
@@ -281,7 +333,13 @@ pub fn estimate_rgbd_pose(
         }
     }
 
-    let fin = super::icp::evaluate(&cloud, &model.target, &pose.inverse(), icp_params.max_correspondence_dist, 0);
+    let fin = super::icp::evaluate(
+        &cloud,
+        &model.target,
+        &pose.inverse(),
+        icp_params.max_correspondence_dist,
+        0,
+    );
     Ok(RgbdPoseResult {
         pose,
         score,

@@ -21,7 +21,12 @@ pub struct AdamParams {
 
 impl Default for AdamParams {
     fn default() -> Self {
-        Self { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        Self {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 }
 
@@ -39,9 +44,21 @@ impl Adam {
     /// `vars` are sorted by name so the state layout is deterministic.
     pub fn new(mut vars: Vec<(String, Var)>, params: AdamParams) -> Self {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let m = vars.iter().map(|(_, v)| vec![0f32; v.elem_count()]).collect();
-        let v = vars.iter().map(|(_, v)| vec![0f32; v.elem_count()]).collect();
-        Self { params, vars, m, v, t: 0 }
+        let m = vars
+            .iter()
+            .map(|(_, v)| vec![0f32; v.elem_count()])
+            .collect();
+        let v = vars
+            .iter()
+            .map(|(_, v)| vec![0f32; v.elem_count()])
+            .collect();
+        Self {
+            params,
+            vars,
+            m,
+            v,
+            t: 0,
+        }
     }
 
     /// One update from the gradients of `loss` (as returned by `loss.backward()`).
@@ -60,8 +77,15 @@ impl Adam {
         use rayon::prelude::*;
         /// Elements per parallel work item.
         const CHUNK: usize = 1 << 15;
-        for (((_, var), m), v) in self.vars.iter().zip(self.m.iter_mut()).zip(self.v.iter_mut()) {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+        for (((_, var), m), v) in self
+            .vars
+            .iter()
+            .zip(self.m.iter_mut())
+            .zip(self.v.iter_mut())
+        {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
             let mut w = super::ops::with_f32(var.as_tensor(), "adam weight", |w| Ok(w.to_vec()))?;
             super::ops::with_f32(g, "adam gradient", |g| {
                 w.par_chunks_mut(CHUNK)
@@ -87,8 +111,14 @@ impl Adam {
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
         let mut map: BTreeMap<String, Tensor> = BTreeMap::new();
         for (i, (name, _)) in self.vars.iter().enumerate() {
-            map.insert(format!("m.{name}"), Tensor::from_slice(&self.m[i], self.m[i].len(), &Device::Cpu)?);
-            map.insert(format!("v.{name}"), Tensor::from_slice(&self.v[i], self.v[i].len(), &Device::Cpu)?);
+            map.insert(
+                format!("m.{name}"),
+                Tensor::from_slice(&self.m[i], self.m[i].len(), &Device::Cpu)?,
+            );
+            map.insert(
+                format!("v.{name}"),
+                Tensor::from_slice(&self.v[i], self.v[i].len(), &Device::Cpu)?,
+            );
         }
         let t = self.t as f64;
         map.insert("t".into(), Tensor::from_slice(&[t], 1, &Device::Cpu)?);
@@ -103,16 +133,28 @@ impl Adam {
         let map = candle_core::safetensors::load(path, &Device::Cpu)
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         for (i, (name, _)) in self.vars.iter().enumerate() {
-            for (key, dst) in [(format!("m.{name}"), &mut self.m[i]), (format!("v.{name}"), &mut self.v[i])] {
-                let t = map.get(&key).ok_or_else(|| anyhow::anyhow!("{}: missing {key}", path.display()))?;
+            for (key, dst) in [
+                (format!("m.{name}"), &mut self.m[i]),
+                (format!("v.{name}"), &mut self.v[i]),
+            ] {
+                let t = map
+                    .get(&key)
+                    .ok_or_else(|| anyhow::anyhow!("{}: missing {key}", path.display()))?;
                 let v = t.to_vec1::<f32>()?;
                 if v.len() != dst.len() {
-                    anyhow::bail!("{}: {key} has {} values, expected {}", path.display(), v.len(), dst.len());
+                    anyhow::bail!(
+                        "{}: {key} has {} values, expected {}",
+                        path.display(),
+                        v.len(),
+                        dst.len()
+                    );
                 }
                 *dst = v;
             }
         }
-        let t = map.get("t").ok_or_else(|| anyhow::anyhow!("{}: missing t", path.display()))?;
+        let t = map
+            .get("t")
+            .ok_or_else(|| anyhow::anyhow!("{}: missing t", path.display()))?;
         self.t = t.to_vec1::<f64>()?[0] as u64;
         Ok(())
     }

@@ -60,17 +60,27 @@ pub struct CoordNetConfig {
 
 impl Default for CoordNetConfig {
     fn default() -> Self {
-        Self { input_size: 64, channels: vec![32, 64, 128, 256, 256], fc: 256 }
+        Self {
+            input_size: 64,
+            channels: vec![32, 64, 128, 256, 256],
+            fc: 256,
+        }
     }
 }
 
 impl CoordNetConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         if self.channels.len() != DEPTH {
-            return Err(format!("net.channels needs {DEPTH} values, got {}", self.channels.len()));
+            return Err(format!(
+                "net.channels needs {DEPTH} values, got {}",
+                self.channels.len()
+            ));
         }
         if self.input_size == 0 || self.input_size % 32 != 0 {
-            return Err(format!("net.input_size must be a positive multiple of 32, got {}", self.input_size));
+            return Err(format!(
+                "net.input_size must be a positive multiple of 32, got {}",
+                self.input_size
+            ));
         }
         if self.channels.iter().any(|&c| c == 0) || self.fc == 0 {
             return Err("net.channels and net.fc must be positive".into());
@@ -92,11 +102,18 @@ impl CoordNetConfig {
         let mut prev = in_ch;
         for (i, &o) in c.iter().enumerate() {
             let k = ENC_KERNEL;
-            out.push((format!("enc{}.weight", i + 1), vec![o, prev, k, k], prev * k * k));
+            out.push((
+                format!("enc{}.weight", i + 1),
+                vec![o, prev, k, k],
+                prev * k * k,
+            ));
             out.push((format!("enc{}.bias", i + 1), vec![o], prev * k * k));
             prev = o;
         }
-        for (i, (a, o)) in [(flat, self.fc), (self.fc, self.fc), (self.fc, flat)].iter().enumerate() {
+        for (i, (a, o)) in [(flat, self.fc), (self.fc, self.fc), (self.fc, flat)]
+            .iter()
+            .enumerate()
+        {
             out.push((format!("fc{}.weight", i + 1), vec![*o, *a], *a));
             out.push((format!("fc{}.bias", i + 1), vec![*o], *a));
         }
@@ -105,10 +122,18 @@ impl CoordNetConfig {
             let k = DEC_KERNEL;
             // Transposed-conv weight [C_in, C_out, k, k]; fan-in of the equivalent conv.
             let fan = din[i] * k * k / 4;
-            out.push((format!("dec{}.weight", i + 1), vec![din[i], dout[i], k, k], fan));
+            out.push((
+                format!("dec{}.weight", i + 1),
+                vec![din[i], dout[i], k, k],
+                fan,
+            ));
             out.push((format!("dec{}.bias", i + 1), vec![dout[i]], fan));
         }
-        out.push(("out.weight".into(), vec![3, dout[DEPTH - 1], 1, 1], dout[DEPTH - 1]));
+        out.push((
+            "out.weight".into(),
+            vec![3, dout[DEPTH - 1], 1, 1],
+            dout[DEPTH - 1],
+        ));
         out.push(("out.bias".into(), vec![3], dout[DEPTH - 1]));
         out
     }
@@ -117,12 +142,21 @@ impl CoordNetConfig {
     pub fn decoder_channels(&self) -> (Vec<usize>, Vec<usize>) {
         let c = &self.channels;
         let dout = vec![c[3], c[2], c[1], c[0], c[0]];
-        let din = vec![c[4] + c[4], dout[0] + c[3], dout[1] + c[2], dout[2] + c[1], dout[3] + c[0]];
+        let din = vec![
+            c[4] + c[4],
+            dout[0] + c[3],
+            dout[1] + c[2],
+            dout[2] + c[1],
+            dout[3] + c[0],
+        ];
         (din, dout)
     }
 
     pub fn num_params(&self, in_ch: usize) -> usize {
-        self.param_specs(in_ch).iter().map(|(_, s, _)| s.iter().product::<usize>()).sum()
+        self.param_specs(in_ch)
+            .iter()
+            .map(|(_, s, _)| s.iter().product::<usize>())
+            .sum()
     }
 }
 
@@ -140,7 +174,9 @@ pub fn init_varmap(cfg: &CoordNetConfig, in_ch: usize, seed: u64) -> Result<VarM
             } else {
                 let bound = (6.0 / fan_in.max(1) as f64).sqrt() as f32;
                 let scale = if name.starts_with("out.") { 0.1 } else { 1.0 };
-                (0..n).map(|_| rng.random_range(-bound..bound) * scale).collect()
+                (0..n)
+                    .map(|_| rng.random_range(-bound..bound) * scale)
+                    .collect()
             };
             let t = Tensor::from_vec(vals, shape.as_slice(), &Device::Cpu)?;
             data.insert(name, Var::from_tensor(&t)?);
@@ -171,24 +207,58 @@ impl CoordNet {
         cfg.validate().map_err(candle_core::Error::Msg)?;
         let specs = cfg.param_specs(in_ch);
         let get = |name: &str| -> Result<Tensor> {
-            let (_, shape, _) = specs.iter().find(|(n, _, _)| n == name).expect("known parameter");
+            let (_, shape, _) = specs
+                .iter()
+                .find(|(n, _, _)| n == name)
+                .expect("known parameter");
             vb.get(shape.as_slice(), name)
         };
-        let layer = |p: &str| -> Result<ConvLayer> { Ok(ConvLayer { w: get(&format!("{p}.weight"))?, b: get(&format!("{p}.bias"))? }) };
-        let enc = (1..=DEPTH).map(|i| layer(&format!("enc{i}"))).collect::<Result<Vec<_>>>()?;
-        let fc = (1..=3)
-            .map(|i| Ok(candle_nn::Linear::new(get(&format!("fc{i}.weight"))?, Some(get(&format!("fc{i}.bias"))?))))
+        let layer = |p: &str| -> Result<ConvLayer> {
+            Ok(ConvLayer {
+                w: get(&format!("{p}.weight"))?,
+                b: get(&format!("{p}.bias"))?,
+            })
+        };
+        let enc = (1..=DEPTH)
+            .map(|i| layer(&format!("enc{i}")))
             .collect::<Result<Vec<_>>>()?;
-        let dec = (1..=DEPTH).map(|i| layer(&format!("dec{i}"))).collect::<Result<Vec<_>>>()?;
+        let fc = (1..=3)
+            .map(|i| {
+                Ok(candle_nn::Linear::new(
+                    get(&format!("fc{i}.weight"))?,
+                    Some(get(&format!("fc{i}.bias"))?),
+                ))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let dec = (1..=DEPTH)
+            .map(|i| layer(&format!("dec{i}")))
+            .collect::<Result<Vec<_>>>()?;
         let out = layer("out")?;
-        Ok(Self { cfg: cfg.clone(), in_ch, enc, fc, dec, out, fast: true })
+        Ok(Self {
+            cfg: cfg.clone(),
+            in_ch,
+            enc,
+            fc,
+            dec,
+            out,
+            fast: true,
+        })
     }
 
-    fn conv(&self, x: &Tensor, l: &ConvLayer, stride: usize, pad: usize, relu: bool) -> Result<Tensor> {
+    fn conv(
+        &self,
+        x: &Tensor,
+        l: &ConvLayer,
+        stride: usize,
+        pad: usize,
+        relu: bool,
+    ) -> Result<Tensor> {
         if self.fast {
             ops::bias_act(&ops::conv2d(x, &l.w, stride, pad)?, &l.b, relu)
         } else {
-            let y = x.conv2d(&l.w, pad, stride, 1, 1)?.broadcast_add(&l.b.reshape((1, (), 1, 1))?)?;
+            let y = x
+                .conv2d(&l.w, pad, stride, 1, 1)?
+                .broadcast_add(&l.b.reshape((1, (), 1, 1))?)?;
             if relu {
                 y.relu()
             } else {
@@ -201,7 +271,9 @@ impl CoordNet {
         if self.fast {
             ops::bias_act(&ops::conv_transpose2d(x, &l.w, 2, 1)?, &l.b, true)
         } else {
-            x.conv_transpose2d(&l.w, 1, 0, 2, 1)?.broadcast_add(&l.b.reshape((1, (), 1, 1))?)?.relu()
+            x.conv_transpose2d(&l.w, 1, 0, 2, 1)?
+                .broadcast_add(&l.b.reshape((1, (), 1, 1))?)?
+                .relu()
         }
     }
 }
@@ -232,7 +304,11 @@ impl Module for CoordNet {
 
 /// Builds a network over an existing VarMap.
 pub fn build(cfg: &CoordNetConfig, in_ch: usize, vm: &VarMap) -> Result<CoordNet> {
-    CoordNet::new(cfg, in_ch, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu))
+    CoordNet::new(
+        cfg,
+        in_ch,
+        VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu),
+    )
 }
 
 /// Masked Huber loss, the minimum over symmetric targets per sample, averaged over the batch.

@@ -32,20 +32,29 @@ impl CropWindow {
         if x < 0 {
             return None;
         }
-        Some(Self::from_box(x as f64, y as f64, w as f64, h as f64, padding))
+        Some(Self::from_box(
+            x as f64, y as f64, w as f64, h as f64, padding,
+        ))
     }
 
     pub fn from_box(x: f64, y: f64, w: f64, h: f64, padding: f64) -> Self {
         let side = w.max(h).max(1.0) * (1.0 + padding);
         let (cx, cy) = (x + w / 2.0, y + h / 2.0);
-        Self { x0: cx - side / 2.0, y0: cy - side / 2.0, side }
+        Self {
+            x0: cx - side / 2.0,
+            y0: cy - side / 2.0,
+            side,
+        }
     }
 
     /// Image position sampled by crop pixel (i, j).
     #[inline]
     pub fn to_image(&self, i: usize, j: usize, size: usize) -> (f64, f64) {
         let s = self.side / size as f64;
-        (self.x0 + (i as f64 + 0.5) * s - 0.5, self.y0 + (j as f64 + 0.5) * s - 0.5)
+        (
+            self.x0 + (i as f64 + 0.5) * s - 0.5,
+            self.y0 + (j as f64 + 0.5) * s - 0.5,
+        )
     }
 
     /// Crop pixel (nearest) of image pixel (x, y), if inside.
@@ -54,7 +63,8 @@ impl CropWindow {
         let s = size as f64 / self.side;
         let i = ((x + 0.5 - self.x0) * s - 0.5).round();
         let j = ((y + 0.5 - self.y0) * s - 0.5).round();
-        (i >= 0.0 && j >= 0.0 && i < size as f64 && j < size as f64).then_some((i as usize, j as usize))
+        (i >= 0.0 && j >= 0.0 && i < size as f64 && j < size as f64)
+            .then_some((i as usize, j as usize))
     }
 }
 
@@ -68,7 +78,10 @@ pub struct CoordNorm {
 impl CoordNorm {
     pub fn of(model: &ObjectModel) -> Self {
         let (m, s) = (model.info.min(), model.info.size());
-        Self { min: [m.x as f32, m.y as f32, m.z as f32], size: [s.x as f32, s.y as f32, s.z as f32] }
+        Self {
+            min: [m.x as f32, m.y as f32, m.z as f32],
+            size: [s.x as f32, s.y as f32, s.z as f32],
+        }
     }
     #[inline]
     pub fn normalize(&self, p: &[f32; 3]) -> [f32; 3] {
@@ -89,7 +102,9 @@ fn bilinear(rgb: &RgbImage, x: f64, y: f64) -> [f32; 3] {
     let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
     let p = |xx, yy| rgb.get_pixel(xx, yy).0.map(|v| v as f32);
     let (a, b, c, d) = (p(x0, y0), p(x1, y0), p(x0, y1), p(x1, y1));
-    [0, 1, 2].map(|k| (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy)
+    [0, 1, 2].map(|k| {
+        (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
+    })
 }
 
 /// Network input `[C, S, S]` (row-major). With `mask`, pixels outside it are zero (the
@@ -109,9 +124,17 @@ pub fn make_input(
     let (w, h) = rgb.dimensions();
     let mut out = vec![0f32; c * size * size];
     let d_ref = match (modality, depth, mask) {
-        (Modality::Rgbd, Some(d), Some(m)) => median(m.pixels().iter().map(|&(x, y)| d[(y * w + x) as usize]).filter(|v| *v > 0.0)),
+        (Modality::Rgbd, Some(d), Some(m)) => median(
+            m.pixels()
+                .iter()
+                .map(|&(x, y)| d[(y * w + x) as usize])
+                .filter(|v| *v > 0.0),
+        ),
         (Modality::Rgbd, Some(d), None) => {
-            let (cx, cy) = ((win.x0 + win.side / 2.0) as i64, (win.y0 + win.side / 2.0) as i64);
+            let (cx, cy) = (
+                (win.x0 + win.side / 2.0) as i64,
+                (win.y0 + win.side / 2.0) as i64,
+            );
             let r = (win.side / 4.0) as i64;
             let mut vals = Vec::new();
             for y in (cy - r).max(0)..(cy + r).min(h as i64) {
@@ -174,8 +197,19 @@ pub fn gt_coordinates(
     visib: &Mask,
     r: &mut Renderer,
 ) -> Vec<((u32, u32), Point3<f64>)> {
-    let item = [RenderItem { mesh: &model.mesh, pose: *pose, label: 1 }];
-    r.render(&item, k, &RenderOptions { cull_back_faces: model.cullable, ..Default::default() });
+    let item = [RenderItem {
+        mesh: &model.mesh,
+        pose: *pose,
+        label: 1,
+    }];
+    r.render(
+        &item,
+        k,
+        &RenderOptions {
+            cull_back_faces: model.cullable,
+            ..Default::default()
+        },
+    );
     visib
         .pixels()
         .into_iter()
@@ -195,8 +229,10 @@ pub fn make_target(
     let mut m = vec![0f32; plane];
     // Each crop pixel takes the nearest image pixel; scatter from the image side and fill
     // the crop pixels by nearest lookup so that up- and down-scaling both work.
-    let map: std::collections::HashMap<(u32, u32), [f32; 3]> =
-        coords.iter().map(|&(px, p)| (px, [p.x as f32, p.y as f32, p.z as f32])).collect();
+    let map: std::collections::HashMap<(u32, u32), [f32; 3]> = coords
+        .iter()
+        .map(|&(px, p)| (px, [p.x as f32, p.y as f32, p.z as f32]))
+        .collect();
     for j in 0..size {
         for i in 0..size {
             let (x, y) = win.to_image(i, j, size);

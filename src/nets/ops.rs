@@ -16,7 +16,8 @@ use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Per-op wall-time accounting (for `cargo bench --bench coordnet`): (name, ns, calls).
-pub static PROFILE: std::sync::Mutex<Vec<(&'static str, u128, u64)>> = std::sync::Mutex::new(Vec::new());
+pub static PROFILE: std::sync::Mutex<Vec<(&'static str, u128, u64)>> =
+    std::sync::Mutex::new(Vec::new());
 
 /// Times `f` under `name` in [`PROFILE`].
 pub fn timed<T>(name: &'static str, f: impl FnOnce() -> T) -> T {
@@ -88,7 +89,9 @@ fn im2col_k<const K: usize>(img: &[f32], g: &Geom, cols: &mut [f32]) {
                 let plane = &img[c * g.h * g.w..(c + 1) * g.h * g.w];
                 for ky in 0..K {
                     let iy = by + ky as isize;
-                    let dst: &mut [f32; K] = (&mut row[(c * K + ky) * K..(c * K + ky + 1) * K]).try_into().unwrap();
+                    let dst: &mut [f32; K] = (&mut row[(c * K + ky) * K..(c * K + ky + 1) * K])
+                        .try_into()
+                        .unwrap();
                     if iy < 0 || iy >= h {
                         *dst = [0.0; K];
                     } else if inside_x {
@@ -98,7 +101,11 @@ fn im2col_k<const K: usize>(img: &[f32], g: &Geom, cols: &mut [f32]) {
                         let line = &plane[iy as usize * g.w..(iy as usize + 1) * g.w];
                         for (kx, d) in dst.iter_mut().enumerate() {
                             let ix = bx + kx as isize;
-                            *d = if ix >= 0 && ix < w { line[ix as usize] } else { 0.0 };
+                            *d = if ix >= 0 && ix < w {
+                                line[ix as usize]
+                            } else {
+                                0.0
+                            };
                         }
                     }
                 }
@@ -162,7 +169,9 @@ fn col2im_k<const K: usize>(cols: &[f32], g: &Geom, img: &mut [f32]) {
                     if iy < 0 || iy >= h {
                         continue;
                     }
-                    let src: &[f32; K] = (&row[(c * K + ky) * K..(c * K + ky + 1) * K]).try_into().unwrap();
+                    let src: &[f32; K] = (&row[(c * K + ky) * K..(c * K + ky + 1) * K])
+                        .try_into()
+                        .unwrap();
                     if inside_x {
                         let o = iy as usize * g.w + bx as usize;
                         let dst: &mut [f32; K] = (&mut plane[o..o + K]).try_into().unwrap();
@@ -213,7 +222,9 @@ fn col2im_any(cols: &[f32], g: &Geom, img: &mut [f32]) {
 fn im2col_batch_inner(x: &[f32], n: usize, g: &Geom) -> Vec<f32> {
     let csz = g.pixels() * g.patch();
     let mut cols = vec![0f32; n * csz];
-    cols.par_chunks_mut(csz).enumerate().for_each(|(i, c)| im2col_t(&x[i * g.image()..(i + 1) * g.image()], g, c));
+    cols.par_chunks_mut(csz)
+        .enumerate()
+        .for_each(|(i, c)| im2col_t(&x[i * g.image()..(i + 1) * g.image()], g, c));
     cols
 }
 
@@ -221,7 +232,9 @@ fn im2col_batch_inner(x: &[f32], n: usize, g: &Geom) -> Vec<f32> {
 fn col2im_batch_inner(cols: &[f32], n: usize, g: &Geom) -> Vec<f32> {
     let csz = g.pixels() * g.patch();
     let mut img = vec![0f32; n * g.image()];
-    img.par_chunks_mut(g.image()).enumerate().for_each(|(i, o)| col2im_t(&cols[i * csz..(i + 1) * csz], g, o));
+    img.par_chunks_mut(g.image())
+        .enumerate()
+        .for_each(|(i, o)| col2im_t(&cols[i * csz..(i + 1) * csz], g, o));
     img
 }
 
@@ -229,17 +242,19 @@ fn col2im_batch_inner(cols: &[f32], n: usize, g: &Geom) -> Vec<f32> {
 fn transpose_batch_inner(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     const B: usize = 32;
     let mut out = vec![0f32; x.len()];
-    out.par_chunks_mut(rows * cols).zip(x.par_chunks(rows * cols)).for_each(|(o, i)| {
-        for r0 in (0..rows).step_by(B) {
-            for c0 in (0..cols).step_by(B) {
-                for r in r0..(r0 + B).min(rows) {
-                    for c in c0..(c0 + B).min(cols) {
-                        o[c * rows + r] = i[r * cols + c];
+    out.par_chunks_mut(rows * cols)
+        .zip(x.par_chunks(rows * cols))
+        .for_each(|(o, i)| {
+            for r0 in (0..rows).step_by(B) {
+                for c0 in (0..cols).step_by(B) {
+                    for r in r0..(r0 + B).min(rows) {
+                        for c in c0..(c0 + B).min(cols) {
+                            o[c * rows + r] = i[r * cols + c];
+                        }
                     }
                 }
             }
-        }
-    });
+        });
     out
 }
 
@@ -254,10 +269,20 @@ struct Mat<'a> {
 
 impl<'a> Mat<'a> {
     fn n(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        Self { data, rows, cols, t: false }
+        Self {
+            data,
+            rows,
+            cols,
+            t: false,
+        }
     }
     fn t(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        Self { data, rows, cols, t: true }
+        Self {
+            data,
+            rows,
+            cols,
+            t: true,
+        }
     }
     /// Logical shape and (row stride, column stride) of op(self).
     fn view(&self) -> (usize, usize, isize, isize) {
@@ -320,7 +345,11 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]>
 }
 
 /// Runs `f` on a tensor's contiguous f32 CPU data without copying it.
-pub(crate) fn with_f32<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<T>) -> Result<T> {
+pub(crate) fn with_f32<T>(
+    t: &Tensor,
+    what: &str,
+    f: impl FnOnce(&[f32]) -> Result<T>,
+) -> Result<T> {
     let t = t.contiguous()?;
     let (st, l) = t.storage_and_layout();
     match &*st {
@@ -330,7 +359,9 @@ pub(crate) fn with_f32<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Resu
 }
 
 fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
-    l.shape().dims4().map_err(|e| candle_core::Error::Msg(format!("{what}: {e}")))
+    l.shape()
+        .dims4()
+        .map_err(|e| candle_core::Error::Msg(format!("{what}: {e}")))
 }
 
 fn out_size(i: usize, k: usize, s: usize, p: usize) -> usize {
@@ -349,7 +380,13 @@ impl CustomOp2 for Conv2d {
         "ipose-conv2d"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1, "conv2d input")?;
         let w = f32_slice(s2, l2, "conv2d weight")?;
         let (n, c, h, wd) = dims4(l1, "conv2d input")?;
@@ -360,8 +397,20 @@ impl CustomOp2 for Conv2d {
         if h + 2 * self.padding < k || wd + 2 * self.padding < k || self.stride == 0 {
             candle_core::bail!("conv2d: input {h}×{wd} smaller than kernel {k} (or zero stride)");
         }
-        let (ho, wo) = (out_size(h, k, self.stride, self.padding), out_size(wd, k, self.stride, self.padding));
-        let g = Geom { c, h, w: wd, k, s: self.stride, p: self.padding, gh: ho, gw: wo };
+        let (ho, wo) = (
+            out_size(h, k, self.stride, self.padding),
+            out_size(wd, k, self.stride, self.padding),
+        );
+        let g = Geom {
+            c,
+            h,
+            w: wd,
+            k,
+            s: self.stride,
+            p: self.padding,
+            gh: ho,
+            gw: wo,
+        };
         let np = n * g.pixels();
         let cols = im2col_batch(x, n, &g);
         // Yᵀ [N·P, O] = cols [N·P, K] · Wᵀ, then per image [P, O] → [O, P].
@@ -370,18 +419,39 @@ impl CustomOp2 for Conv2d {
         Ok((CpuStorage::F32(y), Shape::from((n, o, ho, wo))))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let gy = gy.contiguous()?;
         let (n, c, h, wd) = x.dims4()?;
         let (o, _, k, _) = w.dims4()?;
         let (_, _, ho, wo) = gy.dims4()?;
-        let g = Geom { c, h, w: wd, k, s: self.stride, p: self.padding, gh: ho, gw: wo };
+        let g = Geom {
+            c,
+            h,
+            w: wd,
+            k,
+            s: self.stride,
+            p: self.padding,
+            gh: ho,
+            gw: wo,
+        };
         let np = n * g.pixels();
         let (gx, gw) = with_f32(&gy, "conv2d grad", |gy| {
             // gyᵀ once for both gradients.
             let gyt = transpose_batch(gy, o, g.pixels());
             // cols [N·P, K] = gyᵀ [N·P, O] · W [O, K]  →  gx
-            let gx = with_f32(w, "conv2d weight", |w| Ok(col2im_batch(&matmul(Mat::n(&gyt, np, o), Mat::n(w, o, g.patch())), n, &g)))?;
+            let gx = with_f32(w, "conv2d weight", |w| {
+                Ok(col2im_batch(
+                    &matmul(Mat::n(&gyt, np, o), Mat::n(w, o, g.patch())),
+                    n,
+                    &g,
+                ))
+            })?;
             // gW [O, K] = (gyᵀ)ᵀ [O, N·P] · im2col(x) [N·P, K]
             let gw = with_f32(x, "conv2d input", |x| {
                 let cols = im2col_batch(x, n, &g);
@@ -389,11 +459,12 @@ impl CustomOp2 for Conv2d {
             })?;
             Ok((gx, gw))
         })?;
-        Ok((Some(Tensor::from_vec(gx, (n, c, h, wd), x.device())?), Some(Tensor::from_vec(gw, (o, c, k, k), w.device())?)))
+        Ok((
+            Some(Tensor::from_vec(gx, (n, c, h, wd), x.device())?),
+            Some(Tensor::from_vec(gw, (o, c, k, k), w.device())?),
+        ))
     }
 }
-
-
 
 /// 2D transposed convolution, square kernel, weight `[C_in, C_out, k, k]` (candle/PyTorch).
 #[derive(Debug, Clone, Copy)]
@@ -407,13 +478,22 @@ impl CustomOp2 for ConvTranspose2d {
         "ipose-conv-transpose2d"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1, "conv_transpose2d input")?;
         let w = f32_slice(s2, l2, "conv_transpose2d weight")?;
         let (n, c, h, wd) = dims4(l1, "conv_transpose2d input")?;
         let (c2, o, k, _) = dims4(l2, "conv_transpose2d weight")?;
         if c != c2 {
-            candle_core::bail!("conv_transpose2d: input has {c} channels, weight {:?}", l2.shape());
+            candle_core::bail!(
+                "conv_transpose2d: input has {c} channels, weight {:?}",
+                l2.shape()
+            );
         }
         if h == 0 || wd == 0 || (h - 1) * self.stride + k <= 2 * self.padding || self.stride == 0 {
             candle_core::bail!("conv_transpose2d: empty output");
@@ -421,7 +501,16 @@ impl CustomOp2 for ConvTranspose2d {
         let ho = (h - 1) * self.stride + k - 2 * self.padding;
         let wo = (wd - 1) * self.stride + k - 2 * self.padding;
         // The adjoint of a convolution of the output image whose grid is the input.
-        let g = Geom { c: o, h: ho, w: wo, k, s: self.stride, p: self.padding, gh: h, gw: wd };
+        let g = Geom {
+            c: o,
+            h: ho,
+            w: wo,
+            k,
+            s: self.stride,
+            p: self.padding,
+            gh: h,
+            gw: wd,
+        };
         let np = n * g.pixels();
         let xt = transpose_batch(x, c, g.pixels());
         // cols [N·HW, O·k²] = xᵀ [N·HW, C] · W [C, O·k²]
@@ -430,19 +519,38 @@ impl CustomOp2 for ConvTranspose2d {
         Ok((CpuStorage::F32(y), Shape::from((n, o, ho, wo))))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let gy = gy.contiguous()?;
         let (n, c, h, wd) = x.dims4()?;
         let (_, o, k, _) = w.dims4()?;
         let (_, _, ho, wo) = gy.dims4()?;
-        let g = Geom { c: o, h: ho, w: wo, k, s: self.stride, p: self.padding, gh: h, gw: wd };
+        let g = Geom {
+            c: o,
+            h: ho,
+            w: wo,
+            k,
+            s: self.stride,
+            p: self.padding,
+            gh: h,
+            gw: wd,
+        };
         let np = n * g.pixels();
         let (gx, gw) = with_f32(&gy, "conv_transpose2d grad", |gy| {
             // im2col(gy) once for both gradients.
             let cols = im2col_batch(gy, n, &g);
             // gxᵀ [N·HW, C] = cols · Wᵀ
             let gx = with_f32(w, "conv_transpose2d weight", |w| {
-                Ok(transpose_batch(&matmul(Mat::n(&cols, np, g.patch()), Mat::t(w, c, g.patch())), g.pixels(), c))
+                Ok(transpose_batch(
+                    &matmul(Mat::n(&cols, np, g.patch()), Mat::t(w, c, g.patch())),
+                    g.pixels(),
+                    c,
+                ))
             })?;
             // gW [C, O·k²] = (xᵀ)ᵀ [C, N·HW] · cols
             let gw = with_f32(x, "conv_transpose2d input", |x| {
@@ -451,11 +559,12 @@ impl CustomOp2 for ConvTranspose2d {
             })?;
             Ok((gx, gw))
         })?;
-        Ok((Some(Tensor::from_vec(gx, (n, c, h, wd), x.device())?), Some(Tensor::from_vec(gw, (c, o, k, k), w.device())?)))
+        Ok((
+            Some(Tensor::from_vec(gx, (n, c, h, wd), x.device())?),
+            Some(Tensor::from_vec(gw, (c, o, k, k), w.device())?),
+        ))
     }
 }
-
-
 
 /// `relu(x + b)` (or `x + b` when `relu` is false) with `b [C]` broadcast over `[N, C, H, W]`.
 #[derive(Debug, Clone, Copy)]
@@ -468,7 +577,13 @@ impl CustomOp2 for BiasAct {
         "ipose-bias-act"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1, "bias input")?;
         let b = f32_slice(s2, l2, "bias")?;
         let (_, c, h, w) = dims4(l1, "bias input")?;
@@ -490,9 +605,19 @@ impl CustomOp2 for BiasAct {
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
-    fn bwd(&self, _x: &Tensor, _b: &Tensor, res: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let gy = gy.contiguous()?;
-        let gx = if self.relu { gy.apply_op2_no_bwd(res, &ReluMask)? } else { gy };
+        let gx = if self.relu {
+            gy.apply_op2_no_bwd(res, &ReluMask)?
+        } else {
+            gy
+        };
         let gb = gx.apply_op1_no_bwd(&ChannelSum)?;
         Ok((Some(gx), Some(gb)))
     }
@@ -518,7 +643,10 @@ impl candle_core::CustomOp1 for ChannelSum {
                 *o += x[base..base + hw].iter().map(|&v| v as f64).sum::<f64>();
             }
         }
-        Ok((CpuStorage::F32(out.into_iter().map(|v| v as f32).collect()), Shape::from(c)))
+        Ok((
+            CpuStorage::F32(out.into_iter().map(|v| v as f32).collect()),
+            Shape::from(c),
+        ))
     }
 }
 
@@ -530,27 +658,40 @@ impl CustomOp2 for ReluMask {
         "ipose-relu-mask"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let g = f32_slice(s1, l1, "relu grad")?;
         let y = f32_slice(s2, l2, "relu output")?;
-        let out: Vec<f32> = g.iter().zip(y).map(|(g, y)| if *y > 0.0 { *g } else { 0.0 }).collect();
+        let out: Vec<f32> = g
+            .iter()
+            .zip(y)
+            .map(|(g, y)| if *y > 0.0 { *g } else { 0.0 })
+            .collect();
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
 
 /// Convolution with the fast op (inputs made contiguous).
 pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&w.contiguous()?, Conv2d { stride, padding })
+    x.contiguous()?
+        .apply_op2(&w.contiguous()?, Conv2d { stride, padding })
 }
 
 /// Transposed convolution with the fast op.
 pub fn conv_transpose2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&w.contiguous()?, ConvTranspose2d { stride, padding })
+    x.contiguous()?
+        .apply_op2(&w.contiguous()?, ConvTranspose2d { stride, padding })
 }
 
 /// Fused per-channel bias and optional ReLU.
 pub fn bias_act(x: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&b.contiguous()?, BiasAct { relu })
+    x.contiguous()?
+        .apply_op2(&b.contiguous()?, BiasAct { relu })
 }
 
 fn im2col_batch(x: &[f32], n: usize, g: &Geom) -> Vec<f32> {
@@ -569,7 +710,13 @@ fn matmul(a: Mat, b: Mat) -> Vec<f32> {
         let t = std::time::Instant::now();
         let r = matmul_inner(a, b);
         let dt = t.elapsed().as_secs_f64();
-        eprintln!("gemm m={m} n={n} k={k} ta={} tb={} {:.2} ms {:.1} GFLOP/s", a.t, b.t, dt * 1e3, 2.0 * (m * n * k) as f64 / dt / 1e9);
+        eprintln!(
+            "gemm m={m} n={n} k={k} ta={} tb={} {:.2} ms {:.1} GFLOP/s",
+            a.t,
+            b.t,
+            dt * 1e3,
+            2.0 * (m * n * k) as f64 / dt / 1e9
+        );
         return r;
     }
     timed("gemm", || matmul_inner(a, b))

@@ -33,7 +33,13 @@ pub struct SegNetConfig {
 
 impl Default for SegNetConfig {
     fn default() -> Self {
-        Self { input_width: 256, input_height: 192, channels: vec![16, 32, 64, 64], roi_size: 14, mask_size: 28 }
+        Self {
+            input_width: 256,
+            input_height: 192,
+            channels: vec![16, 32, 64, 64],
+            roi_size: 14,
+            mask_size: 28,
+        }
     }
 }
 
@@ -42,8 +48,14 @@ impl SegNetConfig {
         if self.channels.len() != 4 || self.channels.iter().any(|&c| c == 0) {
             return Err("seg net.channels needs 4 positive widths".into());
         }
-        if self.input_width % STRIDE != 0 || self.input_height % STRIDE != 0 || self.input_width == 0 || self.input_height == 0 {
-            return Err(format!("seg net input size must be a positive multiple of {STRIDE}"));
+        if self.input_width % STRIDE != 0
+            || self.input_height % STRIDE != 0
+            || self.input_width == 0
+            || self.input_height == 0
+        {
+            return Err(format!(
+                "seg net input size must be a positive multiple of {STRIDE}"
+            ));
         }
         if self.mask_size != 2 * self.roi_size {
             return Err("mask_size must be twice roi_size".into());
@@ -73,7 +85,11 @@ impl SegNetConfig {
         conv("mask1", c[3], c[3], 3);
         v.push(("mask2.weight".into(), vec![c[3], c[3] / 2, 4, 4], c[3] * 4));
         v.push(("mask2.bias".into(), vec![c[3] / 2], c[3] * 4));
-        v.push(("mask3.weight".into(), vec![classes, c[3] / 2, 1, 1], c[3] / 2));
+        v.push((
+            "mask3.weight".into(),
+            vec![classes, c[3] / 2, 1, 1],
+            c[3] / 2,
+        ));
         v.push(("mask3.bias".into(), vec![classes], c[3] / 2));
         v
     }
@@ -97,7 +113,10 @@ pub fn init_varmap(cfg: &SegNetConfig, classes: usize, seed: u64) -> Result<VarM
                 let b = (6.0 / fan.max(1) as f64).sqrt() as f32;
                 (0..n).map(|_| rng.random_range(-b..b)).collect()
             };
-            data.insert(name, Var::from_tensor(&Tensor::from_vec(vals, shape.as_slice(), &Device::Cpu)?)?);
+            data.insert(
+                name,
+                Var::from_tensor(&Tensor::from_vec(vals, shape.as_slice(), &Device::Cpu)?)?,
+            );
         }
     }
     Ok(vm)
@@ -133,14 +152,25 @@ impl SegNet {
         let specs = cfg.param_specs(classes);
         for (name, shape, _) in &specs {
             if let Some(base) = name.strip_suffix(".weight") {
-                let bshape = &specs.iter().find(|(n, _, _)| *n == format!("{base}.bias")).unwrap().1;
+                let bshape = &specs
+                    .iter()
+                    .find(|(n, _, _)| *n == format!("{base}.bias"))
+                    .unwrap()
+                    .1;
                 l.insert(
                     base.to_string(),
-                    Layer { w: vb.get(shape.as_slice(), name)?, b: vb.get(bshape.as_slice(), &format!("{base}.bias"))? },
+                    Layer {
+                        w: vb.get(shape.as_slice(), name)?,
+                        b: vb.get(bshape.as_slice(), &format!("{base}.bias"))?,
+                    },
                 );
             }
         }
-        Ok(Self { cfg: cfg.clone(), classes, l })
+        Ok(Self {
+            cfg: cfg.clone(),
+            classes,
+            l,
+        })
     }
 
     fn conv(&self, x: &Tensor, name: &str, stride: usize, relu: bool) -> Result<Tensor> {
@@ -175,7 +205,11 @@ impl SegNet {
 }
 
 pub fn build(cfg: &SegNetConfig, classes: usize, vm: &VarMap) -> Result<SegNet> {
-    SegNet::new(cfg, classes, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu))
+    SegNet::new(
+        cfg,
+        classes,
+        VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu),
+    )
 }
 
 /// A ground-truth instance at network input resolution.
@@ -195,7 +229,12 @@ pub fn bce_with_logits(x: &Tensor, t: &Tensor) -> Result<Tensor> {
 }
 
 /// Losses of one batch: (heatmap focal, size + offset L1, mask BCE).
-pub fn losses(net: &SegNet, x: &Tensor, targets: &[Vec<SegTarget>], rng: &mut StdRng) -> Result<(Tensor, Tensor, Tensor)> {
+pub fn losses(
+    net: &SegNet,
+    x: &Tensor,
+    targets: &[Vec<SegTarget>],
+    rng: &mut StdRng,
+) -> Result<(Tensor, Tensor, Tensor)> {
     let out = net.dense(x)?;
     let (n, c, hf, wf) = out.heat.dims4()?;
     let cells = hf * wf;
@@ -206,14 +245,23 @@ pub fn losses(net: &SegNet, x: &Tensor, targets: &[Vec<SegTarget>], rng: &mut St
     let mut off_t = Vec::new();
     for (bi, ts) in targets.iter().enumerate() {
         for t in ts {
-            let (x0, y0, x1, y1) = (t.bbox[0] / STRIDE as f32, t.bbox[1] / STRIDE as f32, t.bbox[2] / STRIDE as f32, t.bbox[3] / STRIDE as f32);
+            let (x0, y0, x1, y1) = (
+                t.bbox[0] / STRIDE as f32,
+                t.bbox[1] / STRIDE as f32,
+                t.bbox[2] / STRIDE as f32,
+                t.bbox[3] / STRIDE as f32,
+            );
             let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-            let (ix, iy) = ((cx.floor() as usize).min(wf - 1), (cy.floor() as usize).min(hf - 1));
+            let (ix, iy) = (
+                (cx.floor() as usize).min(wf - 1),
+                (cy.floor() as usize).min(hf - 1),
+            );
             let sigma = ((x1 - x0).min(y1 - y0) / 6.0).max(0.7);
             let plane = &mut heat_t[(bi * c + t.class) * cells..(bi * c + t.class + 1) * cells];
             for yy in 0..hf {
                 for xx in 0..wf {
-                    let d2 = ((xx as f32 - ix as f32).powi(2) + (yy as f32 - iy as f32).powi(2)) / (2.0 * sigma * sigma);
+                    let d2 = ((xx as f32 - ix as f32).powi(2) + (yy as f32 - iy as f32).powi(2))
+                        / (2.0 * sigma * sigma);
                     let v = (-d2).exp();
                     let cell = &mut plane[yy * wf + xx];
                     *cell = cell.max(v);
@@ -241,9 +289,23 @@ pub fn losses(net: &SegNet, x: &Tensor, targets: &[Vec<SegTarget>], rng: &mut St
     } else {
         let k = centre_idx.len();
         let ids = Tensor::from_vec(centre_idx.clone(), k, dev)?;
-        let gather = |t: &Tensor| -> Result<Tensor> { t.permute((1, 0, 2, 3))?.reshape((2, n * cells))?.index_select(&ids, 1) };
-        let st = Tensor::from_vec(size_t.iter().flat_map(|v| *v).collect::<Vec<f32>>(), (k, 2), dev)?.t()?;
-        let ot = Tensor::from_vec(off_t.iter().flat_map(|v| *v).collect::<Vec<f32>>(), (k, 2), dev)?.t()?;
+        let gather = |t: &Tensor| -> Result<Tensor> {
+            t.permute((1, 0, 2, 3))?
+                .reshape((2, n * cells))?
+                .index_select(&ids, 1)
+        };
+        let st = Tensor::from_vec(
+            size_t.iter().flat_map(|v| *v).collect::<Vec<f32>>(),
+            (k, 2),
+            dev,
+        )?
+        .t()?;
+        let ot = Tensor::from_vec(
+            off_t.iter().flat_map(|v| *v).collect::<Vec<f32>>(),
+            (k, 2),
+            dev,
+        )?
+        .t()?;
         let ls = (gather(&out.size)? - st)?.abs()?.mean_all()?;
         let lo = (gather(&out.offset)? - ot)?.abs()?.mean_all()?;
         (ls + lo)?
@@ -262,20 +324,31 @@ pub fn losses(net: &SegNet, x: &Tensor, targets: &[Vec<SegTarget>], rng: &mut St
         for (ri, t) in ts.iter().enumerate() {
             let (w, h) = (t.bbox[2] - t.bbox[0], t.bbox[3] - t.bbox[1]);
             let j = |r: &mut StdRng, s: f32| r.random_range(-0.08f32..0.08) * s;
-            let b = [t.bbox[0] + j(rng, w), t.bbox[1] + j(rng, h), t.bbox[2] + j(rng, w), t.bbox[3] + j(rng, h)];
+            let b = [
+                t.bbox[0] + j(rng, w),
+                t.bbox[1] + j(rng, h),
+                t.bbox[2] + j(rng, w),
+                t.bbox[3] + j(rng, h),
+            ];
             boxes.push(b.map(|v| v / STRIDE as f32));
             for yy in 0..ms {
                 for xx in 0..ms {
                     let px = (b[0] + (xx as f32 + 0.5) * (b[2] - b[0]) / ms as f32).round();
                     let py = (b[1] + (yy as f32 + 0.5) * (b[3] - b[1]) / ms as f32).round();
                     let inside = px >= 0.0 && py >= 0.0 && (px as usize) < iw && (py as usize) < ih;
-                    mt.push(if inside && t.mask[py as usize * iw + px as usize] { 1f32 } else { 0.0 });
+                    mt.push(if inside && t.mask[py as usize * iw + px as usize] {
+                        1f32
+                    } else {
+                        0.0
+                    });
                 }
             }
             sel.push((ri * c + t.class) as u32);
         }
         let r = boxes.len();
-        let logits = net.masks(&out.features, bi, &boxes)?.reshape((r * c, ms * ms))?;
+        let logits = net
+            .masks(&out.features, bi, &boxes)?
+            .reshape((r * c, ms * ms))?;
         let picked = logits.index_select(&Tensor::from_vec(sel, r, dev)?, 0)?;
         let tgt = Tensor::from_vec(mt, (r, ms * ms), dev)?;
         mask_losses.push(bce_with_logits(&picked, &tgt)?.mean_all()?);
@@ -302,9 +375,20 @@ pub struct Instance {
 
 /// Decodes detections for image `n` of a batch; masks pasted at `full_w × full_h`.
 #[allow(clippy::too_many_arguments)]
-pub fn detect(net: &SegNet, out: &SegOutputs, n: usize, full_w: u32, full_h: u32, score_thr: f32, nms_iou: f32, max_det: usize) -> Result<Vec<Instance>> {
+pub fn detect(
+    net: &SegNet,
+    out: &SegOutputs,
+    n: usize,
+    full_w: u32,
+    full_h: u32,
+    score_thr: f32,
+    nms_iou: f32,
+    max_det: usize,
+) -> Result<Vec<Instance>> {
     let (_, c, hf, wf) = out.heat.dims4()?;
-    let heat = candle_nn::ops::sigmoid(&out.heat.get(n)?)?.flatten_all()?.to_vec1::<f32>()?;
+    let heat = candle_nn::ops::sigmoid(&out.heat.get(n)?)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     let size = out.size.get(n)?.flatten_all()?.to_vec1::<f32>()?;
     let off = out.offset.get(n)?.flatten_all()?.to_vec1::<f32>()?;
     let cells = hf * wf;
@@ -323,7 +407,13 @@ pub fn detect(net: &SegNet, out: &SegOutputs, n: usize, full_w: u32, full_h: u32
                 for dy in -1i64..=1 {
                     for dx in -1i64..=1 {
                         let (xx, yy) = (x as i64 + dx, y as i64 + dy);
-                        if (dx != 0 || dy != 0) && xx >= 0 && yy >= 0 && (xx as usize) < wf && (yy as usize) < hf && plane[yy as usize * wf + xx as usize] > v {
+                        if (dx != 0 || dy != 0)
+                            && xx >= 0
+                            && yy >= 0
+                            && (xx as usize) < wf
+                            && (yy as usize) < hf
+                            && plane[yy as usize * wf + xx as usize] > v
+                        {
                             peak = false;
                         }
                     }
@@ -333,7 +423,10 @@ pub fn detect(net: &SegNet, out: &SegOutputs, n: usize, full_w: u32, full_h: u32
                 }
                 let i = y * wf + x;
                 let (cx, cy) = (x as f32 + off[i], y as f32 + off[cells + i]);
-                let (w, h) = (size[i].clamp(-3.0, 5.0).exp(), size[cells + i].clamp(-3.0, 5.0).exp());
+                let (w, h) = (
+                    size[i].clamp(-3.0, 5.0).exp(),
+                    size[cells + i].clamp(-3.0, 5.0).exp(),
+                );
                 boxes.push([cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0]);
                 scores.push(v);
                 classes.push(cl);
@@ -348,19 +441,29 @@ pub fn detect(net: &SegNet, out: &SegOutputs, n: usize, full_w: u32, full_h: u32
     let kb: Vec<RoiBox> = keep.iter().map(|&i| boxes[i]).collect();
     let logits = net.masks(&out.features, n, &kb)?;
     let ms = net.cfg.mask_size;
-    let probs = candle_nn::ops::sigmoid(&logits)?.flatten_all()?.to_vec1::<f32>()?;
+    let probs = candle_nn::ops::sigmoid(&logits)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     let sx = full_w as f32 / net.cfg.input_width as f32;
     let sy = full_h as f32 / net.cfg.input_height as f32;
     let mut res = Vec::new();
     for (r, &i) in keep.iter().enumerate() {
         let fb = boxes[i];
         // Feature cells → input pixels → image pixels.
-        let bb = [fb[0] * STRIDE as f32 * sx, fb[1] * STRIDE as f32 * sy, fb[2] * STRIDE as f32 * sx, fb[3] * STRIDE as f32 * sy];
+        let bb = [
+            fb[0] * STRIDE as f32 * sx,
+            fb[1] * STRIDE as f32 * sy,
+            fb[2] * STRIDE as f32 * sx,
+            fb[3] * STRIDE as f32 * sy,
+        ];
         let m = &probs[(r * c + classes[i]) * ms * ms..(r * c + classes[i] + 1) * ms * ms];
         let mut mask = vec![false; (full_w * full_h) as usize];
         let (bw, bh) = ((bb[2] - bb[0]).max(1e-3), (bb[3] - bb[1]).max(1e-3));
         let (x0, y0) = (bb[0].floor().max(0.0) as u32, bb[1].floor().max(0.0) as u32);
-        let (x1, y1) = ((bb[2].ceil().max(0.0) as u32).min(full_w), (bb[3].ceil().max(0.0) as u32).min(full_h));
+        let (x1, y1) = (
+            (bb[2].ceil().max(0.0) as u32).min(full_w),
+            (bb[3].ceil().max(0.0) as u32).min(full_h),
+        );
         let mut count = 0;
         for y in y0..y1 {
             for x in x0..x1 {
@@ -370,14 +473,21 @@ pub fn detect(net: &SegNet, out: &SegOutputs, n: usize, full_w: u32, full_h: u32
                 let (u0, v0) = (u.floor() as usize, v.floor() as usize);
                 let (u1, v1) = ((u0 + 1).min(ms - 1), (v0 + 1).min(ms - 1));
                 let (fu, fv) = (u - u0 as f32, v - v0 as f32);
-                let p = (m[v0 * ms + u0] * (1.0 - fu) + m[v0 * ms + u1] * fu) * (1.0 - fv) + (m[v1 * ms + u0] * (1.0 - fu) + m[v1 * ms + u1] * fu) * fv;
+                let p = (m[v0 * ms + u0] * (1.0 - fu) + m[v0 * ms + u1] * fu) * (1.0 - fv)
+                    + (m[v1 * ms + u0] * (1.0 - fu) + m[v1 * ms + u1] * fu) * fv;
                 if p > 0.5 {
                     mask[(y * full_w + x) as usize] = true;
                     count += 1;
                 }
             }
         }
-        res.push(Instance { class: classes[i], score: scores[i], bbox: bb, mask, mask_pixels: count });
+        res.push(Instance {
+            class: classes[i],
+            score: scores[i],
+            bbox: bb,
+            mask,
+            mask_pixels: count,
+        });
     }
     Ok(res)
 }

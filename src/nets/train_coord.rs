@@ -98,7 +98,10 @@ pub struct CoordSample {
 
 /// Symmetry transforms used by the loss (identity first).
 pub fn loss_symmetries(model: &ObjectModel) -> Result<Vec<Pose>> {
-    let all = model.info.symmetry_transforms().map_err(|e| anyhow::anyhow!("object {}: {e}", model.name))?;
+    let all = model
+        .info
+        .symmetry_transforms()
+        .map_err(|e| anyhow::anyhow!("object {}: {e}", model.name))?;
     if all.len() <= MAX_LOSS_SYMMETRIES {
         return Ok(all);
     }
@@ -108,7 +111,11 @@ pub fn loss_symmetries(model: &ObjectModel) -> Result<Vec<Pose>> {
 
 /// Splits the instances of one object into training and validation (the last
 /// `val_fraction` of each scene's images).
-pub fn split_instances(ds: &BopDataset, insts: &[InstanceRef], val_fraction: f64) -> (Vec<InstanceRef>, Vec<InstanceRef>) {
+pub fn split_instances(
+    ds: &BopDataset,
+    insts: &[InstanceRef],
+    val_fraction: f64,
+) -> (Vec<InstanceRef>, Vec<InstanceRef>) {
     let (mut tr, mut va) = (Vec::new(), Vec::new());
     for i in insts {
         let ids = ds.scenes[i.scene].image_ids();
@@ -137,14 +144,28 @@ pub struct PoolSpec<'a> {
 }
 
 /// Prepares `n` crops cycling over `insts`, each augmented with probability `aug_prob`.
-pub fn build_pool(spec: &PoolSpec, insts: &[InstanceRef], n: usize, aug_prob: f64, seed: u64) -> Result<Vec<CoordSample>> {
+pub fn build_pool(
+    spec: &PoolSpec,
+    insts: &[InstanceRef],
+    n: usize,
+    aug_prob: f64,
+    seed: u64,
+) -> Result<Vec<CoordSample>> {
     let mut rng = StdRng::seed_from_u64(seed);
     let mut r = Renderer::new();
     let mut out = Vec::with_capacity(n);
-    let usable: Vec<&InstanceRef> =
-        insts.iter().filter(|i| i.px_count_all == 0 || (i.px_count_all as f64 * i.visib_fract) as usize >= MIN_VISIBLE_PIXELS).collect();
+    let usable: Vec<&InstanceRef> = insts
+        .iter()
+        .filter(|i| {
+            i.px_count_all == 0
+                || (i.px_count_all as f64 * i.visib_fract) as usize >= MIN_VISIBLE_PIXELS
+        })
+        .collect();
     if usable.is_empty() {
-        bail!("no instance of '{}' with at least {MIN_VISIBLE_PIXELS} visible pixels", spec.model.name);
+        bail!(
+            "no instance of '{}' with at least {MIN_VISIBLE_PIXELS} visible pixels",
+            spec.model.name
+        );
     }
     let params = OcclusionParams::default();
     let mut k = 0usize;
@@ -154,16 +175,30 @@ pub fn build_pool(spec: &PoolSpec, insts: &[InstanceRef], n: usize, aug_prob: f6
         k += 1;
         let mut s = load_instance(spec.ds, inst)?;
         if aug_prob > 0.0 && rng.random::<f64>() < aug_prob {
-            occlude(&mut s, inst, spec.ds, spec.index, spec.models, &params, &mut r, &mut rng)?;
+            occlude(
+                &mut s,
+                inst,
+                spec.ds,
+                spec.index,
+                spec.models,
+                &params,
+                &mut r,
+                &mut rng,
+            )?;
         }
         if s.mask_visib.count() < MIN_VISIBLE_PIXELS {
             misses += 1;
             if misses > 10 * n + 100 {
-                bail!("could not prepare crops of '{}': masks too small", spec.model.name);
+                bail!(
+                    "could not prepare crops of '{}': masks too small",
+                    spec.model.name
+                );
             }
             continue;
         }
-        let Some(win) = CropWindow::from_mask(&s.mask_visib, spec.padding) else { continue };
+        let Some(win) = CropWindow::from_mask(&s.mask_visib, spec.padding) else {
+            continue;
+        };
         let input = make_input(
             &s.frame.rgb,
             s.frame.depth.as_deref(),
@@ -178,22 +213,41 @@ pub fn build_pool(spec: &PoolSpec, insts: &[InstanceRef], n: usize, aug_prob: f6
         let mut mask = Vec::new();
         for sym in spec.syms {
             let inv = sym.inverse();
-            let c: Vec<((u32, u32), Point3<f64>)> = coords.iter().map(|&(px, p)| (px, inv * p)).collect();
+            let c: Vec<((u32, u32), Point3<f64>)> =
+                coords.iter().map(|&(px, p)| (px, inv * p)).collect();
             let (t, m) = make_target(&c, &win, spec.size, &spec.norm);
             targets.extend(t);
             mask = m;
         }
-        out.push(CoordSample { input, targets, mask });
+        out.push(CoordSample {
+            input,
+            targets,
+            mask,
+        });
     }
     Ok(out)
 }
 
 /// Stacks samples into `(input [B,C,S,S], targets [B,K,3,S,S], mask [B,1,S,S])`.
-pub fn batch_tensors(samples: &[&CoordSample], c: usize, k: usize, s: usize) -> Result<(Tensor, Tensor, Tensor)> {
+pub fn batch_tensors(
+    samples: &[&CoordSample],
+    c: usize,
+    k: usize,
+    s: usize,
+) -> Result<(Tensor, Tensor, Tensor)> {
     let b = samples.len();
-    let inp: Vec<f32> = samples.iter().flat_map(|x| x.input.iter().cloned()).collect();
-    let tgt: Vec<f32> = samples.iter().flat_map(|x| x.targets.iter().cloned()).collect();
-    let msk: Vec<f32> = samples.iter().flat_map(|x| x.mask.iter().cloned()).collect();
+    let inp: Vec<f32> = samples
+        .iter()
+        .flat_map(|x| x.input.iter().cloned())
+        .collect();
+    let tgt: Vec<f32> = samples
+        .iter()
+        .flat_map(|x| x.targets.iter().cloned())
+        .collect();
+    let msk: Vec<f32> = samples
+        .iter()
+        .flat_map(|x| x.mask.iter().cloned())
+        .collect();
     Ok((
         Tensor::from_vec(inp, (b, c, s, s), &Device::Cpu)?,
         Tensor::from_vec(tgt, (b, k, 3, s, s), &Device::Cpu)?,
@@ -203,7 +257,13 @@ pub fn batch_tensors(samples: &[&CoordSample], c: usize, k: usize, s: usize) -> 
 
 /// Inlier rate (share of mask pixels within [`INLIER_MM`]) of predictions `[B,3,S,S]`
 /// against the best symmetric target per sample.
-pub fn inlier_rate(pred: &Tensor, samples: &[&CoordSample], norm: &CoordNorm, k: usize, s: usize) -> Result<(usize, usize)> {
+pub fn inlier_rate(
+    pred: &Tensor,
+    samples: &[&CoordSample],
+    norm: &CoordNorm,
+    k: usize,
+    s: usize,
+) -> Result<(usize, usize)> {
     let p = pred.flatten_all()?.to_vec1::<f32>()?;
     let plane = s * s;
     let (mut inl, mut tot) = (0usize, 0usize);
@@ -246,9 +306,17 @@ pub struct CoordCheckpointMeta {
 }
 
 /// Checkpoint file paths for an object and modality under `dir`.
-pub fn checkpoint_paths(dir: &Path, object: &str, modality: Modality) -> (PathBuf, PathBuf, PathBuf) {
+pub fn checkpoint_paths(
+    dir: &Path,
+    object: &str,
+    modality: Modality,
+) -> (PathBuf, PathBuf, PathBuf) {
     let base = format!("{object}_{}", modality.name());
-    (dir.join(format!("{base}.safetensors")), dir.join(format!("{base}.json")), dir.join(format!("{base}.optim.safetensors")))
+    (
+        dir.join(format!("{base}.safetensors")),
+        dir.join(format!("{base}.json")),
+        dir.join(format!("{base}.optim.safetensors")),
+    )
 }
 
 /// A trainer for one object and modality.
@@ -276,10 +344,23 @@ impl CoordTrainer {
         let in_ch = modality.channels();
         let varmap = init_varmap(&cfg.net, in_ch, seed)?;
         let net = build(&cfg.net, in_ch, &varmap)?;
-        let vars: Vec<(String, candle_core::Var)> =
-            varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let vars: Vec<(String, candle_core::Var)> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
         let t = &cfg.train;
-        let adam = Adam::new(vars, AdamParams { lr: t.lr, beta1: t.beta1, beta2: t.beta2, eps: t.eps });
+        let adam = Adam::new(
+            vars,
+            AdamParams {
+                lr: t.lr,
+                beta1: t.beta1,
+                beta2: t.beta2,
+                eps: t.eps,
+            },
+        );
         let meta = CoordCheckpointMeta {
             object: model.name.clone(),
             obj_id: model.id,
@@ -291,13 +372,25 @@ impl CoordTrainer {
             seed,
             history: Vec::new(),
         };
-        Ok(Self { meta, varmap, net, adam, pool, val, k })
+        Ok(Self {
+            meta,
+            varmap,
+            net,
+            adam,
+            pool,
+            val,
+            k,
+        })
     }
 
     /// Batch indices of step `t`: a function of the seed and the step only (exact resume).
     pub fn batch_indices(&self, t: u64) -> Vec<usize> {
-        let mut rng = StdRng::seed_from_u64(self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xC0FFEE);
-        (0..self.meta.config.train.batch_size).map(|_| rng.random_range(0..self.pool.len())).collect()
+        let mut rng = StdRng::seed_from_u64(
+            self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xC0FFEE,
+        );
+        (0..self.meta.config.train.batch_size)
+            .map(|_| rng.random_range(0..self.pool.len()))
+            .collect()
     }
 
     /// One optimisation step; returns the loss.
@@ -357,9 +450,14 @@ impl CoordTrainer {
         )
         .with_context(|| format!("parsing {}", j.display()))?;
         if meta.config.net != self.meta.config.net {
-            bail!("{}: the checkpoint's network config differs from the current one", j.display());
+            bail!(
+                "{}: the checkpoint's network config differs from the current one",
+                j.display()
+            );
         }
-        self.varmap.load(&w).with_context(|| format!("loading {}", w.display()))?;
+        self.varmap
+            .load(&w)
+            .with_context(|| format!("loading {}", w.display()))?;
         self.adam.load(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;
@@ -383,16 +481,24 @@ impl CoordPredictor {
         )
         .with_context(|| format!("parsing {}", j.display()))?;
         let mut vm = init_varmap(&meta.config.net, modality.channels(), 0)?;
-        vm.load(&w).with_context(|| format!("loading {}", w.display()))?;
+        vm.load(&w)
+            .with_context(|| format!("loading {}", w.display()))?;
         let net = build(&meta.config.net, modality.channels(), &vm)?;
-        Ok(Self { meta, net, _varmap: vm })
+        Ok(Self {
+            meta,
+            net,
+            _varmap: vm,
+        })
     }
 
     /// Predicts normalised coordinates `[B,3,S,S]` for inputs `[B,C,S,S]`; NaNs are an error.
     pub fn predict(&self, x: &Tensor) -> Result<Vec<f32>> {
         let v = self.net.forward(x)?.flatten_all()?.to_vec1::<f32>()?;
         if v.iter().any(|f| !f.is_finite()) {
-            bail!("coordinate network '{}' produced non-finite values", self.meta.object);
+            bail!(
+                "coordinate network '{}' produced non-finite values",
+                self.meta.object
+            );
         }
         Ok(v)
     }
@@ -408,7 +514,11 @@ pub fn prepare_pools(
     seed: u64,
 ) -> Result<(Vec<CoordSample>, Vec<CoordSample>, usize)> {
     let index = index_instances(ds, models);
-    let mine: Vec<InstanceRef> = index.iter().filter(|i| i.obj_id == model.id).cloned().collect();
+    let mine: Vec<InstanceRef> = index
+        .iter()
+        .filter(|i| i.obj_id == model.id)
+        .cloned()
+        .collect();
     if mine.is_empty() {
         bail!("no instances of '{}' in {}", model.name, ds.root.display());
     }
@@ -425,8 +535,22 @@ pub fn prepare_pools(
         syms: &syms,
         norm: CoordNorm::of(model),
     };
-    let prob = if cfg.train.augment { cfg.train.augment_prob } else { 0.0 };
-    let pool = build_pool(&spec, if tr.is_empty() { &mine } else { &tr }, cfg.train.pool_size, prob, seed)?;
-    let val = if va.is_empty() { Vec::new() } else { build_pool(&spec, &va, cfg.train.val_size.min(va.len()), 0.0, seed ^ 1)? };
+    let prob = if cfg.train.augment {
+        cfg.train.augment_prob
+    } else {
+        0.0
+    };
+    let pool = build_pool(
+        &spec,
+        if tr.is_empty() { &mine } else { &tr },
+        cfg.train.pool_size,
+        prob,
+        seed,
+    )?;
+    let val = if va.is_empty() {
+        Vec::new()
+    } else {
+        build_pool(&spec, &va, cfg.train.val_size.min(va.len()), 0.0, seed ^ 1)?
+    };
     Ok((pool, val, syms.len()))
 }

@@ -12,7 +12,9 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamParams};
-use super::segnet::{build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget};
+use super::segnet::{
+    build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget,
+};
 use crate::data::augment::{paste_on_background, Cutout};
 use crate::data::bop::{BopDataset, Mask};
 use crate::data::synth::procedural_texture;
@@ -121,11 +123,20 @@ fn target_of(mask: &Mask, class: usize, w: usize, h: usize) -> Option<SegTarget>
             }
         }
     }
-    (x1 > x0).then_some(SegTarget { class, bbox: [x0, y0, x1, y1], mask: m })
+    (x1 > x0).then_some(SegTarget {
+        class,
+        bbox: [x0, y0, x1, y1],
+        mask: m,
+    })
 }
 
 /// Prepares the training pool and validation images of a dataset.
-pub fn prepare(ds: &BopDataset, obj_ids: &[u32], cfg: &SegConfig, seed: u64) -> Result<(Vec<SegSample>, Vec<SegVal>)> {
+pub fn prepare(
+    ds: &BopDataset,
+    obj_ids: &[u32],
+    cfg: &SegConfig,
+    seed: u64,
+) -> Result<(Vec<SegSample>, Vec<SegVal>)> {
     let (w, h) = (cfg.net.input_width, cfg.net.input_height);
     let mut rng = StdRng::seed_from_u64(seed);
     let mut train = Vec::new();
@@ -135,7 +146,8 @@ pub fn prepare(ds: &BopDataset, obj_ids: &[u32], cfg: &SegConfig, seed: u64) -> 
         let ids = s.image_ids();
         let cut = ((ids.len() as f64) * (1.0 - cfg.train.val_fraction)).ceil() as usize;
         for (pos, &im) in ids.iter().enumerate() {
-            let is_val = pos >= cut.min(ids.len().saturating_sub(1)).max(1) && cfg.train.val_fraction > 0.0;
+            let is_val =
+                pos >= cut.min(ids.len().saturating_sub(1)).max(1) && cfg.train.val_fraction > 0.0;
             if !is_val && train.len() >= cfg.train.pool_size {
                 continue;
             }
@@ -144,40 +156,79 @@ pub fn prepare(ds: &BopDataset, obj_ids: &[u32], cfg: &SegConfig, seed: u64) -> 
             }
             let frame = s.load_frame(im)?;
             let mut gts = Vec::new();
-            for (gi, g) in s.gt.get(&im).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
-                let Some(cls) = obj_ids.iter().position(|&o| o == g.obj_id) else { continue };
+            for (gi, g) in
+                s.gt.get(&im)
+                    .map(|v| v.as_slice())
+                    .unwrap_or(&[])
+                    .iter()
+                    .enumerate()
+            {
+                let Some(cls) = obj_ids.iter().position(|&o| o == g.obj_id) else {
+                    continue;
+                };
                 let m = s.load_mask(im, gi, true)?;
                 if m.count() < MIN_INSTANCE_PIXELS {
                     continue;
                 }
                 if !is_val && s.info(im, gi).map(|i| i.visib_fract > 0.8).unwrap_or(false) {
-                    if let Some(c) = Cutout::from_instance(&frame, &m, cls as u32, MIN_INSTANCE_PIXELS) {
+                    if let Some(c) =
+                        Cutout::from_instance(&frame, &m, cls as u32, MIN_INSTANCE_PIXELS)
+                    {
                         cutouts.push(c);
                     }
                 }
                 gts.push((cls, m));
             }
             if is_val {
-                val.push(SegVal { rgb: frame.rgb, gts });
+                val.push(SegVal {
+                    rgb: frame.rgb,
+                    gts,
+                });
             } else {
-                let targets = gts.iter().filter_map(|(c, m)| target_of(m, *c, w, h)).collect();
-                train.push(SegSample { input: image_input(&frame.rgb, w, h), targets });
+                let targets = gts
+                    .iter()
+                    .filter_map(|(c, m)| target_of(m, *c, w, h))
+                    .collect();
+                train.push(SegSample {
+                    input: image_input(&frame.rgb, w, h),
+                    targets,
+                });
             }
         }
     }
     if train.is_empty() {
         bail!("no training images in {}", ds.root.display());
     }
-    let n_paste = (train.len() as f64 * cfg.train.paste_fraction / (1.0 - cfg.train.paste_fraction).max(1e-3)).round() as usize;
-    let (fw, fh) = ds.scenes[0].load_frame(ds.scenes[0].image_ids()[0])?.rgb.dimensions();
+    let n_paste = (train.len() as f64 * cfg.train.paste_fraction
+        / (1.0 - cfg.train.paste_fraction).max(1e-3))
+    .round() as usize;
+    let (fw, fh) = ds.scenes[0]
+        .load_frame(ds.scenes[0].image_ids()[0])?
+        .rgb
+        .dimensions();
     for _ in 0..n_paste.min(4 * cfg.train.pool_size) {
         if cutouts.is_empty() {
             break;
         }
         let bg = procedural_texture(fw, fh, &mut rng);
-        let s = paste_on_background(bg, &cutouts, cfg.train.paste_objects, (0.7, 1.3), MIN_INSTANCE_PIXELS, &mut rng);
-        let targets = s.masks.iter().zip(&s.obj_ids).filter_map(|(m, &c)| target_of(m, c as usize, w, h)).collect();
-        train.push(SegSample { input: image_input(&s.rgb, w, h), targets });
+        let s = paste_on_background(
+            bg,
+            &cutouts,
+            cfg.train.paste_objects,
+            (0.7, 1.3),
+            MIN_INSTANCE_PIXELS,
+            &mut rng,
+        );
+        let targets = s
+            .masks
+            .iter()
+            .zip(&s.obj_ids)
+            .filter_map(|(m, &c)| target_of(m, c as usize, w, h))
+            .collect();
+        train.push(SegSample {
+            input: image_input(&s.rgb, w, h),
+            targets,
+        });
     }
     Ok((train, val))
 }
@@ -194,7 +245,11 @@ pub struct SegCheckpointMeta {
 }
 
 pub fn seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    (dir.join("segnet.safetensors"), dir.join("segnet.json"), dir.join("segnet.optim.safetensors"))
+    (
+        dir.join("segnet.safetensors"),
+        dir.join("segnet.json"),
+        dir.join("segnet.optim.safetensors"),
+    )
 }
 
 /// Box and mask AP@0.5 per class, and their means over classes present.
@@ -231,7 +286,16 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
                 refs.push(d);
             }
         }
-        let gts: Vec<Vec<&Mask>> = val.iter().map(|v| v.gts.iter().filter(|(k, _)| *k == c).map(|(_, m)| m).collect()).collect();
+        let gts: Vec<Vec<&Mask>> = val
+            .iter()
+            .map(|v| {
+                v.gts
+                    .iter()
+                    .filter(|(k, _)| *k == c)
+                    .map(|(_, m)| m)
+                    .collect()
+            })
+            .collect();
         let counts: Vec<usize> = gts.iter().map(|g| g.len()).collect();
         if counts.iter().sum::<usize>() == 0 {
             box_ap.push(None);
@@ -244,12 +308,22 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
             |di, gj| {
                 let d = refs[di];
                 let [x, y, w, h] = gts[dets[di].0][gj].bbox();
-                let db = [d.bbox[0] as f64, d.bbox[1] as f64, (d.bbox[2] - d.bbox[0]) as f64, (d.bbox[3] - d.bbox[1]) as f64];
+                let db = [
+                    d.bbox[0] as f64,
+                    d.bbox[1] as f64,
+                    (d.bbox[2] - d.bbox[0]) as f64,
+                    (d.bbox[3] - d.bbox[1]) as f64,
+                ];
                 crate::eval::metrics::box_iou(&db, &[x as f64, y as f64, w as f64, h as f64])
             },
             0.5,
         );
-        let m = average_precision_by(&dets, &counts, |di, gj| mask_iou(&refs[di].mask, gts[dets[di].0][gj]), 0.5);
+        let m = average_precision_by(
+            &dets,
+            &counts,
+            |di, gj| mask_iou(&refs[di].mask, gts[dets[di].0][gj]),
+            0.5,
+        );
         box_ap.push(Some(b));
         mask_ap.push(Some(m));
     }
@@ -257,7 +331,12 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
         let x: Vec<f64> = v.iter().flatten().cloned().collect();
         x.iter().sum::<f64>() / x.len().max(1) as f64
     };
-    SegMetrics { mean_box_ap50: mean(&box_ap), mean_mask_ap50: mean(&mask_ap), box_ap50: box_ap, mask_ap50: mask_ap }
+    SegMetrics {
+        mean_box_ap50: mean(&box_ap),
+        mean_mask_ap50: mean(&mask_ap),
+        box_ap50: box_ap,
+        mask_ap50: mask_ap,
+    }
 }
 
 pub struct SegTrainer {
@@ -270,26 +349,69 @@ pub struct SegTrainer {
 }
 
 impl SegTrainer {
-    pub fn new(cfg: SegConfig, obj_ids: Vec<u32>, names: Vec<String>, pool: Vec<SegSample>, val: Vec<SegVal>, seed: u64) -> Result<Self> {
+    pub fn new(
+        cfg: SegConfig,
+        obj_ids: Vec<u32>,
+        names: Vec<String>,
+        pool: Vec<SegSample>,
+        val: Vec<SegVal>,
+        seed: u64,
+    ) -> Result<Self> {
         cfg.net.validate().map_err(anyhow::Error::msg)?;
         let varmap = init_varmap(&cfg.net, obj_ids.len(), seed)?;
         let net = build(&cfg.net, obj_ids.len(), &varmap)?;
-        let vars = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        let adam = Adam::new(vars, AdamParams { lr: cfg.train.lr, ..Default::default() });
-        let meta = SegCheckpointMeta { obj_ids, names, config: cfg, step: 0, seed, history: Vec::new() };
-        Ok(Self { meta, varmap, net, adam, pool, val })
+        let vars = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        let adam = Adam::new(
+            vars,
+            AdamParams {
+                lr: cfg.train.lr,
+                ..Default::default()
+            },
+        );
+        let meta = SegCheckpointMeta {
+            obj_ids,
+            names,
+            config: cfg,
+            step: 0,
+            seed,
+            history: Vec::new(),
+        };
+        Ok(Self {
+            meta,
+            varmap,
+            net,
+            adam,
+            pool,
+            val,
+        })
     }
 
     /// One step; returns (total, focal, regression, mask) losses.
     pub fn step(&mut self) -> Result<(f64, f64, f64, f64)> {
         let t = self.meta.step;
-        let mut rng = StdRng::seed_from_u64(self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5E6);
+        let mut rng =
+            StdRng::seed_from_u64(self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5E6);
         let b = self.meta.config.train.batch_size;
-        let idx: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.pool.len())).collect();
-        let (w, h) = (self.meta.config.net.input_width, self.meta.config.net.input_height);
-        let x: Vec<f32> = idx.iter().flat_map(|&i| self.pool[i].input.iter().cloned()).collect();
+        let idx: Vec<usize> = (0..b)
+            .map(|_| rng.random_range(0..self.pool.len()))
+            .collect();
+        let (w, h) = (
+            self.meta.config.net.input_width,
+            self.meta.config.net.input_height,
+        );
+        let x: Vec<f32> = idx
+            .iter()
+            .flat_map(|&i| self.pool[i].input.iter().cloned())
+            .collect();
         let x = Tensor::from_vec(x, (b, 3, h, w), &Device::Cpu)?;
-        let targets: Vec<Vec<SegTarget>> = idx.iter().map(|&i| self.pool[i].targets.clone()).collect();
+        let targets: Vec<Vec<SegTarget>> =
+            idx.iter().map(|&i| self.pool[i].targets.clone()).collect();
         let (f, r, m) = losses(&self.net, &x, &targets, &mut rng)?;
         let tc = &self.meta.config.train;
         let total = ((&f + (&r * tc.reg_weight)?)? + (&m * tc.mask_weight)?)?;
@@ -312,7 +434,11 @@ impl SegTrainer {
         if self.val.is_empty() {
             return Ok(None);
         }
-        let preds = self.val.iter().map(|v| self.predict(&v.rgb)).collect::<Result<Vec<_>>>()?;
+        let preds = self
+            .val
+            .iter()
+            .map(|v| self.predict(&v.rgb))
+            .collect::<Result<Vec<_>>>()?;
         Ok(Some(ap50(&preds, &self.val, self.meta.obj_ids.len())))
     }
 
@@ -329,12 +455,19 @@ impl SegTrainer {
 
     pub fn resume(&mut self, dir: &Path) -> Result<()> {
         let (w, j, o) = seg_paths(dir);
-        let meta: SegCheckpointMeta = serde_json::from_str(&std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?)
-            .with_context(|| format!("parsing {}", j.display()))?;
+        let meta: SegCheckpointMeta = serde_json::from_str(
+            &std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?,
+        )
+        .with_context(|| format!("parsing {}", j.display()))?;
         if meta.config.net != self.meta.config.net || meta.obj_ids != self.meta.obj_ids {
-            bail!("{}: checkpoint network or classes differ from the current run", j.display());
+            bail!(
+                "{}: checkpoint network or classes differ from the current run",
+                j.display()
+            );
         }
-        self.varmap.load(&w).with_context(|| format!("loading {}", w.display()))?;
+        self.varmap
+            .load(&w)
+            .with_context(|| format!("loading {}", w.display()))?;
         self.adam.load(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;
@@ -348,7 +481,16 @@ pub fn predict(net: &SegNet, cfg: &SegConfig, rgb: &RgbImage) -> Result<Vec<Inst
     let x = Tensor::from_vec(image_input(rgb, w, h), (1, 3, h, w), &Device::Cpu)?;
     let out = net.dense(&x)?;
     let t = &cfg.train;
-    Ok(detect(net, &out, 0, rgb.width(), rgb.height(), t.score_threshold, t.nms_iou, t.max_detections)?)
+    Ok(detect(
+        net,
+        &out,
+        0,
+        rgb.width(),
+        rgb.height(),
+        t.score_threshold,
+        t.nms_iou,
+        t.max_detections,
+    )?)
 }
 
 /// A trained segmentation network for inference.
@@ -361,10 +503,13 @@ pub struct SegPredictor {
 impl SegPredictor {
     pub fn load(dir: &Path) -> Result<Self> {
         let (w, j, _) = seg_paths(dir);
-        let meta: SegCheckpointMeta = serde_json::from_str(&std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?)
-            .with_context(|| format!("parsing {}", j.display()))?;
+        let meta: SegCheckpointMeta = serde_json::from_str(
+            &std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?,
+        )
+        .with_context(|| format!("parsing {}", j.display()))?;
         let mut vm = init_varmap(&meta.config.net, meta.obj_ids.len(), 0)?;
-        vm.load(&w).with_context(|| format!("loading {}", w.display()))?;
+        vm.load(&w)
+            .with_context(|| format!("loading {}", w.display()))?;
         let net = build(&meta.config.net, meta.obj_ids.len(), &vm)?;
         Ok(Self { meta, net, _vm: vm })
     }

@@ -18,7 +18,9 @@ use crate::data::bop::{Frame, Mask};
 use crate::data::ObjectModel;
 use crate::geometry::pose::Pose;
 use crate::geometry::rgb_pose::{estimate_rgb_pose, RgbPoseParams};
-use crate::geometry::rgbd_pose::{estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams, RgbdStages};
+use crate::geometry::rgbd_pose::{
+    estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams, RgbdStages,
+};
 use crate::nets::coordnet::Modality;
 use crate::nets::crops::{make_input, CropWindow};
 use crate::nets::segnet::Instance;
@@ -53,9 +55,18 @@ pub enum Stages {
 impl Stages {
     pub fn rgbd(self) -> RgbdStages {
         match self {
-            Stages::Ransac => RgbdStages { icp: false, refine: false },
-            Stages::Icp => RgbdStages { icp: true, refine: false },
-            Stages::Refine => RgbdStages { icp: true, refine: true },
+            Stages::Ransac => RgbdStages {
+                icp: false,
+                refine: false,
+            },
+            Stages::Icp => RgbdStages {
+                icp: true,
+                refine: false,
+            },
+            Stages::Refine => RgbdStages {
+                icp: true,
+                refine: true,
+            },
         }
     }
     pub fn label(self) -> &'static str {
@@ -115,7 +126,12 @@ impl Variant {
     pub fn label(&self) -> String {
         match self.modality {
             Modality::Rgb => format!("RGB seg={} coords={}", self.seg.name(), self.coords.name()),
-            Modality::Rgbd => format!("RGB-D seg={} coords={} {}", self.seg.name(), self.coords.name(), self.stages.label()),
+            Modality::Rgbd => format!(
+                "RGB-D seg={} coords={} {}",
+                self.seg.name(),
+                self.coords.name(),
+                self.stages.label()
+            ),
         }
     }
 }
@@ -158,7 +174,10 @@ impl<'a> Pipeline<'a> {
     }
 
     pub fn model(&self, obj_id: u32) -> Result<&'a ObjectModel> {
-        self.models.iter().find(|m| m.id == obj_id).ok_or_else(|| anyhow!("object {obj_id} has no model"))
+        self.models
+            .iter()
+            .find(|m| m.id == obj_id)
+            .ok_or_else(|| anyhow!("object {obj_id} has no model"))
     }
 
     fn predictor(&mut self, model: &ObjectModel, modality: Modality) -> Result<&CoordPredictor> {
@@ -183,23 +202,62 @@ impl<'a> Pipeline<'a> {
         }
         let p = self.segnet.as_ref().expect("loaded");
         let dets = p.predict(&frame.rgb)?;
-        Ok(dets.into_iter().map(|d| (p.meta.obj_ids[d.class], d)).collect())
+        Ok(dets
+            .into_iter()
+            .map(|d| (p.meta.obj_ids[d.class], d))
+            .collect())
     }
 
     /// True object coordinates of `pixels` (rendered from the GT pose; `None` where the
     /// object is not drawn).
-    pub fn gt_coords(&mut self, model: &ObjectModel, gt: &Pose, frame: &Frame, pixels: &[(u32, u32)]) -> Vec<Option<Point3<f64>>> {
-        let item = [RenderItem { mesh: &model.mesh, pose: *gt, label: 1 }];
-        self.renderer.render(&item, &frame.k, &RenderOptions { cull_back_faces: model.cullable, ..Default::default() });
-        pixels.iter().map(|&(x, y)| self.renderer.xyz(&item, x, y)).collect()
+    pub fn gt_coords(
+        &mut self,
+        model: &ObjectModel,
+        gt: &Pose,
+        frame: &Frame,
+        pixels: &[(u32, u32)],
+    ) -> Vec<Option<Point3<f64>>> {
+        let item = [RenderItem {
+            mesh: &model.mesh,
+            pose: *gt,
+            label: 1,
+        }];
+        self.renderer.render(
+            &item,
+            &frame.k,
+            &RenderOptions {
+                cull_back_faces: model.cullable,
+                ..Default::default()
+            },
+        );
+        pixels
+            .iter()
+            .map(|&(x, y)| self.renderer.xyz(&item, x, y))
+            .collect()
     }
 
     /// Predicted object coordinates of the mask pixels.
-    pub fn net_coords(&mut self, model: &ObjectModel, modality: Modality, frame: &Frame, mask: &Mask, use_mask: bool) -> Result<Vec<(u32, u32, Point3<f64>)>> {
+    pub fn net_coords(
+        &mut self,
+        model: &ObjectModel,
+        modality: Modality,
+        frame: &Frame,
+        mask: &Mask,
+        use_mask: bool,
+    ) -> Result<Vec<(u32, u32, Point3<f64>)>> {
         let pred = self.predictor(model, modality)?;
         let size = pred.meta.config.net.input_size;
-        let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding).ok_or_else(|| anyhow!("empty mask"))?;
-        let input = make_input(&frame.rgb, frame.depth.as_deref(), if use_mask { Some(mask) } else { None }, &win, size, modality, model.diameter());
+        let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding)
+            .ok_or_else(|| anyhow!("empty mask"))?;
+        let input = make_input(
+            &frame.rgb,
+            frame.depth.as_deref(),
+            if use_mask { Some(mask) } else { None },
+            &win,
+            size,
+            modality,
+            model.diameter(),
+        );
         let x = Tensor::from_vec(input, (1, modality.channels(), size, size), &Device::Cpu)?;
         let out = pred.predict(&x)?;
         let plane = size * size;
@@ -218,13 +276,34 @@ impl<'a> Pipeline<'a> {
     /// Estimates the pose of one instance. `mask` is the segmentation source's mask (for
     /// `box`, the filled box); `gt` is used only by the `gt` coordinate source and the
     /// coordinate metric.
-    pub fn estimate(&mut self, frame: &Frame, obj_id: u32, mask: &Mask, gt: &Pose, visib: Option<&Mask>, v: &Variant, seed: u64) -> Estimate {
+    pub fn estimate(
+        &mut self,
+        frame: &Frame,
+        obj_id: u32,
+        mask: &Mask,
+        gt: &Pose,
+        visib: Option<&Mask>,
+        v: &Variant,
+        seed: u64,
+    ) -> Estimate {
         let t = std::time::Instant::now();
         let r = self.estimate_inner(frame, obj_id, mask, gt, visib, v, seed);
         let seconds = t.elapsed().as_secs_f64();
         match r {
-            Ok((pose, score, ci)) => Estimate { pose: Some(pose), score, seconds, coord_inliers: ci, failure: None },
-            Err(e) => Estimate { pose: None, score: 0.0, seconds, coord_inliers: None, failure: Some(format!("{e:#}")) },
+            Ok((pose, score, ci)) => Estimate {
+                pose: Some(pose),
+                score,
+                seconds,
+                coord_inliers: ci,
+                failure: None,
+            },
+            Err(e) => Estimate {
+                pose: None,
+                score: 0.0,
+                seconds,
+                coord_inliers: None,
+                failure: Some(format!("{e:#}")),
+            },
         }
     }
 
@@ -244,44 +323,73 @@ impl<'a> Pipeline<'a> {
         if pixels.len() < 4 {
             bail!("mask has {} pixels", pixels.len());
         }
-        let (px, coords, ci): (Vec<(u32, u32)>, Vec<Point3<f64>>, Option<(usize, usize)>) = match v.coords {
-            CoordSource::Gt => {
-                let c = self.gt_coords(model, gt, frame, &pixels);
-                let (p, c): (Vec<_>, Vec<_>) = pixels.iter().zip(c).filter_map(|(p, c)| c.map(|c| (*p, c))).unzip();
-                (p, c, None)
-            }
-            CoordSource::Net => {
-                let pred = self.net_coords(model, v.modality, frame, mask, v.seg != SegSource::Box)?;
-                // Coordinate metric against the truth on the visible pixels.
-                let truth_px: Vec<(u32, u32)> = pred.iter().map(|&(x, y, _)| (x, y)).collect();
-                let truth = self.gt_coords(model, gt, frame, &truth_px);
-                let (mut inl, mut tot) = (0, 0);
-                for ((x, y, p), t) in pred.iter().zip(&truth) {
-                    if let (Some(t), true) = (t, visib.map(|m| m.get(*x, *y)).unwrap_or(true)) {
-                        tot += 1;
-                        inl += ((p - t).norm() < INLIER_MM as f64) as usize;
-                    }
+        let (px, coords, ci): (Vec<(u32, u32)>, Vec<Point3<f64>>, Option<(usize, usize)>) =
+            match v.coords {
+                CoordSource::Gt => {
+                    let c = self.gt_coords(model, gt, frame, &pixels);
+                    let (p, c): (Vec<_>, Vec<_>) = pixels
+                        .iter()
+                        .zip(c)
+                        .filter_map(|(p, c)| c.map(|c| (*p, c)))
+                        .unzip();
+                    (p, c, None)
                 }
-                let (p, c) = pred.into_iter().map(|(x, y, p)| ((x, y), p)).unzip();
-                (p, c, Some((inl, tot)))
-            }
-        };
+                CoordSource::Net => {
+                    let pred =
+                        self.net_coords(model, v.modality, frame, mask, v.seg != SegSource::Box)?;
+                    // Coordinate metric against the truth on the visible pixels.
+                    let truth_px: Vec<(u32, u32)> = pred.iter().map(|&(x, y, _)| (x, y)).collect();
+                    let truth = self.gt_coords(model, gt, frame, &truth_px);
+                    let (mut inl, mut tot) = (0, 0);
+                    for ((x, y, p), t) in pred.iter().zip(&truth) {
+                        if let (Some(t), true) = (t, visib.map(|m| m.get(*x, *y)).unwrap_or(true)) {
+                            tot += 1;
+                            inl += ((p - t).norm() < INLIER_MM as f64) as usize;
+                        }
+                    }
+                    let (p, c) = pred.into_iter().map(|(x, y, p)| ((x, y), p)).unzip();
+                    (p, c, Some((inl, tot)))
+                }
+            };
         match v.modality {
             Modality::Rgb => {
-                let img: Vec<Point2<f64>> = px.iter().map(|&(x, y)| Point2::new(x as f64, y as f64)).collect();
-                let params = RgbPoseParams { seed, ..self.rgb_params };
+                let img: Vec<Point2<f64>> = px
+                    .iter()
+                    .map(|&(x, y)| Point2::new(x as f64, y as f64))
+                    .collect();
+                let params = RgbPoseParams {
+                    seed,
+                    ..self.rgb_params
+                };
                 let r = estimate_rgb_pose(&frame.k, &coords, &img, &params)?;
                 let score = r.inliers.len() as f64 / coords.len().max(1) as f64;
                 Ok((r.pose, score, ci))
             }
             Modality::Rgbd => {
-                let depth = frame.depth.as_deref().ok_or_else(|| anyhow!("RGB-D pose needs a depth image"))?;
+                let depth = frame
+                    .depth
+                    .as_deref()
+                    .ok_or_else(|| anyhow!("RGB-D pose needs a depth image"))?;
                 let models = self.models;
                 let rm = self.rgbd_models.entry(obj_id).or_insert_with(|| {
-                    RgbdModel::new(models.iter().find(|m| m.id == obj_id).expect("model exists"))
+                    RgbdModel::new(
+                        models
+                            .iter()
+                            .find(|m| m.id == obj_id)
+                            .expect("model exists"),
+                    )
                 });
-                let obs = RgbdObservation { k: &frame.k, depth, pixels: &px, coords: &coords };
-                let params = RgbdPoseParams { seed, stages: v.stages.rgbd(), ..self.rgbd_params };
+                let obs = RgbdObservation {
+                    k: &frame.k,
+                    depth,
+                    pixels: &px,
+                    coords: &coords,
+                };
+                let params = RgbdPoseParams {
+                    seed,
+                    stages: v.stages.rgbd(),
+                    ..self.rgbd_params
+                };
                 let r = estimate_rgbd_pose(&obs, rm, &params, &mut self.renderer)?;
                 Ok((r.pose, r.score, ci))
             }
@@ -306,13 +414,20 @@ pub fn source_mask(seg: SegSource, visib: &Mask, bbox_visib: [i64; 4]) -> Result
             }
             Ok(m)
         }
-        SegSource::Net => bail!("segmentation source 'net' takes its masks from Pipeline::segment, not from the GT"),
+        SegSource::Net => bail!(
+            "segmentation source 'net' takes its masks from Pipeline::segment, not from the GT"
+        ),
     }
 }
 
 /// The detection of `obj_id` that best overlaps the GT visible mask (mask IoU ≥ `min_iou`), as
 /// a mask: how a `net` segmentation is assigned to a GT instance for scoring.
-pub fn match_detection(dets: &[(u32, Instance)], obj_id: u32, visib: &Mask, min_iou: f64) -> Option<(Mask, f64)> {
+pub fn match_detection(
+    dets: &[(u32, Instance)],
+    obj_id: u32,
+    visib: &Mask,
+    min_iou: f64,
+) -> Option<(Mask, f64)> {
     let mut best: Option<(f64, &Instance)> = None;
     for (id, d) in dets {
         if *id != obj_id || d.mask.len() != visib.data.len() {
@@ -328,5 +443,14 @@ pub fn match_detection(dets: &[(u32, Instance)], obj_id: u32, visib: &Mask, min_
             best = Some((iou, d));
         }
     }
-    best.map(|(iou, d)| (Mask { width: visib.width, height: visib.height, data: d.mask.clone() }, iou))
+    best.map(|(iou, d)| {
+        (
+            Mask {
+                width: visib.width,
+                height: visib.height,
+                data: d.mask.clone(),
+            },
+            iou,
+        )
+    })
 }

@@ -33,7 +33,12 @@ pub struct Window {
 
 impl Window {
     pub fn full(k: &Intrinsics) -> Self {
-        Self { x0: 0, y0: 0, width: k.width, height: k.height }
+        Self {
+            x0: 0,
+            y0: 0,
+            width: k.width,
+            height: k.height,
+        }
     }
 
     /// The box `[x0, x1) × [y0, y1)` clipped to the image; `None` if empty.
@@ -43,7 +48,12 @@ impl Window {
         if x1 <= x0 || y1 <= y0 {
             return None;
         }
-        Some(Self { x0: x0 as u32, y0: y0 as u32, width: (x1 - x0) as u32, height: (y1 - y0) as u32 })
+        Some(Self {
+            x0: x0 as u32,
+            y0: y0 as u32,
+            width: (x1 - x0) as u32,
+            height: (y1 - y0) as u32,
+        })
     }
 
     #[inline]
@@ -79,7 +89,11 @@ pub struct RenderOptions {
 
 impl Default for RenderOptions {
     fn default() -> Self {
-        Self { window: None, cull_back_faces: false, near: DEFAULT_NEAR_MM }
+        Self {
+            window: None,
+            cull_back_faces: false,
+            near: DEFAULT_NEAR_MM,
+        }
     }
 }
 
@@ -95,7 +109,11 @@ pub struct Shading {
 
 impl Default for Shading {
     fn default() -> Self {
-        Self { light_dir: Vector3::new(-0.2, -0.6, -1.0).normalize(), ambient: DEFAULT_AMBIENT, intensity: 1.0 }
+        Self {
+            light_dir: Vector3::new(-0.2, -0.6, -1.0).normalize(),
+            ambient: DEFAULT_AMBIENT,
+            intensity: 1.0,
+        }
     }
 }
 
@@ -149,7 +167,10 @@ impl Renderer {
     fn prepare(&mut self, win: Window) {
         if self.win != Some(win) {
             let n = win.area();
-            let same_size = self.win.map(|w| w.width == win.width && w.height == win.height).unwrap_or(false);
+            let same_size = self
+                .win
+                .map(|w| w.width == win.width && w.height == win.height)
+                .unwrap_or(false);
             if !same_size {
                 self.depth.clear();
                 self.depth.resize(n, 0.0);
@@ -179,7 +200,10 @@ impl Renderer {
         self.drawn.clear();
         let w = win.width as usize;
         let (wx0, wy0) = (win.x0 as f64, win.y0 as f64);
-        let (wx1, wy1) = ((win.x0 + win.width) as f64 - 1.0, (win.y0 + win.height) as f64 - 1.0);
+        let (wx1, wy1) = (
+            (win.x0 + win.width) as f64 - 1.0,
+            (win.y0 + win.height) as f64 - 1.0,
+        );
         let (mut dx0, mut dy0, mut dx1, mut dy1) = (u32::MAX, u32::MAX, 0u32, 0u32);
         for (ii, it) in items.iter().enumerate() {
             self.drawn.push((it.label, it.pose));
@@ -193,7 +217,8 @@ impl Renderer {
                     self.screen.push([0.0, 0.0, -1.0]);
                 } else {
                     let iz = 1.0 / z;
-                    self.screen.push([k.fx * x * iz + k.cx, k.fy * y * iz + k.cy, iz]);
+                    self.screen
+                        .push([k.fx * x * iz + k.cx, k.fy * y * iz + k.cy, iz]);
                 }
             }
             let item_id = (ii + 1) as u16;
@@ -272,7 +297,8 @@ impl Renderer {
     /// may have touched, `None` if nothing was drawn.
     pub fn touched(&self) -> Option<(u32, u32, u32, u32)> {
         let w = self.win?;
-        self.dirty.map(|(a, b, c, d)| (a + w.x0, b + w.y0, c + w.x0, d + w.y0))
+        self.dirty
+            .map(|(a, b, c, d)| (a + w.x0, b + w.y0, c + w.x0, d + w.y0))
     }
 
     #[inline]
@@ -325,7 +351,9 @@ impl Renderer {
         let (ii, f, b) = self.surface(items, x, y)?;
         let v = &items[ii].mesh.vertices;
         Some(Point3::from(
-            v[f[0] as usize].coords * b[0] + v[f[1] as usize].coords * b[1] + v[f[2] as usize].coords * b[2],
+            v[f[0] as usize].coords * b[0]
+                + v[f[1] as usize].coords * b[1]
+                + v[f[2] as usize].coords * b[2],
         ))
     }
 
@@ -333,11 +361,18 @@ impl Renderer {
     pub fn normal(&self, items: &[RenderItem], x: u32, y: u32) -> Option<Vector3<f64>> {
         let (ii, f, b) = self.surface(items, x, y)?;
         let n = &items[ii].mesh.normals;
-        (n[f[0] as usize] * b[0] + n[f[1] as usize] * b[1] + n[f[2] as usize] * b[2]).try_normalize(1e-12)
+        (n[f[0] as usize] * b[0] + n[f[1] as usize] * b[1] + n[f[2] as usize] * b[2])
+            .try_normalize(1e-12)
     }
 
     /// Lambert-shaded vertex colour at `(x, y)` (linear, 0–1).
-    pub fn color(&self, items: &[RenderItem], x: u32, y: u32, shading: &Shading) -> Option<[f32; 3]> {
+    pub fn color(
+        &self,
+        items: &[RenderItem],
+        x: u32,
+        y: u32,
+        shading: &Shading,
+    ) -> Option<[f32; 3]> {
         let (ii, f, b) = self.surface(items, x, y)?;
         let mesh = items[ii].mesh;
         let mut alb = [0.0f32; 3];
@@ -346,7 +381,10 @@ impl Renderer {
                 *a += mesh.colors[vi as usize][c] * b[k] as f32;
             }
         }
-        let n = self.normal(items, x, y).map(|n| items[ii].pose.rotation * n).unwrap_or_else(Vector3::zeros);
+        let n = self
+            .normal(items, x, y)
+            .map(|n| items[ii].pose.rotation * n)
+            .unwrap_or_else(Vector3::zeros);
         let diffuse = (n.dot(&shading.light_dir).max(0.0)) as f32;
         let s = (shading.ambient + (1.0 - shading.ambient) * diffuse) * shading.intensity;
         Some(alb.map(|a| (a * s).clamp(0.0, 1.0)))
@@ -416,7 +454,12 @@ fn edge_coeffs(p: &[f64; 3], q: &[f64; 3], inv_area: f64) -> [f64; 3] {
 }
 
 /// One-shot convenience: renders `items` and returns the owned full-image output.
-pub fn render(items: &[RenderItem], k: &Intrinsics, opts: &RenderOptions, shading: &Shading) -> RenderOutput {
+pub fn render(
+    items: &[RenderItem],
+    k: &Intrinsics,
+    opts: &RenderOptions,
+    shading: &Shading,
+) -> RenderOutput {
     let mut r = Renderer::new();
     r.render(items, k, opts);
     r.output(items, k, shading)
@@ -452,5 +495,9 @@ pub fn observe(items: &[RenderItem], label: u16, k: &Intrinsics) -> Observation 
             }
         }
     }
-    Observation { depth, pixels, coords }
+    Observation {
+        depth,
+        pixels,
+        coords,
+    }
 }
