@@ -1,6 +1,7 @@
 //! Networks (candle): fast conv ops, the object-coordinate network, its optimiser and training.
 
 pub mod adam;
+pub mod checkpoint;
 pub mod coordnet;
 pub mod crops;
 pub mod ops;

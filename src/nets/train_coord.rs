@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use candle_core::{Device, Module, Tensor};
 use nalgebra::Point3;
 use rand::rngs::StdRng;
@@ -432,32 +432,26 @@ impl CoordTrainer {
 
     /// Writes weights, optimiser state and sidecar (each atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let (w, j, o) = checkpoint_paths(dir, &self.meta.object, self.meta.modality);
-        let tmp = w.with_extension("tmp.safetensors");
-        self.varmap.save(&tmp)?;
-        std::fs::rename(&tmp, &w)?;
-        self.adam.save(&o)?;
-        crate::util::write_atomic(&j, serde_json::to_string_pretty(&self.meta)?.as_bytes())?;
-        Ok(())
+        super::checkpoint::save(
+            dir,
+            &checkpoint_paths(dir, &self.meta.object, self.meta.modality),
+            &self.varmap,
+            &self.adam,
+            &self.meta,
+        )
     }
 
     /// Restores weights, optimiser state and step from a checkpoint written by [`save`].
     pub fn resume(&mut self, dir: &Path) -> Result<()> {
         let (w, j, o) = checkpoint_paths(dir, &self.meta.object, self.meta.modality);
-        let meta: CoordCheckpointMeta = serde_json::from_str(
-            &std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?,
-        )
-        .with_context(|| format!("parsing {}", j.display()))?;
+        let meta: CoordCheckpointMeta = super::checkpoint::read_meta(&j)?;
         if meta.config.net != self.meta.config.net {
             bail!(
                 "{}: the checkpoint's network config differs from the current one",
                 j.display()
             );
         }
-        self.varmap
-            .load(&w)
-            .with_context(|| format!("loading {}", w.display()))?;
+        super::checkpoint::load_weights(&mut self.varmap, &w)?;
         self.adam.load(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;
@@ -476,13 +470,9 @@ impl CoordPredictor {
     /// Loads `dir/<object>_<modality>.safetensors` and its sidecar.
     pub fn load(dir: &Path, object: &str, modality: Modality) -> Result<Self> {
         let (w, j, _) = checkpoint_paths(dir, object, modality);
-        let meta: CoordCheckpointMeta = serde_json::from_str(
-            &std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?,
-        )
-        .with_context(|| format!("parsing {}", j.display()))?;
+        let meta: CoordCheckpointMeta = super::checkpoint::read_meta(&j)?;
         let mut vm = init_varmap(&meta.config.net, modality.channels(), 0)?;
-        vm.load(&w)
-            .with_context(|| format!("loading {}", w.display()))?;
+        super::checkpoint::load_weights(&mut vm, &w)?;
         let net = build(&meta.config.net, modality.channels(), &vm)?;
         Ok(Self {
             meta,

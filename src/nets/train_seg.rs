@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use candle_core::{Device, Tensor};
 use image::RgbImage;
 use rand::rngs::StdRng;
@@ -443,31 +443,19 @@ impl SegTrainer {
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let (w, j, o) = seg_paths(dir);
-        let tmp = w.with_extension("tmp.safetensors");
-        self.varmap.save(&tmp)?;
-        std::fs::rename(&tmp, &w)?;
-        self.adam.save(&o)?;
-        crate::util::write_atomic(&j, serde_json::to_string_pretty(&self.meta)?.as_bytes())?;
-        Ok(())
+        super::checkpoint::save(dir, &seg_paths(dir), &self.varmap, &self.adam, &self.meta)
     }
 
     pub fn resume(&mut self, dir: &Path) -> Result<()> {
         let (w, j, o) = seg_paths(dir);
-        let meta: SegCheckpointMeta = serde_json::from_str(
-            &std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?,
-        )
-        .with_context(|| format!("parsing {}", j.display()))?;
+        let meta: SegCheckpointMeta = super::checkpoint::read_meta(&j)?;
         if meta.config.net != self.meta.config.net || meta.obj_ids != self.meta.obj_ids {
             bail!(
                 "{}: checkpoint network or classes differ from the current run",
                 j.display()
             );
         }
-        self.varmap
-            .load(&w)
-            .with_context(|| format!("loading {}", w.display()))?;
+        super::checkpoint::load_weights(&mut self.varmap, &w)?;
         self.adam.load(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;
@@ -503,13 +491,9 @@ pub struct SegPredictor {
 impl SegPredictor {
     pub fn load(dir: &Path) -> Result<Self> {
         let (w, j, _) = seg_paths(dir);
-        let meta: SegCheckpointMeta = serde_json::from_str(
-            &std::fs::read_to_string(&j).with_context(|| format!("reading {}", j.display()))?,
-        )
-        .with_context(|| format!("parsing {}", j.display()))?;
+        let meta: SegCheckpointMeta = super::checkpoint::read_meta(&j)?;
         let mut vm = init_varmap(&meta.config.net, meta.obj_ids.len(), 0)?;
-        vm.load(&w)
-            .with_context(|| format!("loading {}", w.display()))?;
+        super::checkpoint::load_weights(&mut vm, &w)?;
         let net = build(&meta.config.net, meta.obj_ids.len(), &vm)?;
         Ok(Self { meta, net, _vm: vm })
     }
