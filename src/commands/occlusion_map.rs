@@ -1,7 +1,7 @@
 //! `ipose occlusion-map`: the on-object occlusion histogram of one object in a BOP dataset,
 //! with and without the object-centric occlusion augmentation.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{anyhow, Result};
 use image::{Rgb, RgbImage};
@@ -167,13 +167,4 @@ pub fn run(args: &OcclusionMapArgs) -> Result<serde_json::Value> {
     let jpath = args.out.join("occlusion.json");
     crate::util::write_atomic(&jpath, serde_json::to_string_pretty(&v)?.as_bytes())?;
     Ok(v)
-}
-
-/// Convenience for tests: whether a path has all files of a run.
-pub fn outputs_exist(out: &Path, augment: bool) -> bool {
-    let mut names = vec!["occlusion_base.ply", "occlusion_base.png", "occlusion.json"];
-    if augment {
-        names.extend(["occlusion_augmented.ply", "occlusion_augmented.png"]);
-    }
-    names.iter().all(|n| out.join(n).exists())
 }

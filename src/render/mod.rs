@@ -127,9 +127,9 @@ pub struct Renderer {
     bary: Vec<[f32; 2]>,
     /// Touched region of the last render, in window coordinates `[x0, x1) × [y0, y1)`.
     dirty: Option<(u32, u32, u32, u32)>,
-    /// Per-item, per-vertex screen position and 1/z.
+    /// Screen position and 1/z of the current item's vertices (scratch).
     screen: Vec<[f64; 3]>,
-    /// Items drawn by the last render: (label, pose, vertex offset into `screen`).
+    /// Items drawn by the last render: (label, pose).
     drawn: Vec<(u16, Pose)>,
 }
 
