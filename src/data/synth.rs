@@ -75,15 +75,6 @@ impl Default for SynthConfig {
     }
 }
 
-impl SynthConfig {
-    /// Reads a TOML config; missing keys take their defaults.
-    pub fn load(path: &Path) -> Result<Self> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
-    }
-}
-
 /// One object placed in a scene: world pose (world z up, table at z = 0).
 #[derive(Debug, Clone)]
 pub struct Placement {

@@ -7,7 +7,7 @@ use nalgebra::Point3;
 use crate::data::ObjectModel;
 use crate::geometry::camera::Intrinsics;
 use crate::geometry::pose::Pose;
-use crate::render::{RenderItem, RenderOptions, Renderer};
+use crate::render::Renderer;
 
 pub fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
     let (w, h) = (img.width() as i64, img.height() as i64);
@@ -58,19 +58,7 @@ pub fn outline(
     c: Rgb<u8>,
     r: &mut Renderer,
 ) {
-    let item = [RenderItem {
-        mesh: &m.mesh,
-        pose: *pose,
-        label: 1,
-    }];
-    r.render(
-        &item,
-        k,
-        &RenderOptions {
-            cull_back_faces: m.cullable,
-            ..Default::default()
-        },
-    );
+    r.render_model(m, pose, k);
     let Some((x0, y0, x1, y1)) = r.touched() else {
         return;
     };

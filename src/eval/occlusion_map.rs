@@ -9,7 +9,7 @@ use crate::data::bop::Mask;
 use crate::data::{Mesh, ObjectModel};
 use crate::geometry::camera::Intrinsics;
 use crate::geometry::pose::Pose;
-use crate::render::{RenderItem, RenderOptions, Renderer};
+use crate::render::Renderer;
 
 /// Voxels per axis.
 pub const OCCLUSION_VOXELS: usize = 20;
@@ -68,19 +68,7 @@ impl OcclusionHistogram {
         k: &Intrinsics,
         r: &mut Renderer,
     ) {
-        let item = [RenderItem {
-            mesh: &model.mesh,
-            pose: *pose,
-            label: 1,
-        }];
-        r.render(
-            &item,
-            k,
-            &RenderOptions {
-                cull_back_faces: model.cullable,
-                ..Default::default()
-            },
-        );
+        let item = r.render_model(model, pose, k);
         let Some((x0, y0, x1, y1)) = r.touched() else {
             return;
         };

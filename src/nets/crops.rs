@@ -10,7 +10,7 @@ use crate::data::bop::Mask;
 use crate::data::ObjectModel;
 use crate::geometry::camera::Intrinsics;
 use crate::geometry::pose::Pose;
-use crate::render::{RenderItem, RenderOptions, Renderer};
+use crate::render::Renderer;
 
 /// RGB normalisation: (v/255 − mean) / std.
 const RGB_MEAN: f32 = 0.5;
@@ -197,19 +197,7 @@ pub fn gt_coordinates(
     visib: &Mask,
     r: &mut Renderer,
 ) -> Vec<((u32, u32), Point3<f64>)> {
-    let item = [RenderItem {
-        mesh: &model.mesh,
-        pose: *pose,
-        label: 1,
-    }];
-    r.render(
-        &item,
-        k,
-        &RenderOptions {
-            cull_back_faces: model.cullable,
-            ..Default::default()
-        },
-    );
+    let item = r.render_model(model, pose, k);
     visib
         .pixels()
         .into_iter()

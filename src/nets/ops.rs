@@ -704,20 +704,5 @@ fn transpose_batch(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     timed("transpose", || transpose_batch_inner(x, rows, cols))
 }
 fn matmul(a: Mat, b: Mat) -> Vec<f32> {
-    if std::env::var("IPOSE_GEMM_SHAPES").is_ok() {
-        let (m, k, _, _) = a.view();
-        let (_, n, _, _) = b.view();
-        let t = std::time::Instant::now();
-        let r = matmul_inner(a, b);
-        let dt = t.elapsed().as_secs_f64();
-        eprintln!(
-            "gemm m={m} n={n} k={k} ta={} tb={} {:.2} ms {:.1} GFLOP/s",
-            a.t,
-            b.t,
-            dt * 1e3,
-            2.0 * (m * n * k) as f64 / dt / 1e9
-        );
-        return r;
-    }
     timed("gemm", || matmul_inner(a, b))
 }

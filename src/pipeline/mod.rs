@@ -26,7 +26,7 @@ use crate::nets::crops::{make_input, CropWindow};
 use crate::nets::segnet::Instance;
 use crate::nets::train_coord::{CoordPredictor, INLIER_MM};
 use crate::nets::train_seg::SegPredictor;
-use crate::render::{RenderItem, RenderOptions, Renderer};
+use crate::render::Renderer;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -217,19 +217,7 @@ impl<'a> Pipeline<'a> {
         frame: &Frame,
         pixels: &[(u32, u32)],
     ) -> Vec<Option<Point3<f64>>> {
-        let item = [RenderItem {
-            mesh: &model.mesh,
-            pose: *gt,
-            label: 1,
-        }];
-        self.renderer.render(
-            &item,
-            &frame.k,
-            &RenderOptions {
-                cull_back_faces: model.cullable,
-                ..Default::default()
-            },
-        );
+        let item = self.renderer.render_model(model, gt, &frame.k);
         pixels
             .iter()
             .map(|&(x, y)| self.renderer.xyz(&item, x, y))

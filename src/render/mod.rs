@@ -288,6 +288,30 @@ impl Renderer {
         }
     }
 
+    /// Renders one object model alone under `pose` over the full image, culling back faces
+    /// when the mesh allows it; returns the item to pass to the attribute accessors.
+    pub fn render_model<'m>(
+        &mut self,
+        model: &'m crate::data::ObjectModel,
+        pose: &Pose,
+        k: &Intrinsics,
+    ) -> [RenderItem<'m>; 1] {
+        let item = [RenderItem {
+            mesh: &model.mesh,
+            pose: *pose,
+            label: 1,
+        }];
+        self.render(
+            &item,
+            k,
+            &RenderOptions {
+                cull_back_faces: model.cullable,
+                ..Default::default()
+            },
+        );
+        item
+    }
+
     /// The window of the last render.
     pub fn window(&self) -> Option<Window> {
         self.win
