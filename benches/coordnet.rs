@@ -7,6 +7,7 @@ use candle_core::{Device, Module, Tensor};
 use common::{median, time_ms};
 use ipose::nets::adam::{Adam, AdamParams};
 use ipose::nets::coordnet::{build, init_varmap, masked_huber, CoordNetConfig};
+use ipose::nets::engine::{Batch, CoordEngine};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -53,7 +54,45 @@ fn train_speed(size: usize, batch: usize, fast: bool, reps: usize) -> f64 {
         let g = ipose::nets::ops::timed("backward", || l.backward().unwrap());
         adam.step(&g).unwrap();
     });
-    if fast && std::env::var("IPOSE_PROFILE").is_ok() {
+    if fast && std::env::var("IPOSE_PROFILE_GRAPH").is_ok() {
+        for (n, ns, c) in ipose::nets::ops::PROFILE.lock().unwrap().iter() {
+            println!(
+                "  {n:<10} {:>8.2} ms/step ({} calls/step)",
+                *ns as f64 / 1e6 / (reps + 1) as f64,
+                c / (reps as u64 + 1)
+            );
+        }
+    }
+    batch as f64 * 1e3 / median(&times)
+}
+
+/// The training engine (explicit NHWC forward/backward, in-place Adam): images/s.
+fn engine_speed(size: usize, batch: usize, reps: usize) -> f64 {
+    let cfg = CoordNetConfig {
+        input_size: size,
+        ..Default::default()
+    };
+    let vm = init_varmap(&cfg, 3, 0).unwrap();
+    let mut engine = CoordEngine::new(&cfg, 3, &vm, AdamParams::default()).unwrap();
+    let mut rng = StdRng::seed_from_u64(1);
+    let s2 = size * size;
+    let x: Vec<f32> = (0..batch * 3 * s2).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let t: Vec<f32> = (0..batch * 3 * s2).map(|_| rng.random_range(0.0..1.0)).collect();
+    let m: Vec<f32> = (0..batch * s2)
+        .map(|_| (rng.random::<f32>() < 0.5) as u8 as f32)
+        .collect();
+    let b = Batch {
+        input: &x,
+        targets: &t,
+        mask: &m,
+        n: batch,
+        k: 1,
+    };
+    ipose::nets::ops::PROFILE.lock().unwrap().clear();
+    let times = time_ms(1, reps, || {
+        engine.step(&b, 0.05).unwrap();
+    });
+    if std::env::var("IPOSE_PROFILE").is_ok() {
         for (n, ns, c) in ipose::nets::ops::PROFILE.lock().unwrap().iter() {
             println!(
                 "  {n:<10} {:>8.2} ms/step ({} calls/step)",
@@ -99,11 +138,18 @@ fn main() {
         rayon::current_num_threads()
     );
     for (size, batch) in [(64usize, 16usize), (128, 8)] {
-        let fast = train_speed(size, batch, true, reps);
-        println!("train fwd+bwd+Adam {size}×{size} batch {batch}: ipose ops {fast:.1} images/s");
+        let eng = engine_speed(size, batch, reps);
+        println!("train fwd+bwd+Adam {size}×{size} batch {batch}: engine {eng:.1} images/s");
         if !quick {
+            let graph = train_speed(size, batch, true, reps);
+            println!(
+                "train fwd+bwd+Adam {size}×{size} batch {batch}: candle graph + ipose conv ops {graph:.1} images/s"
+            );
             let slow = train_speed(size, batch, false, 3);
-            println!("train fwd+bwd+Adam {size}×{size} batch {batch}: candle ops {slow:.1} images/s (speed-up {:.1}×)", fast / slow);
+            println!(
+                "train fwd+bwd+Adam {size}×{size} batch {batch}: candle graph + candle ops {slow:.1} images/s (engine speed-up {:.1}×)",
+                eng / slow
+            );
         }
     }
     println!(

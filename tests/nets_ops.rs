@@ -242,3 +242,94 @@ fn masked_huber_gradient_matches_finite_differences() {
         );
     }
 }
+
+/// The training engine (NHWC, explicit backward, in-place Adam) against candle's autograd on
+/// the reference network: same loss, same gradients of every parameter, and the same weights
+/// after Adam steps as candle-graph Adam on the reference gradients.
+#[test]
+fn training_engine_matches_candle_autograd() {
+    use ipose::nets::adam::{Adam, AdamParams};
+    use ipose::nets::engine::{Batch, CoordEngine};
+    for (cfg, in_ch, n, k) in [
+        (
+            CoordNetConfig {
+                input_size: 32,
+                channels: vec![4, 6, 8, 8, 8],
+                fc: 16,
+            },
+            4,
+            2,
+            2,
+        ),
+        (
+            CoordNetConfig {
+                input_size: 64,
+                channels: vec![8, 16, 16, 32, 24],
+                fc: 32,
+            },
+            3,
+            3,
+            1,
+        ),
+    ] {
+        let s = cfg.input_size;
+        let vm = init_varmap(&cfg, in_ch, 7).unwrap();
+        let mut net = build(&cfg, in_ch, &vm).unwrap();
+        net.fast = false;
+        let params = AdamParams::default();
+        let mut engine = CoordEngine::new(&cfg, in_ch, &vm, params).unwrap();
+        let vars: Vec<(String, Var)> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        let mut adam = Adam::new(vars.clone(), params);
+        let mut rng = StdRng::seed_from_u64(8);
+        for step in 0..3 {
+            let x = rand_t(&mut rng, &[n, in_ch, s, s]);
+            let tg = rand_t(&mut rng, &[n, k, 3, s, s]).abs().unwrap();
+            let mask = rand_t(&mut rng, &[n, 1, s, s])
+                .ge(-0.2)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap();
+            let y = net.forward(&x).unwrap();
+            let l = masked_huber(&y, &tg, &mask, 0.05).unwrap();
+            let lr = l.to_scalar::<f32>().unwrap() as f64;
+            let gr = l.backward().unwrap();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let (xv, tv, mv) = (flat(&x), flat(&tg), flat(&mask));
+            let batch = Batch {
+                input: &xv,
+                targets: &tv,
+                mask: &mv,
+                n,
+                k,
+            };
+            let le = engine.loss_and_grad(&batch, 0.05).unwrap();
+            assert!(
+                (le - lr).abs() < 1e-5 * lr.abs().max(1e-3),
+                "step {step}: loss {le} vs candle {lr}"
+            );
+            let ge = engine.gradients();
+            for (name, v) in &vars {
+                let r = gr.get(v.as_tensor()).unwrap();
+                let e = Tensor::from_vec(ge[name].clone(), r.dims(), &Device::Cpu).unwrap();
+                let err = max_rel(&e, r);
+                assert!(err < 1e-4, "step {step}, {name}: gradient differs by {err}");
+            }
+            engine.adam_step();
+            adam.step(&gr).unwrap();
+            // Compare the updated weights: the engine's, exported into a fresh VarMap.
+            let vm2 = init_varmap(&cfg, in_ch, 99).unwrap();
+            engine.export(&vm2).unwrap();
+            let d2 = vm2.data().lock().unwrap();
+            for (name, v) in &vars {
+                let err = max_rel(d2[name].as_tensor(), v.as_tensor());
+                assert!(err < 1e-4, "step {step}, {name}: weights differ by {err}");
+            }
+        }
+    }
+}

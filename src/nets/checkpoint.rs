@@ -8,13 +8,32 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 
 use super::adam::Adam;
+use super::engine::CoordEngine;
+
+/// Optimiser state written beside the weights.
+pub trait OptimizerState {
+    /// Writes the state to `path` atomically.
+    fn save_state(&self, path: &Path) -> Result<()>;
+}
+
+impl OptimizerState for Adam {
+    fn save_state(&self, path: &Path) -> Result<()> {
+        self.save(path)
+    }
+}
+
+impl OptimizerState for CoordEngine {
+    fn save_state(&self, path: &Path) -> Result<()> {
+        self.save_optimizer(path)
+    }
+}
 
 /// Writes weights, optimiser state and sidecar into `dir`.
 pub fn save<M: Serialize>(
     dir: &Path,
     paths: &(std::path::PathBuf, std::path::PathBuf, std::path::PathBuf),
     vm: &candle_nn::VarMap,
-    adam: &Adam,
+    optim: &dyn OptimizerState,
     meta: &M,
 ) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -23,7 +42,7 @@ pub fn save<M: Serialize>(
     vm.save(&tmp)
         .with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, w).with_context(|| format!("writing {}", w.display()))?;
-    adam.save(o)?;
+    optim.save_state(o)?;
     crate::util::write_atomic(j, serde_json::to_string_pretty(meta)?.as_bytes())
         .with_context(|| format!("writing {}", j.display()))?;
     Ok(())

@@ -4,6 +4,7 @@ pub mod adam;
 pub mod checkpoint;
 pub mod coordnet;
 pub mod crops;
+pub mod engine;
 pub mod ops;
 pub mod roi;
 pub mod segnet;

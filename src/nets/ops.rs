@@ -39,27 +39,27 @@ pub fn timed<T>(name: &'static str, f: impl FnOnce() -> T) -> T {
 /// stride `s`, padding `p` whose output grid is `gh × gw`: one row per output pixel, `c·k²`
 /// columns.
 #[derive(Debug, Clone, Copy)]
-struct Geom {
-    c: usize,
-    h: usize,
-    w: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-    gh: usize,
-    gw: usize,
+pub(crate) struct Geom {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub k: usize,
+    pub s: usize,
+    pub p: usize,
+    pub gh: usize,
+    pub gw: usize,
 }
 
 impl Geom {
     /// Patch length K = c·k².
-    fn patch(&self) -> usize {
+    pub fn patch(&self) -> usize {
         self.c * self.k * self.k
     }
     /// Output pixels P = gh·gw.
-    fn pixels(&self) -> usize {
+    pub fn pixels(&self) -> usize {
         self.gh * self.gw
     }
-    fn image(&self) -> usize {
+    pub fn image(&self) -> usize {
         self.c * self.h * self.w
     }
 }
@@ -260,15 +260,15 @@ fn transpose_batch_inner(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 
 /// A row-major `rows × cols` operand, used as is or transposed.
 #[derive(Clone, Copy)]
-struct Mat<'a> {
-    data: &'a [f32],
-    rows: usize,
-    cols: usize,
-    t: bool,
+pub(crate) struct Mat<'a> {
+    pub data: &'a [f32],
+    pub rows: usize,
+    pub cols: usize,
+    pub t: bool,
 }
 
 impl<'a> Mat<'a> {
-    fn n(data: &'a [f32], rows: usize, cols: usize) -> Self {
+    pub fn n(data: &'a [f32], rows: usize, cols: usize) -> Self {
         Self {
             data,
             rows,
@@ -276,7 +276,7 @@ impl<'a> Mat<'a> {
             t: false,
         }
     }
-    fn t(data: &'a [f32], rows: usize, cols: usize) -> Self {
+    pub fn t(data: &'a [f32], rows: usize, cols: usize) -> Self {
         Self {
             data,
             rows,
@@ -285,7 +285,7 @@ impl<'a> Mat<'a> {
         }
     }
     /// Logical shape and (row stride, column stride) of op(self).
-    fn view(&self) -> (usize, usize, isize, isize) {
+    pub fn view(&self) -> (usize, usize, isize, isize) {
         if self.t {
             (self.cols, self.rows, 1, self.cols as isize)
         } else {

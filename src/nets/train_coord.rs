@@ -12,8 +12,9 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use super::adam::{Adam, AdamParams};
-use super::coordnet::{build, init_varmap, masked_huber, CoordNet, CoordNetConfig, Modality};
+use super::adam::AdamParams;
+use super::engine::{Batch, CoordEngine};
+use super::coordnet::{build, init_varmap, CoordNet, CoordNetConfig, Modality};
 use super::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
 use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
 use crate::data::bop::BopDataset;
@@ -319,15 +320,19 @@ pub fn checkpoint_paths(
     )
 }
 
-/// A trainer for one object and modality.
+/// A trainer for one object and modality. The [`CoordEngine`] holds the master weights and
+/// Adam state; `varmap`/`net` (the candle network used for inference and checkpoints) are
+/// brought up to date by [`CoordTrainer::sync`], which validation and saving call.
 pub struct CoordTrainer {
     pub meta: CoordCheckpointMeta,
     pub varmap: candle_nn::VarMap,
     pub net: CoordNet,
-    pub adam: Adam,
+    pub engine: CoordEngine,
     pub pool: Vec<CoordSample>,
     pub val: Vec<CoordSample>,
     pub k: usize,
+    /// Reused batch buffers (input, targets, mask).
+    batch: (Vec<f32>, Vec<f32>, Vec<f32>),
 }
 
 impl CoordTrainer {
@@ -344,23 +349,18 @@ impl CoordTrainer {
         let in_ch = modality.channels();
         let varmap = init_varmap(&cfg.net, in_ch, seed)?;
         let net = build(&cfg.net, in_ch, &varmap)?;
-        let vars: Vec<(String, candle_core::Var)> = varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
         let t = &cfg.train;
-        let adam = Adam::new(
-            vars,
+        let engine = CoordEngine::new(
+            &cfg.net,
+            in_ch,
+            &varmap,
             AdamParams {
                 lr: t.lr,
                 beta1: t.beta1,
                 beta2: t.beta2,
                 eps: t.eps,
             },
-        );
+        )?;
         let meta = CoordCheckpointMeta {
             object: model.name.clone(),
             obj_id: model.id,
@@ -376,10 +376,11 @@ impl CoordTrainer {
             meta,
             varmap,
             net,
-            adam,
+            engine,
             pool,
             val,
             k,
+            batch: Default::default(),
         })
     }
 
@@ -397,19 +398,36 @@ impl CoordTrainer {
     pub fn step(&mut self) -> Result<f64> {
         let t = self.meta.step;
         let idx = self.batch_indices(t);
-        let samples: Vec<&CoordSample> = idx.iter().map(|&i| &self.pool[i]).collect();
-        let (c, s) = (self.net.in_ch, self.meta.config.net.input_size);
-        let (x, tg, m) = batch_tensors(&samples, c, self.k, s)?;
-        let pred = self.net.forward(&x)?;
-        let loss = masked_huber(&pred, &tg, &m, self.meta.config.train.huber_delta)?;
-        let lv = loss.to_scalar::<f32>()? as f64;
+        let (inp, tgt, msk) = &mut self.batch;
+        for buf in [&mut *inp, &mut *tgt, &mut *msk] {
+            buf.clear();
+        }
+        for &i in &idx {
+            let smp = &self.pool[i];
+            inp.extend_from_slice(&smp.input);
+            tgt.extend_from_slice(&smp.targets);
+            msk.extend_from_slice(&smp.mask);
+        }
+        let batch = Batch {
+            input: inp,
+            targets: tgt,
+            mask: msk,
+            n: idx.len(),
+            k: self.k,
+        };
+        let lv = self
+            .engine
+            .step(&batch, self.meta.config.train.huber_delta)?;
         if !lv.is_finite() {
             bail!("training diverged at step {t}: loss is {lv}");
         }
-        let grads = loss.backward()?;
-        self.adam.step(&grads)?;
         self.meta.step += 1;
         Ok(lv)
+    }
+
+    /// Copies the engine's weights into `varmap` (and so into `net`).
+    pub fn sync(&self) -> Result<()> {
+        Ok(self.engine.export(&self.varmap)?)
     }
 
     /// Validation inlier rate over the held-out crops.
@@ -417,6 +435,7 @@ impl CoordTrainer {
         if self.val.is_empty() {
             return Ok(None);
         }
+        self.sync()?;
         let (c, s) = (self.net.in_ch, self.meta.config.net.input_size);
         let (mut inl, mut tot) = (0, 0);
         for chunk in self.val.chunks(16) {
@@ -432,11 +451,12 @@ impl CoordTrainer {
 
     /// Writes weights, optimiser state and sidecar (each atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
+        self.sync()?;
         super::checkpoint::save(
             dir,
             &checkpoint_paths(dir, &self.meta.object, self.meta.modality),
             &self.varmap,
-            &self.adam,
+            &self.engine,
             &self.meta,
         )
     }
@@ -452,7 +472,8 @@ impl CoordTrainer {
             );
         }
         super::checkpoint::load_weights(&mut self.varmap, &w)?;
-        self.adam.load(&o)?;
+        self.engine.import(&self.varmap)?;
+        self.engine.load_optimizer(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;
         Ok(())
