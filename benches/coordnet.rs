@@ -1,5 +1,8 @@
 //! Coordinate-network training and inference speed. Run with `cargo bench --bench coordnet`
-//! (`-- quick` for fewer steps). Widths 32-64-128-256-256, FC 256 (5.1M parameters, RGB).
+//! (`-- quick` for fewer steps; `IPOSE_PROFILE=1` prints where the engine's time goes,
+//! `IPOSE_PROFILE_GRAPH=1` the candle-graph path's). Widths 32-64-128-256-256, FC 256
+//! (5.1M parameters, RGB). Three training paths: the engine (what `ipose train` runs), the
+//! candle graph with our conv ops (what inference runs), and candle's own ops (the "before").
 
 mod common;
 
@@ -55,13 +58,7 @@ fn train_speed(size: usize, batch: usize, fast: bool, reps: usize) -> f64 {
         adam.step(&g).unwrap();
     });
     if fast && std::env::var("IPOSE_PROFILE_GRAPH").is_ok() {
-        for (n, ns, c) in ipose::nets::ops::PROFILE.lock().unwrap().iter() {
-            println!(
-                "  {n:<10} {:>8.2} ms/step ({} calls/step)",
-                *ns as f64 / 1e6 / (reps + 1) as f64,
-                c / (reps as u64 + 1)
-            );
-        }
+        print!("{}", ipose::nets::ops::profile_report(reps as u64 + 1));
     }
     batch as f64 * 1e3 / median(&times)
 }
@@ -92,14 +89,12 @@ fn engine_speed(size: usize, batch: usize, reps: usize) -> f64 {
     let times = time_ms(1, reps, || {
         engine.step(&b, 0.05).unwrap();
     });
+    println!(
+        "  engine memory at {size}×{size} batch {batch}: {:.0} MiB (weights, gradients, Adam moments, activations)",
+        engine.memory_bytes() as f64 / (1 << 20) as f64
+    );
     if std::env::var("IPOSE_PROFILE").is_ok() {
-        for (n, ns, c) in ipose::nets::ops::PROFILE.lock().unwrap().iter() {
-            println!(
-                "  {n:<10} {:>8.2} ms/step ({} calls/step)",
-                *ns as f64 / 1e6 / (reps + 1) as f64,
-                c / (reps as u64 + 1)
-            );
-        }
+        print!("{}", ipose::nets::ops::profile_report(reps as u64 + 1));
     }
     batch as f64 * 1e3 / median(&times)
 }

@@ -81,3 +81,83 @@ pub fn tune_allocator() {
         libc::mallopt(M_TOP_PAD, 256 << 20);
     }
 }
+
+/// MXCSR bits: flush-to-zero (results) and denormals-are-zero (inputs).
+#[cfg(target_arch = "x86_64")]
+const MXCSR_FTZ_DAZ: u32 = 0x8040;
+
+#[cfg(target_arch = "x86_64")]
+fn mxcsr() -> u32 {
+    let mut x = 0u32;
+    // SAFETY: stmxcsr stores the 32-bit SSE control register into `x`.
+    unsafe { std::arch::asm!("stmxcsr [{}]", in(reg) &mut x, options(nostack)) };
+    x
+}
+
+#[cfg(target_arch = "x86_64")]
+fn set_mxcsr(x: u32) {
+    // SAFETY: ldmxcsr loads a control word read by `mxcsr` with only FTZ/DAZ changed.
+    unsafe { std::arch::asm!("ldmxcsr [{}]", in(reg) &x, options(nostack, readonly)) };
+}
+
+/// Restores the caller's and the rayon workers' float modes when dropped.
+#[cfg(target_arch = "x86_64")]
+struct FloatModeGuard {
+    main: u32,
+    workers: Vec<u32>,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Drop for FloatModeGuard {
+    fn drop(&mut self) {
+        let workers = &self.workers;
+        rayon::broadcast(|ctx| set_mxcsr(workers[ctx.index()]));
+        set_mxcsr(self.main);
+    }
+}
+
+/// Runs `f` with subnormal floats flushed to zero on this thread and on every rayon worker
+/// (x86 MXCSR FTZ + DAZ), restoring the previous modes afterwards; a plain call elsewhere.
+///
+/// Training drives Adam's second moments (and a few gradients) below 1.2·10⁻³⁸, where x86
+/// arithmetic is about 100× slower: measured on the coordinate network, Adam went from 4 to
+/// 39 ms per step after 3000 steps. Values that small change no update measurably.
+pub fn with_flushed_denormals<T>(f: impl FnOnce() -> T) -> T {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // Workers first: the pool may start here, and new threads inherit the caller's mode.
+        let workers = rayon::broadcast(|_| {
+            let old = mxcsr();
+            set_mxcsr(old | MXCSR_FTZ_DAZ);
+            old
+        });
+        let main = mxcsr();
+        set_mxcsr(main | MXCSR_FTZ_DAZ);
+        let _guard = FloatModeGuard { main, workers };
+        f()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        f()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn subnormals_are_flushed_inside_and_kept_outside() {
+        use std::hint::black_box;
+        let tiny = || black_box(1e-36f32) * black_box(1e-3f32);
+        assert!(tiny() > 0.0, "IEEE subnormal expected outside");
+        let inside = super::with_flushed_denormals(|| {
+            let workers: Vec<f32> = rayon::broadcast(|_| tiny());
+            (tiny(), workers)
+        });
+        if cfg!(target_arch = "x86_64") {
+            assert_eq!(inside.0, 0.0);
+            assert!(inside.1.iter().all(|&v| v == 0.0));
+        }
+        assert!(tiny() > 0.0, "mode not restored");
+        assert!(rayon::broadcast(|_| tiny()).iter().all(|&v| v > 0.0));
+    }
+}

@@ -59,9 +59,10 @@ fn trainer(root: &PathBuf, modality: Modality, cfg: &CoordConfig, seed: u64) -> 
     let ds = BopDataset::open(root, "train").unwrap();
     let models = ds.models().unwrap();
     let model = find_model(&models, "block").unwrap();
-    let (pool, val, k) = prepare_pools(&ds, &models, model, modality, cfg, seed).unwrap();
-    assert!(!val.is_empty());
-    CoordTrainer::new(cfg.clone(), model, modality, pool, val, k, seed).unwrap()
+    let pools = prepare_pools(&ds, &models, model, modality, cfg, seed).unwrap();
+    assert!(!pools.val.is_empty());
+    assert_eq!(pools.val_occluded.len(), pools.val.len());
+    CoordTrainer::new(cfg.clone(), model, modality, pools, seed).unwrap()
 }
 
 #[test]

@@ -115,9 +115,9 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
         )
     })?;
     let t0 = std::time::Instant::now();
-    let (pool, val, k) = prepare_pools(&ds, &models, model, args.modality, &cfg, args.seed)?;
+    let pools = prepare_pools(&ds, &models, model, args.modality, &cfg, args.seed)?;
     let prep_s = t0.elapsed().as_secs_f64();
-    let mut tr = CoordTrainer::new(cfg.clone(), model, args.modality, pool, val, k, args.seed)?;
+    let mut tr = CoordTrainer::new(cfg.clone(), model, args.modality, pools, args.seed)?;
     if args.resume {
         let (w, _, _) = checkpoint_paths(&args.checkpoints, &model.name, args.modality);
         if !w.exists() {
@@ -133,25 +133,33 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
     let start_step = tr.meta.step;
     let mut last_loss = f64::NAN;
     let mut last_val = None;
+    let mut last_val_occ = None;
     while tr.meta.step < total {
         let ts = std::time::Instant::now();
         last_loss = tr.step()?;
         let ms = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
-        let val = if s % cfg.train.val_every == 0 || s == total {
-            tr.validate()?
+        let (val, val_occ) = if s % cfg.train.val_every == 0 || s == total {
+            (tr.validate()?, tr.validate_occluded()?)
         } else {
-            None
+            (None, None)
         };
         if val.is_some() {
             last_val = val;
         }
+        if let Some(v) = val_occ {
+            last_val_occ = Some(v);
+            tr.meta.history_occluded.push((s, v));
+        }
         tr.meta.history.push((s, last_loss, val));
         pb.set_position(s);
         pb.set_message(format!(
-            "loss {last_loss:.4} {ms:.0} ms/step{}",
+            "loss {last_loss:.4} {ms:.0} ms/step{}{}",
             last_val
                 .map(|v| format!(" val {:.1}%", v * 100.0))
+                .unwrap_or_default(),
+            last_val_occ
+                .map(|v| format!(" occluded {:.1}%", v * 100.0))
                 .unwrap_or_default()
         ));
         if s % cfg.train.save_every == 0 || s == total {
@@ -159,6 +167,12 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
         }
     }
     pb.finish_and_clear();
+    if std::env::var("IPOSE_PROFILE").is_ok() {
+        eprint!(
+            "where the time went:\n{}",
+            crate::nets::ops::profile_report(tr.meta.step - start_step)
+        );
+    }
     if tr.meta.step == start_step {
         tr.save(&args.checkpoints)?;
     }
@@ -173,6 +187,7 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
         "steps": tr.meta.step,
         "final_loss": last_loss,
         "val_inlier_rate": last_val,
+        "val_occluded_inlier_rate": last_val_occ,
         "train_seconds": secs,
         "prepare_seconds": prep_s,
         "images_per_second": (steps_run as f64 * cfg.train.batch_size as f64) / secs.max(1e-9),

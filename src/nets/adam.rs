@@ -63,7 +63,9 @@ impl Adam {
 
     /// One update from the gradients of `loss` (as returned by `loss.backward()`).
     pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
-        super::ops::timed("adam", || self.step_inner(grads))
+        super::ops::timed("adam", || {
+            crate::util::with_flushed_denormals(|| self.step_inner(grads))
+        })
     }
 
     fn step_inner(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {

@@ -377,6 +377,30 @@ impl CoordEngine {
         self.w.len()
     }
 
+    /// Bytes held: parameters, gradients and moments, plus the activation buffers of the
+    /// last batch size.
+    pub fn memory_bytes(&self) -> usize {
+        let f = std::mem::size_of::<f32>();
+        let params = 4 * self.w.len() * f;
+        let acts = self.bufs.as_ref().map_or(0, |b| {
+            let sum = |v: &[Vec<f32>]| v.iter().map(Vec::len).sum::<usize>();
+            (b.x.len()
+                + sum(&b.enc_cols)
+                + sum(&b.enc)
+                + sum(&b.denc)
+                + sum(&b.fc)
+                + sum(&b.dfc)
+                + sum(&b.dec)
+                + sum(&b.ddec)
+                + b.cols.len()
+                + b.y.len()
+                + b.dy.len()
+                + b.scratch.len())
+                * f
+        });
+        params + acts
+    }
+
     /// Copies the parameters of `vm` into the engine.
     pub fn import(&mut self, vm: &VarMap) -> candle_core::Result<()> {
         let data = vm.data().lock().unwrap();
@@ -438,19 +462,21 @@ impl CoordEngine {
             self.bufs = Some(Buffers::new(&self.plan, n));
         }
         let bufs = self.bufs.as_mut().expect("buffers");
-        nchw_to_nhwc(batch.input, n, self.in_ch, s2, &mut bufs.x);
-        timed("forward", || forward(&self.plan, &self.w, bufs));
-        let loss = timed("loss", || {
-            huber_grad(&bufs.y, batch, s2, delta, &mut bufs.dy)
+        let (plan, w, g) = (&self.plan, &self.w, &mut self.g);
+        let loss = crate::util::with_flushed_denormals(|| {
+            nchw_to_nhwc(batch.input, n, self.in_ch, s2, &mut bufs.x);
+            timed("forward", || forward(plan, w, bufs));
+            let loss = timed("loss", || huber_grad(&bufs.y, batch, s2, delta, &mut bufs.dy));
+            timed("backward", || backward(plan, w, g, bufs));
+            loss
         });
-        timed("backward", || backward(&self.plan, &self.w, &mut self.g, bufs));
         Ok(loss)
     }
 
     /// One Adam step with the gradients of the last [`CoordEngine::loss_and_grad`]
     /// (the update of [`super::adam::Adam`], in place).
     pub fn adam_step(&mut self) {
-        timed("adam", || {
+        timed("adam", || crate::util::with_flushed_denormals(|| {
             self.t += 1;
             let p = self.adam;
             let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
@@ -471,7 +497,7 @@ impl CoordEngine {
                         w[j] -= step * m[j] / (v[j].sqrt() + eps);
                     }
                 });
-        })
+        }))
     }
 
     /// One training step (forward, backward, Adam); returns the loss before the update.

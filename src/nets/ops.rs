@@ -19,6 +19,23 @@ use rayon::prelude::*;
 pub static PROFILE: std::sync::Mutex<Vec<(&'static str, u128, u64)>> =
     std::sync::Mutex::new(Vec::new());
 
+/// The [`PROFILE`] table per step (`steps` steps recorded), one line per entry.
+pub fn profile_report(steps: u64) -> String {
+    let steps = steps.max(1);
+    PROFILE
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(n, ns, c)| {
+            format!(
+                "  {n:<10} {:>8.2} ms/step ({} calls/step)\n",
+                *ns as f64 / 1e6 / steps as f64,
+                c / steps
+            )
+        })
+        .collect()
+}
+
 /// Times `f` under `name` in [`PROFILE`].
 pub fn timed<T>(name: &'static str, f: impl FnOnce() -> T) -> T {
     let t = std::time::Instant::now();

@@ -46,6 +46,8 @@ pub struct TrainConfig {
     /// Training crops prepared up front (instances × augmentations).
     pub pool_size: usize,
     pub val_size: usize,
+    /// Also validate on the held-out crops with the object-centric occlusion applied.
+    pub val_occluded: bool,
     /// Object-centric occlusion augmentation (turn off with `--no-augment`).
     pub augment: bool,
     /// Share of training crops that get occluders.
@@ -69,6 +71,7 @@ impl Default for TrainConfig {
             crop_padding: 0.15,
             pool_size: 512,
             val_size: 64,
+            val_occluded: true,
             augment: true,
             augment_prob: 0.6,
             val_every: 100,
@@ -304,6 +307,9 @@ pub struct CoordCheckpointMeta {
     pub seed: u64,
     /// (step, train loss, validation inlier rate)
     pub history: Vec<(u64, f64, Option<f64>)>,
+    /// (step, inlier rate on the occluded held-out crops)
+    #[serde(default)]
+    pub history_occluded: Vec<(u64, f64)>,
 }
 
 /// Checkpoint file paths for an object and modality under `dir`.
@@ -320,6 +326,16 @@ pub fn checkpoint_paths(
     )
 }
 
+/// Prepared crops of one object: training pool, held-out validation crops (as they are, and
+/// the same instances with the object-centric occlusion applied) and the number K of
+/// symmetric targets per crop.
+pub struct CoordPools {
+    pub train: Vec<CoordSample>,
+    pub val: Vec<CoordSample>,
+    pub val_occluded: Vec<CoordSample>,
+    pub k: usize,
+}
+
 /// A trainer for one object and modality. The [`CoordEngine`] holds the master weights and
 /// Adam state; `varmap`/`net` (the candle network used for inference and checkpoints) are
 /// brought up to date by [`CoordTrainer::sync`], which validation and saving call.
@@ -330,6 +346,7 @@ pub struct CoordTrainer {
     pub engine: CoordEngine,
     pub pool: Vec<CoordSample>,
     pub val: Vec<CoordSample>,
+    pub val_occluded: Vec<CoordSample>,
     pub k: usize,
     /// Reused batch buffers (input, targets, mask).
     batch: (Vec<f32>, Vec<f32>, Vec<f32>),
@@ -340,11 +357,15 @@ impl CoordTrainer {
         cfg: CoordConfig,
         model: &ObjectModel,
         modality: Modality,
-        pool: Vec<CoordSample>,
-        val: Vec<CoordSample>,
-        k: usize,
+        pools: CoordPools,
         seed: u64,
     ) -> Result<Self> {
+        let CoordPools {
+            train: pool,
+            val,
+            val_occluded,
+            k,
+        } = pools;
         cfg.net.validate().map_err(anyhow::Error::msg)?;
         let in_ch = modality.channels();
         let varmap = init_varmap(&cfg.net, in_ch, seed)?;
@@ -371,6 +392,7 @@ impl CoordTrainer {
             step: 0,
             seed,
             history: Vec::new(),
+            history_occluded: Vec::new(),
         };
         Ok(Self {
             meta,
@@ -379,6 +401,7 @@ impl CoordTrainer {
             engine,
             pool,
             val,
+            val_occluded,
             k,
             batch: Default::default(),
         })
@@ -432,13 +455,22 @@ impl CoordTrainer {
 
     /// Validation inlier rate over the held-out crops.
     pub fn validate(&self) -> Result<Option<f64>> {
-        if self.val.is_empty() {
+        self.inlier_rate_on(&self.val)
+    }
+
+    /// Inlier rate over the held-out crops with occluders pasted in.
+    pub fn validate_occluded(&self) -> Result<Option<f64>> {
+        self.inlier_rate_on(&self.val_occluded)
+    }
+
+    fn inlier_rate_on(&self, set: &[CoordSample]) -> Result<Option<f64>> {
+        if set.is_empty() {
             return Ok(None);
         }
         self.sync()?;
         let (c, s) = (self.net.in_ch, self.meta.config.net.input_size);
         let (mut inl, mut tot) = (0, 0);
-        for chunk in self.val.chunks(16) {
+        for chunk in set.chunks(16) {
             let samples: Vec<&CoordSample> = chunk.iter().collect();
             let (x, _, _) = batch_tensors(&samples, c, self.k, s)?;
             let pred = self.net.forward(&x)?;
@@ -515,7 +547,7 @@ impl CoordPredictor {
     }
 }
 
-/// Prepares pools for an object from a dataset: (train pool, validation pool, K).
+/// Prepares the crops of an object from a dataset.
 pub fn prepare_pools(
     ds: &BopDataset,
     models: &[ObjectModel],
@@ -523,7 +555,7 @@ pub fn prepare_pools(
     modality: Modality,
     cfg: &CoordConfig,
     seed: u64,
-) -> Result<(Vec<CoordSample>, Vec<CoordSample>, usize)> {
+) -> Result<CoordPools> {
     let index = index_instances(ds, models);
     let mine: Vec<InstanceRef> = index
         .iter()
@@ -558,10 +590,21 @@ pub fn prepare_pools(
         prob,
         seed,
     )?;
-    let val = if va.is_empty() {
-        Vec::new()
+    let n_val = cfg.train.val_size.min(va.len());
+    let (val, val_occluded) = if va.is_empty() {
+        (Vec::new(), Vec::new())
     } else {
-        build_pool(&spec, &va, cfg.train.val_size.min(va.len()), 0.0, seed ^ 1)?
+        let occ = if cfg.train.val_occluded {
+            build_pool(&spec, &va, n_val, 1.0, seed ^ 2)?
+        } else {
+            Vec::new()
+        };
+        (build_pool(&spec, &va, n_val, 0.0, seed ^ 1)?, occ)
     };
-    Ok((pool, val, syms.len()))
+    Ok(CoordPools {
+        train: pool,
+        val,
+        val_occluded,
+        k: syms.len(),
+    })
 }
