@@ -73,8 +73,12 @@ fn engine_speed(size: usize, batch: usize, reps: usize) -> f64 {
     let mut engine = CoordEngine::new(&cfg, 3, &vm, AdamParams::default()).unwrap();
     let mut rng = StdRng::seed_from_u64(1);
     let s2 = size * size;
-    let x: Vec<f32> = (0..batch * 3 * s2).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let t: Vec<f32> = (0..batch * 3 * s2).map(|_| rng.random_range(0.0..1.0)).collect();
+    let x: Vec<f32> = (0..batch * 3 * s2)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let t: Vec<f32> = (0..batch * 3 * s2)
+        .map(|_| rng.random_range(0.0..1.0))
+        .collect();
     let m: Vec<f32> = (0..batch * s2)
         .map(|_| (rng.random::<f32>() < 0.5) as u8 as f32)
         .collect();

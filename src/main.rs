@@ -28,7 +28,7 @@ enum Command {
         #[arg(long, default_value = "out/demo")]
         out: PathBuf,
         /// Training steps per coordinate network.
-        #[arg(long, default_value_t = 150)]
+        #[arg(long, default_value_t = 400)]
         steps: u64,
         /// Training steps of the segmentation network.
         #[arg(long, default_value_t = 1200)]

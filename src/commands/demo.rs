@@ -33,7 +33,7 @@ impl Default for DemoArgs {
             models: None,
             backgrounds: None,
             out: PathBuf::from("out/demo"),
-            steps: 150,
+            steps: 400,
             seg_steps: 1200,
             train_images: 48,
             test_images: 12,
@@ -108,14 +108,18 @@ pub fn run(args: &DemoArgs) -> Result<String> {
                 quiet: args.quiet,
                 ..Default::default()
             })?;
-            say(format!(
-                "  {}: loss {:.4}, held-out inlier rate {}",
-                m.name,
-                r["final_loss"].as_f64().unwrap_or(f64::NAN),
-                r["val_inlier_rate"]
+            let pct = |key: &str| {
+                r[key]
                     .as_f64()
                     .map(|v| format!("{:.1}%", 100.0 * v))
                     .unwrap_or("-".into())
+            };
+            say(format!(
+                "  {}: loss {:.4}, held-out inlier rate {} (occluded {})",
+                m.name,
+                r["final_loss"].as_f64().unwrap_or(f64::NAN),
+                pct("val_inlier_rate"),
+                pct("val_occluded_inlier_rate")
             ));
         }
     }

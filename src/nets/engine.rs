@@ -46,13 +46,26 @@ const CHUNK: usize = 1 << 14;
 enum Perm {
     Same,
     /// Convolution `[o][c][ky][kx]` → `[o][ky][kx][c]`.
-    Conv { c: usize, k: usize },
+    Conv {
+        c: usize,
+        k: usize,
+    },
     /// Transposed convolution `[c][o][ky][kx]` → `[c][ky][kx][o]`.
-    ConvT { o: usize, k: usize },
+    ConvT {
+        o: usize,
+        k: usize,
+    },
     /// Columns `(ch, pixel)` → `(pixel, ch)` of a `[rows, ch·hw]` matrix.
-    Cols { ch: usize, hw: usize },
+    Cols {
+        ch: usize,
+        hw: usize,
+    },
     /// Rows `(ch, pixel)` → `(pixel, ch)` of a `[ch·hw, cols]` matrix.
-    Rows { ch: usize, hw: usize, cols: usize },
+    Rows {
+        ch: usize,
+        hw: usize,
+        cols: usize,
+    },
 }
 
 impl Perm {
@@ -225,6 +238,11 @@ struct Buffers {
     /// Decoder outputs `[n·P_out, O]` and gradients.
     dec: Vec<Vec<f32>>,
     ddec: Vec<Vec<f32>>,
+    /// Decoder inputs `[n·P_in, cd + cs]`: the layer below and the skip connection side by
+    /// side (one gemm with the full weight instead of two accumulating ones, which measured
+    /// faster on the thin layers), and the scratch for their gradient.
+    cat: Vec<Vec<f32>>,
+    dcat: Vec<f32>,
     /// Column scratch: decoder columns, or patch gradients of an encoder layer.
     cols: Vec<f32>,
     /// Prediction `[n·S², 3]` and its gradient.
@@ -257,6 +275,12 @@ impl Buffers {
             .max()
             .unwrap_or(0)
             * n;
+        let cat: Vec<Vec<f32>> = plan
+            .dec
+            .iter()
+            .map(|l| z(n * l.g.pixels() * (l.cd + l.cs)))
+            .collect();
+        let dcat = z(cat.iter().map(Vec::len).max().unwrap_or(0));
         let px = n * plan.size * plan.size;
         Self {
             n,
@@ -268,6 +292,8 @@ impl Buffers {
             fc,
             ddec: dec.clone(),
             dec,
+            cat,
+            dcat,
             cols: z(cols),
             y: z(px * OUT_CH),
             dy: z(px * OUT_CH),
@@ -392,6 +418,8 @@ impl CoordEngine {
                 + sum(&b.dfc)
                 + sum(&b.dec)
                 + sum(&b.ddec)
+                + sum(&b.cat)
+                + b.dcat.len()
                 + b.cols.len()
                 + b.y.len()
                 + b.dy.len()
@@ -409,7 +437,12 @@ impl CoordEngine {
                 .get(&s.name)
                 .ok_or_else(|| candle_core::Error::Msg(format!("missing parameter {}", s.name)))?;
             if var.dims() != s.shape.as_slice() {
-                candle_core::bail!("parameter {}: shape {:?}, expected {:?}", s.name, var.dims(), s.shape);
+                candle_core::bail!(
+                    "parameter {}: shape {:?}, expected {:?}",
+                    s.name,
+                    var.dims(),
+                    s.shape
+                );
             }
             let vals = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
             scatter(&vals, s, &mut self.w);
@@ -466,7 +499,9 @@ impl CoordEngine {
         let loss = crate::util::with_flushed_denormals(|| {
             nchw_to_nhwc(batch.input, n, self.in_ch, s2, &mut bufs.x);
             timed("forward", || forward(plan, w, bufs));
-            let loss = timed("loss", || huber_grad(&bufs.y, batch, s2, delta, &mut bufs.dy));
+            let loss = timed("loss", || {
+                huber_grad(&bufs.y, batch, s2, delta, &mut bufs.dy)
+            });
             timed("backward", || backward(plan, w, g, bufs));
             loss
         });
@@ -476,28 +511,30 @@ impl CoordEngine {
     /// One Adam step with the gradients of the last [`CoordEngine::loss_and_grad`]
     /// (the update of [`super::adam::Adam`], in place).
     pub fn adam_step(&mut self) {
-        timed("adam", || crate::util::with_flushed_denormals(|| {
-            self.t += 1;
-            let p = self.adam;
-            let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
-            let bc1 = 1.0 - p.beta1.powi(self.t as i32);
-            let bc2 = 1.0 - p.beta2.powi(self.t as i32);
-            let step = (p.lr * bc2.sqrt() / bc1) as f32;
-            let eps = (p.eps * bc2.sqrt()) as f32;
-            self.w
-                .par_chunks_mut(CHUNK)
-                .zip(self.m.par_chunks_mut(CHUNK))
-                .zip(self.v.par_chunks_mut(CHUNK))
-                .zip(self.g.par_chunks(CHUNK))
-                .for_each(|(((w, m), v), g)| {
-                    for j in 0..w.len() {
-                        let gj = g[j];
-                        m[j] = b1 * m[j] + (1.0 - b1) * gj;
-                        v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
-                        w[j] -= step * m[j] / (v[j].sqrt() + eps);
-                    }
-                });
-        }))
+        timed("adam", || {
+            crate::util::with_flushed_denormals(|| {
+                self.t += 1;
+                let p = self.adam;
+                let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
+                let bc1 = 1.0 - p.beta1.powi(self.t as i32);
+                let bc2 = 1.0 - p.beta2.powi(self.t as i32);
+                let step = (p.lr * bc2.sqrt() / bc1) as f32;
+                let eps = (p.eps * bc2.sqrt()) as f32;
+                self.w
+                    .par_chunks_mut(CHUNK)
+                    .zip(self.m.par_chunks_mut(CHUNK))
+                    .zip(self.v.par_chunks_mut(CHUNK))
+                    .zip(self.g.par_chunks(CHUNK))
+                    .for_each(|(((w, m), v), g)| {
+                        for j in 0..w.len() {
+                            let gj = g[j];
+                            m[j] = b1 * m[j] + (1.0 - b1) * gj;
+                            v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
+                            w[j] -= step * m[j] / (v[j].sqrt() + eps);
+                        }
+                    });
+            })
+        })
     }
 
     /// One training step (forward, backward, Adam); returns the loss before the update.
@@ -613,7 +650,11 @@ fn forward(plan: &Plan, w: &[f32], b: &mut Buffers) {
     // Fully connected layers (the NHWC flattening matches the engine layout of fc1/fc3).
     for (i, &(a, o, p)) in plan.fc.iter().enumerate() {
         let (head, tail) = b.fc.split_at_mut(i);
-        let input: &[f32] = if i == 0 { &b.enc[DEPTH - 1] } else { &head[i - 1] };
+        let input: &[f32] = if i == 0 {
+            &b.enc[DEPTH - 1]
+        } else {
+            &head[i - 1]
+        };
         let out = &mut tail[0];
         gemm_into(
             out,
@@ -624,27 +665,20 @@ fn forward(plan: &Plan, w: &[f32], b: &mut Buffers) {
         );
         bias_relu(out, &w[p.b..p.b + o], true);
     }
-    // Decoder: columns = below · W_d + skip · W_s, then the transposed scatter as a gather.
+    // Decoder: columns = [below | skip] · W, then the transposed scatter as a gather.
     for (i, l) in plan.dec.iter().enumerate() {
         let (dhead, dtail) = b.dec.split_at_mut(i);
         let below: &[f32] = if i == 0 { &b.fc[2] } else { &dhead[i - 1] };
         let skip: &[f32] = &b.enc[DEPTH - 1 - i];
-        let (np, kk) = (n * l.g.pixels(), l.g.patch());
+        let (np, kk, ct) = (n * l.g.pixels(), l.g.patch(), l.cd + l.cs);
+        let cat = &mut b.cat[i];
+        join_columns(below, l.cd, skip, l.cs, cat);
         let cols = &mut b.cols[..np * kk];
-        let wd = &w[l.p.w..l.p.w + l.cd * kk];
-        let ws = &w[l.p.w + l.cd * kk..l.p.w + (l.cd + l.cs) * kk];
         gemm_into(
             cols,
-            Mat::n(below, np, l.cd),
-            Mat::n(wd, l.cd, kk),
+            Mat::n(cat, np, ct),
+            Mat::n(&w[l.p.w..l.p.w + ct * kk], ct, kk),
             false,
-            &mut b.scratch,
-        );
-        gemm_into(
-            cols,
-            Mat::n(skip, np, l.cs),
-            Mat::n(ws, l.cs, kk),
-            true,
             &mut b.scratch,
         );
         let out = &mut dtail[0];
@@ -725,50 +759,39 @@ fn backward(plan: &Plan, w: &[f32], g: &mut [f32], b: &mut Buffers) {
         relu_grad_bias(&mut b.ddec[i], &b.dec[i], &mut g[l.p.b..l.p.b + l.g.c]);
         let dcols = &mut b.cols[..np * kk];
         timed("im2col", || im2col(&b.ddec[i], n, &l.g, dcols));
-        let below: &[f32] = if i == 0 { &b.fc[2] } else { &b.dec[i - 1] };
-        let skip: &[f32] = &b.enc[DEPTH - 1 - i];
-        let (gd, gs) = g[l.p.w..l.p.w + (l.cd + l.cs) * kk].split_at_mut(l.cd * kk);
+        let ct = l.cd + l.cs;
         gemm_into(
-            gd,
-            Mat::t(below, np, l.cd),
+            &mut g[l.p.w..l.p.w + ct * kk],
+            Mat::t(&b.cat[i], np, ct),
             Mat::n(dcols, np, kk),
             false,
             &mut b.scratch,
         );
+        let dcat = &mut b.dcat[..np * ct];
         gemm_into(
-            gs,
-            Mat::t(skip, np, l.cs),
+            dcat,
             Mat::n(dcols, np, kk),
+            Mat::t(&w[l.p.w..l.p.w + ct * kk], ct, kk),
             false,
             &mut b.scratch,
         );
-        let wd = &w[l.p.w..l.p.w + l.cd * kk];
-        let ws = &w[l.p.w + l.cd * kk..l.p.w + (l.cd + l.cs) * kk];
         let dbelow: &mut [f32] = if i == 0 {
             &mut b.dfc[2]
         } else {
             &mut b.ddec[i - 1]
         };
-        gemm_into(
-            dbelow,
-            Mat::n(dcols, np, kk),
-            Mat::t(wd, l.cd, kk),
-            false,
-            &mut b.scratch,
-        );
-        // First gradient contribution to this encoder output (the rest comes below).
-        gemm_into(
-            &mut b.denc[DEPTH - 1 - i],
-            Mat::n(dcols, np, kk),
-            Mat::t(ws, l.cs, kk),
-            false,
-            &mut b.scratch,
-        );
+        // The skip part is the first gradient contribution to that encoder output (the rest
+        // comes below).
+        split_columns(dcat, l.cd, dbelow, l.cs, &mut b.denc[DEPTH - 1 - i]);
     }
     // Fully connected layers.
     for (i, &(a, o, p)) in plan.fc.iter().enumerate().rev() {
         relu_grad_bias(&mut b.dfc[i], &b.fc[i], &mut g[p.b..p.b + o]);
-        let input: &[f32] = if i == 0 { &b.enc[DEPTH - 1] } else { &b.fc[i - 1] };
+        let input: &[f32] = if i == 0 {
+            &b.enc[DEPTH - 1]
+        } else {
+            &b.fc[i - 1]
+        };
         gemm_into(
             &mut g[p.w..p.w + o * a],
             Mat::t(&b.dfc[i], n, o),
@@ -816,6 +839,42 @@ fn backward(plan: &Plan, w: &[f32], g: &mut [f32], b: &mut Buffers) {
             timed("col2im", || col2im(dcols, n, &l.g, dinput, Col2Im::Add));
         }
     }
+}
+
+/// `out[row] = [a[row] (ca values) | b[row] (cb values)]`.
+fn join_columns(a: &[f32], ca: usize, b: &[f32], cb: usize, out: &mut [f32]) {
+    let rows = CHUNK / (ca + cb) + 1;
+    out.par_chunks_mut(rows * (ca + cb))
+        .zip(a.par_chunks(rows * ca))
+        .zip(b.par_chunks(rows * cb))
+        .for_each(|((o, a), b)| {
+            for ((or, ar), br) in o
+                .chunks_exact_mut(ca + cb)
+                .zip(a.chunks_exact(ca))
+                .zip(b.chunks_exact(cb))
+            {
+                or[..ca].copy_from_slice(ar);
+                or[ca..].copy_from_slice(br);
+            }
+        });
+}
+
+/// Inverse of [`join_columns`].
+fn split_columns(x: &[f32], ca: usize, a: &mut [f32], cb: usize, b: &mut [f32]) {
+    let rows = CHUNK / (ca + cb) + 1;
+    x.par_chunks(rows * (ca + cb))
+        .zip(a.par_chunks_mut(rows * ca))
+        .zip(b.par_chunks_mut(rows * cb))
+        .for_each(|((xr, a), b)| {
+            for ((x, ar), br) in xr
+                .chunks_exact(ca + cb)
+                .zip(a.chunks_exact_mut(ca))
+                .zip(b.chunks_exact_mut(cb))
+            {
+                ar.copy_from_slice(&x[..ca]);
+                br.copy_from_slice(&x[ca..]);
+            }
+        });
 }
 
 /// `x[row, c] = max(x + b[c], 0)` (or without the ReLU).
@@ -1099,17 +1158,15 @@ fn gemm_split(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mut Vec<f32>
             };
         });
         let sc = &scratch[..(parts - 1) * m * n];
-        dst.par_chunks_mut(CHUNK)
-            .enumerate()
-            .for_each(|(ci, d)| {
-                let o = ci * CHUNK;
-                for p in 0..parts - 1 {
-                    let s = &sc[p * m * n + o..p * m * n + o + d.len()];
-                    for (dv, sv) in d.iter_mut().zip(s) {
-                        *dv += sv;
-                    }
+        dst.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, d)| {
+            let o = ci * CHUNK;
+            for p in 0..parts - 1 {
+                let s = &sc[p * m * n + o..p * m * n + o + d.len()];
+                for (dv, sv) in d.iter_mut().zip(s) {
+                    *dv += sv;
                 }
-            });
+            }
+        });
     } else if m >= n {
         let step = m.div_ceil(threads);
         (0..threads).into_par_iter().for_each(|t| {

@@ -13,9 +13,9 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::adam::AdamParams;
-use super::engine::{Batch, CoordEngine};
 use super::coordnet::{build, init_varmap, CoordNet, CoordNetConfig, Modality};
 use super::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
+use super::engine::{Batch, CoordEngine};
 use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
 use crate::data::bop::BopDataset;
 use crate::data::ObjectModel;
