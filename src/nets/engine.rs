@@ -8,8 +8,8 @@
 //! matrix products (NCHW ↔ pixel-major transposes around every gemm, a fresh tensor per op,
 //! the concatenation of the skip connections, gradient accumulation, Adam's copies through
 //! `Var::set`). Here activations stay pixel-major, so a convolution is `patches · Wᵀ` written
-//! straight into the next layer's input, a skip connection is a second gemm accumulating into
-//! the same columns (no concatenation), and nothing is allocated after the first step.
+//! straight into the next layer's input, a skip connection is a side-by-side copy of two
+//! row-major matrices feeding one gemm, and nothing is allocated after the first step.
 //!
 //! The engine keeps the master weights in its own layout; [`CoordEngine::import`] and
 //! [`CoordEngine::export`] convert from and to the candle `VarMap` used by the rest of ipose
