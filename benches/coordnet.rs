@@ -34,13 +34,7 @@ fn train_speed(size: usize, batch: usize, fast: bool, reps: usize) -> f64 {
     let vm = init_varmap(&cfg, 3, 0).unwrap();
     let mut net = build(&cfg, 3, &vm).unwrap();
     net.fast = fast;
-    let vars = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let vars = ipose::nets::adam::named_vars(&vm);
     let mut adam = Adam::new(vars, AdamParams::default());
     let mut rng = StdRng::seed_from_u64(1);
     let x = rand_t(&mut rng, &[batch, 3, size, size], -1.0, 1.0);

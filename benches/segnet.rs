@@ -51,13 +51,7 @@ fn main() {
                 .collect()
         })
         .collect();
-    let vars = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let vars = ipose::nets::adam::named_vars(&vm);
     let mut adam = Adam::new(vars, AdamParams::default());
     let t = time_ms(1, 8, || {
         let (f, r, m) = losses(&net, &x, &targets, &mut rng).unwrap();

@@ -278,13 +278,7 @@ fn training_engine_matches_candle_autograd() {
         net.fast = false;
         let params = AdamParams::default();
         let mut engine = CoordEngine::new(&cfg, in_ch, &vm, params).unwrap();
-        let vars: Vec<(String, Var)> = vm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
+        let vars: Vec<(String, Var)> = ipose::nets::adam::named_vars(&vm);
         let mut adam = Adam::new(vars.clone(), params);
         let mut rng = StdRng::seed_from_u64(8);
         for step in 0..3 {

@@ -70,15 +70,6 @@ impl Adam {
 
     fn step_inner(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
         self.t += 1;
-        let p = self.params;
-        let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
-        let bc1 = 1.0 - p.beta1.powi(self.t as i32);
-        let bc2 = 1.0 - p.beta2.powi(self.t as i32);
-        let step = (p.lr * bc2.sqrt() / bc1) as f32;
-        let eps = (p.eps * bc2.sqrt()) as f32;
-        use rayon::prelude::*;
-        /// Elements per parallel work item.
-        const CHUNK: usize = 1 << 15;
         for (((_, var), m), v) in self
             .vars
             .iter()
@@ -90,18 +81,7 @@ impl Adam {
             };
             let mut w = super::ops::with_f32(var.as_tensor(), "adam weight", |w| Ok(w.to_vec()))?;
             super::ops::with_f32(g, "adam gradient", |g| {
-                w.par_chunks_mut(CHUNK)
-                    .zip(m.par_chunks_mut(CHUNK))
-                    .zip(v.par_chunks_mut(CHUNK))
-                    .zip(g.par_chunks(CHUNK))
-                    .for_each(|(((w, m), v), g)| {
-                        for j in 0..w.len() {
-                            let gj = g[j];
-                            m[j] = b1 * m[j] + (1.0 - b1) * gj;
-                            v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
-                            w[j] -= step * m[j] / (v[j].sqrt() + eps);
-                        }
-                    });
+                update(&self.params, self.t, &mut w, m, v, g);
                 Ok(())
             })?;
             var.set(&Tensor::from_vec(w, var.shape(), var.device())?)?;
@@ -111,53 +91,136 @@ impl Adam {
 
     /// Saves the moments and the step count (safetensors, written atomically).
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        let mut map: BTreeMap<String, Tensor> = BTreeMap::new();
-        for (i, (name, _)) in self.vars.iter().enumerate() {
-            map.insert(
-                format!("m.{name}"),
-                Tensor::from_slice(&self.m[i], self.m[i].len(), &Device::Cpu)?,
-            );
-            map.insert(
-                format!("v.{name}"),
-                Tensor::from_slice(&self.v[i], self.v[i].len(), &Device::Cpu)?,
-            );
-        }
-        let t = self.t as f64;
-        map.insert("t".into(), Tensor::from_slice(&[t], 1, &Device::Cpu)?);
-        let tmp = path.with_extension("tmp.safetensors");
-        candle_core::safetensors::save(&map.into_iter().collect(), &tmp)?;
-        std::fs::rename(&tmp, path)?;
-        Ok(())
+        let entries: Vec<(&str, &[f32], &[f32])> = self
+            .vars
+            .iter()
+            .enumerate()
+            .map(|(i, (name, _))| (name.as_str(), &self.m[i][..], &self.v[i][..]))
+            .collect();
+        save_moments(path, &entries, self.t)
     }
 
     /// Restores the state saved by [`Adam::save`].
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
-        let map = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        for (i, (name, _)) in self.vars.iter().enumerate() {
-            for (key, dst) in [
-                (format!("m.{name}"), &mut self.m[i]),
-                (format!("v.{name}"), &mut self.v[i]),
-            ] {
-                let t = map
-                    .get(&key)
-                    .ok_or_else(|| anyhow::anyhow!("{}: missing {key}", path.display()))?;
-                let v = t.to_vec1::<f32>()?;
-                if v.len() != dst.len() {
-                    anyhow::bail!(
-                        "{}: {key} has {} values, expected {}",
-                        path.display(),
-                        v.len(),
-                        dst.len()
-                    );
-                }
-                *dst = v;
-            }
+        let params: Vec<(&str, usize)> = self
+            .vars
+            .iter()
+            .map(|(name, v)| (name.as_str(), v.elem_count()))
+            .collect();
+        let (moments, t) = load_moments(path, &params)?;
+        for (i, (m, v)) in moments.into_iter().enumerate() {
+            self.m[i] = m;
+            self.v[i] = v;
         }
-        let t = map
-            .get("t")
-            .ok_or_else(|| anyhow::anyhow!("{}: missing t", path.display()))?;
-        self.t = t.to_vec1::<f64>()?[0] as u64;
+        self.t = t;
         Ok(())
     }
+}
+
+/// The variables of a VarMap with their names.
+pub fn named_vars(vm: &candle_nn::VarMap) -> Vec<(String, Var)> {
+    vm.data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect()
+}
+
+/// Writes Adam state as safetensors, atomically: `m.NAME` and `v.NAME` (flat f32, candle
+/// layout) per parameter `(NAME, m, v)`, and the step count `t`.
+pub(crate) fn save_moments(
+    path: &Path,
+    entries: &[(&str, &[f32], &[f32])],
+    t: u64,
+) -> anyhow::Result<()> {
+    let mut map: BTreeMap<String, Tensor> = BTreeMap::new();
+    for (name, m, v) in entries {
+        map.insert(
+            format!("m.{name}"),
+            Tensor::from_slice(m, m.len(), &Device::Cpu)?,
+        );
+        map.insert(
+            format!("v.{name}"),
+            Tensor::from_slice(v, v.len(), &Device::Cpu)?,
+        );
+    }
+    map.insert(
+        "t".into(),
+        Tensor::from_slice(&[t as f64], 1, &Device::Cpu)?,
+    );
+    let tmp = path.with_extension("tmp.safetensors");
+    candle_core::safetensors::save(&map.into_iter().collect(), &tmp)?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// Reads the state written by [`save_moments`] for parameters `(NAME, number of values)`:
+/// their `(m, v)` in the same order and the step count; errors name the file and the entry.
+pub(crate) fn load_moments(
+    path: &Path,
+    params: &[(&str, usize)],
+) -> anyhow::Result<(Vec<(Vec<f32>, Vec<f32>)>, u64)> {
+    let map = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let get = |key: String, len: usize| -> anyhow::Result<Vec<f32>> {
+        let t = map
+            .get(&key)
+            .ok_or_else(|| anyhow::anyhow!("{}: missing {key}", path.display()))?;
+        let v = t.flatten_all()?.to_vec1::<f32>()?;
+        if v.len() != len {
+            anyhow::bail!(
+                "{}: {key} has {} values, expected {len}",
+                path.display(),
+                v.len()
+            );
+        }
+        Ok(v)
+    };
+    let moments = params
+        .iter()
+        .map(|&(name, len)| {
+            Ok((
+                get(format!("m.{name}"), len)?,
+                get(format!("v.{name}"), len)?,
+            ))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let t = map
+        .get("t")
+        .ok_or_else(|| anyhow::anyhow!("{}: missing t", path.display()))?;
+    Ok((moments, t.to_vec1::<f64>()?[0] as u64))
+}
+
+/// One Adam update in place of flat weights `w`, moments `m`, `v` and gradients `g` at step
+/// `t` ≥ 1 (bias-corrected; parallel over fixed chunks, so the result does not depend on the
+/// thread count).
+pub(crate) fn update(
+    p: &AdamParams,
+    t: u64,
+    w: &mut [f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    g: &[f32],
+) {
+    use rayon::prelude::*;
+    /// Elements per parallel work item.
+    const CHUNK: usize = 1 << 15;
+    let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
+    let bc1 = 1.0 - p.beta1.powi(t as i32);
+    let bc2 = 1.0 - p.beta2.powi(t as i32);
+    let step = (p.lr * bc2.sqrt() / bc1) as f32;
+    let eps = (p.eps * bc2.sqrt()) as f32;
+    w.par_chunks_mut(CHUNK)
+        .zip(m.par_chunks_mut(CHUNK))
+        .zip(v.par_chunks_mut(CHUNK))
+        .zip(g.par_chunks(CHUNK))
+        .for_each(|(((w, m), v), g)| {
+            for j in 0..w.len() {
+                let gj = g[j];
+                m[j] = b1 * m[j] + (1.0 - b1) * gj;
+                v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
+                w[j] -= step * m[j] / (v[j].sqrt() + eps);
+            }
+        });
 }

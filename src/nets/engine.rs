@@ -514,25 +514,14 @@ impl CoordEngine {
         timed("adam", || {
             crate::util::with_flushed_denormals(|| {
                 self.t += 1;
-                let p = self.adam;
-                let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
-                let bc1 = 1.0 - p.beta1.powi(self.t as i32);
-                let bc2 = 1.0 - p.beta2.powi(self.t as i32);
-                let step = (p.lr * bc2.sqrt() / bc1) as f32;
-                let eps = (p.eps * bc2.sqrt()) as f32;
-                self.w
-                    .par_chunks_mut(CHUNK)
-                    .zip(self.m.par_chunks_mut(CHUNK))
-                    .zip(self.v.par_chunks_mut(CHUNK))
-                    .zip(self.g.par_chunks(CHUNK))
-                    .for_each(|(((w, m), v), g)| {
-                        for j in 0..w.len() {
-                            let gj = g[j];
-                            m[j] = b1 * m[j] + (1.0 - b1) * gj;
-                            v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
-                            w[j] -= step * m[j] / (v[j].sqrt() + eps);
-                        }
-                    });
+                super::adam::update(
+                    &self.adam,
+                    self.t,
+                    &mut self.w,
+                    &mut self.m,
+                    &mut self.v,
+                    &self.g,
+                );
             })
         })
     }
@@ -549,54 +538,34 @@ impl CoordEngine {
     /// Saves the Adam moments (candle layout, keys as [`super::adam::Adam::save`]) and the
     /// step count, atomically.
     pub fn save_optimizer(&self, path: &Path) -> anyhow::Result<()> {
-        let mut map: BTreeMap<String, Tensor> = BTreeMap::new();
-        for s in &self.slots {
-            for (key, buf) in [("m", &self.m), ("v", &self.v)] {
-                let vals = gather(buf, s);
-                let len = vals.len();
-                map.insert(
-                    format!("{key}.{}", s.name),
-                    Tensor::from_vec(vals, len, &Device::Cpu)?,
-                );
-            }
-        }
-        map.insert(
-            "t".into(),
-            Tensor::from_slice(&[self.t as f64], 1, &Device::Cpu)?,
-        );
-        let tmp = path.with_extension("tmp.safetensors");
-        candle_core::safetensors::save(&map.into_iter().collect(), &tmp)?;
-        std::fs::rename(&tmp, path)?;
-        Ok(())
+        let mv: Vec<(Vec<f32>, Vec<f32>)> = self
+            .slots
+            .iter()
+            .map(|s| (gather(&self.m, s), gather(&self.v, s)))
+            .collect();
+        let entries: Vec<(&str, &[f32], &[f32])> = self
+            .slots
+            .iter()
+            .zip(&mv)
+            .map(|(s, (m, v))| (s.name.as_str(), &m[..], &v[..]))
+            .collect();
+        super::adam::save_moments(path, &entries, self.t)
     }
 
     /// Restores the state written by [`CoordEngine::save_optimizer`] (or by
     /// [`super::adam::Adam::save`] for the same network).
     pub fn load_optimizer(&mut self, path: &Path) -> anyhow::Result<()> {
-        let map = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        for s in &self.slots {
-            for (key, buf) in [("m", &mut self.m), ("v", &mut self.v)] {
-                let key = format!("{key}.{}", s.name);
-                let t = map
-                    .get(&key)
-                    .ok_or_else(|| anyhow::anyhow!("{}: missing {key}", path.display()))?;
-                let vals = t.flatten_all()?.to_vec1::<f32>()?;
-                if vals.len() != s.len {
-                    anyhow::bail!(
-                        "{}: {key} has {} values, expected {}",
-                        path.display(),
-                        vals.len(),
-                        s.len
-                    );
-                }
-                scatter(&vals, s, buf);
-            }
+        let params: Vec<(&str, usize)> = self
+            .slots
+            .iter()
+            .map(|s| (s.name.as_str(), s.len))
+            .collect();
+        let (moments, t) = super::adam::load_moments(path, &params)?;
+        for (s, (m, v)) in self.slots.iter().zip(moments) {
+            scatter(&m, s, &mut self.m);
+            scatter(&v, s, &mut self.v);
         }
-        let t = map
-            .get("t")
-            .ok_or_else(|| anyhow::anyhow!("{}: missing t", path.display()))?;
-        self.t = t.to_vec1::<f64>()?[0] as u64;
+        self.t = t;
         Ok(())
     }
 }

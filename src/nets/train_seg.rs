@@ -360,13 +360,7 @@ impl SegTrainer {
         cfg.net.validate().map_err(anyhow::Error::msg)?;
         let varmap = init_varmap(&cfg.net, obj_ids.len(), seed)?;
         let net = build(&cfg.net, obj_ids.len(), &varmap)?;
-        let vars = varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
+        let vars = super::adam::named_vars(&varmap);
         let adam = Adam::new(
             vars,
             AdamParams {
