@@ -1061,7 +1061,8 @@ unsafe fn gemm_raw(
 /// rayon threads along its largest dimension: rows, columns, or the inner dimension (partial
 /// products in `scratch`, summed in a fixed order), each part a single-threaded gemm. This
 /// beats the gemm crate's own threading on the skinny products of small layers and weight
-/// gradients (measured: 190 vs 120 GFLOP/s for a 64×512 weight gradient over 16k pixels).
+/// gradients (measured on a 64×512 weight gradient over 16k pixels: 120 GFLOP/s with its
+/// threading, 160–200 with two single-threaded halves of the inner dimension).
 pub(crate) fn gemm_into(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mut Vec<f32>) {
     timed("gemm", || gemm_split(dst, a, b, acc, scratch))
 }
