@@ -26,7 +26,7 @@ use rayon::prelude::*;
 
 use super::adam::AdamParams;
 use super::coordnet::{CoordNetConfig, DEPTH};
-use super::ops::{timed, Geom, Mat};
+use super::ops::{gemm_into, timed, Geom, Mat};
 
 /// Encoder kernel, stride, padding (as [`super::coordnet`]).
 const ENC: (usize, usize, usize) = (3, 2, 1);
@@ -34,8 +34,6 @@ const ENC: (usize, usize, usize) = (3, 2, 1);
 const DEC: (usize, usize, usize) = (4, 2, 1);
 /// Output channels (X, Y, Z).
 const OUT_CH: usize = 3;
-/// Below this many multiply-adds a gemm runs on one thread.
-const SPLIT_MIN_WORK: usize = 1 << 18;
 /// Rows per block of the deterministic parallel reductions.
 const REDUCE_ROWS: usize = 1024;
 /// Elements per work item of the element-wise passes.
@@ -614,7 +612,7 @@ fn forward(plan: &Plan, w: &[f32], b: &mut Buffers) {
             false,
             &mut b.scratch,
         );
-        bias_relu(out, &w[l.p.b..l.p.b + l.o], true);
+        bias_relu(out, &w[l.p.b..l.p.b + l.o]);
     }
     // Fully connected layers (the NHWC flattening matches the engine layout of fc1/fc3).
     for (i, &(a, o, p)) in plan.fc.iter().enumerate() {
@@ -632,7 +630,7 @@ fn forward(plan: &Plan, w: &[f32], b: &mut Buffers) {
             false,
             &mut b.scratch,
         );
-        bias_relu(out, &w[p.b..p.b + o], true);
+        bias_relu(out, &w[p.b..p.b + o]);
     }
     // Decoder: columns = [below | skip] · W, then the transposed scatter as a gather.
     for (i, l) in plan.dec.iter().enumerate() {
@@ -846,16 +844,13 @@ fn split_columns(x: &[f32], ca: usize, a: &mut [f32], cb: usize, b: &mut [f32]) 
         });
 }
 
-/// `x[row, c] = max(x + b[c], 0)` (or without the ReLU).
-fn bias_relu(x: &mut [f32], b: &[f32], relu: bool) {
+/// `x[row, c] = max(x + b[c], 0)`.
+fn bias_relu(x: &mut [f32], b: &[f32]) {
     let c = b.len();
     x.par_chunks_mut(CHUNK / c * c + c).for_each(|blk| {
         for row in blk.chunks_exact_mut(c) {
             for (v, bv) in row.iter_mut().zip(b) {
-                *v += bv;
-                if relu {
-                    *v = v.max(0.0);
-                }
+                *v = (*v + bv).max(0.0);
             }
         }
     });
@@ -1017,163 +1012,4 @@ fn huber_grad(y: &[f32], batch: &Batch, s2: usize, delta: f64, dy: &mut [f32]) -
         })
         .collect();
     per.iter().sum::<f64>() / n as f64
-}
-
-/// Raw single-threaded gemm: `dst[m×n] (+)= A·B` with `A(i,l) = a[i·ars + l·acs]`,
-/// `B(l,j) = b[l·brs + j·bcs]` and `dst(i,j) = dst[i·drs + j]`.
-///
-/// # Safety
-/// Every addressed element of `a`, `b` and `dst` must be in bounds, and `dst` must not be
-/// written concurrently by anyone else in the addressed region.
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_raw(
-    (m, n, k): (usize, usize, usize),
-    dst: *mut f32,
-    drs: isize,
-    acc: bool,
-    (a, ars, acs): (*const f32, isize, isize),
-    (b, brs, bcs): (*const f32, isize, isize),
-) {
-    gemm::gemm(
-        m,
-        n,
-        k,
-        dst,
-        1,
-        drs,
-        acc,
-        a,
-        acs,
-        ars,
-        b,
-        bcs,
-        brs,
-        if acc { 1.0 } else { 0.0 },
-        1.0,
-        false,
-        false,
-        false,
-        gemm::Parallelism::None,
-    )
-}
-
-/// `dst = op(a)·op(b)` (or `dst += …` with `acc`), `dst` row-major. The work is split over the
-/// rayon threads along its largest dimension: rows, columns, or the inner dimension (partial
-/// products in `scratch`, summed in a fixed order), each part a single-threaded gemm. This
-/// beats the gemm crate's own threading on the skinny products of small layers and weight
-/// gradients (measured on a 64×512 weight gradient over 16k pixels: 120 GFLOP/s with its
-/// threading, 160–200 with two single-threaded halves of the inner dimension).
-pub(crate) fn gemm_into(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mut Vec<f32>) {
-    timed("gemm", || gemm_split(dst, a, b, acc, scratch))
-}
-
-fn gemm_split(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mut Vec<f32>) {
-    let (m, k, ars, acs) = a.view();
-    let (k2, n, brs, bcs) = b.view();
-    assert_eq!(k, k2, "gemm inner dimensions");
-    assert!(a.data.len() >= a.rows * a.cols && b.data.len() >= b.rows * b.cols);
-    assert_eq!(dst.len(), m * n, "gemm output size");
-    let (pa, pb) = (a.data.as_ptr() as usize, b.data.as_ptr() as usize);
-    let pd = dst.as_mut_ptr() as usize;
-    let threads = rayon::current_num_threads();
-    if threads == 1 || m * n * k < SPLIT_MIN_WORK {
-        // SAFETY: shapes and lengths asserted above; `dst` is borrowed mutably.
-        unsafe {
-            gemm_raw(
-                (m, n, k),
-                pd as *mut f32,
-                n as isize,
-                acc,
-                (pa as *const f32, ars, acs),
-                (pb as *const f32, brs, bcs),
-            )
-        };
-        return;
-    }
-    let f = |x: usize| x as *const f32;
-    if k > m && k > n {
-        let parts = threads.min(k.div_ceil(64));
-        let step = k.div_ceil(parts);
-        scratch.resize(scratch.len().max((parts - 1) * m * n), 0.0);
-        let ps = scratch.as_mut_ptr() as usize;
-        (0..parts).into_par_iter().for_each(|t| {
-            let (k0, k1) = (t * step, ((t + 1) * step).min(k));
-            if k0 >= k1 {
-                // SAFETY: part t ≥ 1 owns its scratch block; zero it so the sum is right.
-                if t > 0 {
-                    unsafe {
-                        std::slice::from_raw_parts_mut((ps as *mut f32).add((t - 1) * m * n), m * n)
-                            .fill(0.0)
-                    };
-                }
-                return;
-            }
-            let (out, add) = if t == 0 {
-                (pd as *mut f32, acc)
-            } else {
-                // SAFETY: scratch holds (parts − 1)·m·n elements.
-                (unsafe { (ps as *mut f32).add((t - 1) * m * n) }, false)
-            };
-            // SAFETY: part t reads columns k0..k1 of A and rows k0..k1 of B (in bounds) and
-            // writes its own output block.
-            unsafe {
-                gemm_raw(
-                    (m, n, k1 - k0),
-                    out,
-                    n as isize,
-                    add,
-                    (f(pa).offset(k0 as isize * acs), ars, acs),
-                    (f(pb).offset(k0 as isize * brs), brs, bcs),
-                )
-            };
-        });
-        let sc = &scratch[..(parts - 1) * m * n];
-        dst.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, d)| {
-            let o = ci * CHUNK;
-            for p in 0..parts - 1 {
-                let s = &sc[p * m * n + o..p * m * n + o + d.len()];
-                for (dv, sv) in d.iter_mut().zip(s) {
-                    *dv += sv;
-                }
-            }
-        });
-    } else if m >= n {
-        let step = m.div_ceil(threads);
-        (0..threads).into_par_iter().for_each(|t| {
-            let (r0, r1) = (t * step, ((t + 1) * step).min(m));
-            if r0 >= r1 {
-                return;
-            }
-            // SAFETY: part t writes rows r0..r1 of dst only and reads rows r0..r1 of A.
-            unsafe {
-                gemm_raw(
-                    (r1 - r0, n, k),
-                    (pd as *mut f32).add(r0 * n),
-                    n as isize,
-                    acc,
-                    (f(pa).offset(r0 as isize * ars), ars, acs),
-                    (f(pb), brs, bcs),
-                )
-            };
-        });
-    } else {
-        let step = n.div_ceil(threads).div_ceil(16) * 16;
-        (0..threads).into_par_iter().for_each(|t| {
-            let (c0, c1) = (t * step, ((t + 1) * step).min(n));
-            if c0 >= c1 {
-                return;
-            }
-            // SAFETY: part t writes columns c0..c1 of dst only and reads columns c0..c1 of B.
-            unsafe {
-                gemm_raw(
-                    (m, c1 - c0, k),
-                    (pd as *mut f32).add(c0),
-                    n as isize,
-                    acc,
-                    (f(pa), ars, acs),
-                    (f(pb).offset(c0 as isize * bcs), brs, bcs),
-                )
-            };
-        });
-    }
 }

@@ -311,42 +311,11 @@ impl<'a> Mat<'a> {
     }
 }
 
-/// `op(a) · op(b)` into a new row-major matrix (multi-threaded gemm).
+/// `op(a) · op(b)` into a new row-major matrix (see [`gemm_into`]).
 fn matmul_inner(a: Mat, b: Mat) -> Vec<f32> {
-    let (m, k, a_rs, a_cs) = a.view();
-    let (k2, n, b_rs, b_cs) = b.view();
-    assert_eq!(k, k2, "matmul inner dimensions");
-    assert!(a.data.len() >= m * k && b.data.len() >= k * n);
+    let (m, n) = (a.view().0, b.view().1);
     let mut c = vec![0f32; m * n];
-    let par = match rayon::current_num_threads() {
-        1 => gemm::Parallelism::None,
-        t => gemm::Parallelism::Rayon(t),
-    };
-    // SAFETY: both operands hold at least the accessed elements (asserted above) and `c` has
-    // exactly m·n elements.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.data.as_ptr(),
-            a_cs,
-            a_rs,
-            b.data.as_ptr(),
-            b_cs,
-            b_rs,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        )
-    }
+    gemm_split(&mut c, a, b, false, &mut Vec::new());
     c
 }
 
@@ -722,4 +691,170 @@ fn transpose_batch(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 }
 fn matmul(a: Mat, b: Mat) -> Vec<f32> {
     timed("gemm", || matmul_inner(a, b))
+}
+
+/// Raw single-threaded gemm: `dst[m×n] (+)= A·B` with `A(i,l) = a[i·ars + l·acs]`,
+/// `B(l,j) = b[l·brs + j·bcs]` and `dst(i,j) = dst[i·drs + j]`.
+///
+/// # Safety
+/// Every addressed element of `a`, `b` and `dst` must be in bounds, and `dst` must not be
+/// written concurrently by anyone else in the addressed region.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_raw(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut f32,
+    drs: isize,
+    acc: bool,
+    (a, ars, acs): (*const f32, isize, isize),
+    (b, brs, bcs): (*const f32, isize, isize),
+) {
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        drs,
+        acc,
+        a,
+        acs,
+        ars,
+        b,
+        bcs,
+        brs,
+        if acc { 1.0 } else { 0.0 },
+        1.0,
+        false,
+        false,
+        false,
+        gemm::Parallelism::None,
+    )
+}
+
+/// `dst = op(a)·op(b)` (or `dst += …` with `acc`), `dst` row-major. The work is split over the
+/// rayon threads along its largest dimension: rows, columns, or the inner dimension (partial
+/// products in `scratch`, summed in a fixed order), each part a single-threaded gemm. This
+/// beats the gemm crate's own threading on the skinny products of small layers and weight
+/// gradients (measured on a 64×512 weight gradient over 16k pixels: 120 GFLOP/s with its
+/// threading, 160–200 with two single-threaded halves of the inner dimension).
+pub(crate) fn gemm_into(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mut Vec<f32>) {
+    timed("gemm", || gemm_split(dst, a, b, acc, scratch))
+}
+
+/// Below this many multiply-adds a gemm runs on one thread.
+const SPLIT_MIN_WORK: usize = 1 << 18;
+/// Elements per work item of the final sum of a k-split gemm.
+const SUM_CHUNK: usize = 1 << 14;
+
+fn gemm_split(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mut Vec<f32>) {
+    let (m, k, ars, acs) = a.view();
+    let (k2, n, brs, bcs) = b.view();
+    assert_eq!(k, k2, "gemm inner dimensions");
+    assert!(a.data.len() >= a.rows * a.cols && b.data.len() >= b.rows * b.cols);
+    assert_eq!(dst.len(), m * n, "gemm output size");
+    let (pa, pb) = (a.data.as_ptr() as usize, b.data.as_ptr() as usize);
+    let pd = dst.as_mut_ptr() as usize;
+    let threads = rayon::current_num_threads();
+    if threads == 1 || m * n * k < SPLIT_MIN_WORK {
+        // SAFETY: shapes and lengths asserted above; `dst` is borrowed mutably.
+        unsafe {
+            gemm_raw(
+                (m, n, k),
+                pd as *mut f32,
+                n as isize,
+                acc,
+                (pa as *const f32, ars, acs),
+                (pb as *const f32, brs, bcs),
+            )
+        };
+        return;
+    }
+    let f = |x: usize| x as *const f32;
+    if k > m && k > n {
+        let parts = threads.min(k.div_ceil(64));
+        let step = k.div_ceil(parts);
+        scratch.resize(scratch.len().max((parts - 1) * m * n), 0.0);
+        let ps = scratch.as_mut_ptr() as usize;
+        (0..parts).into_par_iter().for_each(|t| {
+            let (k0, k1) = (t * step, ((t + 1) * step).min(k));
+            if k0 >= k1 {
+                // SAFETY: part t ≥ 1 owns its scratch block; zero it so the sum is right.
+                if t > 0 {
+                    unsafe {
+                        std::slice::from_raw_parts_mut((ps as *mut f32).add((t - 1) * m * n), m * n)
+                            .fill(0.0)
+                    };
+                }
+                return;
+            }
+            let (out, add) = if t == 0 {
+                (pd as *mut f32, acc)
+            } else {
+                // SAFETY: scratch holds (parts − 1)·m·n elements.
+                (unsafe { (ps as *mut f32).add((t - 1) * m * n) }, false)
+            };
+            // SAFETY: part t reads columns k0..k1 of A and rows k0..k1 of B (in bounds) and
+            // writes its own output block.
+            unsafe {
+                gemm_raw(
+                    (m, n, k1 - k0),
+                    out,
+                    n as isize,
+                    add,
+                    (f(pa).offset(k0 as isize * acs), ars, acs),
+                    (f(pb).offset(k0 as isize * brs), brs, bcs),
+                )
+            };
+        });
+        let sc = &scratch[..(parts - 1) * m * n];
+        dst.par_chunks_mut(SUM_CHUNK)
+            .enumerate()
+            .for_each(|(ci, d)| {
+                let o = ci * SUM_CHUNK;
+                for p in 0..parts - 1 {
+                    let s = &sc[p * m * n + o..p * m * n + o + d.len()];
+                    for (dv, sv) in d.iter_mut().zip(s) {
+                        *dv += sv;
+                    }
+                }
+            });
+    } else if m >= n {
+        let step = m.div_ceil(threads);
+        (0..threads).into_par_iter().for_each(|t| {
+            let (r0, r1) = (t * step, ((t + 1) * step).min(m));
+            if r0 >= r1 {
+                return;
+            }
+            // SAFETY: part t writes rows r0..r1 of dst only and reads rows r0..r1 of A.
+            unsafe {
+                gemm_raw(
+                    (r1 - r0, n, k),
+                    (pd as *mut f32).add(r0 * n),
+                    n as isize,
+                    acc,
+                    (f(pa).offset(r0 as isize * ars), ars, acs),
+                    (f(pb), brs, bcs),
+                )
+            };
+        });
+    } else {
+        let step = n.div_ceil(threads).div_ceil(16) * 16;
+        (0..threads).into_par_iter().for_each(|t| {
+            let (c0, c1) = (t * step, ((t + 1) * step).min(n));
+            if c0 >= c1 {
+                return;
+            }
+            // SAFETY: part t writes columns c0..c1 of dst only and reads columns c0..c1 of B.
+            unsafe {
+                gemm_raw(
+                    (m, c1 - c0, k),
+                    (pd as *mut f32).add(c0),
+                    n as isize,
+                    acc,
+                    (f(pa), ars, acs),
+                    (f(pb).offset(c0 as isize * bcs), brs, bcs),
+                )
+            };
+        });
+    }
 }

@@ -232,6 +232,16 @@ pub fn build_pool(
     Ok(out)
 }
 
+/// Appends the samples' inputs, targets and masks to `(input, targets, mask)`, sample after
+/// sample (the layouts of [`batch_tensors`]).
+pub fn stack_samples(samples: &[&CoordSample], out: &mut (Vec<f32>, Vec<f32>, Vec<f32>)) {
+    for smp in samples {
+        out.0.extend_from_slice(&smp.input);
+        out.1.extend_from_slice(&smp.targets);
+        out.2.extend_from_slice(&smp.mask);
+    }
+}
+
 /// Stacks samples into `(input [B,C,S,S], targets [B,K,3,S,S], mask [B,1,S,S])`.
 pub fn batch_tensors(
     samples: &[&CoordSample],
@@ -240,18 +250,9 @@ pub fn batch_tensors(
     s: usize,
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let b = samples.len();
-    let inp: Vec<f32> = samples
-        .iter()
-        .flat_map(|x| x.input.iter().cloned())
-        .collect();
-    let tgt: Vec<f32> = samples
-        .iter()
-        .flat_map(|x| x.targets.iter().cloned())
-        .collect();
-    let msk: Vec<f32> = samples
-        .iter()
-        .flat_map(|x| x.mask.iter().cloned())
-        .collect();
+    let mut flat = Default::default();
+    stack_samples(samples, &mut flat);
+    let (inp, tgt, msk) = flat;
     Ok((
         Tensor::from_vec(inp, (b, c, s, s), &Device::Cpu)?,
         Tensor::from_vec(tgt, (b, k, 3, s, s), &Device::Cpu)?,
@@ -350,6 +351,8 @@ pub struct CoordTrainer {
     pub k: usize,
     /// Reused batch buffers (input, targets, mask).
     batch: (Vec<f32>, Vec<f32>, Vec<f32>),
+    /// Whether `varmap` holds the engine's current weights.
+    synced: std::cell::Cell<bool>,
 }
 
 impl CoordTrainer {
@@ -404,6 +407,7 @@ impl CoordTrainer {
             val_occluded,
             k,
             batch: Default::default(),
+            synced: std::cell::Cell::new(true),
         })
     }
 
@@ -421,16 +425,12 @@ impl CoordTrainer {
     pub fn step(&mut self) -> Result<f64> {
         let t = self.meta.step;
         let idx = self.batch_indices(t);
-        let (inp, tgt, msk) = &mut self.batch;
-        for buf in [&mut *inp, &mut *tgt, &mut *msk] {
+        let samples: Vec<&CoordSample> = idx.iter().map(|&i| &self.pool[i]).collect();
+        for buf in [&mut self.batch.0, &mut self.batch.1, &mut self.batch.2] {
             buf.clear();
         }
-        for &i in &idx {
-            let smp = &self.pool[i];
-            inp.extend_from_slice(&smp.input);
-            tgt.extend_from_slice(&smp.targets);
-            msk.extend_from_slice(&smp.mask);
-        }
+        stack_samples(&samples, &mut self.batch);
+        let (inp, tgt, msk) = &self.batch;
         let batch = Batch {
             input: inp,
             targets: tgt,
@@ -445,12 +445,17 @@ impl CoordTrainer {
             bail!("training diverged at step {t}: loss is {lv}");
         }
         self.meta.step += 1;
+        self.synced.set(false);
         Ok(lv)
     }
 
-    /// Copies the engine's weights into `varmap` (and so into `net`).
+    /// Copies the engine's weights into `varmap` (and so into `net`) if a step changed them.
     pub fn sync(&self) -> Result<()> {
-        Ok(self.engine.export(&self.varmap)?)
+        if !self.synced.get() {
+            self.engine.export(&self.varmap)?;
+            self.synced.set(true);
+        }
+        Ok(())
     }
 
     /// Validation inlier rate over the held-out crops.
@@ -505,6 +510,7 @@ impl CoordTrainer {
         }
         super::checkpoint::load_weights(&mut self.varmap, &w)?;
         self.engine.import(&self.varmap)?;
+        self.synced.set(true);
         self.engine.load_optimizer(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;
