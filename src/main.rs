@@ -68,7 +68,7 @@ enum Command {
         /// Folder of background photos; default: procedural textures.
         #[arg(long)]
         backgrounds: Option<PathBuf>,
-        /// Config (TOML); default configs/synth.toml when present.
+        /// Config (TOML); default: the built-in defaults (configs/synth.toml shows them).
         #[arg(long)]
         config: Option<PathBuf>,
         #[arg(long)]
@@ -80,38 +80,7 @@ enum Command {
         seed: Option<u64>,
     },
     /// Train the object-coordinate network of one object (stage 2).
-    Train {
-        /// Object name or id.
-        #[arg(long)]
-        object: String,
-        /// rgb or rgbd.
-        #[arg(long, default_value = "rgb")]
-        modality: String,
-        /// Config (TOML); default configs/coordnet.toml when present.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// BOP dataset root; default: synthesise one from the built-in objects (or --models).
-        #[arg(long)]
-        dataset: Option<PathBuf>,
-        #[arg(long, default_value = "train")]
-        split: String,
-        /// BOP models folder used to synthesise data when no --dataset is given.
-        #[arg(long)]
-        models: Option<PathBuf>,
-        /// Total steps (overrides the config).
-        #[arg(long)]
-        steps: Option<u64>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Continue from the checkpoint in --checkpoints.
-        #[arg(long)]
-        resume: bool,
-        /// Turn off the object-centric occlusion augmentation.
-        #[arg(long)]
-        no_augment: bool,
-        #[arg(long, default_value = "checkpoints")]
-        checkpoints: PathBuf,
-    },
+    Train(ipose::commands::train::TrainArgs),
     /// Train the instance segmentation network (stage 1).
     TrainSeg {
         /// Objects (names or ids, comma-separated); default: all models of the dataset.
@@ -123,7 +92,7 @@ enum Command {
         models: Option<PathBuf>,
         #[arg(long, default_value = "train")]
         split: String,
-        /// Config (TOML); default configs/segnet.toml when present.
+        /// Config (TOML); default: the built-in defaults (configs/segnet.toml shows them).
         #[arg(long)]
         config: Option<PathBuf>,
         #[arg(long)]
@@ -145,51 +114,9 @@ enum Command {
         out: PathBuf,
     },
     /// Evaluate one pipeline variant on a BOP split (results CSV, metrics, overlays, plot).
-    Eval {
-        #[arg(long)]
-        dataset: PathBuf,
-        #[arg(long, default_value = "test")]
-        split: String,
-        /// rgb or rgbd.
-        #[arg(long, default_value = "rgbd")]
-        modality: String,
-        /// Segmentation source: gt, box or net.
-        #[arg(long, default_value = "gt")]
-        seg: String,
-        /// Coordinate source: gt or net.
-        #[arg(long, default_value = "gt")]
-        coords: String,
-        /// RGB-D stages: ransac, icp or refine.
-        #[arg(long, default_value = "refine")]
-        stages: String,
-        #[arg(long, default_value = "checkpoints")]
-        checkpoints: PathBuf,
-        #[arg(long, default_value = "out/eval")]
-        out: PathBuf,
-        /// Images to draw pose overlays for.
-        #[arg(long, default_value_t = 8)]
-        overlays: usize,
-        #[arg(long)]
-        max_images: Option<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
+    Eval(ipose::commands::eval::EvalArgs),
     /// Run the ablation grid (segmentation × coordinates × pose stages) and print the table.
-    Ablate {
-        #[arg(long)]
-        dataset: PathBuf,
-        /// Config (TOML); default configs/ablate.toml when present.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long, default_value = "checkpoints")]
-        checkpoints: PathBuf,
-        #[arg(long, default_value = "out/ablate")]
-        out: PathBuf,
-        #[arg(long)]
-        max_images: Option<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
+    Ablate(ipose::commands::ablate::AblateArgs),
     /// On-object occlusion histogram (20³ voxels) of one object, with and without augmentation.
     OcclusionMap {
         /// BOP dataset root.
@@ -266,38 +193,10 @@ fn main() {
             quiet: false,
         })
         .map(print_json),
-        Command::Train {
-            object,
-            modality,
-            config,
-            dataset,
-            split,
-            models,
-            steps,
-            seed,
-            resume,
-            no_augment,
-            checkpoints,
-        } => match ipose::nets::coordnet::Modality::parse(&modality) {
-            None => Err(anyhow::anyhow!(
-                "--modality must be rgb or rgbd, got '{modality}'"
-            )),
-            Some(modality) => ipose::commands::train::run(&ipose::commands::train::TrainArgs {
-                object,
-                modality,
-                config,
-                dataset,
-                split,
-                models,
-                steps,
-                seed,
-                resume,
-                no_augment,
-                checkpoints,
-                ..Default::default()
-            })
-            .map(print_json),
-        },
+        Command::Train(args) => ipose::commands::train::run(&args).and_then(|r| {
+            print_json(serde_json::to_value(r)?);
+            Ok(())
+        }),
         Command::TrainSeg {
             objects,
             dataset,
@@ -326,65 +225,10 @@ fn main() {
             checkpoints,
             out,
         } => ipose::commands::seg::segment(&image, &checkpoints, &out).map(print_json),
-        Command::Eval {
-            dataset,
-            split,
-            modality,
-            seg,
-            coords,
-            stages,
-            checkpoints,
-            out,
-            overlays,
-            max_images,
-            seed,
-        } => (|| {
-            let modality = ipose::nets::coordnet::Modality::parse(&modality).ok_or_else(|| {
-                anyhow::anyhow!("--modality must be rgb or rgbd, got '{modality}'")
-            })?;
-            let seg = ipose::pipeline::SegSource::parse(&seg)
-                .ok_or_else(|| anyhow::anyhow!("--seg must be gt, box or net, got '{seg}'"))?;
-            let coords = ipose::pipeline::CoordSource::parse(&coords)
-                .ok_or_else(|| anyhow::anyhow!("--coords must be gt or net, got '{coords}'"))?;
-            let stages = match stages.as_str() {
-                "ransac" => ipose::pipeline::Stages::Ransac,
-                "icp" => ipose::pipeline::Stages::Icp,
-                "refine" => ipose::pipeline::Stages::Refine,
-                other => anyhow::bail!("--stages must be ransac, icp or refine, got '{other}'"),
-            };
-            ipose::commands::eval::run(&ipose::commands::eval::EvalArgs {
-                dataset,
-                split,
-                modality,
-                seg,
-                coords,
-                stages,
-                checkpoints,
-                out,
-                overlays,
-                max_images,
-                seed,
-                quiet: false,
-            })
-        })()
-        .map(print_json),
-        Command::Ablate {
-            dataset,
-            config,
-            checkpoints,
-            out,
-            max_images,
-            seed,
-        } => ipose::commands::ablate::run(&ipose::commands::ablate::AblateArgs {
-            dataset,
-            config,
-            checkpoints,
-            out,
-            max_images,
-            seed,
-            quiet: false,
-        })
-        .map(|t| println!("{}", t.markdown())),
+        Command::Eval(args) => ipose::commands::eval::run(&args).map(print_json),
+        Command::Ablate(args) => {
+            ipose::commands::ablate::run(&args).map(|t| println!("{}", t.markdown()))
+        }
         Command::OcclusionMap {
             dataset,
             split,

@@ -9,6 +9,7 @@ use ipose::data::builtin::builtin_models;
 use ipose::data::model_info::find_model;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::coordnet::{CoordNetConfig, Modality};
+use ipose::nets::stream::StreamConfig;
 use ipose::nets::train_coord::{
     batch_tensors, prepare_pools, CoordConfig, CoordPredictor, CoordTrainer, TrainConfig,
 };
@@ -50,6 +51,11 @@ fn tiny_config() -> CoordConfig {
             val_size: 16,
             augment_prob: 0.5,
             val_fraction: 0.35,
+            warmup_steps: 10,
+            ..Default::default()
+        },
+        stream: StreamConfig {
+            enabled: false,
             ..Default::default()
         },
     }

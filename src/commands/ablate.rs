@@ -3,15 +3,13 @@
 
 use std::path::PathBuf;
 
-use anyhow::{anyhow, Result};
+use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
 use crate::data::bop::BopDataset;
 use crate::eval::runner::{evaluate_variant, summarize, EvalOptions, Summary};
 use crate::nets::coordnet::Modality;
 use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
-
-pub const DEFAULT_ABLATE_CONFIG: &str = "configs/ablate.toml";
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -37,14 +35,26 @@ impl Default for AblateConfig {
     }
 }
 
-#[derive(Debug, Clone)]
+/// The arguments of `ipose ablate`.
+#[derive(Debug, Clone, clap::Args)]
 pub struct AblateArgs {
+    #[arg(long)]
     pub dataset: PathBuf,
+    /// Config (TOML); default: the built-in defaults (configs/ablate.toml shows them).
+    #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Score only these objects (names or ids, comma-separated); default: all.
+    #[arg(long, value_delimiter = ',')]
+    pub objects: Vec<String>,
+    #[arg(long, default_value = "checkpoints")]
     pub checkpoints: PathBuf,
+    #[arg(long, default_value = "out/ablate")]
     pub out: PathBuf,
+    #[arg(long)]
     pub max_images: Option<usize>,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(skip)]
     pub quiet: bool,
 }
 
@@ -97,23 +107,13 @@ impl AblationTable {
 }
 
 pub fn run(args: &AblateArgs) -> Result<AblationTable> {
-    let mut cfg: AblateConfig =
-        super::synth::load_config(args.config.as_deref(), DEFAULT_ABLATE_CONFIG)?;
+    let mut cfg: AblateConfig = super::synth::load_config(args.config.as_deref())?;
     if args.max_images.is_some() {
         cfg.max_images = args.max_images;
     }
     let ds = BopDataset::open(&args.dataset, &cfg.split)?;
     let models = ds.models()?;
-    let present: std::collections::BTreeSet<u32> = ds
-        .scenes
-        .iter()
-        .flat_map(|s| s.gt.values().flatten().map(|g| g.obj_id))
-        .collect();
-    let objects: Vec<&crate::data::ObjectModel> =
-        models.iter().filter(|m| present.contains(&m.id)).collect();
-    if objects.is_empty() {
-        return Err(anyhow!("{}: no annotated objects", args.dataset.display()));
-    }
+    let (objects, selection) = super::eval::scored_objects(&ds, &models, &args.objects)?;
     let mut columns: Vec<String> = objects.iter().map(|m| m.name.clone()).collect();
     columns.push("average".into());
     let mut variants = Vec::new();
@@ -141,6 +141,7 @@ pub fn run(args: &AblateArgs) -> Result<AblationTable> {
     let opts = EvalOptions {
         max_images: cfg.max_images,
         seed: args.seed,
+        objects: selection,
         ..Default::default()
     };
     let n_img = cfg.max_images.unwrap_or(usize::MAX).min(ds.images().len());
@@ -151,34 +152,7 @@ pub fn run(args: &AblateArgs) -> Result<AblationTable> {
             Modality::Rgbd => "ADD(-S) 10%",
             Modality::Rgb => "2D proj 5px",
         };
-        let missing: Vec<&str> = if v.coords == CoordSource::Net {
-            objects
-                .iter()
-                .filter(|m| !super::train::has_checkpoint(&args.checkpoints, &m.name, v.modality))
-                .map(|m| m.name.as_str())
-                .collect()
-        } else {
-            Vec::new()
-        };
-        let unavailable = if v.seg == SegSource::Net
-            && !crate::nets::train_seg::seg_paths(&args.checkpoints)
-                .0
-                .exists()
-        {
-            Some(format!(
-                "no segmentation network in {} (ipose train-seg)",
-                args.checkpoints.display()
-            ))
-        } else if !missing.is_empty() {
-            Some(format!(
-                "no {} coordinate network for {} in {}",
-                v.modality.name(),
-                missing.join(", "),
-                args.checkpoints.display()
-            ))
-        } else {
-            None
-        };
+        let unavailable = super::eval::missing_sources(v, &objects, &args.checkpoints);
         if let Some(note) = unavailable {
             rows.push(AblationRow {
                 variant: v.label(),

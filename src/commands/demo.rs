@@ -81,45 +81,49 @@ pub fn run(args: &DemoArgs) -> Result<String> {
     }
     let ck = args.out.join("checkpoints");
     let mut coord_cfg = CoordConfig::default();
-    coord_cfg.train.pool_size = 192;
     coord_cfg.train.val_size = 32;
     coord_cfg.train.val_every = args.steps.max(1);
     coord_cfg.train.save_every = args.steps.max(1);
-    let cfg_path = args.out.join("coordnet_demo.toml");
+    coord_cfg.train.steps = args.steps;
+    coord_cfg.train.warmup_steps = (args.steps / 10).min(100);
     std::fs::create_dir_all(&args.out)?;
-    crate::util::write_atomic(&cfg_path, toml::to_string(&coord_cfg)?.as_bytes())?;
     for m in &models {
         for modality in [Modality::Rgb, Modality::Rgbd] {
             say(format!(
-                "training the {} coordinate network of {} ({} steps)",
+                "training the {} coordinate network of {} ({} steps on the sample stream)",
                 modality.name(),
                 m.name,
                 args.steps
             ));
-            let r = super::train::run(&super::train::TrainArgs {
+            let targs = super::train::TrainArgs {
                 object: m.name.clone(),
                 modality,
-                config: Some(cfg_path.clone()),
-                dataset: Some(data.clone()),
-                split: "train".into(),
+                models: args.models.clone(),
+                backgrounds: args.backgrounds.clone(),
                 steps: Some(args.steps),
                 seed: args.seed,
                 checkpoints: ck.clone(),
                 quiet: args.quiet,
                 ..Default::default()
-            })?;
-            let pct = |key: &str| {
-                r[key]
-                    .as_f64()
-                    .map(|v| format!("{:.1}%", 100.0 * v))
+            };
+            let mut tr = super::train::build_trainer(&targs, &coord_cfg)?;
+            let r = crate::nets::coord_run::run(
+                &mut tr,
+                crate::nets::coord_run::Budget::Steps(args.steps),
+                &ck,
+                &mut |_| {},
+            )?;
+            let pct = |v: Option<f64>| {
+                v.map(|v| format!("{:.1}%", 100.0 * v))
                     .unwrap_or("-".into())
             };
             say(format!(
-                "  {}: loss {:.4}, held-out inlier rate {} (occluded {})",
+                "  {}: loss {:.4}, held-out inlier rate {} (occluded {}), {:.0} images/s",
                 m.name,
-                r["final_loss"].as_f64().unwrap_or(f64::NAN),
-                pct("val_inlier_rate"),
-                pct("val_occluded_inlier_rate")
+                r.final_loss,
+                pct(r.val_inlier_rate),
+                pct(r.val_occluded_inlier_rate),
+                r.images_per_second
             ));
         }
     }
@@ -158,6 +162,7 @@ pub fn run(args: &DemoArgs) -> Result<String> {
     say("running the ablation on the test set".into());
     let table = super::ablate::run(&super::ablate::AblateArgs {
         dataset: data,
+        objects: Vec::new(),
         config: None,
         checkpoints: ck,
         out: args.out.join("ablate"),

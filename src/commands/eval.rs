@@ -15,20 +15,101 @@ use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
 use crate::render::Renderer;
 use crate::util::save_png_atomic;
 
-#[derive(Debug, Clone)]
+/// The arguments of `ipose eval`.
+#[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
+    #[arg(long)]
     pub dataset: PathBuf,
+    #[arg(long, default_value = "test")]
     pub split: String,
+    #[arg(long, value_enum, default_value = "rgbd")]
     pub modality: Modality,
+    /// Segmentation source.
+    #[arg(long, value_enum, default_value = "gt")]
     pub seg: SegSource,
+    /// Coordinate source.
+    #[arg(long, value_enum, default_value = "gt")]
     pub coords: CoordSource,
+    /// RGB-D pose stages.
+    #[arg(long, value_enum, default_value = "refine")]
     pub stages: Stages,
+    /// Score only these objects (names or ids, comma-separated); default: all.
+    #[arg(long, value_delimiter = ',')]
+    pub objects: Vec<String>,
+    #[arg(long, default_value = "checkpoints")]
     pub checkpoints: PathBuf,
+    #[arg(long, default_value = "out/eval")]
     pub out: PathBuf,
+    /// Images to draw pose overlays for.
+    #[arg(long, default_value_t = 8)]
     pub overlays: usize,
+    #[arg(long)]
     pub max_images: Option<usize>,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(skip)]
     pub quiet: bool,
+}
+
+/// The networks a variant needs for `objects` that are not in `checkpoints`, as one message.
+pub fn missing_sources(
+    v: &Variant,
+    objects: &[&crate::data::ObjectModel],
+    checkpoints: &std::path::Path,
+) -> Option<String> {
+    let mut why = Vec::new();
+    if v.seg == SegSource::Net && !crate::nets::train_seg::seg_paths(checkpoints).0.exists() {
+        why.push(format!(
+            "no segmentation network in {} (ipose train-seg)",
+            checkpoints.display()
+        ));
+    }
+    if v.coords == CoordSource::Net {
+        let missing: Vec<&str> = objects
+            .iter()
+            .filter(|m| !super::train::has_checkpoint(checkpoints, &m.name, v.modality))
+            .map(|m| m.name.as_str())
+            .collect();
+        if !missing.is_empty() {
+            why.push(format!(
+                "no {} coordinate network for {} in {} (ipose train --object NAME --modality {}, or restrict with --objects)",
+                v.modality.name(),
+                missing.join(", "),
+                checkpoints.display(),
+                v.modality.name()
+            ));
+        }
+    }
+    (!why.is_empty()).then(|| why.join("; "))
+}
+
+/// The dataset's annotated objects, restricted to `keys` (names or ids) when given.
+pub fn scored_objects<'m>(
+    ds: &BopDataset,
+    models: &'m [crate::data::ObjectModel],
+    keys: &[String],
+) -> Result<(
+    Vec<&'m crate::data::ObjectModel>,
+    Option<std::collections::BTreeSet<u32>>,
+)> {
+    let sel = crate::data::model_info::select_models(models, keys)
+        .map_err(|e| anyhow!("--objects: {e}"))?;
+    let present: std::collections::BTreeSet<u32> = ds
+        .scenes
+        .iter()
+        .flat_map(|s| s.gt.values().flatten().map(|g| g.obj_id))
+        .collect();
+    let objects: Vec<_> = models
+        .iter()
+        .filter(|m| present.contains(&m.id) && sel.as_ref().is_none_or(|s| s.contains(&m.id)))
+        .collect();
+    if objects.is_empty() {
+        return Err(anyhow!(
+            "{}: no annotated instances of the selected objects",
+            ds.root.display()
+        ));
+    }
+    Ok((objects, sel))
 }
 
 /// Markdown table of a summary.
@@ -67,6 +148,7 @@ pub fn summary_markdown(s: &Summary) -> String {
 pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
     let ds = BopDataset::open(&args.dataset, &args.split)?;
     let models = ds.models()?;
+    let (objects, selection) = scored_objects(&ds, &models, &args.objects)?;
     let mut pipe = Pipeline::new(&models, &args.checkpoints);
     let v = Variant {
         seg: args.seg,
@@ -74,9 +156,13 @@ pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
         modality: args.modality,
         stages: args.stages,
     };
+    if let Some(why) = missing_sources(&v, &objects, &args.checkpoints) {
+        return Err(anyhow!("{}: {why}", v.label()));
+    }
     let opts = EvalOptions {
         max_images: args.max_images,
         seed: args.seed,
+        objects: selection,
         ..Default::default()
     };
     std::fs::create_dir_all(args.out.join("overlays"))?;

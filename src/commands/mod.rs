@@ -4,6 +4,7 @@ pub mod ablate;
 pub mod demo;
 pub mod eval;
 pub mod occlusion_map;
+pub mod progress;
 pub mod render;
 pub mod seg;
 pub mod synth;

@@ -10,8 +10,6 @@ use crate::data::model_info::find_model;
 use crate::nets::train_seg::{prepare, seg_paths, SegConfig, SegPredictor, SegTrainer};
 use crate::util::save_png_atomic;
 
-pub const DEFAULT_SEG_CONFIG: &str = "configs/segnet.toml";
-
 #[derive(Debug, Clone)]
 pub struct TrainSegArgs {
     /// Object names or ids; empty = all models of the dataset.
@@ -46,7 +44,7 @@ impl Default for TrainSegArgs {
 
 pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
     crate::util::tune_allocator();
-    let mut cfg: SegConfig = super::synth::load_config(args.config.as_deref(), DEFAULT_SEG_CONFIG)?;
+    let mut cfg: SegConfig = super::synth::load_config(args.config.as_deref())?;
     if let Some(s) = args.steps {
         cfg.train.steps = s;
     }

@@ -8,7 +8,6 @@ use crate::data::model_info::load_models;
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
 
 /// Default config path, used when it exists and no `--config` is given.
-pub const DEFAULT_SYNTH_CONFIG: &str = "configs/synth.toml";
 
 #[derive(Debug, Clone, Default)]
 pub struct SynthArgs {
@@ -23,18 +22,13 @@ pub struct SynthArgs {
     pub quiet: bool,
 }
 
-/// Loads `explicit` (must exist), else `default` if it exists, else the built-in defaults.
-pub fn load_config<T: Default + serde::de::DeserializeOwned>(
-    explicit: Option<&Path>,
-    default: &str,
-) -> Result<T> {
-    let path = match explicit {
-        Some(p) => Some(p.to_path_buf()),
-        None => Some(PathBuf::from(default)).filter(|p| p.exists()),
-    };
-    match path {
+/// A config from an explicit `--config` file, or the built-in defaults.
+pub fn load_config<T: Default + serde::de::DeserializeOwned>(explicit: Option<&Path>) -> Result<T> {
+    // Without --config the built-in defaults apply (the files under configs/ equal them, as a
+    // test checks), so a command behaves the same from any working directory.
+    match explicit {
         Some(p) => {
-            let text = std::fs::read_to_string(&p)
+            let text = std::fs::read_to_string(p)
                 .map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))?;
             toml::from_str(&text).map_err(|e| anyhow::anyhow!("parsing {}: {e}", p.display()))
         }
@@ -42,25 +36,13 @@ pub fn load_config<T: Default + serde::de::DeserializeOwned>(
     }
 }
 
-/// A progress bar (hidden when `quiet`).
-pub fn progress_bar(total: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
-    if quiet {
-        return indicatif::ProgressBar::hidden();
-    }
-    let pb = indicatif::ProgressBar::new(total as u64);
-    pb.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg:>12} [{bar:40}] {pos}/{len} {per_sec} eta {eta}",
-        )
-        .unwrap()
-        .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    pb
+/// A progress report (a bar on a terminal, plain lines in a log, nothing when `quiet`).
+pub fn progress_bar(total: usize, what: &str, quiet: bool) -> super::progress::Progress {
+    super::progress::Progress::new(total, what, quiet)
 }
 
 pub fn run(args: &SynthArgs) -> Result<serde_json::Value> {
-    let mut cfg: SynthConfig = load_config(args.config.as_deref(), DEFAULT_SYNTH_CONFIG)?;
+    let mut cfg: SynthConfig = load_config(args.config.as_deref())?;
     if let Some(s) = args.scenes {
         cfg.scenes = s;
     }

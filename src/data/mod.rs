@@ -1,8 +1,10 @@
 //! Data: meshes (PLY/OBJ), model metadata (BOP `models_info.json`), built-in procedural objects.
 
+pub mod appearance;
 pub mod augment;
 pub mod bop;
 pub mod builtin;
+pub mod lmo;
 pub mod mesh;
 pub mod model_info;
 pub mod ply;

@@ -50,6 +50,32 @@ pub fn find_model<'a>(models: &'a [ObjectModel], key: &str) -> Option<&'a Object
     })
 }
 
+/// The ids of the models named (by name or id) in `keys`; `None` for an empty list (all).
+/// An unknown key is an error that lists the known names.
+pub fn select_models(
+    models: &[ObjectModel],
+    keys: &[String],
+) -> Result<Option<std::collections::BTreeSet<u32>>, String> {
+    if keys.is_empty() {
+        return Ok(None);
+    }
+    keys.iter()
+        .map(|k| {
+            find_model(models, k.trim()).map(|m| m.id).ok_or_else(|| {
+                format!(
+                    "unknown object '{k}' (known: {})",
+                    models
+                        .iter()
+                        .map(|m| m.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })
+        })
+        .collect::<Result<_, _>>()
+        .map(Some)
+}
+
 /// The eight objects of Occluded-LINEMOD.
 pub const LMO_IDS: [u32; 8] = [1, 5, 6, 8, 9, 10, 11, 12];
 
@@ -174,6 +200,11 @@ pub fn load_models_info(path: &Path) -> Result<BTreeMap<u32, ModelInfo>, MeshErr
         path: path.to_path_buf(),
         source: e,
     })?;
+    parse_models_info(&text, path)
+}
+
+/// Parses `models_info.json` text (`path` names it in errors).
+pub fn parse_models_info(text: &str, path: &Path) -> Result<BTreeMap<u32, ModelInfo>, MeshError> {
     let raw: BTreeMap<String, ModelInfo> = serde_json::from_str(&text)
         .map_err(|e| MeshError::invalid(path, format!("models_info: {e}")))?;
     let mut out = BTreeMap::new();
@@ -298,10 +329,33 @@ pub fn load_models_dir(dir: &Path) -> Result<Vec<ObjectModel>, MeshError> {
     Ok(out)
 }
 
-/// Resolves a `--models` argument: a BOP models folder, or `None` for the built-in objects.
+/// The `--models` value that names the bundled LM-O models (when no such folder exists).
+pub const BUNDLED_LMO: &str = "lmo";
+
+/// Resolves a `--models` argument: a BOP models folder, `lmo` for the bundled LM-O models, or
+/// `None` for the built-in objects.
 pub fn load_models(dir: Option<&Path>) -> Result<Vec<ObjectModel>, MeshError> {
     match dir {
+        Some(d) if d == Path::new(BUNDLED_LMO) && !d.exists() => super::lmo::models(),
         Some(d) => load_models_dir(d),
         None => Ok(super::builtin::builtin_models()),
     }
+}
+
+/// The models that hold object `key` (name or id): those of `dir` when given; else the
+/// built-in objects when one of them is meant, else the bundled LM-O models (so every LM-O
+/// name works with no files at all).
+pub fn models_for(dir: Option<&Path>, key: &str) -> Result<Vec<ObjectModel>, MeshError> {
+    if dir.is_some() {
+        return load_models(dir);
+    }
+    let builtin = super::builtin::builtin_models();
+    if find_model(&builtin, key).is_some() {
+        return Ok(builtin);
+    }
+    let lmo = super::lmo::models()?;
+    if find_model(&lmo, key).is_some() {
+        return Ok(lmo);
+    }
+    Ok(builtin)
 }

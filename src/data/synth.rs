@@ -196,6 +196,35 @@ impl Backgrounds {
     }
 }
 
+impl Backgrounds {
+    /// An `n × n` patch (display values 0–1) of a random square region of about `side`
+    /// photo pixels (clamped to the photo), randomly flipped; a procedural texture when
+    /// there are no photos.
+    pub fn sample_patch(&self, n: usize, side: f64, rng: &mut StdRng) -> Vec<[f32; 3]> {
+        if self.photos.is_empty() {
+            let t = procedural_texture(n as u32, n as u32, rng);
+            return t.pixels().map(|p| p.0.map(|v| v as f32 / 255.0)).collect();
+        }
+        let p = &self.photos[rng.random_range(0..self.photos.len())];
+        let (pw, ph) = (p.width() as f64, p.height() as f64);
+        let side = side.clamp(4.0, pw.min(ph));
+        let ox = rng.random::<f64>() * (pw - side);
+        let oy = rng.random::<f64>() * (ph - side);
+        let flip = rng.random::<bool>();
+        let s = side / n as f64;
+        let mut out = Vec::with_capacity(n * n);
+        for j in 0..n {
+            for i in 0..n {
+                let ii = if flip { n - 1 - i } else { i };
+                let sx = ((ox + (ii as f64 + 0.5) * s) as u32).min(p.width() - 1);
+                let sy = ((oy + (j as f64 + 0.5) * s) as u32).min(p.height() - 1);
+                out.push(p.get_pixel(sx, sy).0.map(|v| v as f32 / 255.0));
+            }
+        }
+        out
+    }
+}
+
 /// Smooth random colour waves: a cheap cluttered texture. Each wave
 /// `sin(a·x + b·y + φ)` is evaluated separably from per-column and per-row tables.
 pub fn procedural_texture(w: u32, h: u32, rng: &mut StdRng) -> RgbImage {

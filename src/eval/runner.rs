@@ -26,6 +26,8 @@ pub struct EvalOptions {
     pub min_visib: f64,
     pub max_images: Option<usize>,
     pub seed: u64,
+    /// Only these objects are scored (`None`: all).
+    pub objects: Option<std::collections::BTreeSet<u32>>,
 }
 
 impl Default for EvalOptions {
@@ -34,6 +36,7 @@ impl Default for EvalOptions {
             min_visib: 0.1,
             max_images: None,
             seed: 0,
+            objects: None,
         }
     }
 }
@@ -79,6 +82,9 @@ pub fn evaluate_variant(
     }
     let mut scoring: BTreeMap<u32, Scoring> = BTreeMap::new();
     for m in pipe.models {
+        if opts.objects.as_ref().is_some_and(|o| !o.contains(&m.id)) {
+            continue;
+        }
         let stride = m.mesh.vertices.len().div_ceil(SCORE_POINTS).max(1);
         let syms = m
             .info

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::ops;
 
 /// Input modality: 3 channels (RGB) or 4 (RGB + depth normalised per crop).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Modality {
     Rgb,

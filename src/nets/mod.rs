@@ -2,11 +2,13 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod coord_run;
 pub mod coordnet;
 pub mod crops;
 pub mod engine;
 pub mod ops;
 pub mod roi;
 pub mod segnet;
+pub mod stream;
 pub mod train_coord;
 pub mod train_seg;

@@ -4,6 +4,7 @@
 //! resume.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use candle_core::{Device, Module, Tensor};
@@ -16,6 +17,7 @@ use super::adam::AdamParams;
 use super::coordnet::{build, init_varmap, CoordNet, CoordNetConfig, Modality};
 use super::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
 use super::engine::{Batch, CoordEngine};
+use super::stream::{worker_count, CoordStream, Generator, StreamConfig};
 use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
 use crate::data::bop::BopDataset;
 use crate::data::ObjectModel;
@@ -56,6 +58,72 @@ pub struct TrainConfig {
     pub save_every: u64,
     /// Share of images held out for validation (the last ones of each scene).
     pub val_fraction: f64,
+    /// Learning-rate schedule after the warm-up.
+    pub lr_schedule: LrSchedule,
+    /// Steps of linear warm-up from 0 to `lr`.
+    pub warmup_steps: u64,
+    /// The cosine schedule ends at `lr × min_lr_factor`.
+    pub min_lr_factor: f64,
+}
+
+/// Learning-rate schedules.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    Constant,
+    /// Cosine decay from `lr` to `lr × min_lr_factor` over the run's steps.
+    Cosine,
+}
+
+impl TrainConfig {
+    /// Learning rate of step `t` (0-based) of a run of `total` steps.
+    pub fn lr_at(&self, t: u64, total: u64) -> f64 {
+        if t < self.warmup_steps {
+            return self.lr * (t + 1) as f64 / self.warmup_steps as f64;
+        }
+        match self.lr_schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Cosine => {
+                let span = total.saturating_sub(self.warmup_steps).max(1) as f64;
+                let f = ((t - self.warmup_steps) as f64 / span).min(1.0);
+                let lo = self.lr * self.min_lr_factor;
+                lo + 0.5 * (self.lr - lo) * (1.0 + (std::f64::consts::PI * f).cos())
+            }
+        }
+    }
+
+    /// Checks the values a run depends on; the error names the key.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let pos = [
+            ("batch_size", self.batch_size as u64),
+            ("val_every", self.val_every),
+            ("save_every", self.save_every),
+            ("pool_size", self.pool_size as u64),
+        ];
+        for (k, v) in pos {
+            if v == 0 {
+                return Err(format!("train.{k} = 0: needs at least 1"));
+            }
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!("train.lr = {}: needs a positive number", self.lr));
+        }
+        if !(0.0..=1.0).contains(&self.min_lr_factor) {
+            return Err(format!(
+                "train.min_lr_factor = {}: needs 0 ≤ f ≤ 1",
+                self.min_lr_factor
+            ));
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) || !(0.0..=1.0).contains(&self.augment_prob) {
+            return Err(
+                "train.val_fraction needs 0 ≤ f < 1 and train.augment_prob 0 ≤ p ≤ 1".into(),
+            );
+        }
+        if !(self.huber_delta > 0.0) || !(self.crop_padding >= 0.0) {
+            return Err("train.huber_delta must be > 0 and train.crop_padding ≥ 0".into());
+        }
+        Ok(())
+    }
 }
 
 impl Default for TrainConfig {
@@ -77,6 +145,9 @@ impl Default for TrainConfig {
             val_every: 100,
             save_every: 250,
             val_fraction: 0.2,
+            lr_schedule: LrSchedule::Cosine,
+            warmup_steps: 100,
+            min_lr_factor: 0.05,
         }
     }
 }
@@ -87,6 +158,15 @@ impl Default for TrainConfig {
 pub struct CoordConfig {
     pub net: CoordNetConfig,
     pub train: TrainConfig,
+    pub stream: StreamConfig,
+}
+
+impl CoordConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        self.net.validate()?;
+        self.train.validate()?;
+        self.stream.validate()
+    }
 }
 
 /// One prepared crop.
@@ -311,6 +391,12 @@ pub struct CoordCheckpointMeta {
     /// (step, inlier rate on the occluded held-out crops)
     #[serde(default)]
     pub history_occluded: Vec<(u64, f64)>,
+    /// (step, inlier rate on the out-of-domain validation set, and on its occluded instances)
+    #[serde(default)]
+    pub history_ood: Vec<(u64, Option<f64>, Option<f64>)>,
+    /// Steps of the run the learning-rate schedule spans.
+    #[serde(default)]
+    pub total_steps: u64,
 }
 
 /// Checkpoint file paths for an object and modality under `dir`.
@@ -331,9 +417,16 @@ pub fn checkpoint_paths(
 /// the same instances with the object-centric occlusion applied) and the number K of
 /// symmetric targets per crop.
 pub struct CoordPools {
+    /// The fixed training pool (empty when training on a stream).
     pub train: Vec<CoordSample>,
+    /// The sample stream's generator (training draws from it instead of the pool).
+    pub stream: Option<Arc<Generator>>,
     pub val: Vec<CoordSample>,
     pub val_occluded: Vec<CoordSample>,
+    /// Out-of-domain validation crops (another dataset; see [`ood_crops`]) and its occluded
+    /// instances.
+    pub ood: Vec<CoordSample>,
+    pub ood_occluded: Vec<CoordSample>,
     pub k: usize,
 }
 
@@ -346,8 +439,15 @@ pub struct CoordTrainer {
     pub net: CoordNet,
     pub engine: CoordEngine,
     pub pool: Vec<CoordSample>,
+    pub generator: Option<Arc<Generator>>,
+    /// The running stream (started at the current step on first use).
+    stream: Option<CoordStream>,
+    /// Seconds the trainer waited for the stream.
+    pub stream_wait_s: f64,
     pub val: Vec<CoordSample>,
     pub val_occluded: Vec<CoordSample>,
+    pub ood: Vec<CoordSample>,
+    pub ood_occluded: Vec<CoordSample>,
     pub k: usize,
     /// Reused batch buffers (input, targets, mask).
     batch: (Vec<f32>, Vec<f32>, Vec<f32>),
@@ -365,11 +465,17 @@ impl CoordTrainer {
     ) -> Result<Self> {
         let CoordPools {
             train: pool,
+            stream: generator,
             val,
             val_occluded,
+            ood,
+            ood_occluded,
             k,
         } = pools;
-        cfg.net.validate().map_err(anyhow::Error::msg)?;
+        cfg.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
+        if pool.is_empty() && generator.is_none() {
+            bail!("nothing to train on: neither a sample pool nor a stream");
+        }
         let in_ch = modality.channels();
         let varmap = init_varmap(&cfg.net, in_ch, seed)?;
         let net = build(&cfg.net, in_ch, &varmap)?;
@@ -389,13 +495,15 @@ impl CoordTrainer {
             object: model.name.clone(),
             obj_id: model.id,
             modality,
-            config: cfg,
             norm: CoordNorm::of(model),
             diameter: model.diameter(),
             step: 0,
             seed,
             history: Vec::new(),
             history_occluded: Vec::new(),
+            history_ood: Vec::new(),
+            total_steps: cfg.train.steps,
+            config: cfg,
         };
         Ok(Self {
             meta,
@@ -403,8 +511,13 @@ impl CoordTrainer {
             net,
             engine,
             pool,
+            generator,
+            stream: None,
+            stream_wait_s: 0.0,
             val,
             val_occluded,
+            ood,
+            ood_occluded,
             k,
             batch: Default::default(),
             synced: std::cell::Cell::new(true),
@@ -421,21 +534,40 @@ impl CoordTrainer {
             .collect()
     }
 
-    /// One optimisation step; returns the loss.
+    /// One optimisation step; returns the loss. On a stream, step `t` trains on samples
+    /// `t·B … t·B + B − 1` (so a resumed run continues the same stream).
     pub fn step(&mut self) -> Result<f64> {
         let t = self.meta.step;
-        let idx = self.batch_indices(t);
-        let samples: Vec<&CoordSample> = idx.iter().map(|&i| &self.pool[i]).collect();
+        let bs = self.meta.config.train.batch_size;
         for buf in [&mut self.batch.0, &mut self.batch.1, &mut self.batch.2] {
             buf.clear();
         }
-        stack_samples(&samples, &mut self.batch);
+        let n = if let Some(g) = &self.generator {
+            let start = t * bs as u64;
+            if self.stream.as_ref().map(|s| s.position()) != Some(start) {
+                let w = worker_count(self.meta.config.stream.workers);
+                self.stream = Some(CoordStream::start(g.clone(), start, w));
+            }
+            let st = self.stream.as_mut().expect("started");
+            let tw = std::time::Instant::now();
+            let drawn: Vec<CoordSample> = (0..bs).map(|_| st.take()).collect::<Result<_>>()?;
+            self.stream_wait_s += tw.elapsed().as_secs_f64();
+            let refs: Vec<&CoordSample> = drawn.iter().collect();
+            stack_samples(&refs, &mut self.batch);
+            bs
+        } else {
+            let idx = self.batch_indices(t);
+            let samples: Vec<&CoordSample> = idx.iter().map(|&i| &self.pool[i]).collect();
+            stack_samples(&samples, &mut self.batch);
+            idx.len()
+        };
+        self.engine.adam.lr = self.meta.config.train.lr_at(t, self.meta.total_steps);
         let (inp, tgt, msk) = &self.batch;
         let batch = Batch {
             input: inp,
             targets: tgt,
             mask: msk,
-            n: idx.len(),
+            n,
             k: self.k,
         };
         let lv = self
@@ -466,6 +598,14 @@ impl CoordTrainer {
     /// Inlier rate over the held-out crops with occluders pasted in.
     pub fn validate_occluded(&self) -> Result<Option<f64>> {
         self.inlier_rate_on(&self.val_occluded)
+    }
+
+    /// Inlier rates on the out-of-domain validation set and on its occluded instances.
+    pub fn validate_ood(&self) -> Result<(Option<f64>, Option<f64>)> {
+        Ok((
+            self.inlier_rate_on(&self.ood)?,
+            self.inlier_rate_on(&self.ood_occluded)?,
+        ))
     }
 
     fn inlier_rate_on(&self, set: &[CoordSample]) -> Result<Option<f64>> {
@@ -514,6 +654,13 @@ impl CoordTrainer {
         self.engine.load_optimizer(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;
+        self.meta.history_occluded = meta.history_occluded;
+        self.meta.history_ood = meta.history_ood;
+        if meta.total_steps > 0 {
+            self.meta.total_steps = meta.total_steps;
+        }
+        // The stream restarts at the resumed step.
+        self.stream = None;
         Ok(())
     }
 }
@@ -609,8 +756,90 @@ pub fn prepare_pools(
     };
     Ok(CoordPools {
         train: pool,
+        stream: None,
         val,
         val_occluded,
+        ood: Vec::new(),
+        ood_occluded: Vec::new(),
         k: syms.len(),
     })
+}
+
+/// Validation crops from the stream's held-out seed domain: `n` clean and `n` occluded.
+pub fn stream_pools(gen: Arc<Generator>, n: usize) -> Result<CoordPools> {
+    let val = (0..n as u64)
+        .map(|i| gen.validation_sample(i, false))
+        .collect::<Result<Vec<_>>>()?;
+    let val_occluded = (0..n as u64)
+        .map(|i| gen.validation_sample(i, true))
+        .collect::<Result<Vec<_>>>()?;
+    let k = val
+        .first()
+        .map(|s| s.targets.len() / s.mask.len() / 3)
+        .unwrap_or(1);
+    Ok(CoordPools {
+        train: Vec::new(),
+        stream: Some(gen),
+        val,
+        val_occluded,
+        ood: Vec::new(),
+        ood_occluded: Vec::new(),
+        k,
+    })
+}
+
+/// Visible fraction under which a validation instance counts as occluded.
+pub const OCCLUDED_VISIB: f64 = 0.8;
+
+/// Out-of-domain validation crops of `model` from another dataset (cropped by their GT
+/// visible masks, as the `gt` segmentation source does): every usable instance once, and the
+/// subset less than [`OCCLUDED_VISIB`] visible. The dataset's models must use the same ids.
+pub fn ood_crops(
+    ds: &BopDataset,
+    model: &ObjectModel,
+    modality: Modality,
+    cfg: &CoordConfig,
+) -> Result<(Vec<CoordSample>, Vec<CoordSample>)> {
+    let models = ds.models()?;
+    let index = index_instances(ds, &models);
+    let usable: Vec<InstanceRef> = index
+        .iter()
+        .filter(|i| {
+            i.obj_id == model.id
+                && (i.px_count_all as f64 * i.visib_fract) as usize >= MIN_VISIBLE_PIXELS
+        })
+        .cloned()
+        .collect();
+    if usable.is_empty() {
+        bail!(
+            "validation dataset {}: no instance of '{}' (id {}) with at least {MIN_VISIBLE_PIXELS} visible pixels",
+            ds.root.display(),
+            model.name,
+            model.id
+        );
+    }
+    let syms = loss_symmetries(model)?;
+    let spec = PoolSpec {
+        ds,
+        models: &models,
+        model,
+        index: &index,
+        modality,
+        size: cfg.net.input_size,
+        padding: cfg.train.crop_padding,
+        syms: &syms,
+        norm: CoordNorm::of(model),
+    };
+    let all = build_pool(&spec, &usable, usable.len(), 0.0, 0)?;
+    let occ: Vec<InstanceRef> = usable
+        .iter()
+        .filter(|i| i.visib_fract < OCCLUDED_VISIB)
+        .cloned()
+        .collect();
+    let occluded = if occ.is_empty() {
+        Vec::new()
+    } else {
+        build_pool(&spec, &occ, occ.len(), 0.0, 0)?
+    };
+    Ok((all, occluded))
 }

@@ -28,7 +28,7 @@ use crate::nets::train_coord::{CoordPredictor, INLIER_MM};
 use crate::nets::train_seg::SegPredictor;
 use crate::render::Renderer;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum SegSource {
     Gt,
@@ -36,7 +36,7 @@ pub enum SegSource {
     Net,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum CoordSource {
     Gt,
@@ -44,7 +44,7 @@ pub enum CoordSource {
 }
 
 /// RGB-D pose stages of the ablation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Stages {
     Ransac,

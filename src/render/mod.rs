@@ -17,6 +17,9 @@ use crate::data::Mesh;
 use crate::geometry::camera::Intrinsics;
 use crate::geometry::pose::Pose;
 
+pub mod shade;
+pub use shade::{Light, Lighting, SurfacePoint};
+
 /// Default near distance (mm).
 pub const DEFAULT_NEAR_MM: f64 = 10.0;
 /// Default ambient share of the Lambert shading.
@@ -367,6 +370,38 @@ impl Renderer {
         let f = items.get(ii)?.mesh.faces[self.tri[i] as usize];
         let [b1, b2] = self.bary[i];
         Some((ii, f, [1.0 - b1 as f64 - b2 as f64, b1 as f64, b2 as f64]))
+    }
+
+    /// Everything shading needs at `(x, y)`: the item index, the interpolated vertex colour
+    /// (albedo, linear 0–1), the unit normal and the position in the *camera* frame (mm).
+    pub fn surface_point(
+        &self,
+        items: &[RenderItem],
+        k: &Intrinsics,
+        x: u32,
+        y: u32,
+    ) -> Option<SurfacePoint> {
+        let (ii, f, b) = self.surface(items, x, y)?;
+        let mesh = items[ii].mesh;
+        let mut albedo = [0.0f32; 3];
+        for (kk, &vi) in f.iter().enumerate() {
+            for (c, a) in albedo.iter_mut().enumerate() {
+                *a += mesh.colors[vi as usize][c] * b[kk] as f32;
+            }
+        }
+        let n = &mesh.normals;
+        let normal = (n[f[0] as usize] * b[0] + n[f[1] as usize] * b[1] + n[f[2] as usize] * b[2])
+            .try_normalize(1e-12)
+            .map(|n| items[ii].pose.rotation * n)
+            .unwrap_or_else(Vector3::zeros);
+        let z = self.depth(x, y) as f64;
+        let position = Point3::from(k.ray(x as f64, y as f64) * z);
+        Some(SurfacePoint {
+            item: ii,
+            albedo,
+            normal,
+            position,
+        })
     }
 
     /// Object coordinates (model frame, mm) of the surface at `(x, y)`. `items` must be the
