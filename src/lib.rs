@@ -4,13 +4,17 @@
 //! Estimation of Partly Occluded Objects"): instance segmentation → per-object coordinate
 //! regression → geometric pose estimation.
 //!
-//! The module layout follows the pipeline:
-//! `data` (meshes, models, datasets) → `render` (CPU rasterizer) → `geometry` (camera, PnP,
-//! Kabsch, ICP, RANSAC) → `commands` (what the CLI runs).
+//! The module layout follows the pipeline, each folder using only those before it:
+//! `base` (camera, pose, mesh, object model, mask, detections) → `render` (CPU rasterizer) →
+//! `data` (mesh and BOP I/O, synthesis, augmentation) and `geometry` (Kabsch, PnP, ICP, the
+//! RGB and RGB-D poses) → `nets` (segmentation and coordinate networks, the sample stream) →
+//! `pipeline` (stage 1 → 2 → 3 with pluggable sources) → `eval` (pose errors, metrics,
+//! runner) → `commands` (what the CLI runs).
 //!
 //! Units everywhere: millimetres for lengths, pixels for image coordinates, OpenCV camera
 //! convention (`x_cam = R · x_model + t`, x right, y down, z forward).
 
+pub mod base;
 pub mod commands;
 pub mod data;
 pub mod eval;
@@ -20,5 +24,5 @@ pub mod pipeline;
 pub mod render;
 pub mod util;
 
-pub use geometry::camera::Intrinsics;
-pub use geometry::pose::Pose;
+pub use base::camera::Intrinsics;
+pub use base::pose::Pose;

@@ -54,7 +54,7 @@ pub struct EvalArgs {
 /// The networks a variant needs for `objects` that are not in `checkpoints`, as one message.
 pub fn missing_sources(
     v: &Variant,
-    objects: &[&crate::data::ObjectModel],
+    objects: &[&crate::base::object::ObjectModel],
     checkpoints: &std::path::Path,
 ) -> Option<String> {
     let mut why = Vec::new();
@@ -86,10 +86,10 @@ pub fn missing_sources(
 /// The dataset's annotated objects, restricted to `keys` (names or ids) when given.
 pub fn scored_objects<'m>(
     ds: &BopDataset,
-    models: &'m [crate::data::ObjectModel],
+    models: &'m [crate::base::object::ObjectModel],
     keys: &[String],
 ) -> Result<(
-    Vec<&'m crate::data::ObjectModel>,
+    Vec<&'m crate::base::object::ObjectModel>,
     Option<std::collections::BTreeSet<u32>>,
 )> {
     let sel = crate::data::model_info::select_models(models, keys)

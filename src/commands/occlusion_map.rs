@@ -9,14 +9,14 @@ use nalgebra::{Point3, Vector3};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
+use crate::base::camera::Intrinsics;
+use crate::base::mesh::Mesh;
+use crate::base::pose::look_at;
 use crate::data::augment::{index_instances, load_instance, occlude, OcclusionParams};
 use crate::data::bop::BopDataset;
 use crate::data::model_info::find_model;
 use crate::data::ply::write_ply;
-use crate::data::Mesh;
 use crate::eval::occlusion_map::OcclusionHistogram;
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::look_at;
 use crate::render::{RenderItem, RenderOptions, Renderer, Shading};
 use crate::util::save_png_atomic;
 

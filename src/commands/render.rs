@@ -8,9 +8,9 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
+use crate::base::camera::Intrinsics;
+use crate::base::pose::{pose_from_rt, pose_to_rt, random_pose, Pose};
 use crate::data::{builtin, Mesh, ObjectModel};
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::{pose_from_rt, pose_to_rt, random_pose, Pose};
 use crate::render::{render, RenderItem, RenderOptions, RenderOutput, Shading};
 use crate::util::save_png_atomic;
 

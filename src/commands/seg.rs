@@ -60,7 +60,7 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
     let (root, split) = super::train::ensure_dataset(&targs)?;
     let ds = BopDataset::open(&root, &split)?;
     let models = ds.models()?;
-    let chosen: Vec<&crate::data::ObjectModel> = if args.objects.is_empty() {
+    let chosen: Vec<&crate::base::object::ObjectModel> = if args.objects.is_empty() {
         models.iter().collect()
     } else {
         args.objects

@@ -6,10 +6,10 @@ use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
 
+use crate::base::object::ObjectModel;
 use crate::data::bop::BopDataset;
 use crate::data::model_info::{find_model, load_models, models_for};
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
-use crate::data::ObjectModel;
 use crate::nets::coord_run::{self, Budget, TrainReport};
 use crate::nets::coordnet::Modality;
 use crate::nets::stream::{Generator, GeneratorSpec};

@@ -20,7 +20,7 @@ use rand::Rng;
 use super::bop::{BopDataset, BopError, Frame, Mask};
 use super::model_info::ObjectModel;
 use super::synth::footprint_radius;
-use crate::geometry::pose::Pose;
+use crate::base::pose::Pose;
 use crate::render::{RenderItem, RenderOptions, Renderer};
 
 /// One GT instance of a dataset with its ground-plane geometry (camera frame, mm).
@@ -369,7 +369,7 @@ pub fn occlude(
 fn projected_box(
     m: &ObjectModel,
     pose: &Pose,
-    k: &crate::geometry::camera::Intrinsics,
+    k: &crate::base::camera::Intrinsics,
 ) -> Option<(f64, f64, f64, f64)> {
     let (mn, sz) = (m.info.min(), m.info.size());
     let mut r = (

@@ -10,13 +10,14 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use image::{GrayImage, ImageBuffer, Luma, RgbImage};
+use image::{ImageBuffer, Luma, RgbImage};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::model_info::{load_models_dir, ObjectModel};
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::{pose_from_rt, pose_to_rt, Pose};
+use crate::base::camera::Intrinsics;
+pub use crate::base::mask::Mask;
+use crate::base::pose::{pose_from_rt, pose_to_rt, Pose};
 use crate::util::{save_png_atomic, write_atomic};
 
 #[derive(Debug, Error)]
@@ -99,80 +100,6 @@ pub struct Frame {
     pub rgb: RgbImage,
     /// Depth in mm (row-major, 0 = missing), if the scene has a depth folder.
     pub depth: Option<Vec<f32>>,
-}
-
-/// A binary mask with its image size.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Mask {
-    pub width: u32,
-    pub height: u32,
-    pub data: Vec<bool>,
-}
-
-impl Mask {
-    pub fn new(width: u32, height: u32) -> Self {
-        Self {
-            width,
-            height,
-            data: vec![false; (width * height) as usize],
-        }
-    }
-    pub fn count(&self) -> usize {
-        self.data.iter().filter(|&&b| b).count()
-    }
-    #[inline]
-    pub fn get(&self, x: u32, y: u32) -> bool {
-        self.data[(y * self.width + x) as usize]
-    }
-    /// Pixels set, row-major order.
-    pub fn pixels(&self) -> Vec<(u32, u32)> {
-        let w = self.width;
-        self.data
-            .iter()
-            .enumerate()
-            .filter(|(_, &b)| b)
-            .map(|(i, _)| (i as u32 % w, i as u32 / w))
-            .collect()
-    }
-    /// BOP bbox [x, y, w, h] or [-1, -1, -1, -1].
-    pub fn bbox(&self) -> [i64; 4] {
-        let (mut x0, mut y0, mut x1, mut y1) = (i64::MAX, i64::MAX, -1i64, -1i64);
-        for (i, &b) in self.data.iter().enumerate() {
-            if b {
-                let (x, y) = (
-                    (i as u32 % self.width) as i64,
-                    (i as u32 / self.width) as i64,
-                );
-                x0 = x0.min(x);
-                y0 = y0.min(y);
-                x1 = x1.max(x);
-                y1 = y1.max(y);
-            }
-        }
-        if x1 < 0 {
-            [-1, -1, -1, -1]
-        } else {
-            [x0, y0, x1 - x0 + 1, y1 - y0 + 1]
-        }
-    }
-    /// Intersection over union with another mask of the same size.
-    pub fn iou(&self, other: &Mask) -> f64 {
-        let (mut i, mut u) = (0usize, 0usize);
-        for (a, b) in self.data.iter().zip(&other.data) {
-            i += (*a && *b) as usize;
-            u += (*a || *b) as usize;
-        }
-        if u == 0 {
-            1.0
-        } else {
-            i as f64 / u as f64
-        }
-    }
-    pub fn to_image(&self) -> GrayImage {
-        ImageBuffer::from_fn(self.width, self.height, |x, y| {
-            Luma([if self.get(x, y) { 255 } else { 0 }])
-        })
-    }
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, BopError> {

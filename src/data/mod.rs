@@ -10,5 +10,6 @@ pub mod model_info;
 pub mod ply;
 pub mod synth;
 
-pub use mesh::{Mesh, MeshError};
-pub use model_info::{ModelInfo, ObjectModel};
+pub use crate::base::mesh::Mesh;
+pub use crate::base::object::{ModelInfo, ObjectModel};
+pub use mesh::MeshError;

@@ -21,8 +21,8 @@ use serde::{Deserialize, Serialize};
 use super::bop::{GtInfo, GtInstance, ImageRecord, Mask, SceneCamera, SceneWriter};
 use super::model_info::{save_models_info, ObjectModel};
 use super::ply::write_ply;
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::{look_at, Pose};
+use crate::base::camera::Intrinsics;
+use crate::base::pose::{look_at, Pose};
 use crate::render::{RenderItem, RenderOptions, Renderer, Shading};
 
 /// Settings of the generator (`configs/synth.toml`). Lengths in mm, angles in degrees.
@@ -426,7 +426,7 @@ pub fn render_image(
         masks.push(m);
         masks_visib.push(mv);
     }
-    let (r9, t3) = crate::geometry::pose::pose_to_rt(w2c);
+    let (r9, t3) = crate::base::pose::pose_to_rt(w2c);
     let camera = SceneCamera {
         cam_k: k.k_row_major(),
         depth_scale: cfg.depth_scale,

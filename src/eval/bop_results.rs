@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 
-use crate::geometry::pose::{pose_from_rt, pose_to_rt, Pose};
+use crate::base::pose::{pose_from_rt, pose_to_rt, Pose};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct BopResult {

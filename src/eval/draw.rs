@@ -4,9 +4,9 @@
 use image::{Rgb, RgbImage};
 use nalgebra::Point3;
 
-use crate::data::ObjectModel;
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::Pose;
+use crate::base::camera::Intrinsics;
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
 use crate::render::Renderer;
 
 pub fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {

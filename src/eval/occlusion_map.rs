@@ -5,10 +5,11 @@
 
 use nalgebra::{Point3, Vector3};
 
-use crate::data::bop::Mask;
-use crate::data::{Mesh, ObjectModel};
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::Pose;
+use crate::base::camera::Intrinsics;
+use crate::base::mask::Mask;
+use crate::base::mesh::Mesh;
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
 use crate::render::Renderer;
 
 /// Voxels per axis.

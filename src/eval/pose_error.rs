@@ -3,9 +3,9 @@
 
 use nalgebra::Point3;
 
-use crate::geometry::camera::Intrinsics;
+use crate::base::camera::Intrinsics;
+use crate::base::pose::Pose;
 use crate::geometry::kdtree::KdTree;
-use crate::geometry::pose::Pose;
 
 /// ADD: mean distance between the model points under the two poses (mm).
 pub fn add(est: &Pose, gt: &Pose, pts: &[Point3<f64>]) -> f64 {
@@ -86,7 +86,7 @@ pub fn mspd(est: &Pose, gt: &Pose, pts: &[Point3<f64>], syms: &[Pose], k: &Intri
 /// Rotation error (degrees) and translation error (mm).
 pub fn re_te(est: &Pose, gt: &Pose) -> (f64, f64) {
     (
-        crate::geometry::pose::rotation_error_deg(est, gt),
-        crate::geometry::pose::translation_error(est, gt),
+        crate::base::pose::rotation_error_deg(est, gt),
+        crate::base::pose::translation_error(est, gt),
     )
 }

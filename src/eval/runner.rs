@@ -9,13 +9,12 @@ use serde::Serialize;
 use super::metrics::{
     correctness, visib_bin, Accuracy, Correct, ObjectScorer, PoseErrors, VISIB_BINS,
 };
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
 use crate::data::bop::{BopDataset, Frame};
-use crate::data::ObjectModel;
-use crate::geometry::pose::Pose;
-use crate::pipeline::{match_detection, source_mask, Pipeline, SegSource, Variant};
+use crate::pipeline::{instance_mask, Pipeline, Variant};
 
-/// A `net` detection is assigned to a GT instance when their masks overlap at least this much.
-pub const MATCH_IOU: f64 = 0.5;
+pub use crate::pipeline::MATCH_IOU;
 
 /// Model points used for the pose errors (strided vertices).
 pub const SCORE_POINTS: usize = 1000;
@@ -103,11 +102,7 @@ pub fn evaluate_variant(
     for (done, &(si, im_id)) in images.iter().enumerate() {
         let scene = &ds.scenes[si];
         let frame = scene.load_frame(im_id)?;
-        let dets = if variant.seg == SegSource::Net {
-            Some(pipe.segment(&frame)?)
-        } else {
-            None
-        };
+        let dets = pipe.detections(&frame, variant.seg)?;
         let mut recs = Vec::new();
         for (gi, g) in scene
             .gt
@@ -126,23 +121,23 @@ pub fn evaluate_variant(
             let visib = scene.load_mask(im_id, gi, true)?;
             let gt = g.pose();
             let seed = opts.seed ^ ((si as u64) << 40) ^ ((im_id as u64) << 16) ^ gi as u64;
-            let e = match &dets {
-                Some(d) => match match_detection(d, g.obj_id, &visib, MATCH_IOU) {
-                    Some((mask, _)) => {
-                        pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed)
-                    }
-                    None => crate::pipeline::Estimate {
-                        pose: None,
-                        score: 0.0,
-                        seconds: 0.0,
-                        coord_inliers: None,
-                        failure: Some("not detected by the segmentation network".into()),
-                    },
-                },
-                None => {
-                    let mask = source_mask(variant.seg, &visib, info.bbox_visib)?;
+            let e = match instance_mask(
+                variant.seg,
+                dets.as_deref(),
+                g.obj_id,
+                &visib,
+                info.bbox_visib,
+            )? {
+                Some(mask) => {
                     pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed)
                 }
+                None => crate::pipeline::Estimate {
+                    pose: None,
+                    score: 0.0,
+                    seconds: 0.0,
+                    coord_inliers: None,
+                    failure: Some("not detected by the segmentation network".into()),
+                },
             };
             let model: &ObjectModel = pipe.model(g.obj_id)?;
             let sc = &scoring[&g.obj_id];

@@ -10,7 +10,7 @@ use nalgebra::{Matrix6, Point3, Vector3, Vector6};
 use thiserror::Error;
 
 use super::kdtree::KdTree;
-use super::pose::{left_update, Pose};
+use crate::base::pose::{left_update, Pose};
 
 /// Point subsampling factor of the coarse iterations.
 const COARSE_FACTOR: usize = 4;

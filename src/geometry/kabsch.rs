@@ -3,7 +3,7 @@
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use thiserror::Error;
 
-use super::pose::Pose;
+use crate::base::pose::Pose;
 
 /// Minimum number of correspondences for a rigid fit.
 pub const KABSCH_MIN_POINTS: usize = 3;

@@ -1,4 +1,5 @@
-//! Geometry: camera model, poses, and the non-learned stage 3 of iPose.
+//! Geometry: the non-learned stage 3 of iPose (the camera and pose types are in
+//! [`crate::base`], re-exported here).
 //!
 //! * [`kabsch`]: rigid alignment of 3D–3D correspondences.
 //! * [`pnp`]: P3P (Grunert), DLT and Levenberg–Marquardt refinement of 2D–3D correspondences.
@@ -6,11 +7,11 @@
 //! * [`rgb_pose`]: iPose's RGB pose (PnP hypotheses + pre-emptive RANSAC).
 //! * [`rgbd_pose`]: iPose's RGB-D pose (Kabsch hypotheses, render scoring, ICP, refinement).
 
-pub mod camera;
 pub mod icp;
 pub mod kabsch;
 pub mod kdtree;
 pub mod pnp;
-pub mod pose;
 pub mod rgb_pose;
 pub mod rgbd_pose;
+
+pub use crate::base::{camera, pose};

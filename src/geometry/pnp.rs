@@ -10,8 +10,8 @@ use nalgebra::{
 };
 use thiserror::Error;
 
-use super::camera::Intrinsics;
-use super::pose::{left_update, rotation_from_matrix, Pose};
+use crate::base::camera::Intrinsics;
+use crate::base::pose::{left_update, rotation_from_matrix, Pose};
 
 /// Fewest points for the DLT initialiser.
 pub const DLT_MIN_POINTS: usize = 6;

@@ -13,11 +13,11 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use thiserror::Error;
 
-use super::camera::Intrinsics;
 use super::pnp::{
     bearing, gauss_newton, p3p, refine_lm, rt_to_pose, LmParams, PnpError, Projector,
 };
-use super::pose::Pose;
+use crate::base::camera::Intrinsics;
+use crate::base::pose::Pose;
 
 /// Correspondences per minimal sample (P3P + one check point).
 pub const RGB_SAMPLE_SIZE: usize = 4;

@@ -17,12 +17,12 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 use thiserror::Error;
 
-use super::camera::Intrinsics;
 use super::icp::{icp_point_to_plane, IcpError, IcpParams, IcpTarget};
 use super::kabsch::kabsch;
-use super::pose::Pose;
 use super::rgb_pose::sample_distinct;
-use crate::data::ObjectModel;
+use crate::base::camera::Intrinsics;
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
 use crate::render::{RenderItem, RenderOptions, Renderer, Window};
 
 /// Fewest valid mask pixels (depth and coordinates) for a pose.

@@ -6,10 +6,10 @@ use image::RgbImage;
 use nalgebra::Point3;
 
 use super::coordnet::Modality;
-use crate::data::bop::Mask;
-use crate::data::ObjectModel;
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::Pose;
+use crate::base::camera::Intrinsics;
+use crate::base::mask::Mask;
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
 use crate::render::Renderer;
 
 /// RGB normalisation: (v/255 − mean) / std.

@@ -36,13 +36,14 @@ use serde::{Deserialize, Serialize};
 use super::coordnet::Modality;
 use super::crops::{make_input, CoordNorm, CropWindow};
 use super::train_coord::{CoordSample, MIN_VISIBLE_PIXELS};
+use crate::base::camera::Intrinsics;
+use crate::base::mask::Mask;
+use crate::base::object::ObjectModel;
+use crate::base::pose::{look_at, Pose};
 use crate::data::appearance::{augment, depth_sensor, AppearanceConfig, DepthSensorConfig};
 use crate::data::augment::{index_instances, load_instance};
-use crate::data::bop::{BopDataset, Mask};
+use crate::data::bop::BopDataset;
 use crate::data::synth::{footprint_radius, Backgrounds};
-use crate::data::ObjectModel;
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::{look_at, Pose};
 use crate::render::{Light, Lighting, RenderItem, RenderOptions, Renderer};
 
 /// Resolution of the coarse pass that finds the target's visible box.

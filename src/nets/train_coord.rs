@@ -18,10 +18,10 @@ use super::coordnet::{build, init_varmap, CoordNet, CoordNetConfig, Modality};
 use super::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
 use super::engine::{Batch, CoordEngine};
 use super::stream::{worker_count, CoordStream, Generator, StreamConfig};
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
 use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
 use crate::data::bop::BopDataset;
-use crate::data::ObjectModel;
-use crate::geometry::pose::Pose;
 use crate::render::Renderer;
 
 /// Inlier distance of the paper's coordinate metric (mm).

@@ -15,10 +15,11 @@ use super::adam::{Adam, AdamParams};
 use super::segnet::{
     build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget,
 };
+use crate::base::detection::average_precision_by;
+use crate::base::mask::Mask;
 use crate::data::augment::{paste_on_background, Cutout};
-use crate::data::bop::{BopDataset, Mask};
+use crate::data::bop::BopDataset;
 use crate::data::synth::procedural_texture;
-use crate::eval::metrics::average_precision_by;
 
 /// Instances with fewer visible pixels are not GT targets.
 pub const MIN_INSTANCE_PIXELS: usize = 60;
@@ -261,19 +262,6 @@ pub struct SegMetrics {
     pub mean_mask_ap50: f64,
 }
 
-fn mask_iou(a: &[bool], b: &Mask) -> f64 {
-    let (mut i, mut u) = (0usize, 0usize);
-    for (x, y) in a.iter().zip(&b.data) {
-        i += (*x && *y) as usize;
-        u += (*x || *y) as usize;
-    }
-    if u == 0 {
-        0.0
-    } else {
-        i as f64 / u as f64
-    }
-}
-
 /// Scores detections against the validation images.
 pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetrics {
     let (mut box_ap, mut mask_ap) = (Vec::new(), Vec::new());
@@ -314,14 +302,14 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
                     (d.bbox[2] - d.bbox[0]) as f64,
                     (d.bbox[3] - d.bbox[1]) as f64,
                 ];
-                crate::eval::metrics::box_iou(&db, &[x as f64, y as f64, w as f64, h as f64])
+                crate::base::detection::box_iou(&db, &[x as f64, y as f64, w as f64, h as f64])
             },
             0.5,
         );
         let m = average_precision_by(
             &dets,
             &counts,
-            |di, gj| mask_iou(&refs[di].mask, gts[dets[di].0][gj]),
+            |di, gj| crate::base::mask::iou(&refs[di].mask, &gts[dets[di].0][gj].data),
             0.5,
         );
         box_ap.push(Some(b));

@@ -14,9 +14,10 @@ use candle_core::{Device, Tensor};
 use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 
-use crate::data::bop::{Frame, Mask};
-use crate::data::ObjectModel;
-use crate::geometry::pose::Pose;
+use crate::base::mask::Mask;
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
+use crate::data::bop::Frame;
 use crate::geometry::rgb_pose::{estimate_rgb_pose, RgbPoseParams};
 use crate::geometry::rgbd_pose::{
     estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams, RgbdStages,
@@ -385,6 +386,41 @@ impl<'a> Pipeline<'a> {
     }
 }
 
+/// A `net` detection is assigned to a GT instance when their masks overlap at least this much.
+pub const MATCH_IOU: f64 = 0.5;
+
+impl Pipeline<'_> {
+    /// Stage 1 for a frame: the segmentation network's detections when `seg` is `net`
+    /// (the other sources need none).
+    pub fn detections(
+        &mut self,
+        frame: &Frame,
+        seg: SegSource,
+    ) -> Result<Option<Vec<(u32, Instance)>>> {
+        match seg {
+            SegSource::Net => self.segment(frame).map(Some),
+            SegSource::Gt | SegSource::Box => Ok(None),
+        }
+    }
+}
+
+/// Stage 1 for one GT instance: its mask under `seg` — the visible mask (`gt`), its box
+/// (`box`), or the best-overlapping detection of its object (`net`, `None` when no detection
+/// overlaps by [`MATCH_IOU`]).
+pub fn instance_mask(
+    seg: SegSource,
+    detections: Option<&[(u32, Instance)]>,
+    obj_id: u32,
+    visib: &Mask,
+    bbox_visib: [i64; 4],
+) -> Result<Option<Mask>> {
+    match (seg, detections) {
+        (SegSource::Net, Some(d)) => Ok(match_detection(d, obj_id, visib, MATCH_IOU).map(|m| m.0)),
+        (SegSource::Net, None) => bail!("segmentation source 'net' needs the frame's detections"),
+        _ => source_mask(seg, visib, bbox_visib).map(Some),
+    }
+}
+
 /// The mask of a segmentation source for one GT instance.
 pub fn source_mask(seg: SegSource, visib: &Mask, bbox_visib: [i64; 4]) -> Result<Mask> {
     match seg {
@@ -421,12 +457,7 @@ pub fn match_detection(
         if *id != obj_id || d.mask.len() != visib.data.len() {
             continue;
         }
-        let (mut i, mut u) = (0usize, 0usize);
-        for (a, b) in d.mask.iter().zip(&visib.data) {
-            i += (*a && *b) as usize;
-            u += (*a || *b) as usize;
-        }
-        let iou = if u > 0 { i as f64 / u as f64 } else { 0.0 };
+        let iou = crate::base::mask::iou(&d.mask, &visib.data);
         if iou >= min_iou && best.map(|b| iou > b.0).unwrap_or(true) {
             best = Some((iou, d));
         }

@@ -13,9 +13,9 @@
 
 use nalgebra::{Point3, Vector3};
 
-use crate::data::Mesh;
-use crate::geometry::camera::Intrinsics;
-use crate::geometry::pose::Pose;
+use crate::base::camera::Intrinsics;
+use crate::base::mesh::Mesh;
+use crate::base::pose::Pose;
 
 pub mod shade;
 pub use shade::{Light, Lighting, SurfacePoint};
@@ -295,7 +295,7 @@ impl Renderer {
     /// when the mesh allows it; returns the item to pass to the attribute accessors.
     pub fn render_model<'m>(
         &mut self,
-        model: &'m crate::data::ObjectModel,
+        model: &'m crate::base::object::ObjectModel,
         pose: &Pose,
         k: &Intrinsics,
     ) -> [RenderItem<'m>; 1] {

@@ -1,0 +1,9 @@
+//! Base types below the pipeline stages: camera, pose, mesh, object model, mask, detections.
+//! Every stage uses them; they use no stage.
+
+pub mod camera;
+pub mod detection;
+pub mod mask;
+pub mod mesh;
+pub mod object;
+pub mod pose;
