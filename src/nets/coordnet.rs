@@ -43,8 +43,41 @@ impl Modality {
 
 /// Encoder convolutions and decoder layers.
 pub const DEPTH: usize = 5;
-const ENC_KERNEL: usize = 3;
-const DEC_KERNEL: usize = 4;
+/// Encoder convolutions: kernel, stride, padding.
+const ENCODER: (usize, usize, usize) = (3, 2, 1);
+/// Decoder transposed convolutions: kernel, stride, padding.
+const DECODER: (usize, usize, usize) = (4, 2, 1);
+/// Output channels: X, Y, Z.
+pub const OUT_CHANNELS: usize = 3;
+
+/// What a layer of the coordinate network is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LayerKind {
+    Conv,
+    Linear,
+    ConvTranspose,
+}
+
+/// One layer of the coordinate network (see [`CoordNetConfig::layers`]). Sizes are square
+/// spatial sizes (1 for fully connected layers, whose channels are features).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LayerSpec {
+    /// Parameter prefix: `enc1`…, `fc1`…, `dec1`…, `out`.
+    pub name: String,
+    pub kind: LayerKind,
+    /// Input channels, including a concatenated skip connection.
+    pub in_ch: usize,
+    pub out_ch: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub in_size: usize,
+    pub out_size: usize,
+    /// ReLU after the bias.
+    pub relu: bool,
+    /// Index of the encoder layer whose output is concatenated after this layer's input.
+    pub skip: Option<usize>,
+}
 
 /// Architecture (the `[net]` table of `configs/coordnet.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -93,63 +126,116 @@ impl CoordNetConfig {
         self.input_size >> DEPTH
     }
 
-    /// (name, shape, fan_in) of every parameter, in a fixed order.
-    pub fn param_specs(&self, in_ch: usize) -> Vec<(String, Vec<usize>, usize)> {
+    /// The network, layer by layer, in forward order: the one description from which both
+    /// the candle module ([`CoordNet`]) and the training engine ([`super::engine`]) are built.
+    /// Encoder: [`DEPTH`] stride-2 convolutions; 3 fully connected layers on the flattened
+    /// bottleneck (the last one's output is reshaped back to it); [`DEPTH`] stride-2
+    /// transposed convolutions whose input is the layer below with the symmetric encoder
+    /// layer's output concatenated after it; a 1×1 convolution to X, Y, Z without ReLU.
+    pub fn layers(&self, in_ch: usize) -> Vec<LayerSpec> {
         let c = &self.channels;
-        let b = self.bottleneck();
-        let flat = c[4] * b * b;
         let mut out = Vec::new();
-        let mut prev = in_ch;
+        let (mut size, mut prev) = (self.input_size, in_ch);
         for (i, &o) in c.iter().enumerate() {
-            let k = ENC_KERNEL;
-            out.push((
-                format!("enc{}.weight", i + 1),
-                vec![o, prev, k, k],
-                prev * k * k,
-            ));
-            out.push((format!("enc{}.bias", i + 1), vec![o], prev * k * k));
+            let (k, st, p) = ENCODER;
+            let next = (size + 2 * p - k) / st + 1;
+            out.push(LayerSpec {
+                name: format!("enc{}", i + 1),
+                kind: LayerKind::Conv,
+                in_ch: prev,
+                out_ch: o,
+                kernel: k,
+                stride: st,
+                pad: p,
+                in_size: size,
+                out_size: next,
+                relu: true,
+                skip: None,
+            });
+            size = next;
             prev = o;
         }
+        let flat = c[DEPTH - 1] * size * size;
         for (i, (a, o)) in [(flat, self.fc), (self.fc, self.fc), (self.fc, flat)]
-            .iter()
+            .into_iter()
             .enumerate()
         {
-            out.push((format!("fc{}.weight", i + 1), vec![*o, *a], *a));
-            out.push((format!("fc{}.bias", i + 1), vec![*o], *a));
+            out.push(LayerSpec {
+                name: format!("fc{}", i + 1),
+                kind: LayerKind::Linear,
+                in_ch: a,
+                out_ch: o,
+                kernel: 1,
+                stride: 1,
+                pad: 0,
+                in_size: 1,
+                out_size: 1,
+                relu: true,
+                skip: None,
+            });
         }
-        let (din, dout) = self.decoder_channels();
-        for i in 0..DEPTH {
-            let k = DEC_KERNEL;
-            // Transposed-conv weight [C_in, C_out, k, k]; fan-in of the equivalent conv.
-            let fan = din[i] * k * k / 4;
-            out.push((
-                format!("dec{}.weight", i + 1),
-                vec![din[i], dout[i], k, k],
-                fan,
-            ));
-            out.push((format!("dec{}.bias", i + 1), vec![dout[i]], fan));
+        let dout = [c[3], c[2], c[1], c[0], c[0]];
+        let mut below = c[DEPTH - 1];
+        for (i, &o) in dout.iter().enumerate() {
+            let (k, st, p) = DECODER;
+            let skip = DEPTH - 1 - i;
+            let next = (size - 1) * st + k - 2 * p;
+            out.push(LayerSpec {
+                name: format!("dec{}", i + 1),
+                kind: LayerKind::ConvTranspose,
+                in_ch: below + c[skip],
+                out_ch: o,
+                kernel: k,
+                stride: st,
+                pad: p,
+                in_size: size,
+                out_size: next,
+                relu: true,
+                skip: Some(skip),
+            });
+            size = next;
+            below = o;
         }
-        out.push((
-            "out.weight".into(),
-            vec![3, dout[DEPTH - 1], 1, 1],
-            dout[DEPTH - 1],
-        ));
-        out.push(("out.bias".into(), vec![3], dout[DEPTH - 1]));
+        out.push(LayerSpec {
+            name: "out".into(),
+            kind: LayerKind::Conv,
+            in_ch: below,
+            out_ch: OUT_CHANNELS,
+            kernel: 1,
+            stride: 1,
+            pad: 0,
+            in_size: size,
+            out_size: size,
+            relu: false,
+            skip: None,
+        });
+        out
+    }
+
+    /// (name, shape, fan_in) of every parameter, in a fixed order (from [`Self::layers`]).
+    pub fn param_specs(&self, in_ch: usize) -> Vec<(String, Vec<usize>, usize)> {
+        let mut out = Vec::new();
+        for l in self.layers(in_ch) {
+            let (i, o, k) = (l.in_ch, l.out_ch, l.kernel);
+            let (shape, fan) = match l.kind {
+                LayerKind::Conv => (vec![o, i, k, k], i * k * k),
+                LayerKind::Linear => (vec![o, i], i),
+                // Transposed-conv weight [C_in, C_out, k, k]; fan-in of the equivalent conv.
+                LayerKind::ConvTranspose => (vec![i, o, k, k], i * k * k / (l.stride * l.stride)),
+            };
+            out.push((format!("{}.weight", l.name), shape, fan));
+            out.push((format!("{}.bias", l.name), vec![o], fan));
+        }
         out
     }
 
     /// Input and output channels of the decoder layers (inputs include the skip connection).
     pub fn decoder_channels(&self) -> (Vec<usize>, Vec<usize>) {
-        let c = &self.channels;
-        let dout = vec![c[3], c[2], c[1], c[0], c[0]];
-        let din = vec![
-            c[4] + c[4],
-            dout[0] + c[3],
-            dout[1] + c[2],
-            dout[2] + c[1],
-            dout[3] + c[0],
-        ];
-        (din, dout)
+        self.layers(0)
+            .iter()
+            .filter(|l| l.kind == LayerKind::ConvTranspose)
+            .map(|l| (l.in_ch, l.out_ch))
+            .unzip()
     }
 
     pub fn num_params(&self, in_ch: usize) -> usize {
@@ -188,6 +274,7 @@ pub fn init_varmap(cfg: &CoordNetConfig, in_ch: usize, seed: u64) -> Result<VarM
 struct ConvLayer {
     w: Tensor,
     b: Tensor,
+    spec: LayerSpec,
 }
 
 /// The network. `fast` selects our custom conv ops; `false` runs candle's own conv ops (the
@@ -196,7 +283,7 @@ pub struct CoordNet {
     pub cfg: CoordNetConfig,
     pub in_ch: usize,
     enc: Vec<ConvLayer>,
-    fc: Vec<candle_nn::Linear>,
+    fc: Vec<(candle_nn::Linear, bool)>,
     dec: Vec<ConvLayer>,
     out: ConvLayer,
     pub fast: bool,
@@ -213,27 +300,32 @@ impl CoordNet {
                 .expect("known parameter");
             vb.get(shape.as_slice(), name)
         };
-        let layer = |p: &str| -> Result<ConvLayer> {
+        let specs_l = cfg.layers(in_ch);
+        let layer = |l: &LayerSpec| -> Result<ConvLayer> {
             Ok(ConvLayer {
-                w: get(&format!("{p}.weight"))?,
-                b: get(&format!("{p}.bias"))?,
+                w: get(&format!("{}.weight", l.name))?,
+                b: get(&format!("{}.bias", l.name))?,
+                spec: l.clone(),
             })
         };
-        let enc = (1..=DEPTH)
-            .map(|i| layer(&format!("enc{i}")))
-            .collect::<Result<Vec<_>>>()?;
-        let fc = (1..=3)
-            .map(|i| {
-                Ok(candle_nn::Linear::new(
-                    get(&format!("fc{i}.weight"))?,
-                    Some(get(&format!("fc{i}.bias"))?),
+        let of = |k: LayerKind| specs_l.iter().filter(move |l| l.kind == k);
+        let mut convs = of(LayerKind::Conv).map(layer).collect::<Result<Vec<_>>>()?;
+        let out = convs.pop().expect("the output layer");
+        let enc = convs;
+        let fc = of(LayerKind::Linear)
+            .map(|l| {
+                Ok((
+                    candle_nn::Linear::new(
+                        get(&format!("{}.weight", l.name))?,
+                        Some(get(&format!("{}.bias", l.name))?),
+                    ),
+                    l.relu,
                 ))
             })
             .collect::<Result<Vec<_>>>()?;
-        let dec = (1..=DEPTH)
-            .map(|i| layer(&format!("dec{i}")))
+        let dec = of(LayerKind::ConvTranspose)
+            .map(layer)
             .collect::<Result<Vec<_>>>()?;
-        let out = layer("out")?;
         Ok(Self {
             cfg: cfg.clone(),
             in_ch,
@@ -245,14 +337,8 @@ impl CoordNet {
         })
     }
 
-    fn conv(
-        &self,
-        x: &Tensor,
-        l: &ConvLayer,
-        stride: usize,
-        pad: usize,
-        relu: bool,
-    ) -> Result<Tensor> {
+    fn conv(&self, x: &Tensor, l: &ConvLayer) -> Result<Tensor> {
+        let (stride, pad, relu) = (l.spec.stride, l.spec.pad, l.spec.relu);
         if self.fast {
             ops::bias_act(&ops::conv2d(x, &l.w, stride, pad)?, &l.b, relu)
         } else {
@@ -268,12 +354,17 @@ impl CoordNet {
     }
 
     fn deconv(&self, x: &Tensor, l: &ConvLayer) -> Result<Tensor> {
+        let (stride, pad, relu) = (l.spec.stride, l.spec.pad, l.spec.relu);
         if self.fast {
-            ops::bias_act(&ops::conv_transpose2d(x, &l.w, 2, 1)?, &l.b, true)
+            return ops::bias_act(&ops::conv_transpose2d(x, &l.w, stride, pad)?, &l.b, relu);
+        }
+        let y = x
+            .conv_transpose2d(&l.w, pad, 0, stride, 1)?
+            .broadcast_add(&l.b.reshape((1, (), 1, 1))?)?;
+        if relu {
+            y.relu()
         } else {
-            x.conv_transpose2d(&l.w, 1, 0, 2, 1)?
-                .broadcast_add(&l.b.reshape((1, (), 1, 1))?)?
-                .relu()
+            Ok(y)
         }
     }
 }
@@ -285,20 +376,25 @@ impl Module for CoordNet {
         let mut skips = Vec::with_capacity(DEPTH);
         let mut h = x.clone();
         for l in &self.enc {
-            h = self.conv(&h, l, 2, 1, true)?;
+            h = self.conv(&h, l)?;
             skips.push(h.clone());
         }
-        let (c, b) = (self.cfg.channels[DEPTH - 1], self.cfg.bottleneck());
+        let (c, b) = (h.dim(1)?, h.dim(2)?);
         let mut f = h.flatten_from(1)?;
-        for l in &self.fc {
-            f = l.forward(&f)?.relu()?;
+        for (l, relu) in &self.fc {
+            f = l.forward(&f)?;
+            if *relu {
+                f = f.relu()?;
+            }
         }
         let mut d = f.reshape((n, c, b, b))?;
-        for (i, l) in self.dec.iter().enumerate() {
-            let cat = Tensor::cat(&[&d, &skips[DEPTH - 1 - i]], 1)?;
-            d = self.deconv(&cat, l)?;
+        for l in &self.dec {
+            if let Some(s) = l.spec.skip {
+                d = Tensor::cat(&[&d, &skips[s]], 1)?;
+            }
+            d = self.deconv(&d, l)?;
         }
-        self.conv(&d, &self.out, 1, 0, false)
+        self.conv(&d, &self.out)
     }
 }
 
@@ -326,4 +422,59 @@ pub fn masked_huber(pred: &Tensor, targets: &Tensor, mask: &Tensor, delta: f64) 
     let cnt = (mask.sum((1, 2, 3))? * c as f64)?.clamp(1.0, f64::INFINITY)?; // [N]
     let best = per.min(1)?; // [N]
     (best / cnt)?.mean_all()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The description is what both implementations are built from: its shapes are the
+    /// parameters' shapes, its sizes halve down the encoder and double up the decoder, and each
+    /// decoder layer takes the symmetric encoder output after the layer below.
+    #[test]
+    fn the_layer_description_drives_the_network() {
+        let cfg = CoordNetConfig {
+            input_size: 64,
+            channels: vec![8, 16, 24, 32, 40],
+            fc: 12,
+        };
+        let layers = cfg.layers(4);
+        let names: Vec<&str> = layers.iter().map(|l| l.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "enc1", "enc2", "enc3", "enc4", "enc5", "fc1", "fc2", "fc3", "dec1", "dec2",
+                "dec3", "dec4", "dec5", "out"
+            ]
+        );
+        let enc: Vec<usize> = layers[..5].iter().map(|l| l.out_size).collect();
+        assert_eq!(enc, [32, 16, 8, 4, 2]);
+        let dec: Vec<usize> = layers[8..13].iter().map(|l| l.out_size).collect();
+        assert_eq!(dec, [4, 8, 16, 32, 64]);
+        for (i, l) in layers[8..13].iter().enumerate() {
+            let s = l.skip.unwrap();
+            assert_eq!(s, 4 - i);
+            let below = if i == 0 { 40 } else { layers[8 + i - 1].out_ch };
+            assert_eq!(l.in_ch, below + cfg.channels[s]);
+            assert_eq!(
+                l.in_size, layers[s].out_size,
+                "skip from a layer of another size"
+            );
+        }
+        assert_eq!(layers[5].in_ch, 40 * 2 * 2);
+        assert!(!layers[13].relu && layers[13].out_ch == 3);
+        // The candle module is built from it: its VarMap holds exactly these shapes.
+        let vm = init_varmap(&cfg, 4, 0).unwrap();
+        let data = vm.data().lock().unwrap();
+        for (name, shape, _) in cfg.param_specs(4) {
+            assert_eq!(data[&name].dims(), shape.as_slice(), "{name}");
+        }
+        assert_eq!(data.len(), 2 * layers.len());
+        drop(data);
+        let net = build(&cfg, 4, &vm).unwrap();
+        let y = net
+            .forward(&Tensor::zeros((2, 4, 64, 64), DType::F32, &Device::Cpu).unwrap())
+            .unwrap();
+        assert_eq!(y.dims(), [2, 3, 64, 64]);
+    }
 }

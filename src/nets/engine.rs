@@ -25,15 +25,9 @@ use candle_nn::VarMap;
 use rayon::prelude::*;
 
 use super::adam::AdamParams;
-use super::coordnet::{CoordNetConfig, DEPTH};
+use super::coordnet::{CoordNetConfig, LayerKind, LayerSpec, DEPTH, OUT_CHANNELS as OUT_CH};
 use super::ops::{gemm_into, timed, Geom, Mat};
 
-/// Encoder kernel, stride, padding (as [`super::coordnet`]).
-const ENC: (usize, usize, usize) = (3, 2, 1);
-/// Decoder (transposed) kernel, stride, padding.
-const DEC: (usize, usize, usize) = (4, 2, 1);
-/// Output channels (X, Y, Z).
-const OUT_CH: usize = 3;
 /// Rows per block of the deterministic parallel reductions.
 const REDUCE_ROWS: usize = 1024;
 /// Elements per work item of the element-wise passes.
@@ -130,6 +124,8 @@ struct DecLayer {
     g: Geom,
     cd: usize,
     cs: usize,
+    /// The encoder layer of the skip connection.
+    skip: usize,
     p: Wb,
 }
 
@@ -152,59 +148,48 @@ impl Plan {
             w: at(&format!("{p}.weight")),
             b: at(&format!("{p}.bias")),
         };
-        let c = &cfg.channels;
-        let s = cfg.input_size;
+        let layers = cfg.layers(in_ch);
+        let geom = |l: &LayerSpec, c: usize, h: usize, gh: usize| Geom {
+            c,
+            h,
+            w: h,
+            k: l.kernel,
+            s: l.stride,
+            p: l.pad,
+            gh,
+            gw: gh,
+        };
         let mut enc = Vec::new();
-        let (mut hh, mut ch) = (s, in_ch);
-        for (i, &o) in c.iter().enumerate() {
-            let (k, st, p) = ENC;
-            let gh = (hh + 2 * p - k) / st + 1;
-            enc.push(EncLayer {
-                g: Geom {
-                    c: ch,
-                    h: hh,
-                    w: hh,
-                    k,
-                    s: st,
-                    p,
-                    gh,
-                    gw: gh,
-                },
-                o,
-                p: wb(&format!("enc{}", i + 1)),
-            });
-            hh = gh;
-            ch = o;
-        }
-        let flat = c[DEPTH - 1] * hh * hh;
-        let fc = [(flat, cfg.fc), (cfg.fc, cfg.fc), (cfg.fc, flat)]
-            .iter()
-            .enumerate()
-            .map(|(i, &(a, b))| (a, b, wb(&format!("fc{}", i + 1))))
-            .collect();
-        let (din, dout) = cfg.decoder_channels();
+        let mut fc = Vec::new();
         let mut dec = Vec::new();
-        for i in 0..DEPTH {
-            let (k, st, p) = DEC;
-            let ho = (hh - 1) * st + k - 2 * p;
-            let cs = c[DEPTH - 1 - i];
-            dec.push(DecLayer {
-                g: Geom {
-                    c: dout[i],
-                    h: ho,
-                    w: ho,
-                    k,
-                    s: st,
-                    p,
-                    gh: hh,
-                    gw: hh,
-                },
-                cd: din[i] - cs,
-                cs,
-                p: wb(&format!("dec{}", i + 1)),
-            });
-            hh = ho;
+        for l in layers.iter().filter(|l| l.name != "out") {
+            assert!(
+                l.relu,
+                "engine: layer {} without ReLU is not supported",
+                l.name
+            );
+            match l.kind {
+                LayerKind::Conv => enc.push(EncLayer {
+                    g: geom(l, l.in_ch, l.in_size, l.out_size),
+                    o: l.out_ch,
+                    p: wb(&l.name),
+                }),
+                LayerKind::Linear => fc.push((l.in_ch, l.out_ch, wb(&l.name))),
+                LayerKind::ConvTranspose => {
+                    // The skip connection comes after the layer below (see `join_columns`).
+                    let skip = l.skip.expect("every decoder layer has a skip connection");
+                    let cs = enc[skip].o;
+                    dec.push(DecLayer {
+                        g: geom(l, l.out_ch, l.out_size, l.in_size),
+                        cd: l.in_ch - cs,
+                        cs,
+                        skip,
+                        p: wb(&l.name),
+                    })
+                }
+            }
         }
+        let s = cfg.input_size;
         Self {
             in_ch,
             size: s,
@@ -636,7 +621,7 @@ fn forward(plan: &Plan, w: &[f32], b: &mut Buffers) {
     for (i, l) in plan.dec.iter().enumerate() {
         let (dhead, dtail) = b.dec.split_at_mut(i);
         let below: &[f32] = if i == 0 { &b.fc[2] } else { &dhead[i - 1] };
-        let skip: &[f32] = &b.enc[DEPTH - 1 - i];
+        let skip: &[f32] = &b.enc[l.skip];
         let (np, kk, ct) = (n * l.g.pixels(), l.g.patch(), l.cd + l.cs);
         let cat = &mut b.cat[i];
         join_columns(below, l.cd, skip, l.cs, cat);
@@ -749,7 +734,7 @@ fn backward(plan: &Plan, w: &[f32], g: &mut [f32], b: &mut Buffers) {
         };
         // The skip part is the first gradient contribution to that encoder output (the rest
         // comes below).
-        split_columns(dcat, l.cd, dbelow, l.cs, &mut b.denc[DEPTH - 1 - i]);
+        split_columns(dcat, l.cd, dbelow, l.cs, &mut b.denc[l.skip]);
     }
     // Fully connected layers.
     for (i, &(a, o, p)) in plan.fc.iter().enumerate().rev() {
