@@ -12,18 +12,30 @@ use crate::data::synth::{generate, Backgrounds, SynthConfig};
 use crate::nets::coordnet::Modality;
 use crate::nets::train_coord::CoordConfig;
 
-#[derive(Debug, Clone)]
+/// The arguments of `ipose demo`.
+#[derive(Debug, Clone, clap::Args)]
 pub struct DemoArgs {
+    /// BOP models folder, or `lmo` for the bundled LM-O models; default: the built-in objects.
+    #[arg(long)]
     pub models: Option<PathBuf>,
+    /// Background photos; default: procedural textures.
+    #[arg(long)]
     pub backgrounds: Option<PathBuf>,
+    #[arg(long, default_value = "out/demo")]
     pub out: PathBuf,
     /// Training steps per coordinate network.
+    #[arg(long, default_value_t = DemoArgs::default().steps)]
     pub steps: u64,
     /// Training steps of the segmentation network.
+    #[arg(long, default_value_t = DemoArgs::default().seg_steps)]
     pub seg_steps: u64,
+    #[arg(skip = DemoArgs::default().train_images)]
     pub train_images: usize,
+    #[arg(skip = DemoArgs::default().test_images)]
     pub test_images: usize,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(skip)]
     pub quiet: bool,
 }
 
@@ -139,16 +151,14 @@ pub fn run(args: &DemoArgs) -> Result<String> {
         quiet: args.quiet,
         ..Default::default()
     })?;
+    let pct = |v: Option<f64>| {
+        v.map(|v| format!("{:.1}%", 100.0 * v))
+            .unwrap_or("-".into())
+    };
     say(format!(
         "  segmentation: held-out box AP50 {}, mask AP50 {}",
-        sr["validation"]["mean_box_ap50"]
-            .as_f64()
-            .map(|v| format!("{:.1}%", 100.0 * v))
-            .unwrap_or("-".into()),
-        sr["validation"]["mean_mask_ap50"]
-            .as_f64()
-            .map(|v| format!("{:.1}%", 100.0 * v))
-            .unwrap_or("-".into())
+        pct(sr.validation.as_ref().map(|m| m.mean_box_ap50)),
+        pct(sr.validation.as_ref().map(|m| m.mean_mask_ap50)),
     ));
     let test = crate::data::bop::BopDataset::open(&data, "test")?;
     let test_models = test.models()?;

@@ -51,37 +51,7 @@ pub struct EvalArgs {
     pub quiet: bool,
 }
 
-/// The networks a variant needs for `objects` that are not in `checkpoints`, as one message.
-pub fn missing_sources(
-    v: &Variant,
-    objects: &[&crate::base::object::ObjectModel],
-    checkpoints: &std::path::Path,
-) -> Option<String> {
-    let mut why = Vec::new();
-    if v.seg == SegSource::Net && !crate::nets::train_seg::seg_paths(checkpoints).0.exists() {
-        why.push(format!(
-            "no segmentation network in {} (ipose train-seg)",
-            checkpoints.display()
-        ));
-    }
-    if v.coords == CoordSource::Net {
-        let missing: Vec<&str> = objects
-            .iter()
-            .filter(|m| !super::train::has_checkpoint(checkpoints, &m.name, v.modality))
-            .map(|m| m.name.as_str())
-            .collect();
-        if !missing.is_empty() {
-            why.push(format!(
-                "no {} coordinate network for {} in {} (ipose train --object NAME --modality {}, or restrict with --objects)",
-                v.modality.name(),
-                missing.join(", "),
-                checkpoints.display(),
-                v.modality.name()
-            ));
-        }
-    }
-    (!why.is_empty()).then(|| why.join("; "))
-}
+pub use crate::eval::ablation::missing_sources;
 
 /// The dataset's annotated objects, restricted to `keys` (names or ids) when given.
 pub fn scored_objects<'m>(
@@ -145,7 +115,18 @@ pub fn summary_markdown(s: &Summary) -> String {
     md
 }
 
-pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
+/// What `ipose eval` returns (and prints as JSON).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalReport {
+    pub variant: String,
+    pub average: crate::eval::metrics::Accuracy,
+    pub failures: usize,
+    pub results_csv: String,
+    pub metrics: String,
+    pub plot: String,
+}
+
+pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     let ds = BopDataset::open(&args.dataset, &args.split)?;
     let models = ds.models()?;
     let (objects, selection) = scored_objects(&ds, &models, &args.objects)?;
@@ -271,12 +252,16 @@ pub fn run(args: &EvalArgs) -> Result<serde_json::Value> {
     if !args.quiet {
         println!("{}", summary_markdown(&s));
     }
-    Ok(serde_json::json!({
-        "variant": v.label(),
-        "average": s.average,
-        "failures": s.failures,
-        "results_csv": csv.display().to_string(),
-        "metrics": args.out.join("metrics.json").display().to_string(),
-        "plot": args.out.join("accuracy_vs_occlusion.png").display().to_string(),
-    }))
+    Ok(EvalReport {
+        variant: v.label(),
+        average: s.average.clone(),
+        failures: s.failures,
+        results_csv: csv.display().to_string(),
+        metrics: args.out.join("metrics.json").display().to_string(),
+        plot: args
+            .out
+            .join("accuracy_vs_occlusion.png")
+            .display()
+            .to_string(),
+    })
 }

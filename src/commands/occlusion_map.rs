@@ -20,14 +20,25 @@ use crate::eval::occlusion_map::OcclusionHistogram;
 use crate::render::{RenderItem, RenderOptions, Renderer, Shading};
 use crate::util::save_png_atomic;
 
-#[derive(Debug, Clone)]
+/// The arguments of `ipose occlusion-map`.
+#[derive(Debug, Clone, clap::Args)]
 pub struct OcclusionMapArgs {
+    /// BOP dataset root.
+    #[arg(long)]
     pub dataset: PathBuf,
+    #[arg(long, default_value = "train")]
     pub split: String,
+    /// Object name or id.
+    #[arg(long)]
     pub object: String,
+    #[arg(long, default_value = "out/occlusion")]
     pub out: PathBuf,
-    pub augment: bool,
+    /// Skip the augmented histogram.
+    #[arg(long)]
+    pub no_augment: bool,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(skip)]
     pub quiet: bool,
 }
 
@@ -116,7 +127,7 @@ pub fn run(args: &OcclusionMapArgs) -> Result<serde_json::Value> {
         let cam = &scene.camera[&inst.im_id];
         let k = Intrinsics::from_k(&cam.cam_k, mask.width, mask.height);
         base.add(target, &inst.pose, &mask, &k, &mut r);
-        if args.augment {
+        if !args.no_augment {
             let mut sample = load_instance(&ds, inst)?;
             let occ = occlude(
                 &mut sample,
@@ -139,7 +150,7 @@ pub fn run(args: &OcclusionMapArgs) -> Result<serde_json::Value> {
     let sa = aug.stats();
     let max_rate = sb
         .max_rate
-        .max(if args.augment { sa.max_rate } else { 0.0 });
+        .max(if !args.no_augment { sa.max_rate } else { 0.0 });
     let mut files = Vec::new();
     let mut write = |name: &str, h: &OcclusionHistogram| -> Result<()> {
         let m = h.colored_mesh(&target.mesh, max_rate);
@@ -152,14 +163,14 @@ pub fn run(args: &OcclusionMapArgs) -> Result<serde_json::Value> {
         Ok(())
     };
     write("base", &base)?;
-    if args.augment {
+    if !args.no_augment {
         write("augmented", &aug)?;
     }
     let v = serde_json::json!({
         "object": target.name,
         "instances": mine.len(),
         "base": sb,
-        "augmented": if args.augment { serde_json::to_value(&sa)? } else { serde_json::Value::Null },
+        "augmented": if !args.no_augment { serde_json::to_value(&sa)? } else { serde_json::Value::Null },
         "occluders_pasted": pasted,
         "color_scale_max_rate": max_rate,
         "files": files,

@@ -15,16 +15,25 @@ use crate::render::{render, RenderItem, RenderOptions, RenderOutput, Shading};
 use crate::util::save_png_atomic;
 
 /// Arguments of `ipose render`.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct RenderArgs {
-    /// Built-in object name or a PLY/OBJ path.
+    /// Built-in object (pebble, block, bottle, horn) or a mesh file.
+    #[arg(long, default_value = "pebble")]
     pub object: String,
-    /// Row-major rotation (9 values) and translation (3 values, mm); random when absent.
+    /// Row-major rotation, 9 comma-separated values (random pose when absent).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub rotation: Option<Vec<f64>>,
+    /// Translation in mm, 3 comma-separated values.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub translation: Option<Vec<f64>>,
+    /// Seed of the random pose used when no pose is given.
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Distance range for random poses (mm).
+    #[arg(skip = (500.0, 900.0))]
     pub distance: (f64, f64),
+    /// Output folder.
+    #[arg(long, default_value = "out/render")]
     pub out: PathBuf,
 }
 

@@ -1,28 +1,53 @@
 //! `ipose train-seg` (stage 1 training) and `ipose segment` (inference on one image).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{anyhow, bail, Context, Result};
 use image::{Rgb, RgbImage};
 
 use crate::data::bop::{load_image, BopDataset, Mask};
 use crate::data::model_info::find_model;
+use crate::nets::seg_run::SegTrainReport;
 use crate::nets::train_seg::{prepare, seg_paths, SegConfig, SegPredictor, SegTrainer};
 use crate::util::save_png_atomic;
 
-#[derive(Debug, Clone)]
+/// The arguments of `ipose train-seg`.
+#[derive(Debug, Clone, clap::Args)]
 pub struct TrainSegArgs {
-    /// Object names or ids; empty = all models of the dataset.
+    /// Objects (names or ids, comma-separated); default: all models of the dataset.
+    #[arg(long, value_delimiter = ',')]
     pub objects: Vec<String>,
+    /// BOP dataset; default: one synthesised from --models into out/data/train.
+    #[arg(long)]
     pub dataset: Option<PathBuf>,
+    #[arg(long)]
     pub models: Option<PathBuf>,
+    #[arg(long, default_value = "train")]
     pub split: String,
+    /// Config (TOML); default: the built-in defaults (configs/segnet.toml shows them).
+    #[arg(long)]
     pub config: Option<PathBuf>,
+    #[arg(long)]
     pub steps: Option<u64>,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(long)]
     pub resume: bool,
+    #[arg(long, default_value = "checkpoints")]
     pub checkpoints: PathBuf,
+    #[arg(skip)]
     pub quiet: bool,
+}
+
+/// The arguments of `ipose segment`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SegmentArgs {
+    #[arg(long)]
+    pub image: PathBuf,
+    #[arg(long, default_value = "checkpoints")]
+    pub checkpoints: PathBuf,
+    #[arg(long, default_value = "out/segment")]
+    pub out: PathBuf,
 }
 
 impl Default for TrainSegArgs {
@@ -42,7 +67,7 @@ impl Default for TrainSegArgs {
     }
 }
 
-pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
+pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     crate::util::tune_allocator();
     let mut cfg: SegConfig = super::synth::load_config(args.config.as_deref())?;
     if let Some(s) = args.steps {
@@ -88,37 +113,15 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
     let total = cfg.train.steps;
     let pb = super::synth::progress_bar(total as usize, "train-seg", args.quiet);
     pb.set_position(tr.meta.step);
-    let t = std::time::Instant::now();
-    let start = tr.meta.step;
-    let mut last = (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
-    let mut last_m = None;
-    while tr.meta.step < total {
-        let ts = std::time::Instant::now();
-        last = tr.step()?;
-        let ms = ts.elapsed().as_secs_f64() * 1e3;
-        let s = tr.meta.step;
-        let m = if s % cfg.train.val_every == 0 || s == total {
-            tr.validate()?
-        } else {
-            None
-        };
-        if let Some(m) = &m {
-            last_m = Some(m.clone());
-        }
-        tr.meta.history.push((
-            s,
-            last.0,
-            m.as_ref().map(|m| m.mean_box_ap50),
-            m.as_ref().map(|m| m.mean_mask_ap50),
-        ));
-        pb.set_position(s);
+    let report = crate::nets::seg_run::run(&mut tr, total, &args.checkpoints, &mut |p| {
         pb.set_message(format!(
-            "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {ms:.0} ms/step{}",
-            last.0,
-            last.1,
-            last.2,
-            last.3,
-            last_m
+            "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {:.0} ms/step{}",
+            p.loss.0,
+            p.loss.1,
+            p.loss.2,
+            p.loss.3,
+            p.ms_per_step,
+            p.validation
                 .as_ref()
                 .map(|m| format!(
                     " box AP50 {:.2} mask AP50 {:.2}",
@@ -126,24 +129,10 @@ pub fn train(args: &TrainSegArgs) -> Result<serde_json::Value> {
                 ))
                 .unwrap_or_default()
         ));
-        if s % cfg.train.save_every == 0 || s == total {
-            tr.save(&args.checkpoints)?;
-        }
-    }
+        pb.set_position(p.step);
+    })?;
     pb.finish_and_clear();
-    if tr.meta.step == start {
-        tr.save(&args.checkpoints)?;
-    }
-    let secs = t.elapsed().as_secs_f64();
-    Ok(serde_json::json!({
-        "objects": names,
-        "steps": tr.meta.step,
-        "final_loss": last.0,
-        "validation": last_m,
-        "train_seconds": secs,
-        "images_per_second": ((tr.meta.step - start) as f64 * cfg.train.batch_size as f64) / secs.max(1e-9),
-        "checkpoint": seg_paths(&args.checkpoints).0.display().to_string(),
-    }))
+    Ok(report)
 }
 
 const PALETTE: [[u8; 3]; 8] = [
@@ -157,7 +146,8 @@ const PALETTE: [[u8; 3]; 8] = [
     [240, 50, 230],
 ];
 
-pub fn segment(image: &Path, checkpoints: &Path, out: &Path) -> Result<serde_json::Value> {
+pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
+    let (image, checkpoints, out) = (&args.image, &args.checkpoints, &args.out);
     let rgb: RgbImage = load_image(image)?.to_rgb8();
     let p = SegPredictor::load(checkpoints)?;
     let dets = p.predict(&rgb)?;

@@ -9,16 +9,33 @@ use crate::data::synth::{generate, Backgrounds, SynthConfig};
 
 /// Default config path, used when it exists and no `--config` is given.
 
-#[derive(Debug, Clone, Default)]
+/// The arguments of `ipose synth`.
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct SynthArgs {
+    /// Dataset root to write (models/, camera.json, SPLIT/).
+    #[arg(long)]
     pub out: PathBuf,
+    /// Split folder name.
+    #[arg(long, default_value = "train")]
     pub split: String,
+    /// BOP models folder (obj_XXXXXX.ply + models_info.json), or `lmo` for the bundled LM-O
+    /// models; default: the built-in objects.
+    #[arg(long)]
     pub models: Option<PathBuf>,
+    /// Folder of background photos; default: procedural textures.
+    #[arg(long)]
     pub backgrounds: Option<PathBuf>,
+    /// Config (TOML); default: the built-in defaults (configs/synth.toml shows them).
+    #[arg(long)]
     pub config: Option<PathBuf>,
+    #[arg(long)]
     pub scenes: Option<usize>,
+    /// Images per scene.
+    #[arg(long)]
     pub images: Option<usize>,
+    #[arg(long)]
     pub seed: Option<u64>,
+    #[arg(skip)]
     pub quiet: bool,
 }
 

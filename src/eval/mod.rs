@@ -1,5 +1,6 @@
 //! Evaluation: pose errors with bop_toolkit's definitions.
 
+pub mod ablation;
 pub mod bop_results;
 pub mod draw;
 pub mod metrics;

@@ -8,6 +8,7 @@ pub mod crops;
 pub mod engine;
 pub mod ops;
 pub mod roi;
+pub mod seg_run;
 pub mod segnet;
 pub mod stream;
 pub mod train_coord;

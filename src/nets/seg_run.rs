@@ -1,0 +1,95 @@
+//! One training run of the segmentation network: steps, validation and checkpoints at the
+//! configured cadence, progress reports, and a typed result.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Result;
+use serde::Serialize;
+
+use super::train_seg::{seg_paths, SegMetrics, SegTrainer};
+
+/// What a progress callback sees.
+#[derive(Debug, Clone, Serialize)]
+pub struct SegProgress {
+    pub step: u64,
+    pub total: u64,
+    /// Total, heatmap, box and mask losses of the last step.
+    pub loss: (f64, f64, f64, f64),
+    pub ms_per_step: f64,
+    /// The last held-out box and mask AP@0.5.
+    pub validation: Option<SegMetrics>,
+}
+
+/// The result of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct SegTrainReport {
+    pub objects: Vec<String>,
+    pub steps: u64,
+    pub final_loss: f64,
+    pub validation: Option<SegMetrics>,
+    pub train_seconds: f64,
+    pub images_per_second: f64,
+    pub checkpoint: String,
+}
+
+/// Trains `tr` up to step `total`, validating every `val_every` steps and at the end, saving
+/// every `save_every` steps and at the end (into `checkpoints`).
+pub fn run(
+    tr: &mut SegTrainer,
+    total: u64,
+    checkpoints: &Path,
+    on_progress: &mut dyn FnMut(&SegProgress),
+) -> Result<SegTrainReport> {
+    let t0 = Instant::now();
+    let start = tr.meta.step;
+    let (val_every, save_every, bs) = {
+        let t = &tr.meta.config.train;
+        (t.val_every.max(1), t.save_every.max(1), t.batch_size)
+    };
+    let mut p = SegProgress {
+        step: start,
+        total,
+        loss: (f64::NAN, f64::NAN, f64::NAN, f64::NAN),
+        ms_per_step: 0.0,
+        validation: None,
+    };
+    while tr.meta.step < total {
+        let ts = Instant::now();
+        p.loss = tr.step()?;
+        p.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
+        let s = tr.meta.step;
+        p.step = s;
+        let m = if s % val_every == 0 || s == total {
+            tr.validate()?
+        } else {
+            None
+        };
+        if m.is_some() {
+            p.validation = m.clone();
+        }
+        tr.meta.history.push((
+            s,
+            p.loss.0,
+            m.as_ref().map(|m| m.mean_box_ap50),
+            m.as_ref().map(|m| m.mean_mask_ap50),
+        ));
+        on_progress(&p);
+        if s % save_every == 0 || s == total {
+            tr.save(checkpoints)?;
+        }
+    }
+    if tr.meta.step == start {
+        tr.save(checkpoints)?;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    Ok(SegTrainReport {
+        objects: tr.meta.names.clone(),
+        steps: tr.meta.step,
+        final_loss: p.loss.0,
+        validation: p.validation,
+        train_seconds: secs,
+        images_per_second: (tr.meta.step - start) as f64 * bs as f64 / secs.max(1e-9),
+        checkpoint: seg_paths(checkpoints).0.display().to_string(),
+    })
+}
