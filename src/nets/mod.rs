@@ -2,6 +2,7 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod coord_data;
 pub mod coord_run;
 pub mod coordnet;
 pub mod crops;

@@ -1,0 +1,459 @@
+//! An endless stream of randomised training crops for the coordinate network, produced on
+//! worker threads while the network trains.
+//!
+//! Each synthetic sample is a small world of its own: the target stands upright on a table
+//! (model +z up, base at `min_z`, random yaw), seen from a random point of the upper
+//! hemisphere (elevation, azimuth, distance) with a random in-plane roll and at a random image
+//! position (so off-axis perspective is covered). Other models stand on the same table: some
+//! behind the target and, for occluded samples, the paper's object-centric plausible occluders
+//! in the 90° cone in front of it (towards the camera). The crop is rendered *directly* at crop
+//! resolution through the crop's own intrinsics (two cheap passes: a coarse one that finds the
+//! target's visible box, then the crop window that a mask-based crop at test time would take,
+//! jittered in position and scale). Lighting (ambient plus 1–3 coloured lights with a specular
+//! term), material (vertex-colour gains and saturation), the background (a photo patch or a
+//! procedural texture), the camera response ([`AppearanceConfig`]) and, for RGB-D, the depth
+//! sensor ([`DepthSensorConfig`]) are all randomised. The input mask is jittered (eroded,
+//! dilated, partly wrong) the way a predicted mask is; the loss mask is the target's true
+//! visible pixels inside it.
+//!
+//! Crops of a given BOP dataset can be mixed in (`dataset_ratio`): they get the same crop,
+//! mask and appearance jitter.
+//!
+//! Sample `i` is a function of the seed and `i` only, whatever the number of workers, so a run
+//! is reproducible and a resumed run continues the same stream.
+
+mod config;
+mod dataset;
+mod masks;
+mod scene;
+
+use dataset::{load_patches, Patch};
+use masks::jitter_mask;
+
+pub use config::StreamConfig;
+pub use scene::crop_intrinsics;
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Condvar, Mutex};
+
+use anyhow::{anyhow, bail, Result};
+use nalgebra::Point3;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+use super::coordnet::Modality;
+use super::crops::{make_input, CoordNorm, CropWindow};
+use super::train_coord::{CoordSample, MIN_VISIBLE_PIXELS};
+use crate::base::camera::Intrinsics;
+use crate::base::mask::Mask;
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
+use crate::data::appearance::{augment, depth_sensor};
+use crate::data::bop::BopDataset;
+use crate::data::synth::{footprint_radius, Backgrounds};
+use crate::render::Renderer;
+
+/// Resolution of the coarse pass that finds the target's visible box.
+const COARSE_SIZE: usize = 32;
+/// Draws per sample before giving up (a draw fails when the target is hidden or off-image).
+const MAX_DRAWS: usize = 24;
+/// Golden-ratio increment that spreads sample indices over seeds.
+const SEED_MIX: u64 = 0x9E37_79B9_7F4A_7C15;
+/// Seed domain of the held-out in-domain validation samples (never used in training).
+const VAL_DOMAIN: u64 = 0x5EED_0F_7A11_DA7E;
+
+/// What kind of sample to draw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SampleKind {
+    /// Training: occluded with probability `occlusion_prob`, dataset crops at `dataset_ratio`.
+    Train,
+    /// Held-out in-domain validation: synthetic, no occluders.
+    ValClean,
+    /// Held-out in-domain validation: synthetic, with object-centric occluders.
+    ValOccluded,
+}
+
+/// One crop-sized view before it becomes a network sample.
+struct View {
+    n: usize,
+    /// Image pixels per view pixel.
+    scale: f64,
+    rgb: Vec<[f32; 3]>,
+    depth: Vec<f32>,
+    /// Albedo luminance (for the depth sensor's dark-surface dropouts).
+    lum: Vec<f32>,
+    /// Target's true visible pixels and their object coordinates (model frame, mm).
+    visib: Vec<bool>,
+    coords: Vec<[f32; 3]>,
+    /// Whether `depth` is a clean render (gets the sensor model) or already a sensor's.
+    clean_depth: bool,
+    /// Synthetic views: the target's pose and the view's intrinsics (`n × n`).
+    pose: Option<(Pose, Intrinsics)>,
+}
+
+/// A sample with what made it (for checks): the target's pose and the intrinsics of the
+/// network-size crop (`None` for dataset crops), the true visible pixels at network size.
+#[derive(Debug, Clone)]
+pub struct Inspection {
+    pub sample: CoordSample,
+    pub pose: Option<Pose>,
+    pub k: Option<Intrinsics>,
+    pub visible: Vec<bool>,
+}
+
+/// The sample generator: everything a worker needs, immutable and shared.
+pub struct Generator {
+    pub cfg: StreamConfig,
+    pub modality: Modality,
+    pub size: usize,
+    pub padding: f64,
+    /// Probability that a training sample gets object-centric occluders (0 = augmentation off).
+    pub occlusion_prob: f64,
+    pub seed: u64,
+    /// Camera of the synthetic samples.
+    pub k: Intrinsics,
+    models: Vec<ObjectModel>,
+    target: usize,
+    radii: Vec<f64>,
+    syms: Vec<Pose>,
+    norm: CoordNorm,
+    backgrounds: Backgrounds,
+    patches: Vec<Patch>,
+}
+
+/// Everything the generator is built from.
+pub struct GeneratorSpec<'a> {
+    pub cfg: StreamConfig,
+    pub modality: Modality,
+    pub size: usize,
+    pub padding: f64,
+    pub occlusion_prob: f64,
+    pub seed: u64,
+    pub k: Intrinsics,
+    pub models: &'a [ObjectModel],
+    pub target: &'a ObjectModel,
+    pub syms: Vec<Pose>,
+    pub backgrounds: Backgrounds,
+    /// Optional dataset whose crops of the target are mixed in.
+    pub dataset: Option<&'a BopDataset>,
+}
+
+fn sub_rng(seed: u64, i: u64, salt: u64) -> StdRng {
+    StdRng::seed_from_u64(seed ^ i.wrapping_mul(SEED_MIX) ^ salt.rotate_left(17))
+}
+
+impl Generator {
+    pub fn new(spec: GeneratorSpec) -> Result<Self> {
+        spec.cfg.validate().map_err(|e| anyhow!("config: {e}"))?;
+        let target = spec
+            .models
+            .iter()
+            .position(|m| m.id == spec.target.id)
+            .ok_or_else(|| anyhow!("object '{}' is not among the models", spec.target.name))?;
+        let patches = match spec.dataset {
+            Some(ds) if spec.cfg.dataset_ratio > 0.0 => {
+                load_patches(ds, spec.models, spec.target, spec.cfg.dataset_cache)?
+            }
+            _ => Vec::new(),
+        };
+        if spec.dataset.is_some() && spec.cfg.dataset_ratio > 0.0 && patches.is_empty() {
+            bail!(
+                "the dataset has no instance of '{}' with at least {MIN_VISIBLE_PIXELS} visible pixels",
+                spec.target.name
+            );
+        }
+        Ok(Self {
+            radii: spec.models.iter().map(footprint_radius).collect(),
+            norm: CoordNorm::of(spec.target),
+            cfg: spec.cfg,
+            modality: spec.modality,
+            size: spec.size,
+            padding: spec.padding,
+            occlusion_prob: spec.occlusion_prob,
+            seed: spec.seed,
+            k: spec.k,
+            models: spec.models.to_vec(),
+            target,
+            syms: spec.syms,
+            backgrounds: spec.backgrounds,
+            patches,
+        })
+    }
+
+    /// Number of dataset crops available to the mix.
+    pub fn dataset_instances(&self) -> usize {
+        self.patches.len()
+    }
+
+    /// Training sample `i` of the stream.
+    pub fn sample(&self, i: u64) -> Result<CoordSample> {
+        self.sample_kind(i, SampleKind::Train)
+    }
+
+    /// Held-out validation sample `i` (from a seed domain training never draws from).
+    pub fn validation_sample(&self, i: u64, occluded: bool) -> Result<CoordSample> {
+        let kind = if occluded {
+            SampleKind::ValOccluded
+        } else {
+            SampleKind::ValClean
+        };
+        self.sample_kind(i, kind)
+    }
+
+    /// Sample `i` of a kind.
+    pub fn sample_kind(&self, i: u64, kind: SampleKind) -> Result<CoordSample> {
+        self.inspect(i, kind).map(|x| x.sample)
+    }
+
+    /// Sample `i` of a kind with its pose and crop intrinsics.
+    pub fn inspect(&self, i: u64, kind: SampleKind) -> Result<Inspection> {
+        let salt = match kind {
+            SampleKind::Train => 0,
+            SampleKind::ValClean => VAL_DOMAIN,
+            SampleKind::ValOccluded => VAL_DOMAIN ^ 0xA5A5,
+        };
+        let mut rng = sub_rng(self.seed, i, salt);
+        let mut r = Renderer::new();
+        for _ in 0..MAX_DRAWS {
+            let from_dataset = kind == SampleKind::Train
+                && !self.patches.is_empty()
+                && rng.random::<f64>() < self.cfg.dataset_ratio;
+            let view = if from_dataset {
+                self.dataset_view(&mut rng)
+            } else {
+                let occluded = match kind {
+                    SampleKind::Train => rng.random::<f64>() < self.occlusion_prob,
+                    SampleKind::ValClean => false,
+                    SampleKind::ValOccluded => true,
+                };
+                self.synthetic_view(occluded, &mut r, &mut rng)
+            };
+            if let Some(v) = view {
+                let (n, pose) = (v.n, v.pose);
+                if let Some((sample, visible)) = self.finish(v, &mut rng) {
+                    let full = CropWindow {
+                        x0: 0.0,
+                        y0: 0.0,
+                        side: n as f64,
+                    };
+                    return Ok(Inspection {
+                        sample,
+                        pose: pose.map(|p| p.0),
+                        k: pose.map(|p| crop_intrinsics(&p.1, &full, self.size)),
+                        visible,
+                    });
+                }
+            }
+        }
+        bail!(
+            "could not draw a sample of '{}' in {MAX_DRAWS} tries (object too small or always off-image?)",
+            self.models[self.target].name
+        )
+    }
+
+    /// Appearance, depth sensor and mask jitter on a view; the network sample.
+    fn finish(&self, mut v: View, rng: &mut StdRng) -> Option<(CoordSample, Vec<bool>)> {
+        let cfg = &self.cfg;
+        let n = v.n;
+        if v.visib.iter().filter(|&&b| b).count() < MIN_VISIBLE_PIXELS.min(n * n / 16) {
+            return None;
+        }
+        let rgb = augment(&mut v.rgb, n, n, v.scale as f32, &cfg.appearance, rng);
+        let depth = if self.modality == Modality::Rgbd {
+            if v.clean_depth {
+                depth_sensor(&mut v.depth, &v.lum, n, n, &cfg.depth_sensor, rng);
+            }
+            Some(v.depth)
+        } else {
+            None
+        };
+        let truth = Mask {
+            width: n as u32,
+            height: n as u32,
+            data: v.visib,
+        };
+        let input_mask = jitter_mask(&truth, v.scale, cfg, rng);
+        if input_mask.count() < 4 {
+            return None;
+        }
+        let win = CropWindow {
+            x0: 0.0,
+            y0: 0.0,
+            side: n as f64,
+        };
+        let input = make_input(
+            &rgb,
+            depth.as_deref(),
+            Some(&input_mask),
+            &win,
+            self.size,
+            self.modality,
+            self.models[self.target].diameter(),
+        );
+        // Targets: each crop pixel takes its nearest view pixel (as `make_target` does).
+        let s = self.size;
+        let plane = s * s;
+        let mut mask = vec![0f32; plane];
+        let mut visible = vec![false; plane];
+        let mut src = vec![usize::MAX; plane];
+        for j in 0..s {
+            for i in 0..s {
+                let (x, y) = win.to_image(i, j, s);
+                let (xi, yi) = (x.round().max(0.0) as usize, y.round().max(0.0) as usize);
+                let o = yi.min(n - 1) * n + xi.min(n - 1);
+                visible[j * s + i] = truth.data[o];
+                if truth.data[o] && input_mask.data[o] {
+                    mask[j * s + i] = 1.0;
+                    src[j * s + i] = o;
+                }
+            }
+        }
+        let mut targets = vec![0f32; self.syms.len() * 3 * plane];
+        for (ks, sym) in self.syms.iter().enumerate() {
+            let inv = sym.inverse();
+            let t = &mut targets[ks * 3 * plane..(ks + 1) * 3 * plane];
+            for (o, &si) in src.iter().enumerate() {
+                if si == usize::MAX {
+                    continue;
+                }
+                let p = v.coords[si];
+                let q = inv * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let nq = self.norm.normalize(&[q.x as f32, q.y as f32, q.z as f32]);
+                for a in 0..3 {
+                    t[a * plane + o] = nq[a];
+                }
+            }
+        }
+        if mask.iter().filter(|&&m| m > 0.5).count() < 4 {
+            return None;
+        }
+        Some((
+            CoordSample {
+                input,
+                targets,
+                mask,
+            },
+            visible,
+        ))
+    }
+}
+
+struct Queue {
+    next_job: u64,
+    taken: u64,
+    ready: BTreeMap<u64, Result<CoordSample, String>>,
+    stop: bool,
+}
+
+struct Shared {
+    gen: Arc<Generator>,
+    q: Mutex<Queue>,
+    cv_ready: Condvar,
+    cv_space: Condvar,
+    cap: u64,
+}
+
+/// Samples `start, start + 1, …` of a [`Generator`], produced ahead by worker threads and
+/// handed out in order.
+pub struct CoordStream {
+    shared: Arc<Shared>,
+    workers: Vec<std::thread::JoinHandle<()>>,
+    next: u64,
+}
+
+impl CoordStream {
+    /// Starts `workers` threads (0 = generate on the caller's thread) at sample `start`.
+    pub fn start(gen: Arc<Generator>, start: u64, workers: usize) -> Self {
+        let cap = gen.cfg.queue.max(1) as u64;
+        let shared = Arc::new(Shared {
+            gen,
+            q: Mutex::new(Queue {
+                next_job: start,
+                taken: start,
+                ready: BTreeMap::new(),
+                stop: false,
+            }),
+            cv_ready: Condvar::new(),
+            cv_space: Condvar::new(),
+            cap,
+        });
+        let workers = (0..workers)
+            .map(|_| {
+                let sh = shared.clone();
+                std::thread::spawn(move || worker(&sh))
+            })
+            .collect();
+        Self {
+            shared,
+            workers,
+            next: start,
+        }
+    }
+
+    /// Index of the next sample [`CoordStream::take`] returns.
+    pub fn position(&self) -> u64 {
+        self.next
+    }
+
+    /// The next sample (waits for a worker if needed).
+    pub fn take(&mut self) -> Result<CoordSample> {
+        let i = self.next;
+        self.next += 1;
+        if self.workers.is_empty() {
+            return self.shared.gen.sample(i);
+        }
+        let mut q = self.shared.q.lock().expect("stream queue");
+        let r = loop {
+            if let Some(r) = q.ready.remove(&i) {
+                break r;
+            }
+            q = self.shared.cv_ready.wait(q).expect("stream queue");
+        };
+        q.taken = i + 1;
+        self.shared.cv_space.notify_all();
+        r.map_err(|e| anyhow!(e))
+    }
+}
+
+fn worker(sh: &Shared) {
+    loop {
+        let job = {
+            let mut q = sh.q.lock().expect("stream queue");
+            while !q.stop && q.next_job >= q.taken + sh.cap {
+                q = sh.cv_space.wait(q).expect("stream queue");
+            }
+            if q.stop {
+                return;
+            }
+            q.next_job += 1;
+            q.next_job - 1
+        };
+        let r = sh.gen.sample(job).map_err(|e| format!("{e:#}"));
+        let mut q = sh.q.lock().expect("stream queue");
+        q.ready.insert(job, r);
+        sh.cv_ready.notify_all();
+    }
+}
+
+impl Drop for CoordStream {
+    fn drop(&mut self) {
+        if let Ok(mut q) = self.shared.q.lock() {
+            q.stop = true;
+        }
+        self.shared.cv_space.notify_all();
+        for w in self.workers.drain(..) {
+            let _ = w.join();
+        }
+    }
+}
+
+/// Worker threads for `requested` (0 = one per two cores, at least one).
+pub fn worker_count(requested: usize) -> usize {
+    if requested > 0 {
+        return requested;
+    }
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(2);
+    (cores / 2).max(1)
+}

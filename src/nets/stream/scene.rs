@@ -1,0 +1,358 @@
+//! Synthetic samples: a random tabletop world around the target, rendered straight into a
+//! crop-sized view.
+
+use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI, TAU};
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use rand::rngs::StdRng;
+use rand::Rng;
+
+use super::{Generator, View, COARSE_SIZE};
+use crate::base::camera::Intrinsics;
+use crate::base::object::ObjectModel;
+use crate::base::pose::{look_at, Pose};
+use crate::nets::crops::CropWindow;
+use crate::render::{Light, Lighting, RenderItem, RenderOptions, Renderer};
+
+impl Generator {
+    /// A random synthetic scene around the target, rendered into a crop-sized view.
+    pub(super) fn synthetic_view(
+        &self,
+        occluded: bool,
+        r: &mut Renderer,
+        rng: &mut StdRng,
+    ) -> Option<View> {
+        let cfg = &self.cfg;
+        let tm = &self.models[self.target];
+        let k = self.k;
+        // The target on the table, base at the world origin.
+        let world_of = |m: &ObjectModel, yaw: f64, at: (f64, f64)| -> Pose {
+            let c = m.info.min() + m.info.size() / 2.0;
+            let base = Vector3::new(c.x, c.y, m.info.min_z);
+            let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+            Isometry3::from_parts(
+                Translation3::from(Vector3::new(at.0, at.1, 0.0) - rot * base),
+                rot,
+            )
+        };
+        let t_world = world_of(tm, rng.random_range(0.0..TAU), (0.0, 0.0));
+        // Camera on the upper hemisphere, looking at the target's centre.
+        let el = rng
+            .random_range(cfg.elevation_deg[0]..=cfg.elevation_deg[1])
+            .to_radians();
+        let az = rng.random_range(0.0..TAU);
+        let d = rng.random_range(cfg.distance_mm[0]..=cfg.distance_mm[1]);
+        let centre = t_world * Point3::from(tm.info.min() + tm.info.size() / 2.0);
+        let eye = centre + Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * d;
+        let w2c0 = look_at(&eye, &centre, &Vector3::z());
+        // In-plane roll, then turn the camera so the target lands at a random pixel.
+        let roll = rng.random_range(-1.0..=1.0) * cfg.roll_deg.to_radians();
+        let b = cfg
+            .border_px
+            .min(k.width as f64 / 2.0 - 1.0)
+            .min(k.height as f64 / 2.0 - 1.0);
+        let (u, v) = (
+            rng.random_range(b..=k.width as f64 - b),
+            rng.random_range(b..=k.height as f64 - b),
+        );
+        let ray = k.ray(u, v).normalize();
+        let turn = UnitQuaternion::rotation_between(&Vector3::z(), &ray)
+            .unwrap_or_else(UnitQuaternion::identity);
+        let w2c = Isometry3::from_parts(
+            Translation3::identity(),
+            turn * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll),
+        ) * w2c0;
+        let target_pose = w2c * t_world;
+        let tbox = projected_box(tm, &target_pose, &k)?;
+        // Other objects on the table: behind the target, and occluders in the front cone.
+        let to_cam = Vector3::new(eye.x, eye.y, 0.0).try_normalize(1e-9)?;
+        let phi_cam = to_cam.y.atan2(to_cam.x);
+        let others: Vec<usize> = (0..self.models.len())
+            .filter(|&i| self.models[i].id != tm.id)
+            .collect();
+        let mut placed: Vec<(usize, (f64, f64), Pose)> = Vec::new();
+        let ra = self.radii[self.target];
+        let place = |front: bool, rng: &mut StdRng, placed: &mut Vec<(usize, (f64, f64), Pose)>| {
+            if others.is_empty() {
+                return;
+            }
+            for _ in 0..12 {
+                let mi = others[rng.random_range(0..others.len())];
+                let rb = self.radii[mi];
+                let (phi, dist) = if front {
+                    (
+                        phi_cam + rng.random_range(-FRAC_PI_4..=FRAC_PI_4),
+                        rng.random_range(1.05..=2.2) * (ra + rb),
+                    )
+                } else {
+                    (
+                        phi_cam + PI + rng.random_range(-FRAC_PI_2..=FRAC_PI_2),
+                        rng.random_range(1.05..=3.5) * (ra + rb),
+                    )
+                };
+                let at = (dist * phi.cos(), dist * phi.sin());
+                let clear = placed.iter().all(|(pm, p, _)| {
+                    ((p.0 - at.0).powi(2) + (p.1 - at.1).powi(2)).sqrt() > self.radii[*pm] + rb
+                });
+                if !clear {
+                    continue;
+                }
+                let pose = w2c * world_of(&self.models[mi], rng.random_range(0.0..TAU), at);
+                if front {
+                    // An occluder beside the target hides nothing: require box overlap.
+                    let Some(ob) = projected_box(&self.models[mi], &pose, &k) else {
+                        continue;
+                    };
+                    let ox = (ob.2.min(tbox.2) - ob.0.max(tbox.0)).max(0.0);
+                    let oy = (ob.3.min(tbox.3) - ob.1.max(tbox.1)).max(0.0);
+                    if ox * oy < 0.15 * (tbox.2 - tbox.0) * (tbox.3 - tbox.1) {
+                        continue;
+                    }
+                }
+                placed.push((mi, at, pose));
+                return;
+            }
+        };
+        for _ in 0..rng.random_range(cfg.behind[0]..=cfg.behind[1]) {
+            place(false, rng, &mut placed);
+        }
+        let n_behind = placed.len();
+        if occluded {
+            for _ in 0..rng.random_range(cfg.occluders[0]..=cfg.occluders[1]) {
+                place(true, rng, &mut placed);
+            }
+        }
+        // Coarse pass over the target's projected box: its visible box and fraction.
+        let side0 = (tbox.2 - tbox.0).max(tbox.3 - tbox.1) * 1.1;
+        let coarse = CropWindow::from_box(tbox.0, tbox.1, tbox.2 - tbox.0, tbox.3 - tbox.1, 0.1);
+        let kc = crop_intrinsics(&k, &coarse, COARSE_SIZE);
+        let scoring = |i: usize, p: &Pose, label: u16| RenderItem {
+            mesh: &self.models[i].scoring_mesh,
+            pose: *p,
+            label,
+        };
+        let alone = {
+            r.render(
+                &[scoring(self.target, &target_pose, 1)],
+                &kc,
+                &RenderOptions::default(),
+            );
+            count_label(r, COARSE_SIZE, 1)
+        };
+        if alone < 4 || side0 < 4.0 {
+            return None;
+        }
+        let vis_box = loop {
+            let mut items = vec![scoring(self.target, &target_pose, 1)];
+            items.extend(placed.iter().map(|(mi, _, p)| scoring(*mi, p, 2)));
+            r.render(&items, &kc, &RenderOptions::default());
+            let vis = count_label(r, COARSE_SIZE, 1);
+            let frac = vis as f64 / alone as f64;
+            if placed.len() > n_behind && (frac < cfg.min_visib || vis < 4) {
+                placed.pop();
+                continue;
+            }
+            if vis < 4 {
+                return None;
+            }
+            break label_box(r, COARSE_SIZE, 1, &coarse);
+        };
+        // The window a mask-based crop would take, jittered.
+        let (bx, by, bw, bh) = vis_box;
+        let mut win = CropWindow::from_box(bx, by, bw, bh, self.padding);
+        let sc = rng.random_range(cfg.crop_scale[0]..=cfg.crop_scale[1]);
+        let (cx, cy) = (
+            win.x0 + win.side / 2.0 + rng.random_range(-1.0..=1.0) * cfg.crop_shift * win.side,
+            win.y0 + win.side / 2.0 + rng.random_range(-1.0..=1.0) * cfg.crop_shift * win.side,
+        );
+        win.side *= sc;
+        win.x0 = cx - win.side / 2.0;
+        win.y0 = cy - win.side / 2.0;
+        // Render at crop resolution, or at image resolution when the crop is smaller.
+        let n = (win.side.ceil() as usize).clamp(8, self.size);
+        let kv = crop_intrinsics(&k, &win, n);
+        let mut items: Vec<RenderItem> = vec![RenderItem {
+            mesh: &tm.mesh,
+            pose: target_pose,
+            label: 1,
+        }];
+        items.extend(placed.iter().map(|(mi, _, p)| scoring(*mi, p, 2)));
+        let cull = tm.cullable && placed.iter().all(|(mi, _, _)| self.models[*mi].cullable);
+        r.render(
+            &items,
+            &kv,
+            &RenderOptions {
+                cull_back_faces: cull,
+                ..Default::default()
+            },
+        );
+        // Lighting and materials of this sample.
+        let lighting = self.random_lighting(&w2c, rng);
+        let materials: Vec<([f32; 3], f32)> = (0..items.len())
+            .map(|_| {
+                let j = cfg.albedo_jitter;
+                (
+                    [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * j),
+                    1.0 + rng.random_range(-1.0..=1.0f32) * j,
+                )
+            })
+            .collect();
+        let bg = self
+            .backgrounds
+            .sample_patch(n, win.side * rng.random_range(0.6..=1.6), rng);
+        let np = n * n;
+        let mut view = View {
+            n,
+            scale: win.side / n as f64,
+            rgb: bg,
+            depth: vec![0.0; np],
+            lum: vec![0.5; np],
+            visib: vec![false; np],
+            coords: vec![[0.0; 3]; np],
+            clean_depth: true,
+            pose: Some((target_pose, kv)),
+        };
+        // The table plane (world z = 0) behind everything, for depth.
+        let c2w = w2c.inverse();
+        let cam_w = c2w.translation.vector;
+        let rot_w = c2w.rotation;
+        for y in 0..n as u32 {
+            for x in 0..n as u32 {
+                let i = y as usize * n + x as usize;
+                match r.surface_point(&items, &kv, x, y) {
+                    Some(sp) => {
+                        let (gain, sat) = materials[sp.item];
+                        let a = sp.albedo;
+                        let g = (a[0] + a[1] + a[2]) / 3.0;
+                        let alb =
+                            [0, 1, 2].map(|c| ((g + (a[c] - g) * sat) * gain[c]).clamp(0.0, 1.0));
+                        view.rgb[i] = lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
+                        view.lum[i] = 0.299 * alb[0] + 0.587 * alb[1] + 0.114 * alb[2];
+                        view.depth[i] = sp.position.z as f32;
+                        if sp.item == 0 {
+                            if let Some(p) = r.xyz(&items, x, y) {
+                                view.visib[i] = true;
+                                view.coords[i] = [p.x as f32, p.y as f32, p.z as f32];
+                            }
+                        }
+                    }
+                    None => {
+                        let dir = rot_w * kv.ray(x as f64, y as f64);
+                        if dir.z < -1e-9 {
+                            let s = -cam_w.z / dir.z;
+                            view.depth[i] = (s as f32).min(5000.0);
+                        }
+                    }
+                }
+            }
+        }
+        Some(view)
+    }
+
+    fn random_lighting(&self, w2c: &Pose, rng: &mut StdRng) -> Lighting {
+        let cfg = &self.cfg;
+        let up = w2c.rotation * Vector3::z();
+        let n = rng.random_range(cfg.lights[0].max(1)..=cfg.lights[1].max(1));
+        let tint = |rng: &mut StdRng| {
+            [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * cfg.light_tint)
+        };
+        let lights = (0..n)
+            .map(|_| {
+                // Mostly from above and from the camera's side of the object.
+                let dir = (up * rng.random_range(0.0..1.5)
+                    + Vector3::new(
+                        rng.random_range(-1.0..1.0),
+                        rng.random_range(-1.0..1.0),
+                        -rng.random_range(0.2..1.5),
+                    ))
+                .try_normalize(1e-9)
+                .unwrap_or(-Vector3::z());
+                let s =
+                    rng.random_range(cfg.light_intensity[0]..=cfg.light_intensity[1]) / n as f32;
+                let t = tint(rng);
+                Light {
+                    dir,
+                    color: t.map(|c| c * s * 1.4),
+                }
+            })
+            .collect();
+        let a = rng.random_range(cfg.ambient[0]..=cfg.ambient[1]);
+        let t = tint(rng);
+        Lighting {
+            ambient: t.map(|c| c * a),
+            lights,
+            specular: rng.random_range(cfg.specular[0]..=cfg.specular[1]),
+            shininess: rng.random_range(5.0..60.0),
+        }
+    }
+}
+
+/// Intrinsics of a square crop window rendered at `n × n`: crop pixel (i, j) is the ray of
+/// image position [`CropWindow::to_image`]`(i, j, n)`.
+pub fn crop_intrinsics(k: &Intrinsics, win: &CropWindow, n: usize) -> Intrinsics {
+    let s = win.side / n as f64;
+    Intrinsics {
+        fx: k.fx / s,
+        fy: k.fy / s,
+        cx: (k.cx - win.x0 + 0.5) / s - 0.5,
+        cy: (k.cy - win.y0 + 0.5) / s - 0.5,
+        width: n as u32,
+        height: n as u32,
+    }
+}
+
+fn count_label(r: &Renderer, n: usize, label: u16) -> usize {
+    let mut c = 0;
+    for y in 0..n as u32 {
+        for x in 0..n as u32 {
+            c += (r.label(x, y) == label) as usize;
+        }
+    }
+    c
+}
+
+/// Box `(x, y, w, h)` in image pixels of the pixels labelled `label` in an `n × n` render of
+/// window `win`.
+fn label_box(r: &Renderer, n: usize, label: u16, win: &CropWindow) -> (f64, f64, f64, f64) {
+    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+    for y in 0..n {
+        for x in 0..n {
+            if r.label(x as u32, y as u32) == label {
+                x0 = x0.min(x);
+                y0 = y0.min(y);
+                x1 = x1.max(x);
+                y1 = y1.max(y);
+            }
+        }
+    }
+    let s = win.side / n as f64;
+    (
+        win.x0 + x0 as f64 * s,
+        win.y0 + y0 as f64 * s,
+        (x1 + 1 - x0) as f64 * s,
+        (y1 + 1 - y0) as f64 * s,
+    )
+}
+
+/// Image rectangle `(x0, y0, x1, y1)` of a model's projected 3D box; `None` if behind the
+/// camera or entirely off the image.
+fn projected_box(m: &ObjectModel, pose: &Pose, k: &Intrinsics) -> Option<(f64, f64, f64, f64)> {
+    let (mn, sz) = (m.info.min(), m.info.size());
+    let mut r = (
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for c in 0..8 {
+        let p = Point3::new(
+            mn.x + sz.x * (c & 1) as f64,
+            mn.y + sz.y * ((c >> 1) & 1) as f64,
+            mn.z + sz.z * ((c >> 2) & 1) as f64,
+        );
+        let uv = k.project(&(pose * p))?;
+        r = (r.0.min(uv.x), r.1.min(uv.y), r.2.max(uv.x), r.3.max(uv.y));
+    }
+    let inside = r.2 > 0.0 && r.3 > 0.0 && r.0 < k.width as f64 && r.1 < k.height as f64;
+    inside.then_some(r)
+}
