@@ -17,7 +17,7 @@ use ipose::nets::coordnet::Modality;
 use ipose::nets::stream::{worker_count, Generator, GeneratorSpec};
 use ipose::nets::train_coord::{loss_symmetries, CoordConfig, CoordPools, CoordTrainer};
 
-fn generator(modality: Modality, cfg: &CoordConfig, name: &str) -> (Generator, String) {
+fn generator(modality: Modality, cfg: &CoordConfig, name: &str) -> Option<(Generator, String)> {
     let shared = Path::new("../shared");
     let lmo = shared.join("lmo/models");
     let (models, bgs, what) = if lmo.exists() {
@@ -33,10 +33,7 @@ fn generator(modality: Modality, cfg: &CoordConfig, name: &str) -> (Generator, S
             "built-in objects, procedural backgrounds",
         )
     };
-    let target = find_model(&models, name)
-        .or(models.first())
-        .unwrap()
-        .clone();
+    let target = find_model(&models, name)?.clone();
     let g = Generator::new(GeneratorSpec {
         cfg: cfg.stream.clone(),
         modality,
@@ -52,7 +49,7 @@ fn generator(modality: Modality, cfg: &CoordConfig, name: &str) -> (Generator, S
         dataset: None,
     })
     .unwrap();
-    (g, format!("{} ({what})", target.name))
+    Some((g, format!("{} ({what})", target.name)))
 }
 
 fn steps_per_s(tr: &mut CoordTrainer, steps: usize) -> f64 {
@@ -68,8 +65,10 @@ fn main() {
     let quick = std::env::args().any(|a| a == "quick");
     let cfg = CoordConfig::default();
     for modality in [Modality::Rgb, Modality::Rgbd] {
-        for name in ["ape", "can", "block"] {
-            let (g, what) = generator(modality, &cfg, name);
+        for name in ["ape", "can", "pebble", "block"] {
+            let Some((g, what)) = generator(modality, &cfg, name) else {
+                continue;
+            };
             let n = if quick { 100 } else { 400 };
             let _ = g.sample(0).unwrap();
             let t = Instant::now();
@@ -85,13 +84,12 @@ fn main() {
                 1.0 / per,
                 per * 1e3
             );
-            if name == "block" {
-                break;
-            }
         }
     }
     // Training with the stream feeding the engine vs the same engine on a prepared pool.
-    let (g, what) = generator(Modality::Rgb, &cfg, "can");
+    let (g, what) = generator(Modality::Rgb, &cfg, "can")
+        .or_else(|| generator(Modality::Rgb, &cfg, "block"))
+        .unwrap();
     let g = Arc::new(g);
     let bs = cfg.train.batch_size;
     let pool: Vec<_> = (0..(bs * 16) as u64)

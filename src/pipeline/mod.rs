@@ -25,7 +25,7 @@ use crate::geometry::rgbd_pose::{
 use crate::nets::coordnet::Modality;
 use crate::nets::crops::{make_input, CropWindow};
 use crate::nets::segnet::Instance;
-use crate::nets::train_coord::{CoordPredictor, INLIER_MM};
+use crate::nets::train_coord::{loss_symmetries, CoordPredictor, INLIER_MM};
 use crate::nets::train_seg::SegPredictor;
 use crate::render::Renderer;
 
@@ -326,16 +326,24 @@ impl<'a> Pipeline<'a> {
                 CoordSource::Net => {
                     let pred =
                         self.net_coords(model, v.modality, frame, mask, v.seg != SegSource::Box)?;
-                    // Coordinate metric against the truth on the visible pixels.
+                    // Coordinate metric against the truth on the visible pixels; for a
+                    // symmetric object, against the symmetric variant of the truth that fits
+                    // best (as the training loss and its validation do).
                     let truth_px: Vec<(u32, u32)> = pred.iter().map(|&(x, y, _)| (x, y)).collect();
                     let truth = self.gt_coords(model, gt, frame, &truth_px);
-                    let (mut inl, mut tot) = (0, 0);
+                    let syms = loss_symmetries(model)?;
+                    let mut tot = 0;
+                    let mut per_sym = vec![0usize; syms.len()];
                     for ((x, y, p), t) in pred.iter().zip(&truth) {
                         if let (Some(t), true) = (t, visib.map(|m| m.get(*x, *y)).unwrap_or(true)) {
                             tot += 1;
-                            inl += ((p - t).norm() < INLIER_MM as f64) as usize;
+                            for (n, s) in per_sym.iter_mut().zip(&syms) {
+                                let ts = s.inverse() * t;
+                                *n += ((p - ts).norm() < INLIER_MM as f64) as usize;
+                            }
                         }
                     }
+                    let inl = per_sym.into_iter().max().unwrap_or(0);
                     let (p, c) = pred.into_iter().map(|(x, y, p)| ((x, y), p)).unzip();
                     (p, c, Some((inl, tot)))
                 }

@@ -46,13 +46,18 @@ use super::crops::{make_input, CoordNorm, CropWindow};
 use super::train_coord::{CoordSample, MIN_VISIBLE_PIXELS};
 use crate::base::camera::Intrinsics;
 use crate::base::mask::Mask;
-use crate::base::object::ObjectModel;
+use crate::base::mesh::Mesh;
+use crate::base::object::{ObjectModel, CULLABLE_CONSISTENCY};
 use crate::base::pose::Pose;
 use crate::data::appearance::{augment, depth_sensor};
 use crate::data::bop::BopDataset;
 use crate::data::synth::{footprint_radius, Backgrounds};
 use crate::render::Renderer;
 
+/// Faces of the target mesh the stream renders (a crop of at most 64×64 pixels gains nothing
+/// from more; the LM-O models have 12k–46k). Its object coordinates deviate from the full
+/// mesh's surface by at most the decimation's cell size (see `Mesh::decimated`).
+pub const STREAM_MESH_FACES: usize = 6000;
 /// Resolution of the coarse pass that finds the target's visible box.
 const COARSE_SIZE: usize = 32;
 /// Draws per sample before giving up (a draw fails when the target is hidden or off-image).
@@ -114,6 +119,10 @@ pub struct Generator {
     pub k: Intrinsics,
     models: Vec<ObjectModel>,
     target: usize,
+    /// The target's mesh as the stream renders it ([`STREAM_MESH_FACES`]) and whether its
+    /// back faces may be culled.
+    target_mesh: Mesh,
+    target_cullable: bool,
     radii: Vec<f64>,
     syms: Vec<Pose>,
     norm: CoordNorm,
@@ -162,7 +171,13 @@ impl Generator {
                 spec.target.name
             );
         }
+        let target_mesh = spec.target.mesh.decimated(STREAM_MESH_FACES);
+        let target_cullable = spec.target.cullable
+            && target_mesh.orientation_consistency() > CULLABLE_CONSISTENCY
+            && target_mesh.signed_volume() > 0.0;
         Ok(Self {
+            target_mesh,
+            target_cullable,
             radii: spec.models.iter().map(footprint_radius).collect(),
             norm: CoordNorm::of(spec.target),
             cfg: spec.cfg,

@@ -172,12 +172,13 @@ impl Generator {
         let n = (win.side.ceil() as usize).clamp(8, self.size);
         let kv = crop_intrinsics(&k, &win, n);
         let mut items: Vec<RenderItem> = vec![RenderItem {
-            mesh: &tm.mesh,
+            mesh: &self.target_mesh,
             pose: target_pose,
             label: 1,
         }];
         items.extend(placed.iter().map(|(mi, _, p)| scoring(*mi, p, 2)));
-        let cull = tm.cullable && placed.iter().all(|(mi, _, _)| self.models[*mi].cullable);
+        let cull =
+            self.target_cullable && placed.iter().all(|(mi, _, _)| self.models[*mi].cullable);
         r.render(
             &items,
             &kv,
