@@ -366,7 +366,7 @@ pub fn occlude(
 }
 
 /// Image rectangle (x0, y0, x1, y1) of a model's projected 3D box; `None` if behind the camera.
-fn projected_box(
+pub fn projected_box(
     m: &ObjectModel,
     pose: &Pose,
     k: &crate::base::camera::Intrinsics,

@@ -10,7 +10,6 @@ use crate::base::mask::Mask;
 use crate::base::object::ObjectModel;
 use crate::data::augment::{index_instances, load_instance};
 use crate::data::bop::BopDataset;
-use crate::nets::crops::CropWindow;
 use crate::nets::train_coord::MIN_VISIBLE_PIXELS;
 use crate::render::Renderer;
 
@@ -28,20 +27,9 @@ pub(super) struct Patch {
 impl Generator {
     /// A jittered crop of a dataset instance, resampled to the network size.
     pub(super) fn dataset_view(&self, rng: &mut StdRng) -> Option<View> {
-        let cfg = &self.cfg;
         let p = &self.patches[rng.random_range(0..self.patches.len())];
         let [bx, by, bw, bh] = p.bbox;
-        let mut win =
-            CropWindow::from_box(bx as f64, by as f64, bw as f64, bh as f64, self.padding);
-        let sc = rng.random_range(cfg.crop_scale[0]..=cfg.crop_scale[1]);
-        let (cx, cy) = (
-            win.x0 + win.side / 2.0 + rng.random_range(-1.0..=1.0) * cfg.crop_shift * win.side,
-            win.y0 + win.side / 2.0 + rng.random_range(-1.0..=1.0) * cfg.crop_shift * win.side,
-        );
-        win.side *= sc;
-        win.x0 = cx - win.side / 2.0;
-        win.y0 = cy - win.side / 2.0;
-        let n = (win.side.ceil() as usize).clamp(8, self.size);
+        let (win, n) = self.crop_window((bx as f64, by as f64, bw as f64, bh as f64), rng);
         let (pw, ph) = p.rgb.dimensions();
         let np = n * n;
         let mut view = View {

@@ -11,8 +11,9 @@
 //! target's visible box, then the crop window that a mask-based crop at test time would take,
 //! jittered in position and scale). Lighting (ambient plus 1–3 coloured lights with a specular
 //! term), material (vertex-colour gains and saturation), the background (a photo patch or a
-//! procedural texture), the camera response ([`AppearanceConfig`]) and, for RGB-D, the depth
-//! sensor ([`DepthSensorConfig`]) are all randomised. The input mask is jittered (eroded,
+//! procedural texture), the camera response ([`crate::data::appearance::AppearanceConfig`]) and,
+//! for RGB-D, the depth sensor ([`crate::data::appearance::DepthSensorConfig`]) are all
+//! randomised. The input mask is jittered (eroded,
 //! dilated, partly wrong) the way a predicted mask is; the loss mask is the target's true
 //! visible pixels inside it.
 //!
@@ -264,6 +265,23 @@ impl Generator {
             "could not draw a sample of '{}' in {MAX_DRAWS} tries (object too small or always off-image?)",
             self.models[self.target].name
         )
+    }
+
+    /// The window a mask-based crop of the box `(x, y, w, h)` would take (padding as at test
+    /// time), jittered in centre and side, and the view resolution to render or sample it at:
+    /// the network size, or the window's own size in image pixels when that is smaller.
+    fn crop_window(&self, b: (f64, f64, f64, f64), rng: &mut StdRng) -> (CropWindow, usize) {
+        let cfg = &self.cfg;
+        let mut win = CropWindow::from_box(b.0, b.1, b.2, b.3, self.padding);
+        let sc = rng.random_range(cfg.crop_scale[0]..=cfg.crop_scale[1]);
+        let (cx, cy) = (
+            win.x0 + win.side / 2.0 + rng.random_range(-1.0..=1.0) * cfg.crop_shift * win.side,
+            win.y0 + win.side / 2.0 + rng.random_range(-1.0..=1.0) * cfg.crop_shift * win.side,
+        );
+        win.side *= sc;
+        win.x0 = cx - win.side / 2.0;
+        win.y0 = cy - win.side / 2.0;
+        (win, (win.side.ceil() as usize).clamp(8, self.size))
     }
 
     /// Appearance, depth sensor and mask jitter on a view; the network sample.

@@ -158,18 +158,8 @@ impl Generator {
             break label_box(r, COARSE_SIZE, 1, &coarse);
         };
         // The window a mask-based crop would take, jittered.
-        let (bx, by, bw, bh) = vis_box;
-        let mut win = CropWindow::from_box(bx, by, bw, bh, self.padding);
-        let sc = rng.random_range(cfg.crop_scale[0]..=cfg.crop_scale[1]);
-        let (cx, cy) = (
-            win.x0 + win.side / 2.0 + rng.random_range(-1.0..=1.0) * cfg.crop_shift * win.side,
-            win.y0 + win.side / 2.0 + rng.random_range(-1.0..=1.0) * cfg.crop_shift * win.side,
-        );
-        win.side *= sc;
-        win.x0 = cx - win.side / 2.0;
-        win.y0 = cy - win.side / 2.0;
         // Render at crop resolution, or at image resolution when the crop is smaller.
-        let n = (win.side.ceil() as usize).clamp(8, self.size);
+        let (win, n) = self.crop_window(vis_box, rng);
         let kv = crop_intrinsics(&k, &win, n);
         let mut items: Vec<RenderItem> = vec![RenderItem {
             mesh: &self.target_mesh,
@@ -338,22 +328,7 @@ fn label_box(r: &Renderer, n: usize, label: u16, win: &CropWindow) -> (f64, f64,
 /// Image rectangle `(x0, y0, x1, y1)` of a model's projected 3D box; `None` if behind the
 /// camera or entirely off the image.
 fn projected_box(m: &ObjectModel, pose: &Pose, k: &Intrinsics) -> Option<(f64, f64, f64, f64)> {
-    let (mn, sz) = (m.info.min(), m.info.size());
-    let mut r = (
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    );
-    for c in 0..8 {
-        let p = Point3::new(
-            mn.x + sz.x * (c & 1) as f64,
-            mn.y + sz.y * ((c >> 1) & 1) as f64,
-            mn.z + sz.z * ((c >> 2) & 1) as f64,
-        );
-        let uv = k.project(&(pose * p))?;
-        r = (r.0.min(uv.x), r.1.min(uv.y), r.2.max(uv.x), r.3.max(uv.y));
-    }
+    let r = crate::data::augment::projected_box(m, pose, k)?;
     let inside = r.2 > 0.0 && r.3 > 0.0 && r.0 < k.width as f64 && r.1 < k.height as f64;
     inside.then_some(r)
 }
