@@ -162,11 +162,7 @@ pub fn resolve_config(args: &TrainArgs) -> Result<CoordConfig> {
 /// Builds the trainer: the stream (with the dataset mixed in, if any) or the fixed pool, and
 /// the validation sets.
 pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer> {
-    let occlusion_prob = if cfg.train.augment {
-        cfg.train.augment_prob
-    } else {
-        0.0
-    };
+    let occlusion_prob = cfg.train.occlusion_prob();
     let mut pools;
     let model;
     if cfg.stream.enabled {

@@ -274,11 +274,7 @@ pub fn prepare_pools(
         syms: &syms,
         norm: CoordNorm::of(model),
     };
-    let prob = if cfg.train.augment {
-        cfg.train.augment_prob
-    } else {
-        0.0
-    };
+    let prob = cfg.train.occlusion_prob();
     let pool = build_pool(
         &spec,
         if tr.is_empty() { &mine } else { &tr },

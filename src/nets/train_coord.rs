@@ -93,6 +93,15 @@ impl TrainConfig {
         }
     }
 
+    /// Probability that a training sample gets the object-centric occlusion (0 when off).
+    pub fn occlusion_prob(&self) -> f64 {
+        if self.augment {
+            self.augment_prob
+        } else {
+            0.0
+        }
+    }
+
     /// Checks the values a run depends on; the error names the key.
     pub fn validate(&self) -> std::result::Result<(), String> {
         let pos = [
