@@ -62,6 +62,25 @@ fn an_lmo_name_trains_in_a_clean_folder() {
     assert_eq!(report["steps"], 2);
     // With output to a pipe, progress comes as plain lines.
     assert!(err.contains("train: "), "no plain progress lines in: {err}");
+    // Validating on a dataset whose object 1 is another object is refused, not scored.
+    dataset(&dir.join("builtin"));
+    let out = ipose()
+        .current_dir(&dir)
+        .args([
+            "train",
+            "--object",
+            "ape",
+            "--steps",
+            "1",
+            "--config",
+            "tiny.toml",
+        ])
+        .args(["--val-dataset", "builtin"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "ape validated on another object 1");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("object id 1 is 'pebble'"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -340,6 +340,23 @@ pub fn ood_crops(
     cfg: &CoordConfig,
 ) -> Result<(Vec<CoordSample>, Vec<CoordSample>)> {
     let models = ds.models()?;
+    if let Some(other) = models.iter().find(|m| m.id == model.id) {
+        let generic = |n: &str| n.starts_with("obj_");
+        let names_differ =
+            other.name != model.name && !generic(&other.name) && !generic(&model.name);
+        let rel = (other.diameter() - model.diameter()).abs() / model.diameter().max(1e-9);
+        if names_differ || rel > 0.05 {
+            bail!(
+                "validation dataset {}: object id {} is '{}' (diameter {:.1} mm) there, not '{}' ({:.1} mm)",
+                ds.root.display(),
+                model.id,
+                other.name,
+                other.diameter(),
+                model.name,
+                model.diameter()
+            );
+        }
+    }
     let index = index_instances(ds, &models);
     let usable: Vec<InstanceRef> = index
         .iter()
