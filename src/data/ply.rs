@@ -86,6 +86,33 @@ pub fn read_ply(path: &Path) -> Result<Mesh, MeshError> {
 pub fn parse_ply(bytes: &[u8]) -> Result<Mesh, String> {
     let (format, elements, body_start) = parse_header(bytes)?;
     let body = &bytes[body_start..];
+    // Every element instance takes at least this many bytes of the body (a value and a
+    // separator per property in ASCII, the scalar sizes in binary; a list at least its count),
+    // so counts the file cannot hold are rejected before anything is allocated or looped.
+    let mut need = 0u128;
+    for el in &elements {
+        let per: usize = el
+            .props
+            .iter()
+            .map(|p| match format {
+                Format::Ascii => 2,
+                _ => p.list.unwrap_or(p.ty).size(),
+            })
+            .sum();
+        if per == 0 && el.count > 0 {
+            return Err(format!(
+                "element '{}' declares {} instances but no properties",
+                el.name, el.count
+            ));
+        }
+        need += el.count as u128 * per as u128;
+    }
+    if need > body.len() as u128 + 1 {
+        return Err(format!(
+            "the file ends early: its header declares at least {need} bytes of data, the file holds {}",
+            body.len()
+        ));
+    }
     let mut reader: Box<dyn ValueReader + '_> = match format {
         Format::Ascii => Box::new(AsciiReader::new(body)?),
         Format::BinLe => Box::new(BinReader {
