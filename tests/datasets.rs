@@ -363,3 +363,23 @@ fn paste_on_background_keeps_masks_disjoint() {
         assert!(non_bg * 10 >= m.count() * 9);
     }
 }
+
+#[test]
+fn a_missing_depth_scale_is_an_error_when_there_is_depth() {
+    let root = synth("noscale", 1, 2, 3);
+    let scene = root.join("train/000000");
+    let cam = scene.join("scene_camera.json");
+    let text = std::fs::read_to_string(&cam).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for (_, c) in v.as_object_mut().unwrap() {
+        c.as_object_mut().unwrap().remove("depth_scale");
+    }
+    std::fs::write(&cam, serde_json::to_string(&v).unwrap()).unwrap();
+    let e = BopDataset::open(&root, "train").unwrap_err().to_string();
+    assert!(e.contains("scene_camera.json") && e.contains("no depth_scale"), "{e}");
+    // Without depth images the scale is not needed.
+    std::fs::remove_dir_all(scene.join("depth")).unwrap();
+    let ds = BopDataset::open(&root, "train").unwrap();
+    let (si, im) = ds.images()[0];
+    assert!(ds.scenes[si].load_frame(im).unwrap().depth.is_none());
+}

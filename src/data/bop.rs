@@ -45,7 +45,9 @@ impl BopError {
 pub struct SceneCamera {
     #[serde(rename = "cam_K")]
     pub cam_k: [f64; 9],
-    #[serde(default = "one")]
+    /// Depth PNG value × depth_scale = mm. Required when the scene has depth images (never
+    /// assumed); NaN when absent in a scene without them.
+    #[serde(default = "missing")]
     pub depth_scale: f64,
     #[serde(rename = "cam_R_w2c", default, skip_serializing_if = "Option::is_none")]
     pub cam_r_w2c: Option<[f64; 9]>,
@@ -53,8 +55,8 @@ pub struct SceneCamera {
     pub cam_t_w2c: Option<[f64; 3]>,
 }
 
-fn one() -> f64 {
-    1.0
+fn missing() -> f64 {
+    f64::NAN
 }
 
 /// One ground-truth instance (`scene_gt.json`).
@@ -164,8 +166,15 @@ impl BopScene {
             .ok_or_else(|| BopError::invalid(dir, "scene folder name is not a number"))?;
         let cam_path = dir.join("scene_camera.json");
         let camera: BTreeMap<u32, SceneCamera> = keyed(&cam_path, read_json(&cam_path)?)?;
+        let has_depth = dir.join("depth").is_dir();
         for (id, c) in &camera {
-            if !(c.depth_scale.is_finite() && c.depth_scale > 0.0) {
+            if c.depth_scale.is_nan() && has_depth {
+                return Err(BopError::invalid(
+                    &cam_path,
+                    format!("image {id}: no depth_scale, and the scene has depth images (depth PNG × depth_scale = mm is never assumed)"),
+                ));
+            }
+            if !c.depth_scale.is_nan() && !(c.depth_scale.is_finite() && c.depth_scale > 0.0) {
                 return Err(BopError::invalid(
                     &cam_path,
                     format!("image {id}: depth_scale {} is not positive", c.depth_scale),
