@@ -376,10 +376,33 @@ fn a_missing_depth_scale_is_an_error_when_there_is_depth() {
     }
     std::fs::write(&cam, serde_json::to_string(&v).unwrap()).unwrap();
     let e = BopDataset::open(&root, "train").unwrap_err().to_string();
-    assert!(e.contains("scene_camera.json") && e.contains("no depth_scale"), "{e}");
+    assert!(
+        e.contains("scene_camera.json") && e.contains("no depth_scale"),
+        "{e}"
+    );
     // Without depth images the scale is not needed.
     std::fs::remove_dir_all(scene.join("depth")).unwrap();
     let ds = BopDataset::open(&root, "train").unwrap();
     let (si, im) = ds.images()[0];
     assert!(ds.scenes[si].load_frame(im).unwrap().depth.is_none());
+}
+
+#[test]
+fn a_mask_of_another_size_than_its_image_is_an_error() {
+    let root = synth("masksize", 1, 1, 4);
+    let ds = BopDataset::open(&root, "train").unwrap();
+    let (si, im) = ds.images()[0];
+    let scene = &ds.scenes[si];
+    let p = scene
+        .dir
+        .join("mask_visib")
+        .join(format!("{im:06}_{:06}.png", 0));
+    ImageBuffer::<Luma<u8>, Vec<u8>>::new(320, 240)
+        .save(&p)
+        .unwrap();
+    let e = scene.load_mask(im, 0, true).unwrap_err().to_string();
+    assert!(
+        e.contains("mask_visib") && e.contains("320×240") && e.contains("640×480"),
+        "{e}"
+    );
 }

@@ -297,6 +297,19 @@ impl BopScene {
             .join(format!("{im_id:06}_{gt_id:06}.png"));
         let img = load_image(&p)?.to_luma8();
         let (width, height) = img.dimensions();
+        // A mask must cover its image pixel for pixel (else everything built on it misaligns).
+        let rgb = self.rgb_path(im_id)?;
+        let (w, h) =
+            image::image_dimensions(&rgb).map_err(|e| BopError::invalid(&rgb, e.to_string()))?;
+        if (width, height) != (w, h) {
+            return Err(BopError::invalid(
+                &p,
+                format!(
+                    "mask is {width}×{height}, its image {} is {w}×{h}",
+                    rgb.display()
+                ),
+            ));
+        }
         Ok(Mask {
             width,
             height,
