@@ -24,3 +24,69 @@ fn shipped_configs_equal_the_defaults() {
     same_as_default::<ipose::nets::train_seg::SegConfig>("segnet.toml");
     same_as_default::<ipose::commands::ablate::AblateConfig>("ablate.toml");
 }
+
+/// A value that would panic or silently produce garbage is an error naming the key.
+#[test]
+fn zero_and_reversed_config_values_are_errors_naming_the_key() {
+    use ipose::data::synth::SynthConfig;
+    use ipose::nets::train_coord::{CoordConfig, TrainConfig};
+    use ipose::nets::train_seg::SegTrainConfig;
+    for (cfg, key) in [
+        (
+            TrainConfig {
+                val_every: 0,
+                ..Default::default()
+            },
+            "val_every",
+        ),
+        (
+            TrainConfig {
+                save_every: 0,
+                ..Default::default()
+            },
+            "save_every",
+        ),
+        (
+            TrainConfig {
+                pool_size: 0,
+                ..Default::default()
+            },
+            "pool_size",
+        ),
+        (
+            TrainConfig {
+                lr: -1.0,
+                ..Default::default()
+            },
+            "lr",
+        ),
+    ] {
+        let c = CoordConfig {
+            train: cfg,
+            ..Default::default()
+        };
+        let e = c.validate().unwrap_err();
+        assert!(e.contains(key), "{key}: {e}");
+    }
+    let mut c = CoordConfig::default();
+    c.stream.distance_mm = [900.0, 500.0];
+    assert!(c.validate().unwrap_err().contains("distance_mm"));
+    let e = SegTrainConfig {
+        val_every: 0,
+        ..Default::default()
+    }
+    .validate()
+    .unwrap_err();
+    assert!(e.contains("val_every"), "{e}");
+    let e = SynthConfig {
+        elevation_deg: [60.0, 20.0],
+        ..Default::default()
+    }
+    .validate()
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("elevation_deg"), "{e}");
+    assert!(CoordConfig::default().validate().is_ok());
+    assert!(SegTrainConfig::default().validate().is_ok());
+    assert!(SynthConfig::default().validate().is_ok());
+}

@@ -74,6 +74,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
         cfg.train.steps = s;
     }
     cfg.net.validate().map_err(|e| anyhow!("config: {e}"))?;
+    cfg.train.validate().map_err(|e| anyhow!("config: {e}"))?;
     let targs = super::train::TrainArgs {
         dataset: args.dataset.clone(),
         models: args.models.clone(),

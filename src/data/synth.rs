@@ -75,6 +75,64 @@ impl Default for SynthConfig {
     }
 }
 
+impl SynthConfig {
+    /// Checks every range before anything is written; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        let ordered = |k: &str, a: f64, b: f64, lo: f64| {
+            if !(a <= b && a >= lo && b.is_finite()) {
+                bail!("{k} = [{a}, {b}]: needs {lo} ≤ min ≤ max");
+            }
+            Ok(())
+        };
+        let [o0, o1] = self.objects_per_scene;
+        ordered("objects_per_scene", o0 as f64, o1 as f64, 1.0)?;
+        ordered(
+            "elevation_deg",
+            self.elevation_deg[0],
+            self.elevation_deg[1],
+            0.0,
+        )?;
+        if self.elevation_deg[1] >= 90.0 {
+            bail!("elevation_deg = {:?}: needs max < 90", self.elevation_deg);
+        }
+        ordered("distance_mm", self.distance_mm[0], self.distance_mm[1], 1.0)?;
+        ordered(
+            "ambient",
+            self.ambient[0] as f64,
+            self.ambient[1] as f64,
+            0.0,
+        )?;
+        ordered(
+            "intensity",
+            self.intensity[0] as f64,
+            self.intensity[1] as f64,
+            0.0,
+        )?;
+        for (k, v) in [
+            ("scenes", self.scenes as f64),
+            ("images_per_scene", self.images_per_scene as f64),
+            ("placement_radius_mm", self.placement_radius_mm),
+            ("table_half_size_mm", self.table_half_size_mm),
+            ("depth_scale", self.depth_scale),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                bail!("{k} = {v}: needs a positive value");
+            }
+        }
+        for (k, v) in [
+            ("min_gap_mm", self.min_gap_mm),
+            ("look_at_jitter_mm", self.look_at_jitter_mm),
+            ("depth_noise_mm", self.depth_noise_mm),
+            ("rgb_noise", self.rgb_noise as f64),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                bail!("{k} = {v}: needs a value ≥ 0");
+            }
+        }
+        Ok(())
+    }
+}
+
 /// One object placed in a scene: world pose (world z up, table at z = 0).
 #[derive(Debug, Clone)]
 pub struct Placement {
@@ -502,6 +560,8 @@ pub fn generate(
     if models.is_empty() {
         bail!("no models to place");
     }
+    cfg.validate()
+        .map_err(|e| anyhow::anyhow!("synth config: {e}"))?;
     let k = Intrinsics::linemod();
     write_models(root, models, &k, cfg.depth_scale)?;
     let split_dir = root.join(split);

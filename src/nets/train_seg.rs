@@ -45,6 +45,40 @@ pub struct SegTrainConfig {
     pub reg_weight: f64,
 }
 
+impl SegTrainConfig {
+    /// Checks the values a run depends on; the error names the key and the allowed range.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        for (k, v) in [
+            ("batch_size", self.batch_size as u64),
+            ("pool_size", self.pool_size as u64),
+            ("val_every", self.val_every),
+            ("save_every", self.save_every),
+            ("max_detections", self.max_detections as u64),
+        ] {
+            if v == 0 {
+                return Err(format!("train.{k} = 0: needs at least 1"));
+            }
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!("train.lr = {}: needs a positive number", self.lr));
+        }
+        for (k, v) in [
+            ("paste_fraction", self.paste_fraction),
+            ("val_fraction", self.val_fraction),
+            ("score_threshold", self.score_threshold as f64),
+            ("nms_iou", self.nms_iou as f64),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("train.{k} = {v}: needs 0 ≤ value ≤ 1"));
+            }
+        }
+        if !(self.mask_weight >= 0.0 && self.reg_weight >= 0.0) {
+            return Err("train.mask_weight and train.reg_weight must be ≥ 0".into());
+        }
+        Ok(())
+    }
+}
+
 impl Default for SegTrainConfig {
     fn default() -> Self {
         Self {
