@@ -182,3 +182,33 @@ fn objects_restrict_eval_and_missing_networks_are_errors() {
     assert!(msg.contains("no rgb coordinate network"), "{msg}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn synth_refuses_to_mix_into_a_used_folder() {
+    let dir = temp("synth-used");
+    let run = |extra: &[&str]| {
+        ipose()
+            .current_dir(&dir)
+            .args(["synth", "--out", "ds", "--scenes", "1", "--images", "1"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    assert!(run(&[]).status.success());
+    let again = run(&[]);
+    assert!(
+        !again.status.success(),
+        "a second synth into the same split succeeded"
+    );
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--overwrite"));
+    // Another split of the same models is fine; other models are not.
+    assert!(run(&["--split", "test"]).status.success());
+    assert!(!run(&["--split", "val", "--models", "lmo"]).status.success());
+    // --overwrite replaces the split: exactly one image is left.
+    assert!(run(&["--overwrite"]).status.success());
+    let imgs = std::fs::read_dir(dir.join("ds/train/000000/rgb"))
+        .unwrap()
+        .count();
+    assert_eq!(imgs, 1);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -153,6 +153,14 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     let p = SegPredictor::load(checkpoints)?;
     let dets = p.predict(&rgb)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    // Masks of an earlier run in this folder would mix with this run's: remove them.
+    for e in std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))? {
+        let p = e?.path();
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if name.starts_with("mask_") && name.ends_with(".png") {
+            std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
     let (w, h) = rgb.dimensions();
     let mut overlay = rgb.clone();
     let mut list = Vec::new();

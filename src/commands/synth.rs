@@ -2,12 +2,10 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 
 use crate::data::model_info::load_models;
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
-
-/// Default config path, used when it exists and no `--config` is given.
 
 /// The arguments of `ipose synth`.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -35,6 +33,9 @@ pub struct SynthArgs {
     pub images: Option<usize>,
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Replace an existing split (and models) in --out instead of refusing to mix datasets.
+    #[arg(long)]
+    pub overwrite: bool,
     #[arg(skip)]
     pub quiet: bool,
 }
@@ -58,6 +59,55 @@ pub fn progress_bar(total: usize, what: &str, quiet: bool) -> super::progress::P
     super::progress::Progress::new(total, what, quiet)
 }
 
+/// Refuses to mix a new dataset into an old one: a non-empty `out/split`, or a `models/`
+/// folder with other objects, is an error unless `overwrite`, which removes them first.
+fn prepare_output(
+    out: &Path,
+    split: &str,
+    models: &[crate::base::object::ObjectModel],
+    overwrite: bool,
+) -> Result<()> {
+    let split_dir = out.join(split);
+    let used = std::fs::read_dir(&split_dir)
+        .map(|mut d| d.next().is_some())
+        .unwrap_or(false);
+    let model_files = |dir: &Path| -> std::collections::BTreeSet<String> {
+        std::fs::read_dir(dir)
+            .map(|d| {
+                d.filter_map(|e| e.ok())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|n| n.starts_with("obj_") && n.ends_with(".ply"))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let have = model_files(&out.join("models"));
+    let want: std::collections::BTreeSet<String> = models
+        .iter()
+        .map(|m| format!("obj_{:06}.ply", m.id))
+        .collect();
+    let other_models = !have.is_empty() && have != want;
+    if !overwrite && (used || other_models) {
+        bail!(
+            "{} already holds {}; use another --out or pass --overwrite to replace it",
+            out.display(),
+            if used {
+                format!("a '{split}' split")
+            } else {
+                "other models".to_string()
+            }
+        );
+    }
+    if overwrite {
+        for d in [split_dir, out.join("models")] {
+            if d.exists() {
+                std::fs::remove_dir_all(&d).with_context(|| format!("removing {}", d.display()))?;
+            }
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: &SynthArgs) -> Result<serde_json::Value> {
     let mut cfg: SynthConfig = load_config(args.config.as_deref())?;
     if let Some(s) = args.scenes {
@@ -69,8 +119,10 @@ pub fn run(args: &SynthArgs) -> Result<serde_json::Value> {
     if let Some(s) = args.seed {
         cfg.seed = s;
     }
+    cfg.validate()?;
     let models = load_models(args.models.as_deref())?;
     let bgs = Backgrounds::load(args.backgrounds.as_deref())?;
+    prepare_output(&args.out, &args.split, &models, args.overwrite)?;
     let pb = progress_bar(cfg.scenes * cfg.images_per_scene, "synth", args.quiet);
     let t = std::time::Instant::now();
     let n = generate(&args.out, &args.split, &models, &bgs, &cfg, &|d, _| {
