@@ -1,7 +1,7 @@
 //! `ipose train`: trains the object-coordinate network of one object and modality. Parsing
 //! and printing only; the run itself is [`crate::nets::coord_run::run`].
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -279,9 +279,4 @@ pub fn run(args: &TrainArgs) -> Result<TrainReport> {
         );
     }
     Ok(report)
-}
-
-/// Whether a checkpoint for this object and modality exists in `dir`.
-pub fn has_checkpoint(dir: &Path, object: &str, modality: Modality) -> bool {
-    checkpoint_paths(dir, object, modality).0.exists()
 }

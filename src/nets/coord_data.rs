@@ -78,6 +78,31 @@ pub struct PoolSpec<'a> {
     pub norm: CoordNorm,
 }
 
+impl<'a> PoolSpec<'a> {
+    /// The crops of `model` as `cfg` takes them (network size, crop padding).
+    pub fn new(
+        ds: &'a BopDataset,
+        models: &'a [ObjectModel],
+        model: &'a ObjectModel,
+        index: &'a [InstanceRef],
+        modality: Modality,
+        cfg: &CoordConfig,
+        syms: &'a [Pose],
+    ) -> Self {
+        Self {
+            ds,
+            models,
+            model,
+            index,
+            modality,
+            size: cfg.net.input_size,
+            padding: cfg.train.crop_padding,
+            syms,
+            norm: CoordNorm::of(model),
+        }
+    }
+}
+
 /// Prepares `n` crops cycling over `insts`, each augmented with probability `aug_prob`.
 pub fn build_pool(
     spec: &PoolSpec,
@@ -263,17 +288,7 @@ pub fn prepare_pools(
     }
     let (tr, va) = split_instances(ds, &mine, cfg.train.val_fraction);
     let syms = loss_symmetries(model)?;
-    let spec = PoolSpec {
-        ds,
-        models,
-        model,
-        index: &index,
-        modality,
-        size: cfg.net.input_size,
-        padding: cfg.train.crop_padding,
-        syms: &syms,
-        norm: CoordNorm::of(model),
-    };
+    let spec = PoolSpec::new(ds, models, model, &index, modality, cfg, &syms);
     let prob = cfg.train.occlusion_prob();
     let pool = build_pool(
         &spec,
@@ -375,17 +390,7 @@ pub fn ood_crops(
         );
     }
     let syms = loss_symmetries(model)?;
-    let spec = PoolSpec {
-        ds,
-        models: &models,
-        model,
-        index: &index,
-        modality,
-        size: cfg.net.input_size,
-        padding: cfg.train.crop_padding,
-        syms: &syms,
-        norm: CoordNorm::of(model),
-    };
+    let spec = PoolSpec::new(ds, &models, model, &index, modality, cfg, &syms);
     let all = build_pool(&spec, &usable, usable.len(), 0.0, 0)?;
     let occ: Vec<InstanceRef> = usable
         .iter()

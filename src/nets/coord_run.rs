@@ -102,12 +102,9 @@ pub fn run(
         if minutes.is_some() {
             tr.meta.total_steps = total;
         }
-        last.lr = tr
-            .meta
-            .config
-            .train
-            .lr_at(tr.meta.step, tr.meta.total_steps);
+
         last.loss = tr.step()?;
+        last.lr = tr.engine.adam.lr;
         last.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
         if let Some(m) = minutes {

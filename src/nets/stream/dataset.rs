@@ -31,18 +31,7 @@ impl Generator {
         let [bx, by, bw, bh] = p.bbox;
         let (win, n) = self.crop_window((bx as f64, by as f64, bw as f64, bh as f64), rng);
         let (pw, ph) = p.rgb.dimensions();
-        let np = n * n;
-        let mut view = View {
-            n,
-            scale: win.side / n as f64,
-            rgb: vec![[0.0; 3]; np],
-            depth: vec![0.0; np],
-            lum: vec![0.5; np],
-            visib: vec![false; np],
-            coords: vec![[0.0; 3]; np],
-            clean_depth: false,
-            pose: None,
-        };
+        let mut view = View::blank(n, win.side / n as f64, false, None);
         for j in 0..n {
             for i in 0..n {
                 let (x, y) = win.to_image(i, j, n);

@@ -97,6 +97,25 @@ struct View {
     pose: Option<(Pose, Intrinsics)>,
 }
 
+impl View {
+    /// An empty `n × n` view (black, no depth, no target pixels) of `scale` image pixels per
+    /// view pixel.
+    fn blank(n: usize, scale: f64, clean_depth: bool, pose: Option<(Pose, Intrinsics)>) -> Self {
+        let np = n * n;
+        Self {
+            n,
+            scale,
+            rgb: vec![[0.0; 3]; np],
+            depth: vec![0.0; np],
+            lum: vec![0.5; np],
+            visib: vec![false; np],
+            coords: vec![[0.0; 3]; np],
+            clean_depth,
+            pose,
+        }
+    }
+}
+
 /// A sample with what made it (for checks): the target's pose and the intrinsics of the
 /// network-size crop (`None` for dataset crops), the true visible pixels at network size.
 #[derive(Debug, Clone)]

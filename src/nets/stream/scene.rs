@@ -191,18 +191,8 @@ impl Generator {
         let bg = self
             .backgrounds
             .sample_patch(n, win.side * rng.random_range(0.6..=1.6), rng);
-        let np = n * n;
-        let mut view = View {
-            n,
-            scale: win.side / n as f64,
-            rgb: bg,
-            depth: vec![0.0; np],
-            lum: vec![0.5; np],
-            visib: vec![false; np],
-            coords: vec![[0.0; 3]; np],
-            clean_depth: true,
-            pose: Some((target_pose, kv)),
-        };
+        let mut view = View::blank(n, win.side / n as f64, true, Some((target_pose, kv)));
+        view.rgb = bg;
         // The table plane (world z = 0) behind everything, for depth.
         let c2w = w2c.inverse();
         let cam_w = c2w.translation.vector;
