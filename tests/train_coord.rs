@@ -139,3 +139,98 @@ fn checkpoint_round_trip_and_exact_resume() {
         .unwrap();
     assert!(format!("{e:#}").contains("block_rgb.safetensors"), "{e:#}");
 }
+
+/// The checkpoint files of `ck` (weights, optimiser, sidecar) as bytes.
+fn set_bytes(ck: &std::path::Path) -> [Vec<u8>; 3] {
+    ["block_rgb.safetensors", "block_rgb.optim.safetensors", "block_rgb.json"]
+        .map(|f| std::fs::read(ck.join(f)).unwrap())
+}
+
+fn leftovers(ck: &std::path::Path) -> Vec<String> {
+    std::fs::read_dir(ck)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("partial") || n.contains("commit") || n.contains("tmp"))
+        .collect()
+}
+
+#[test]
+fn a_checkpoint_set_survives_an_interrupted_save_and_a_mixed_set_is_refused() {
+    use ipose::nets::checkpoint::{write_set, CheckpointSet, StopAfter};
+    use ipose::nets::train_coord::checkpoint_paths;
+    ipose::util::tune_allocator();
+    let root = dataset("sets");
+    let mut cfg = tiny_config();
+    cfg.train.steps = 6;
+    // Sets of step 3 and step 6 of the same run.
+    let (old, new) = (root.join("old"), root.join("new"));
+    let mut a = trainer(&root, Modality::Rgb, &cfg, 3);
+    for _ in 0..3 {
+        a.step().unwrap();
+    }
+    a.save(&old).unwrap();
+    for _ in 0..3 {
+        a.step().unwrap();
+    }
+    a.save(&new).unwrap();
+    let new_files = set_bytes(&new);
+    let resumed_step = |ck: &std::path::Path| -> Result<u64, String> {
+        let mut t = trainer(&root, Modality::Rgb, &cfg, 3);
+        t.resume(ck).map_err(|e| format!("{e:#}"))?;
+        Ok(t.meta.step)
+    };
+    // A kill at each point of a save of step 6 over the set of step 3: the reader sees one
+    // complete set, never a mix, and no partial file is left once it has been opened.
+    for (stop, want) in [
+        (StopAfter::Partials, 3),
+        (StopAfter::Commit, 6),
+        (StopAfter::FirstRename, 6),
+        (StopAfter::Never, 6),
+    ] {
+        let ck = root.join(format!("kill-{stop:?}"));
+        std::fs::create_dir_all(&ck).unwrap();
+        for f in std::fs::read_dir(&old).unwrap() {
+            let f = f.unwrap();
+            std::fs::copy(f.path(), ck.join(f.file_name())).unwrap();
+        }
+        let set = CheckpointSet::new(&checkpoint_paths(&ck, "block", Modality::Rgb));
+        write_set(&set, &new_files, 6, stop).unwrap();
+        assert_eq!(resumed_step(&ck), Ok(want), "kill after {stop:?}");
+        assert!(leftovers(&ck).is_empty(), "{stop:?} left {:?}", leftovers(&ck));
+        if want == 6 {
+            assert_eq!(set_bytes(&ck), new_files, "{stop:?}: not the new set");
+        }
+    }
+    // Files of different steps (what a kill mid-save left before sets existed): refused,
+    // with the file and what to do.
+    let mixed = root.join("mixed");
+    std::fs::create_dir_all(&mixed).unwrap();
+    for f in std::fs::read_dir(&old).unwrap() {
+        let f = f.unwrap();
+        std::fs::copy(f.path(), mixed.join(f.file_name())).unwrap();
+    }
+    std::fs::copy(
+        new.join("block_rgb.safetensors"),
+        mixed.join("block_rgb.safetensors"),
+    )
+    .unwrap();
+    let e = resumed_step(&mixed).unwrap_err();
+    assert!(
+        e.contains("inconsistent checkpoint set") && e.contains("block_rgb.safetensors"),
+        "{e}"
+    );
+    assert!(e.contains("delete the block_rgb.*"), "{e}");
+    assert!(CoordPredictor::load(&mixed, "block", Modality::Rgb).is_err());
+    // Checkpoints get the same permissions as any other output.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let other = new.join("other.txt");
+        ipose::util::write_atomic(&other, b"x").unwrap();
+        let mode = |p: &std::path::Path| std::fs::metadata(p).unwrap().permissions().mode();
+        for f in ["block_rgb.safetensors", "block_rgb.optim.safetensors", "block_rgb.json"] {
+            assert_eq!(mode(&new.join(f)), mode(&other), "{f}");
+        }
+        assert_eq!(mode(&new.join("block_rgb.manifest.json")), mode(&other));
+    }
+}

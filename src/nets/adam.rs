@@ -89,18 +89,18 @@ impl Adam {
         Ok(())
     }
 
-    /// Saves the moments and the step count (safetensors, written atomically).
-    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
+    /// The moments and the step count as safetensors bytes.
+    pub fn state_bytes(&self) -> anyhow::Result<Vec<u8>> {
         let entries: Vec<(&str, &[f32], &[f32])> = self
             .vars
             .iter()
             .enumerate()
             .map(|(i, (name, _))| (name.as_str(), &self.m[i][..], &self.v[i][..]))
             .collect();
-        save_moments(path, &entries, self.t)
+        moments_bytes(&entries, self.t)
     }
 
-    /// Restores the state saved by [`Adam::save`].
+    /// Restores the state saved by [`Adam::state_bytes`].
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
         let params: Vec<(&str, usize)> = self
             .vars
@@ -127,13 +127,12 @@ pub fn named_vars(vm: &candle_nn::VarMap) -> Vec<(String, Var)> {
         .collect()
 }
 
-/// Writes Adam state as safetensors, atomically: `m.NAME` and `v.NAME` (flat f32, candle
+/// Adam state as safetensors bytes: `m.NAME` and `v.NAME` (flat f32, candle
 /// layout) per parameter `(NAME, m, v)`, and the step count `t`.
-pub(crate) fn save_moments(
-    path: &Path,
+pub(crate) fn moments_bytes(
     entries: &[(&str, &[f32], &[f32])],
     t: u64,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Vec<u8>> {
     let mut map: BTreeMap<String, Tensor> = BTreeMap::new();
     for (name, m, v) in entries {
         map.insert(
@@ -149,13 +148,10 @@ pub(crate) fn save_moments(
         "t".into(),
         Tensor::from_slice(&[t as f64], 1, &Device::Cpu)?,
     );
-    let tmp = path.with_extension("tmp.safetensors");
-    candle_core::safetensors::save(&map.into_iter().collect(), &tmp)?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
+    Ok(safetensors::serialize(map, None)?)
 }
 
-/// Reads the state written by [`save_moments`] for parameters `(NAME, number of values)`:
+/// Reads the state written by [`moments_bytes`] for parameters `(NAME, number of values)`:
 /// their `(m, v)` in the same order and the step count; errors name the file and the entry.
 pub(crate) fn load_moments(
     path: &Path,

@@ -518,9 +518,9 @@ impl CoordEngine {
         Ok(loss)
     }
 
-    /// Saves the Adam moments (candle layout, keys as [`super::adam::Adam::save`]) and the
-    /// step count, atomically.
-    pub fn save_optimizer(&self, path: &Path) -> anyhow::Result<()> {
+    /// The Adam moments (candle layout, keys as [`super::adam::Adam::state_bytes`]) and the
+    /// step count as safetensors bytes.
+    pub fn optimizer_bytes(&self) -> anyhow::Result<Vec<u8>> {
         let mv: Vec<(Vec<f32>, Vec<f32>)> = self
             .slots
             .iter()
@@ -532,11 +532,11 @@ impl CoordEngine {
             .zip(&mv)
             .map(|(s, (m, v))| (s.name.as_str(), &m[..], &v[..]))
             .collect();
-        super::adam::save_moments(path, &entries, self.t)
+        super::adam::moments_bytes(&entries, self.t)
     }
 
-    /// Restores the state written by [`CoordEngine::save_optimizer`] (or by
-    /// [`super::adam::Adam::save`] for the same network).
+    /// Restores the state written by [`CoordEngine::optimizer_bytes`] (or by
+    /// [`super::adam::Adam::state_bytes`] for the same network).
     pub fn load_optimizer(&mut self, path: &Path) -> anyhow::Result<()> {
         let params: Vec<(&str, usize)> = self
             .slots

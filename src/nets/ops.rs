@@ -733,7 +733,10 @@ unsafe fn gemm_raw(
 
 /// `dst = op(a)·op(b)` (or `dst += …` with `acc`), `dst` row-major. The work is split over the
 /// rayon threads along its largest dimension: rows, columns, or the inner dimension (partial
-/// products in `scratch`, summed in a fixed order), each part a single-threaded gemm. This
+/// products in `scratch`, summed in a fixed order), each part a single-threaded gemm. Row and
+/// column parts compute every output element with the same sequence of operations whatever
+/// the split, and the inner-dimension parts are fixed by `k` alone, so the result is
+/// bit-identical for any number of threads. This
 /// beats the gemm crate's own threading on the skinny products of small layers and weight
 /// gradients (measured on a 64×512 weight gradient over 16k pixels: 120 GFLOP/s with its
 /// threading, 160–200 with two single-threaded halves of the inner dimension).
@@ -743,6 +746,10 @@ pub(crate) fn gemm_into(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mu
 
 /// Below this many multiply-adds a gemm runs on one thread.
 const SPLIT_MIN_WORK: usize = 1 << 18;
+/// A gemm whose inner dimension dominates is cut into at most this many parts along it.
+const K_SPLIT_PARTS: usize = 8;
+/// Least inner-dimension length of one part.
+const K_SPLIT_MIN: usize = 256;
 /// Elements per work item of the final sum of a k-split gemm.
 const SUM_CHUNK: usize = 1 << 14;
 
@@ -755,7 +762,8 @@ fn gemm_split(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mut Vec<f32>
     let (pa, pb) = (a.data.as_ptr() as usize, b.data.as_ptr() as usize);
     let pd = dst.as_mut_ptr() as usize;
     let threads = rayon::current_num_threads();
-    if threads == 1 || m * n * k < SPLIT_MIN_WORK {
+    let k_split = k > m && k > n && m * n * k >= SPLIT_MIN_WORK;
+    if m * n * k < SPLIT_MIN_WORK || (threads == 1 && !k_split) {
         // SAFETY: shapes and lengths asserted above; `dst` is borrowed mutably.
         unsafe {
             gemm_raw(
@@ -770,8 +778,10 @@ fn gemm_split(dst: &mut [f32], a: Mat, b: Mat, acc: bool, scratch: &mut Vec<f32>
         return;
     }
     let f = |x: usize| x as *const f32;
-    if k > m && k > n {
-        let parts = threads.min(k.div_ceil(64));
+    if k_split {
+        // The number of parts depends on k only, never on the thread count, so the partial
+        // sums (and the rounding) are the same on any machine.
+        let parts = K_SPLIT_PARTS.min(k.div_ceil(K_SPLIT_MIN));
         let step = k.div_ceil(parts);
         scratch.resize(scratch.len().max((parts - 1) * m * n), 0.0);
         let ps = scratch.as_mut_ptr() as usize;

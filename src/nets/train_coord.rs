@@ -417,18 +417,20 @@ impl CoordTrainer {
     pub fn save(&self, dir: &Path) -> Result<()> {
         self.sync()?;
         super::checkpoint::save(
-            dir,
             &checkpoint_paths(dir, &self.meta.object, self.meta.modality),
             &self.varmap,
             &self.engine,
             &self.meta,
+            self.meta.step,
         )
     }
 
     /// Restores weights, optimiser state and step from a checkpoint written by [`save`].
     pub fn resume(&mut self, dir: &Path) -> Result<()> {
-        let (w, j, o) = checkpoint_paths(dir, &self.meta.object, self.meta.modality);
-        let meta: CoordCheckpointMeta = super::checkpoint::read_meta(&j)?;
+        let paths = checkpoint_paths(dir, &self.meta.object, self.meta.modality);
+        let meta: CoordCheckpointMeta =
+            super::checkpoint::open_set(&paths, |m: &CoordCheckpointMeta| m.step)?;
+        let (w, j, o) = paths;
         if meta.config.net != self.meta.config.net {
             bail!(
                 "{}: the checkpoint's network config differs from the current one",
@@ -462,8 +464,10 @@ pub struct CoordPredictor {
 impl CoordPredictor {
     /// Loads `dir/<object>_<modality>.safetensors` and its sidecar.
     pub fn load(dir: &Path, object: &str, modality: Modality) -> Result<Self> {
-        let (w, j, _) = checkpoint_paths(dir, object, modality);
-        let meta: CoordCheckpointMeta = super::checkpoint::read_meta(&j)?;
+        let paths = checkpoint_paths(dir, object, modality);
+        let meta: CoordCheckpointMeta =
+            super::checkpoint::open_set(&paths, |m: &CoordCheckpointMeta| m.step)?;
+        let w = paths.0;
         let mut vm = init_varmap(&meta.config.net, modality.channels(), 0)?;
         super::checkpoint::load_weights(&mut vm, &w)?;
         let net = build(&meta.config.net, modality.channels(), &vm)?;

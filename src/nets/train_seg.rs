@@ -459,12 +459,20 @@ impl SegTrainer {
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
-        super::checkpoint::save(dir, &seg_paths(dir), &self.varmap, &self.adam, &self.meta)
+        super::checkpoint::save(
+            &seg_paths(dir),
+            &self.varmap,
+            &self.adam,
+            &self.meta,
+            self.meta.step,
+        )
     }
 
     pub fn resume(&mut self, dir: &Path) -> Result<()> {
-        let (w, j, o) = seg_paths(dir);
-        let meta: SegCheckpointMeta = super::checkpoint::read_meta(&j)?;
+        let paths = seg_paths(dir);
+        let meta: SegCheckpointMeta =
+            super::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
+        let (w, j, o) = paths;
         if meta.config.net != self.meta.config.net || meta.obj_ids != self.meta.obj_ids {
             bail!(
                 "{}: checkpoint network or classes differ from the current run",
@@ -506,8 +514,10 @@ pub struct SegPredictor {
 
 impl SegPredictor {
     pub fn load(dir: &Path) -> Result<Self> {
-        let (w, j, _) = seg_paths(dir);
-        let meta: SegCheckpointMeta = super::checkpoint::read_meta(&j)?;
+        let paths = seg_paths(dir);
+        let meta: SegCheckpointMeta =
+            super::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
+        let w = paths.0;
         let mut vm = init_varmap(&meta.config.net, meta.obj_ids.len(), 0)?;
         super::checkpoint::load_weights(&mut vm, &w)?;
         let net = build(&meta.config.net, meta.obj_ids.len(), &vm)?;
