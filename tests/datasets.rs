@@ -406,3 +406,60 @@ fn a_mask_of_another_size_than_its_image_is_an_error() {
         "{e}"
     );
 }
+
+#[test]
+fn numbers_that_cannot_be_a_camera_or_a_pose_are_errors_naming_the_file() {
+    let root = synth("numbers", 1, 1, 5);
+    let scene = root.join("train/000000");
+    let edit = |file: &str, f: &dyn Fn(&mut serde_json::Value)| {
+        let p = scene.join(file);
+        let orig = std::fs::read_to_string(&p).unwrap();
+        let mut v: serde_json::Value = serde_json::from_str(&orig).unwrap();
+        f(&mut v);
+        std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+        let e = BopDataset::open(&root, "train").unwrap_err().to_string();
+        std::fs::write(&p, orig).unwrap();
+        e
+    };
+    let first = |v: &mut serde_json::Value| -> serde_json::Value { v["0"].clone() };
+    // A reflection, a scaled matrix, a NaN translation, an object behind the camera.
+    for (r, what) in [
+        (vec![-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], "det = -1"),
+        (vec![2.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 2.0], "not a rotation"),
+    ] {
+        let e = edit("scene_gt.json", &|v| {
+            let _ = first(v);
+            v["0"][0]["cam_R_m2c"] = serde_json::json!(r);
+        });
+        assert!(e.contains("scene_gt.json") && e.contains(what), "{e}");
+    }
+    let e = edit("scene_gt.json", &|v| {
+        v["0"][0]["cam_t_m2c"] = serde_json::json!([0.0, 0.0, -500.0])
+    });
+    assert!(e.contains("scene_gt.json") && e.contains("in front of the camera"), "{e}");
+    let e = edit("scene_camera.json", &|v| {
+        v["0"]["cam_K"][4] = serde_json::json!(-572.0)
+    });
+    assert!(e.contains("scene_camera.json") && e.contains("focal"), "{e}");
+    let e = edit("scene_gt_info.json", &|v| {
+        v["0"][0]["visib_fract"] = serde_json::json!(1.5)
+    });
+    assert!(e.contains("scene_gt_info.json") && e.contains("visib_fract"), "{e}");
+    // The unedited files still load.
+    BopDataset::open(&root, "train").unwrap();
+    // models_info: a symmetry that is not rigid.
+    let info = root.join("models/models_info.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+    let id = v.as_object().unwrap().keys().next().unwrap().clone();
+    v[&id]["symmetries_discrete"] = serde_json::json!([[
+        1.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0
+    ]]);
+    std::fs::write(&info, serde_json::to_string(&v).unwrap()).unwrap();
+    let e = BopDataset::open(&root, "train")
+        .unwrap()
+        .models()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("models_info.json") && e.contains("symmetries_discrete"), "{e}");
+}

@@ -97,3 +97,27 @@ pub fn random_pose<R: Rng>(rng: &mut R, dist: (f64, f64), spread: f64) -> Pose {
     let y = rng.random_range(-spread..spread) * z;
     Isometry3::from_parts(Translation3::new(x, y, z), random_rotation(rng))
 }
+
+/// Largest deviation from orthonormality (|RᵀR − I| per entry, |det R − 1|) accepted in a
+/// rotation read from a file; BOP files store 6–8 significant digits, far inside it.
+pub const ROTATION_TOLERANCE: f64 = 1e-3;
+
+/// Checks that a row-major 3×3 matrix read from a file is a rotation: finite, orthonormal
+/// within [`ROTATION_TOLERANCE`] and with determinant +1 (not a reflection).
+pub fn check_rotation(r: &[f64]) -> Result<(), String> {
+    if r.len() != 9 {
+        return Err(format!("a rotation needs 9 values, got {}", r.len()));
+    }
+    if r.iter().any(|v| !v.is_finite()) {
+        return Err("the rotation has a non-finite value".into());
+    }
+    let m = Matrix3::from_row_slice(r);
+    let e = (m.transpose() * m - Matrix3::identity()).abs().max();
+    let det = m.determinant();
+    if e > ROTATION_TOLERANCE || (det - 1.0).abs() > ROTATION_TOLERANCE {
+        return Err(format!(
+            "the matrix is not a rotation (|RᵀR − I| = {e:.2e}, det = {det:.4})"
+        ));
+    }
+    Ok(())
+}

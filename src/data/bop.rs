@@ -180,10 +180,16 @@ impl BopScene {
                     format!("image {id}: depth_scale {} is not positive", c.depth_scale),
                 ));
             }
-            if c.cam_k[0] <= 0.0 || c.cam_k[4] <= 0.0 {
+            if !(c.cam_k[0] > 0.0 && c.cam_k[4] > 0.0) {
                 return Err(BopError::invalid(
                     &cam_path,
                     format!("image {id}: cam_K has non-positive focal lengths"),
+                ));
+            }
+            if c.cam_k.iter().any(|v| !v.is_finite()) {
+                return Err(BopError::invalid(
+                    &cam_path,
+                    format!("image {id}: cam_K has a non-finite value"),
                 ));
             }
         }
@@ -193,7 +199,21 @@ impl BopScene {
         } else {
             BTreeMap::new()
         };
-        for id in gt.keys() {
+        for (id, insts) in &gt {
+            for (k, g) in insts.iter().enumerate() {
+                crate::base::pose::check_rotation(&g.cam_r_m2c).map_err(|e| {
+                    BopError::invalid(&gt_path, format!("image {id}, instance {k}: cam_R_m2c: {e}"))
+                })?;
+                if g.cam_t_m2c.iter().any(|v| !v.is_finite()) || !(g.cam_t_m2c[2] > 0.0) {
+                    return Err(BopError::invalid(
+                        &gt_path,
+                        format!(
+                            "image {id}, instance {k}: cam_t_m2c {:?} is not a point in front of the camera (finite, z > 0 mm)",
+                            g.cam_t_m2c
+                        ),
+                    ));
+                }
+            }
             if !camera.contains_key(id) {
                 return Err(BopError::invalid(
                     &gt_path,
@@ -210,6 +230,19 @@ impl BopScene {
                     return Err(BopError::invalid(
                         &info_path,
                         format!("image {id}: {} entries, scene_gt has {n}", v.len()),
+                    ));
+                }
+                if let Some((k, g)) = v
+                    .iter()
+                    .enumerate()
+                    .find(|(_, g)| !(0.0..=1.0).contains(&g.visib_fract))
+                {
+                    return Err(BopError::invalid(
+                        &info_path,
+                        format!(
+                            "image {id}, instance {k}: visib_fract {} is not in [0, 1]",
+                            g.visib_fract
+                        ),
                     ));
                 }
             }

@@ -110,9 +110,39 @@ pub fn parse_models_info(text: &str, path: &Path) -> Result<BTreeMap<u32, ModelI
                 format!("object {id}: diameter {} is not positive", v.diameter),
             ));
         }
+        check_info(&v).map_err(|e| MeshError::invalid(path, format!("object {id}: {e}")))?;
         out.insert(id, v);
     }
     Ok(out)
+}
+
+/// Checks what the diameter check does not: finite extents, symmetry transforms that are
+/// rigid (a rotation and a finite translation), continuous-symmetry axes that are directions.
+fn check_info(v: &ModelInfo) -> Result<(), String> {
+    let ext = [v.min_x, v.min_y, v.min_z, v.size_x, v.size_y, v.size_z];
+    if ext.iter().any(|x| !x.is_finite()) || v.size_x < 0.0 || v.size_y < 0.0 || v.size_z < 0.0 {
+        return Err("min_*/size_* must be finite and sizes ≥ 0".into());
+    }
+    for (i, m) in v.symmetries_discrete.iter().enumerate() {
+        if m.len() != 16 {
+            return Err(format!("symmetries_discrete[{i}] has {} values, not 16", m.len()));
+        }
+        let r = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
+        crate::base::pose::check_rotation(&r)
+            .map_err(|e| format!("symmetries_discrete[{i}]: {e}"))?;
+        if [m[3], m[7], m[11]].iter().any(|x| !x.is_finite()) {
+            return Err(format!("symmetries_discrete[{i}]: non-finite translation"));
+        }
+    }
+    for (i, c) in v.symmetries_continuous.iter().enumerate() {
+        let n = c.axis.iter().map(|a| a * a).sum::<f64>().sqrt();
+        if !(n.is_finite() && n > 1e-9) || c.offset.iter().any(|x| !x.is_finite()) {
+            return Err(format!(
+                "symmetries_continuous[{i}]: the axis must be a finite non-zero direction and the offset finite"
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Writes `models_info.json` atomically.

@@ -254,6 +254,12 @@ pub fn verify(set: &CheckpointSet) -> Result<Option<u64>> {
     let mpath = set.manifest();
     if !mpath.exists() {
         if set.weights.exists() {
+            static WARNED: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+            let mut warned = WARNED.lock().unwrap_or_else(|e| e.into_inner());
+            if warned.contains(&set.weights) {
+                return Ok(None);
+            }
+            warned.push(set.weights.clone());
             eprintln!(
                 "warning: {} has no manifest (written by an older ipose): its files cannot be \
                  checked as one set",

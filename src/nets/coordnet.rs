@@ -249,6 +249,7 @@ impl CoordNetConfig {
 /// Creates a VarMap holding freshly initialised parameters (He-uniform weights, zero biases)
 /// from `seed`; candle's CPU RNG cannot be seeded, so initialisation happens here.
 pub fn init_varmap(cfg: &CoordNetConfig, in_ch: usize, seed: u64) -> Result<VarMap> {
+    cfg.validate().map_err(candle_core::Error::Msg)?;
     let vm = VarMap::new();
     let mut rng = StdRng::seed_from_u64(seed);
     {

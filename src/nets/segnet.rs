@@ -99,6 +99,7 @@ impl SegNetConfig {
 const HEAT_PRIOR: f64 = 0.01;
 
 pub fn init_varmap(cfg: &SegNetConfig, classes: usize, seed: u64) -> Result<VarMap> {
+    cfg.validate().map_err(candle_core::Error::Msg)?;
     let vm = VarMap::new();
     let mut rng = StdRng::seed_from_u64(seed);
     {
