@@ -7,3 +7,4 @@ pub mod mask;
 pub mod mesh;
 pub mod object;
 pub mod pose;
+pub mod rle;

@@ -23,6 +23,9 @@ pub struct AblateArgs {
     pub checkpoints: PathBuf,
     #[arg(long, default_value = "out/ablate")]
     pub out: PathBuf,
+    /// BOP detections file (JSON with COCO RLE masks): adds the `seg=detections` rows.
+    #[arg(long)]
+    pub detections: Option<PathBuf>,
     #[arg(long)]
     pub max_images: Option<usize>,
     #[arg(long, default_value_t = 0)]
@@ -35,6 +38,15 @@ pub fn run(args: &AblateArgs) -> Result<AblationTable> {
     let mut cfg: AblateConfig = super::synth::load_config(args.config.as_deref())?;
     if args.max_images.is_some() {
         cfg.max_images = args.max_images;
+    }
+    if let Some(d) = &args.detections {
+        if !d.exists() {
+            anyhow::bail!("--detections {}: no such file", d.display());
+        }
+        cfg.detections = Some(d.clone());
+        if !cfg.seg.contains(&crate::pipeline::SegSource::Detections) {
+            cfg.seg.push(crate::pipeline::SegSource::Detections);
+        }
     }
     let ds = BopDataset::open(&args.dataset, &cfg.split)?;
     let models = ds.models()?;

@@ -7,6 +7,7 @@ use anyhow::{anyhow, Result};
 use image::Rgb;
 
 use crate::data::bop::BopDataset;
+use crate::data::detections::{write_detections, DetectionSet};
 use crate::eval::bop_results::{write_csv, BopResult};
 use crate::eval::draw::{bar_chart, box3d, outline};
 use crate::eval::runner::{evaluate_variant, summarize, EvalOptions, Record, Summary};
@@ -27,6 +28,9 @@ pub struct EvalArgs {
     /// Segmentation source.
     #[arg(long, value_enum, default_value = "gt")]
     pub seg: SegSource,
+    /// BOP detections file (JSON list with COCO RLE masks) for `--seg detections`.
+    #[arg(long)]
+    pub detections: Option<PathBuf>,
     /// Coordinate source.
     #[arg(long, value_enum, default_value = "gt")]
     pub coords: CoordSource,
@@ -122,6 +126,10 @@ pub struct EvalReport {
     pub average: crate::eval::metrics::Accuracy,
     pub failures: usize,
     pub results_csv: String,
+    /// The detections used (`net` or `detections` source), BOP detections format.
+    pub detections: Option<String>,
+    /// Box and mask AP@0.5 of the detector source.
+    pub detection_ap50: Option<crate::nets::train_seg::SegMetrics>,
     pub metrics: String,
     pub plot: String,
 }
@@ -137,8 +145,17 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         modality: args.modality,
         stages: args.stages,
     };
-    if let Some(why) = missing_sources(&v, &objects, &args.checkpoints) {
+    if let Some(why) = missing_sources(&v, &objects, &args.checkpoints, args.detections.as_deref()) {
         return Err(anyhow!("{}: {why}", v.label()));
+    }
+    if args.detections.is_some() && args.seg != SegSource::Detections {
+        return Err(anyhow!("--detections is read only with --seg detections"));
+    }
+    if let Some(p) = &args.detections {
+        pipe.use_detections(DetectionSet::load(p)?);
+    }
+    if args.seg.is_detector() {
+        pipe.detection_log = Some(Vec::new());
     }
     let opts = EvalOptions {
         max_images: args.max_images,
@@ -221,7 +238,21 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     let csv = args.out.join(format!("ipose_{ds_name}-{}.csv", args.split));
     write_csv(&csv, &results)?;
     let s = summarize(&v, &records, &models);
-    let json = serde_json::json!({ "summary": s, "instances": records });
+    // The detector's output in the BOP detections format, and its box and mask AP@0.5.
+    let (detections, detection_ap) = if args.seg.is_detector() {
+        let log = pipe.detection_log.take().unwrap_or_default();
+        let p = args.out.join("detections.json");
+        write_detections(&p, &log)?;
+        let mut scored = Pipeline::new(&models, &args.checkpoints);
+        if let Some(d) = &args.detections {
+            scored.use_detections(DetectionSet::load(d)?);
+        }
+        let ap = crate::eval::runner::detection_ap(&ds, &mut scored, args.seg, &opts)?;
+        (Some(p.display().to_string()), Some(ap))
+    } else {
+        (None, None)
+    };
+    let json = serde_json::json!({ "summary": s, "detection_ap50": detection_ap, "instances": records });
     crate::util::write_atomic(
         &args.out.join("metrics.json"),
         serde_json::to_string_pretty(&json)?.as_bytes(),
@@ -257,6 +288,8 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         average: s.average.clone(),
         failures: s.failures,
         results_csv: csv.display().to_string(),
+        detections,
+        detection_ap50: detection_ap,
         metrics: args.out.join("metrics.json").display().to_string(),
         plot: args
             .out

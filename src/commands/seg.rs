@@ -48,6 +48,12 @@ pub struct SegmentArgs {
     pub checkpoints: PathBuf,
     #[arg(long, default_value = "out/segment")]
     pub out: PathBuf,
+    /// Scene id written to `detections.json` (BOP detections format).
+    #[arg(long, default_value_t = 0)]
+    pub scene_id: u32,
+    /// Image id written to `detections.json`.
+    #[arg(long, default_value_t = 0)]
+    pub image_id: u32,
 }
 
 impl Default for TrainSegArgs {
@@ -151,7 +157,9 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     let (image, checkpoints, out) = (&args.image, &args.checkpoints, &args.out);
     let rgb: RgbImage = load_image(image)?.to_rgb8();
     let p = SegPredictor::load(checkpoints)?;
+    let t0 = std::time::Instant::now();
     let dets = p.predict(&rgb)?;
+    let secs = t0.elapsed().as_secs_f64();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     // Masks of an earlier run in this folder would mix with this run's: remove them.
     for e in std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))? {
@@ -164,6 +172,7 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     let (w, h) = rgb.dimensions();
     let mut overlay = rgb.clone();
     let mut list = Vec::new();
+    let mut records = Vec::new();
     for (i, d) in dets.iter().enumerate() {
         let c = PALETTE[i % PALETTE.len()];
         let m = Mask {
@@ -171,6 +180,14 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
             height: h,
             data: d.mask.clone(),
         };
+        records.push(crate::data::detections::DetectionRecord::new(
+            args.scene_id,
+            args.image_id,
+            p.meta.obj_ids[d.class],
+            d.score as f64,
+            &m,
+            secs,
+        ));
         let mp = out.join(format!("mask_{i:03}.png"));
         save_png_atomic(&mp, &m.to_image())?;
         for y in 0..h {
@@ -216,7 +233,12 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     }
     let ov = out.join("overlay.png");
     save_png_atomic(&ov, &overlay)?;
-    Ok(
-        serde_json::json!({ "image": image.display().to_string(), "instances": list, "overlay": ov.display().to_string() }),
-    )
+    let dp = out.join("detections.json");
+    crate::data::detections::write_detections(&dp, &records)?;
+    Ok(serde_json::json!({
+        "image": image.display().to_string(),
+        "instances": list,
+        "overlay": ov.display().to_string(),
+        "detections": dp.display().to_string(),
+    }))
 }

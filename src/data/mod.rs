@@ -4,6 +4,7 @@ pub mod appearance;
 pub mod augment;
 pub mod bop;
 pub mod builtin;
+pub mod detections;
 pub mod lmo;
 pub mod mesh;
 pub mod model_info;

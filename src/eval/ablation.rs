@@ -22,6 +22,8 @@ pub struct AblateConfig {
     pub rgb: bool,
     pub split: String,
     pub max_images: Option<usize>,
+    /// BOP detections file for the `detections` segmentation rows.
+    pub detections: Option<std::path::PathBuf>,
 }
 
 impl Default for AblateConfig {
@@ -33,6 +35,7 @@ impl Default for AblateConfig {
             rgb: true,
             split: "test".into(),
             max_images: None,
+            detections: None,
         }
     }
 }
@@ -90,8 +93,16 @@ pub fn missing_sources(
     v: &Variant,
     objects: &[&ObjectModel],
     checkpoints: &Path,
+    detections: Option<&Path>,
 ) -> Option<String> {
     let mut why = Vec::new();
+    if v.seg == SegSource::Detections {
+        match detections {
+            None => why.push("no detections file (--detections FILE)".to_string()),
+            Some(p) if !p.exists() => why.push(format!("no detections file {}", p.display())),
+            _ => {}
+        }
+    }
     if v.seg == SegSource::Net && !crate::nets::train_seg::seg_paths(checkpoints).0.exists() {
         why.push(format!(
             "no segmentation network in {} (ipose train-seg)",
@@ -165,6 +176,11 @@ pub fn ablation(
         }
     }
     let mut pipe = Pipeline::new(models, checkpoints);
+    if let Some(p) = cfg.detections.as_deref().filter(|p| p.exists()) {
+        if cfg.seg.contains(&SegSource::Detections) {
+            pipe.use_detections(crate::data::detections::DetectionSet::load(p)?);
+        }
+    }
     let mut rows = Vec::new();
     let n_total = variants.len() * n_img;
     for (vi, v) in variants.iter().enumerate() {
@@ -172,7 +188,7 @@ pub fn ablation(
             Modality::Rgbd => "ADD(-S) 10%",
             Modality::Rgb => "2D proj 5px",
         };
-        let unavailable = missing_sources(v, objects, checkpoints);
+        let unavailable = missing_sources(v, objects, checkpoints, cfg.detections.as_deref());
         if let Some(note) = unavailable {
             rows.push(AblationRow {
                 variant: v.label(),

@@ -102,7 +102,7 @@ pub fn evaluate_variant(
     for (done, &(si, im_id)) in images.iter().enumerate() {
         let scene = &ds.scenes[si];
         let frame = scene.load_frame(im_id)?;
-        let dets = pipe.detections(&frame, variant.seg)?;
+        let dets = pipe.detections(scene.scene_id, im_id, &frame, variant.seg)?;
         let mut recs = Vec::new();
         for (gi, g) in scene
             .gt
@@ -241,11 +241,12 @@ pub fn summarize(variant: &Variant, records: &[Record], models: &[ObjectModel]) 
     }
 }
 
-/// Box and mask AP@0.5 of the segmentation network on a split (object classes are the
-/// network's classes; GT instances below `min_visib` are not targets).
+/// Box and mask AP@0.5 of a detector source (`net` or `detections`) on a split, over the
+/// pipeline's objects (GT instances below `min_visib` are not targets).
 pub fn detection_ap(
     ds: &BopDataset,
     pipe: &mut Pipeline,
+    seg: crate::pipeline::SegSource,
     opts: &EvalOptions,
 ) -> Result<crate::nets::train_seg::SegMetrics> {
     let mut images = ds.images();
@@ -258,7 +259,9 @@ pub fn detection_ap(
     for &(si, im) in &images {
         let scene = &ds.scenes[si];
         let frame = scene.load_frame(im)?;
-        let dets = pipe.segment(&frame)?;
+        let dets = pipe
+            .detections(scene.scene_id, im, &frame, seg)?
+            .ok_or_else(|| anyhow::anyhow!("'{}' is not a detector source", seg.name()))?;
         let mut gts = Vec::new();
         for (gi, g) in scene
             .gt

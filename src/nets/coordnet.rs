@@ -101,6 +101,13 @@ impl Default for CoordNetConfig {
     }
 }
 
+/// Largest input size a config may ask for.
+pub const MAX_INPUT_SIZE: usize = 1024;
+/// Largest layer width a config may ask for.
+pub const MAX_WIDTH: usize = 8192;
+/// Largest parameter count a config may ask for (1 GiB of f32 weights).
+pub const MAX_PARAMS: usize = 1 << 28;
+
 impl CoordNetConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         if self.channels.len() != DEPTH {
@@ -117,6 +124,24 @@ impl CoordNetConfig {
         }
         if self.channels.iter().any(|&c| c == 0) || self.fc == 0 {
             return Err("net.channels and net.fc must be positive".into());
+        }
+        if self.input_size > MAX_INPUT_SIZE
+            || self.channels.iter().any(|&c| c > MAX_WIDTH)
+            || self.fc > MAX_WIDTH
+        {
+            return Err(format!(
+                "net.input_size ≤ {MAX_INPUT_SIZE} and net.channels, net.fc ≤ {MAX_WIDTH}"
+            ));
+        }
+        let params: u128 = self
+            .layers(4)
+            .iter()
+            .map(|l| l.in_ch as u128 * l.out_ch as u128 * (l.kernel * l.kernel) as u128)
+            .sum();
+        if params > MAX_PARAMS as u128 {
+            return Err(format!(
+                "the network would have {params} parameters (at most {MAX_PARAMS})"
+            ));
         }
         Ok(())
     }

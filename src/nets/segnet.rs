@@ -18,6 +18,12 @@ use super::roi::{nms, roi_align, RoiBox};
 
 /// Output stride of the backbone.
 pub const STRIDE: usize = 8;
+/// Largest input side a config may ask for.
+pub const MAX_INPUT_SIDE: usize = 4096;
+/// Largest layer width a config may ask for.
+pub const MAX_WIDTH: usize = 4096;
+/// Largest RoIAlign output size a config may ask for.
+pub const MAX_ROI_SIZE: usize = 64;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -55,6 +61,16 @@ impl SegNetConfig {
         {
             return Err(format!(
                 "seg net input size must be a positive multiple of {STRIDE}"
+            ));
+        }
+        if self.input_width > MAX_INPUT_SIDE
+            || self.input_height > MAX_INPUT_SIDE
+            || self.channels.iter().any(|&c| c > MAX_WIDTH)
+            || self.roi_size == 0
+            || self.roi_size > MAX_ROI_SIZE
+        {
+            return Err(format!(
+                "seg net: input sides ≤ {MAX_INPUT_SIDE}, channels ≤ {MAX_WIDTH}, 1 ≤ roi_size ≤ {MAX_ROI_SIZE}"
             ));
         }
         if self.mask_size != 2 * self.roi_size {

@@ -2,7 +2,8 @@
 //! (stage 3), each stage with pluggable sources for the ablation.
 //!
 //! * Segmentation: `gt` (the visible mask), `box` (the GT box as a mask: no clutter removal),
-//!   `net` (the instance segmentation network).
+//!   `net` (the instance segmentation network), `detections` (a BOP detections file made by
+//!   another tool, see [`crate::data::detections`]).
 //! * Coordinates: `gt` (rendered from the GT pose), `net` (the coordinate network).
 //! * Pose: RGB (PnP + pre-emptive RANSAC) or RGB-D (Kabsch + scoring, `+icp`, `+refine`).
 
@@ -18,6 +19,7 @@ use crate::base::mask::Mask;
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::Frame;
+use crate::data::detections::{DetectionRecord, DetectionSet};
 use crate::geometry::rgb_pose::{estimate_rgb_pose, RgbPoseParams};
 use crate::geometry::rgbd_pose::{
     estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams, RgbdStages,
@@ -35,6 +37,8 @@ pub enum SegSource {
     Gt,
     Box,
     Net,
+    /// Masks from a BOP detections file ([`Pipeline::use_detections`]).
+    Detections,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
@@ -85,6 +89,7 @@ impl SegSource {
             "gt" => Some(Self::Gt),
             "box" => Some(Self::Box),
             "net" => Some(Self::Net),
+            "detections" => Some(Self::Detections),
             _ => None,
         }
     }
@@ -93,7 +98,12 @@ impl SegSource {
             Self::Gt => "gt",
             Self::Box => "box",
             Self::Net => "net",
+            Self::Detections => "detections",
         }
+    }
+    /// Whether the masks come from a detector (assigned to GT instances by mask IoU).
+    pub fn is_detector(self) -> bool {
+        matches!(self, Self::Net | Self::Detections)
     }
 }
 
@@ -154,6 +164,9 @@ pub struct Pipeline<'a> {
     rgbd_models: HashMap<u32, RgbdModel<'a>>,
     predictors: HashMap<(u32, Modality), CoordPredictor>,
     segnet: Option<SegPredictor>,
+    external: Option<DetectionSet>,
+    /// When set, every frame's detections (net or file) are recorded here in the BOP format.
+    pub detection_log: Option<Vec<DetectionRecord>>,
     pub checkpoints: PathBuf,
     renderer: Renderer,
     pub rgb_params: RgbPoseParams,
@@ -167,6 +180,8 @@ impl<'a> Pipeline<'a> {
             rgbd_models: HashMap::new(),
             predictors: HashMap::new(),
             segnet: None,
+            external: None,
+            detection_log: None,
             checkpoints: checkpoints.to_path_buf(),
             renderer: Renderer::new(),
             rgb_params: RgbPoseParams::default(),
@@ -190,6 +205,11 @@ impl<'a> Pipeline<'a> {
             self.predictors.insert(key, p);
         }
         Ok(&self.predictors[&key])
+    }
+
+    /// The detections file the `detections` segmentation source reads.
+    pub fn use_detections(&mut self, set: DetectionSet) {
+        self.external = Some(set);
     }
 
     /// Runs the segmentation network (loaded from the checkpoints folder on first use) on a
@@ -398,17 +418,62 @@ impl<'a> Pipeline<'a> {
 pub const MATCH_IOU: f64 = 0.5;
 
 impl Pipeline<'_> {
-    /// Stage 1 for a frame: the segmentation network's detections when `seg` is `net`
-    /// (the other sources need none).
+    /// Stage 1 for image `im_id` of scene `scene_id`: the detections of the network (`net`)
+    /// or of the detections file (`detections`; an image it does not list has none), with
+    /// their object ids; the other sources need none. Recorded in [`Self::detection_log`]
+    /// when that is set.
     pub fn detections(
         &mut self,
+        scene_id: u32,
+        im_id: u32,
         frame: &Frame,
         seg: SegSource,
     ) -> Result<Option<Vec<(u32, Instance)>>> {
-        match seg {
-            SegSource::Net => self.segment(frame).map(Some),
-            SegSource::Gt | SegSource::Box => Ok(None),
+        let t0 = std::time::Instant::now();
+        let dets = match seg {
+            SegSource::Net => self.segment(frame)?,
+            SegSource::Detections => {
+                let set = self.external.as_ref().ok_or_else(|| {
+                    anyhow!("segmentation source 'detections' needs a detections file (--detections FILE)")
+                })?;
+                set.image(scene_id, im_id, frame.k.width, frame.k.height)?
+                    .into_iter()
+                    .map(|d| {
+                        let n = d.mask.count();
+                        (
+                            d.obj_id,
+                            Instance {
+                                class: 0,
+                                score: d.score as f32,
+                                bbox: d.bbox,
+                                mask: d.mask.data,
+                                mask_pixels: n,
+                            },
+                        )
+                    })
+                    .collect()
+            }
+            SegSource::Gt | SegSource::Box => return Ok(None),
+        };
+        let secs = t0.elapsed().as_secs_f64();
+        if let Some(log) = &mut self.detection_log {
+            for (id, d) in &dets {
+                let m = Mask {
+                    width: frame.k.width,
+                    height: frame.k.height,
+                    data: d.mask.clone(),
+                };
+                log.push(DetectionRecord::new(
+                    scene_id,
+                    im_id,
+                    *id,
+                    d.score as f64,
+                    &m,
+                    secs,
+                ));
+            }
         }
+        Ok(Some(dets))
     }
 }
 
@@ -423,8 +488,13 @@ pub fn instance_mask(
     bbox_visib: [i64; 4],
 ) -> Result<Option<Mask>> {
     match (seg, detections) {
-        (SegSource::Net, Some(d)) => Ok(match_detection(d, obj_id, visib, MATCH_IOU).map(|m| m.0)),
-        (SegSource::Net, None) => bail!("segmentation source 'net' needs the frame's detections"),
+        (s, Some(d)) if s.is_detector() => {
+            Ok(match_detection(d, obj_id, visib, MATCH_IOU).map(|m| m.0))
+        }
+        (s, None) if s.is_detector() => bail!(
+            "segmentation source '{}' needs the frame's detections",
+            s.name()
+        ),
         _ => source_mask(seg, visib, bbox_visib).map(Some),
     }
 }
@@ -446,8 +516,9 @@ pub fn source_mask(seg: SegSource, visib: &Mask, bbox_visib: [i64; 4]) -> Result
             }
             Ok(m)
         }
-        SegSource::Net => bail!(
-            "segmentation source 'net' takes its masks from Pipeline::segment, not from the GT"
+        SegSource::Net | SegSource::Detections => bail!(
+            "segmentation source '{}' takes its masks from Pipeline::detections, not from the GT",
+            seg.name()
         ),
     }
 }
