@@ -1,5 +1,6 @@
 //! Fuzzing the readers: valid PLY (ASCII and binary), OBJ, BOP JSON (`scene_camera`,
-//! `scene_gt`, `scene_gt_info`, `models_info`), PNG (colour, depth, mask) and checkpoint files
+//! `scene_gt`, `scene_gt_info`, `models_info`, detections with COCO RLE masks), PNG (colour,
+//! depth, mask) and checkpoint files
 //! (weights, optimiser state, sidecar, manifest) are mutated at random (truncated, bytes
 //! flipped, spans overwritten, inserted, deleted or repeated, numbers replaced by extreme
 //! ones) and read back. Every reader must return an error or a valid value: no panic, no
@@ -18,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use ipose::data::bop::BopScene;
 use ipose::data::builtin::builtin_models;
+use ipose::data::detections::{write_detections, DetectionRecord, DetectionSet};
 use ipose::data::mesh::load_obj;
 use ipose::data::model_info::parse_models_info;
 use ipose::data::ply::parse_ply;
@@ -359,6 +361,27 @@ fn run_harness(n: u64) -> Tally {
     let scene = ds.join("train/000000");
     let s = BopScene::load(&scene).unwrap();
     let im = s.image_ids()[0];
+    // A BOP detections file (COCO RLE masks) of that scene.
+    let recs: Vec<DetectionRecord> = (0..s.gt[&im].len())
+        .map(|g| {
+            let m = s.load_mask(im, g, true).unwrap();
+            DetectionRecord::new(0, im, s.gt[&im][g].obj_id, 0.5, &m, 0.1)
+        })
+        .collect();
+    let dets = dir.join("detections.json");
+    write_detections(&dets, &recs).unwrap();
+    let orig = std::fs::read(&dets).unwrap();
+    for i in 0..n {
+        let m = mutate(&orig, &mut rng_for("detections", i));
+        std::fs::write(&dets, &m).unwrap();
+        t.case("detections.json", i, || {
+            let set = DetectionSet::load(&dets).map_err(|e| e.to_string())?;
+            for &(sid, iid) in set.by_image.keys() {
+                set.image(sid, iid, 640, 480).map_err(|e| e.to_string())?;
+            }
+            Ok(())
+        });
+    }
     let files = [
         "scene_camera.json".to_string(),
         "scene_gt.json".into(),
