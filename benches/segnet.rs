@@ -1,5 +1,7 @@
 //! Segmentation network speed: inference ms per 640×480 image (network at 256×192, masks pasted
-//! at full size) and training images/s. Run with `cargo bench --bench segnet`.
+//! at full size), training images/s, and the image stream's images/s on one thread (LM-O
+//! models, photo backgrounds when `../shared/backgrounds` exists). Run with
+//! `cargo bench --bench segnet`.
 
 mod common;
 
@@ -71,5 +73,30 @@ fn main() {
     println!(
         "segnet inference (10 detections, masks at 640×480): median {:.1} ms per image",
         median(&t)
+    );
+    let models = ipose::data::lmo::models().unwrap();
+    let bg_dir = ipose::util::shared_dir().join("backgrounds");
+    let photos = bg_dir.exists();
+    let bg = ipose::data::synth::Backgrounds::load(photos.then_some(bg_dir.as_path())).unwrap();
+    let gen = ipose::nets::stream::SegGenerator::new(ipose::nets::stream::SegGeneratorSpec {
+        cfg: Default::default(),
+        width: w,
+        height: h,
+        k: ipose::base::camera::Intrinsics::linemod(),
+        models: &models,
+        distractors: ipose::data::builtin::builtin_models(),
+        backgrounds: bg,
+        seed: 0,
+    })
+    .unwrap();
+    let mut i = 0;
+    let t = time_ms(1, 40, || {
+        gen.sample(i).unwrap();
+        i += 1;
+    });
+    println!(
+        "segmentation stream {w}×{h} (LM-O, {}): {:.1} images/s on one thread",
+        if photos { "photo backgrounds" } else { "procedural backgrounds" },
+        1e3 / median(&t)
     );
 }

@@ -200,6 +200,26 @@ fn eval_with_a_detections_file_gives_the_results_of_its_masks() {
         written.by_image.values().map(|v| v.len()).sum::<usize>(),
         read.by_image.values().map(|v| v.len()).sum::<usize>()
     );
+    // ablate --detections adds seg=detections rows, equal to the seg=gt rows here.
+    std::fs::write(
+        root.join("ablate.toml"),
+        "seg = [\"gt\"]\ncoords = [\"gt\"]\nrgbd_stages = [\"ransac\"]\nrgb = false\n",
+    )
+    .unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_ipose"))
+        .args(["ablate", "--dataset", root.to_str().unwrap()])
+        .args(["--config", root.join("ablate.toml").to_str().unwrap()])
+        .args(["--detections", p.to_str().unwrap()])
+        .args(["--out", root.join("ablate").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(root.join("ablate/ablation.json")).unwrap()).unwrap();
+    let rows = t["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    assert!(rows[1]["variant"].as_str().unwrap().contains("seg=detections"));
+    assert_eq!(rows[0]["values"], rows[1]["values"]);
     // Asking for the source without a file is an error, not a table of zeros.
     let o = Command::new(env!("CARGO_BIN_EXE_ipose"))
         .args(["eval", "--dataset", root.to_str().unwrap(), "--seg", "detections"])

@@ -3,7 +3,7 @@
 
 use candle_core::{DType, Device, Module, Tensor, Var};
 use ipose::nets::coordnet::{build, init_varmap, masked_huber, CoordNetConfig};
-use ipose::nets::ops::{bias_act, conv2d, conv_transpose2d};
+use ipose::nets::ops::{bias_act, conv2d, conv_transpose2d, group_norm};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -84,6 +84,35 @@ fn conv_transpose2d_matches_candle() {
             &w,
             |x, w| conv_transpose2d(x, w, s, p).unwrap(),
             |x, w| x.conv_transpose2d(w, p, 0, s, 1).unwrap(),
+        );
+    }
+}
+
+#[test]
+fn group_norm_matches_candle_ops() {
+    // gamma and beta: the "weight" is [2, C] (scale row, shift row).
+    for (shape, groups) in [([2, 8, 5, 4], 4), ([3, 6, 3, 3], 2), ([1, 4, 6, 2], 4)] {
+        let c = shape[1];
+        let reference = move |x: &Tensor, gb: &Tensor| {
+            let (n, _, h, w) = x.dims4().unwrap();
+            let xg = x.reshape((n, groups, (c / groups) * h * w)).unwrap();
+            let mean = xg.mean_keepdim(2).unwrap();
+            let xc = xg.broadcast_sub(&mean).unwrap();
+            let var = xc.sqr().unwrap().mean_keepdim(2).unwrap();
+            let xn = xc
+                .broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
+                .unwrap()
+                .reshape((n, c, h, w))
+                .unwrap();
+            let gamma = gb.get(0).unwrap().reshape((1, c, 1, 1)).unwrap();
+            let beta = gb.get(1).unwrap().reshape((1, c, 1, 1)).unwrap();
+            xn.broadcast_mul(&gamma).unwrap().broadcast_add(&beta).unwrap()
+        };
+        compare(
+            &shape,
+            &[2, c],
+            |x, gb| group_norm(x, &gb.get(0).unwrap(), &gb.get(1).unwrap(), groups, 1e-5).unwrap(),
+            reference,
         );
     }
 }

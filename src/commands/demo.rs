@@ -145,6 +145,7 @@ pub fn run(args: &DemoArgs) -> Result<String> {
     ));
     let sr = super::seg::train(&super::seg::TrainSegArgs {
         dataset: Some(data.clone()),
+        backgrounds: args.backgrounds.clone(),
         steps: Some(args.seg_steps),
         seed: args.seed,
         checkpoints: ck.clone(),

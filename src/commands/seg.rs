@@ -29,6 +29,25 @@ pub struct TrainSegArgs {
     pub config: Option<PathBuf>,
     #[arg(long)]
     pub steps: Option<u64>,
+    /// Stop after this many minutes (the step count then follows the machine's speed).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Folder of background photos for the training stream; default: procedural textures.
+    #[arg(long)]
+    pub backgrounds: Option<PathBuf>,
+    /// Another BOP dataset (e.g. `../shared/lmo_val`) whose images are a held-out validation
+    /// set: box and mask AP@0.5 and the recall of ≥50%-visible instances.
+    #[arg(long)]
+    pub val_dataset: Option<PathBuf>,
+    /// Split of `--val-dataset`.
+    #[arg(long, default_value = "test")]
+    pub val_split: String,
+    /// Images of `--val-dataset` used.
+    #[arg(long, default_value_t = 40)]
+    pub val_images: usize,
+    /// Train without the image stream (dataset images and fixed composites only).
+    #[arg(long)]
+    pub no_stream: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(long)]
@@ -65,6 +84,12 @@ impl Default for TrainSegArgs {
             split: "train".into(),
             config: None,
             steps: None,
+            minutes: None,
+            backgrounds: None,
+            val_dataset: None,
+            val_split: "test".into(),
+            val_images: 40,
+            no_stream: false,
             seed: 0,
             resume: false,
             checkpoints: PathBuf::from("checkpoints"),
@@ -79,8 +104,12 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     if let Some(s) = args.steps {
         cfg.train.steps = s;
     }
+    if args.no_stream {
+        cfg.stream.enabled = false;
+    }
     cfg.net.validate().map_err(|e| anyhow!("config: {e}"))?;
     cfg.train.validate().map_err(|e| anyhow!("config: {e}"))?;
+    cfg.stream.validate().map_err(|e| anyhow!("config: {e}"))?;
     let targs = super::train::TrainArgs {
         dataset: args.dataset.clone(),
         models: args.models.clone(),
@@ -108,6 +137,32 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     let names: Vec<String> = chosen.iter().map(|m| m.name.clone()).collect();
     let (pool, val) = prepare(&ds, &ids, &cfg, args.seed)?;
     let mut tr = SegTrainer::new(cfg.clone(), ids, names.clone(), pool, val, args.seed)?;
+    if cfg.stream.enabled {
+        let targets: Vec<crate::base::object::ObjectModel> =
+            chosen.iter().map(|m| (*m).clone()).collect();
+        // Distractors: the built-in shapes that are not among the targets.
+        let distractors = crate::data::builtin::builtin_models()
+            .into_iter()
+            .filter(|b| !names.contains(&b.name))
+            .collect();
+        let s0 = &ds.scenes[0];
+        let k = s0.load_frame(s0.image_ids()[0])?.k;
+        let gen = crate::nets::stream::SegGenerator::new(crate::nets::stream::SegGeneratorSpec {
+            cfg: cfg.stream.clone(),
+            width: cfg.net.input_width,
+            height: cfg.net.input_height,
+            k,
+            models: &targets,
+            distractors,
+            backgrounds: crate::data::synth::Backgrounds::load(args.backgrounds.as_deref())?,
+            seed: args.seed,
+        })?;
+        tr = tr.with_stream(gen);
+    }
+    if let Some(vd) = &args.val_dataset {
+        let vds = BopDataset::open(vd, &args.val_split)?;
+        tr.ood = crate::nets::train_seg::val_images(&vds, &chosen, args.val_images)?;
+    }
     if args.resume {
         if !seg_paths(&args.checkpoints).0.exists() {
             bail!(
@@ -120,9 +175,15 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     let total = cfg.train.steps;
     let pb = super::synth::progress_bar(total as usize, "train-seg", args.quiet);
     pb.set_position(tr.meta.step);
-    let report = crate::nets::seg_run::run(&mut tr, total, &args.checkpoints, &mut |p| {
+    let report = crate::nets::seg_run::run(&mut tr, total, args.minutes, &args.checkpoints, &mut |p| {
+        let fmt = |m: &crate::nets::train_seg::SegMetrics| {
+            format!(
+                "box AP50 {:.2} mask AP50 {:.2} recall {:.2}",
+                m.mean_box_ap50, m.mean_mask_ap50, m.recall50_visible
+            )
+        };
         pb.set_message(format!(
-            "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {:.0} ms/step{}",
+            "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {:.0} ms/step{}{}",
             p.loss.0,
             p.loss.1,
             p.loss.2,
@@ -130,10 +191,11 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             p.ms_per_step,
             p.validation
                 .as_ref()
-                .map(|m| format!(
-                    " box AP50 {:.2} mask AP50 {:.2}",
-                    m.mean_box_ap50, m.mean_mask_ap50
-                ))
+                .map(|m| format!(" | {}", fmt(m)))
+                .unwrap_or_default(),
+            p.validation_ood
+                .as_ref()
+                .map(|m| format!(" | ood {}", fmt(m)))
                 .unwrap_or_default()
         ));
         pb.set_position(p.step);

@@ -263,6 +263,7 @@ pub fn detection_ap(
             .detections(scene.scene_id, im, &frame, seg)?
             .ok_or_else(|| anyhow::anyhow!("'{}' is not a detector source", seg.name()))?;
         let mut gts = Vec::new();
+        let mut visib = Vec::new();
         for (gi, g) in scene
             .gt
             .get(&im)
@@ -277,6 +278,7 @@ pub fn detection_ap(
             };
             if vis >= opts.min_visib {
                 gts.push((c, scene.load_mask(im, gi, true)?));
+                visib.push(vis);
             }
         }
         preds.push(
@@ -292,6 +294,7 @@ pub fn detection_ap(
         vals.push(crate::nets::train_seg::SegVal {
             rgb: image::RgbImage::new(0, 0),
             gts,
+            visib,
         });
     }
     Ok(crate::nets::train_seg::ap50(&preds, &vals, ids.len()))

@@ -17,8 +17,10 @@ pub struct SegProgress {
     /// Total, heatmap, box and mask losses of the last step.
     pub loss: (f64, f64, f64, f64),
     pub ms_per_step: f64,
-    /// The last held-out box and mask AP@0.5.
+    /// The last held-out box and mask AP@0.5 (the dataset's held-out images).
     pub validation: Option<SegMetrics>,
+    /// The same on another dataset's images (`--val-dataset`).
+    pub validation_ood: Option<SegMetrics>,
 }
 
 /// The result of a run.
@@ -28,16 +30,19 @@ pub struct SegTrainReport {
     pub steps: u64,
     pub final_loss: f64,
     pub validation: Option<SegMetrics>,
+    pub validation_ood: Option<SegMetrics>,
     pub train_seconds: f64,
     pub images_per_second: f64,
     pub checkpoint: String,
 }
 
-/// Trains `tr` up to step `total`, validating every `val_every` steps and at the end, saving
-/// every `save_every` steps and at the end (into `checkpoints`).
+/// Trains `tr` up to step `total` (or until `minutes` have passed), validating every
+/// `val_every` steps and at the end, saving every `save_every` steps and at the end (into
+/// `checkpoints`).
 pub fn run(
     tr: &mut SegTrainer,
     total: u64,
+    minutes: Option<f64>,
     checkpoints: &Path,
     on_progress: &mut dyn FnMut(&SegProgress),
 ) -> Result<SegTrainReport> {
@@ -53,14 +58,27 @@ pub fn run(
         loss: (f64::NAN, f64::NAN, f64::NAN, f64::NAN),
         ms_per_step: 0.0,
         validation: None,
+        validation_ood: None,
     };
+    let out_of_time = |t0: &Instant| minutes.is_some_and(|m| t0.elapsed().as_secs_f64() >= m * 60.0);
     while tr.meta.step < total {
         let ts = Instant::now();
         p.loss = tr.step()?;
         p.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
         p.step = s;
-        let m = if s % val_every == 0 || s == total {
+        let last = s == total || out_of_time(&t0);
+        let m = if s % val_every == 0 || last {
+            let o = tr.validate_ood()?;
+            if let Some(o) = &o {
+                tr.meta.history_ood.push((
+                    s,
+                    o.mean_box_ap50,
+                    o.mean_mask_ap50,
+                    o.recall50_visible,
+                ));
+                p.validation_ood = Some(o.clone());
+            }
             tr.validate()?
         } else {
             None
@@ -75,8 +93,11 @@ pub fn run(
             m.as_ref().map(|m| m.mean_mask_ap50),
         ));
         on_progress(&p);
-        if s % save_every == 0 || s == total {
+        if s % save_every == 0 || last {
             tr.save(checkpoints)?;
+        }
+        if last {
+            break;
         }
     }
     if tr.meta.step == start {
@@ -88,6 +109,7 @@ pub fn run(
         steps: tr.meta.step,
         final_loss: p.loss.0,
         validation: p.validation,
+        validation_ood: p.validation_ood,
         train_seconds: secs,
         images_per_second: (tr.meta.step - start) as f64 * bs as f64 / secs.max(1e-9),
         checkpoint: seg_paths(checkpoints).0.display().to_string(),

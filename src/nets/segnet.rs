@@ -28,11 +28,19 @@ pub const MAX_ROI_SIZE: usize = 64;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SegNetConfig {
-    /// Network input size (images are resized to it; a multiple of 8).
+    /// Network input size (images are resized to it; a multiple of 16).
     pub input_width: usize,
     pub input_height: usize,
-    /// Widths of the 3 stride-2 convolutions and the context convolution.
+    /// Widths of the 4 stride-2 stages (strides 2, 4, 8, 16). The stride-16 stage is brought
+    /// back to stride 8 and added to the stride-8 features (two scales); the heads and the
+    /// mask head work on the fused stride-8 features (`channels[2]` wide).
     pub channels: Vec<usize>,
+    /// Residual blocks (two 3×3 convolutions with group normalisation) after the stride-2
+    /// convolution of stages 3 and 4 (strides 8 and 16: where the receptive field grows
+    /// cheaply; at stride 4 they cost 45% of a step).
+    pub res_blocks: usize,
+    /// Groups of the group normalisation (each width must divide by it).
+    pub norm_groups: usize,
     pub roi_size: usize,
     pub mask_size: usize,
 }
@@ -42,25 +50,30 @@ impl Default for SegNetConfig {
         Self {
             input_width: 256,
             input_height: 192,
-            channels: vec![16, 32, 64, 64],
+            channels: vec![16, 32, 64, 128],
+            res_blocks: 1,
+            norm_groups: 8,
             roi_size: 14,
             mask_size: 28,
         }
     }
 }
 
+/// Stride of the deepest stage; input sizes must be multiples of it.
+pub const DEEP_STRIDE: usize = 16;
+
 impl SegNetConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         if self.channels.len() != 4 || self.channels.iter().any(|&c| c == 0) {
             return Err("seg net.channels needs 4 positive widths".into());
         }
-        if self.input_width % STRIDE != 0
-            || self.input_height % STRIDE != 0
+        if self.input_width % DEEP_STRIDE != 0
+            || self.input_height % DEEP_STRIDE != 0
             || self.input_width == 0
             || self.input_height == 0
         {
             return Err(format!(
-                "seg net input size must be a positive multiple of {STRIDE}"
+                "seg net input size must be a positive multiple of {DEEP_STRIDE}"
             ));
         }
         if self.input_width > MAX_INPUT_SIDE
@@ -68,10 +81,20 @@ impl SegNetConfig {
             || self.channels.iter().any(|&c| c > MAX_WIDTH)
             || self.roi_size == 0
             || self.roi_size > MAX_ROI_SIZE
+            || self.res_blocks > MAX_RES_BLOCKS
         {
             return Err(format!(
-                "seg net: input sides ≤ {MAX_INPUT_SIDE}, channels ≤ {MAX_WIDTH}, 1 ≤ roi_size ≤ {MAX_ROI_SIZE}"
+                "seg net: input sides ≤ {MAX_INPUT_SIDE}, channels ≤ {MAX_WIDTH}, 1 ≤ roi_size ≤ {MAX_ROI_SIZE}, res_blocks ≤ {MAX_RES_BLOCKS}"
             ));
+        }
+        if self.norm_groups == 0 || self.channels[2..].iter().any(|c| c % self.norm_groups != 0) {
+            return Err(format!(
+                "seg net.norm_groups = {}: channels[2] and channels[3] must divide by it",
+                self.norm_groups
+            ));
+        }
+        if self.channels[2] < 2 {
+            return Err("seg net.channels[2] must be at least 2".into());
         }
         if self.mask_size != 2 * self.roi_size {
             return Err("mask_size must be twice roi_size".into());
@@ -82,9 +105,15 @@ impl SegNetConfig {
         (self.input_width / STRIDE, self.input_height / STRIDE)
     }
 
+    /// Width of the fused stride-8 features (heads and mask head).
+    pub fn feat_channels(&self) -> usize {
+        self.channels[2]
+    }
+
     /// (name, shape, fan_in) of all parameters.
     pub fn param_specs(&self, classes: usize) -> Vec<(String, Vec<usize>, usize)> {
         let c = &self.channels;
+        let f = c[2];
         let mut v = Vec::new();
         let mut conv = |name: &str, o: usize, i: usize, k: usize| {
             v.push((format!("{name}.weight"), vec![o, i, k, k], i * k * k));
@@ -93,23 +122,48 @@ impl SegNetConfig {
         conv("enc1", c[0], 3, 3);
         conv("enc2", c[1], c[0], 3);
         conv("enc3", c[2], c[1], 3);
-        conv("ctx", c[3], c[2], 3);
-        conv("head", c[3], c[3], 3);
-        conv("heat", classes, c[3], 1);
-        conv("size", 2, c[3], 1);
-        conv("offset", 2, c[3], 1);
-        conv("mask1", c[3], c[3], 3);
-        v.push(("mask2.weight".into(), vec![c[3], c[3] / 2, 4, 4], c[3] * 4));
-        v.push(("mask2.bias".into(), vec![c[3] / 2], c[3] * 4));
-        v.push((
-            "mask3.weight".into(),
-            vec![classes, c[3] / 2, 1, 1],
-            c[3] / 2,
-        ));
-        v.push(("mask3.bias".into(), vec![classes], c[3] / 2));
+        conv("enc4", c[3], c[2], 3);
+        for (stage, w) in [(3, c[2]), (4, c[3])] {
+            for b in 0..self.res_blocks {
+                conv(&format!("res{stage}_{b}.a"), w, w, 3);
+                conv(&format!("res{stage}_{b}.b"), w, w, 3);
+            }
+        }
+        conv("fuse", f, f, 3);
+        conv("head", f, f, 3);
+        conv("heat", classes, f, 1);
+        conv("size", 2, f, 1);
+        conv("offset", 2, f, 1);
+        conv("mask1", f, f, 3);
+        conv("mask1b", f, f, 3);
+        // Transposed convolutions: weights [in, out, k, k].
+        v.push(("up4.weight".into(), vec![c[3], f, 2, 2], c[3] * 4));
+        v.push(("up4.bias".into(), vec![f], c[3] * 4));
+        v.push(("mask2.weight".into(), vec![f, f / 2, 4, 4], f * 4));
+        v.push(("mask2.bias".into(), vec![f / 2], f * 4));
+        v.push(("mask3.weight".into(), vec![classes, f / 2, 1, 1], f / 2));
+        v.push(("mask3.bias".into(), vec![classes], f / 2));
+        // Group-norm scales and shifts (the second of each block starts at 0: the block
+        // starts as the identity).
+        for (stage, w) in [(3, c[2]), (4, c[3])] {
+            for b in 0..self.res_blocks {
+                for n in ["a", "b"] {
+                    v.push((format!("res{stage}_{b}.gn_{n}.gamma"), vec![w], 0));
+                    v.push((format!("res{stage}_{b}.gn_{n}.beta"), vec![w], 0));
+                }
+            }
+        }
         v
     }
 }
+
+/// First stage with residual blocks.
+const RES_FIRST_STAGE: usize = 3;
+/// Most residual blocks per stage a config may ask for.
+pub const MAX_RES_BLOCKS: usize = 8;
+
+/// Variance floor of the group normalisation.
+const GN_EPS: f64 = 1e-5;
 
 /// Prior probability of an object centre (initial heatmap bias, as in CenterNet/RetinaNet).
 const HEAT_PRIOR: f64 = 0.01;
@@ -124,7 +178,11 @@ pub fn init_varmap(cfg: &SegNetConfig, classes: usize, seed: u64) -> Result<VarM
             let n: usize = shape.iter().product();
             let vals: Vec<f32> = if name == "heat.bias" {
                 vec![(-((1.0 - HEAT_PRIOR) / HEAT_PRIOR).ln()) as f32; n]
-            } else if name.ends_with(".bias") {
+            } else if name.ends_with(".gn_b.gamma") {
+                vec![0.0; n]
+            } else if name.ends_with(".gamma") {
+                vec![1.0; n]
+            } else if name.ends_with(".bias") || name.ends_with(".beta") {
                 vec![0.0; n]
             } else {
                 let b = (6.0 / fan.max(1) as f64).sqrt() as f32;
@@ -148,6 +206,8 @@ pub struct SegNet {
     pub cfg: SegNetConfig,
     pub classes: usize,
     l: std::collections::HashMap<String, Layer>,
+    /// Group-norm (gamma, beta) by name.
+    gn: std::collections::HashMap<String, (Tensor, Tensor)>,
 }
 
 /// Backbone features and dense head outputs for a batch.
@@ -166,8 +226,18 @@ impl SegNet {
     pub fn new(cfg: &SegNetConfig, classes: usize, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::Msg)?;
         let mut l = std::collections::HashMap::new();
+        let mut gn = std::collections::HashMap::new();
         let specs = cfg.param_specs(classes);
         for (name, shape, _) in &specs {
+            if let Some(base) = name.strip_suffix(".gamma") {
+                gn.insert(
+                    base.to_string(),
+                    (
+                        vb.get(shape.as_slice(), name)?,
+                        vb.get(shape.as_slice(), &format!("{base}.beta"))?,
+                    ),
+                );
+            }
             if let Some(base) = name.strip_suffix(".weight") {
                 let bshape = &specs
                     .iter()
@@ -187,7 +257,35 @@ impl SegNet {
             cfg: cfg.clone(),
             classes,
             l,
+            gn,
         })
+    }
+
+    /// Group normalisation of `[N, C, H, W]` over groups of `norm_groups` channels, then the
+    /// per-channel scale and shift `name.gamma`, `name.beta`.
+    fn group_norm(&self, x: &Tensor, name: &str) -> Result<Tensor> {
+        let (gamma, beta) = &self.gn[name];
+        ops::group_norm(x, gamma, beta, self.cfg.norm_groups, GN_EPS)
+    }
+
+    /// `relu(x + gn_b(conv_b(relu(gn_a(conv_a(x))))))`.
+    fn res_block(&self, x: &Tensor, name: &str) -> Result<Tensor> {
+        let a = self.conv(x, &format!("{name}.a"), 1, false)?;
+        let a = self.group_norm(&a, &format!("{name}.gn_a"))?.relu()?;
+        let b = self.conv(&a, &format!("{name}.b"), 1, false)?;
+        let b = self.group_norm(&b, &format!("{name}.gn_b"))?;
+        (x + b)?.relu()
+    }
+
+    fn stage(&self, x: &Tensor, stage: usize) -> Result<Tensor> {
+        let mut h = self.conv(x, &format!("enc{stage}"), 2, true)?;
+        if stage < RES_FIRST_STAGE {
+            return Ok(h);
+        }
+        for b in 0..self.cfg.res_blocks {
+            h = self.res_block(&h, &format!("res{stage}_{b}"))?;
+        }
+        Ok(h)
     }
 
     fn conv(&self, x: &Tensor, name: &str, stride: usize, relu: bool) -> Result<Tensor> {
@@ -198,9 +296,13 @@ impl SegNet {
 
     pub fn dense(&self, x: &Tensor) -> Result<SegOutputs> {
         let h = self.conv(x, "enc1", 2, true)?;
-        let h = self.conv(&h, "enc2", 2, true)?;
-        let h = self.conv(&h, "enc3", 2, true)?;
-        let f = self.conv(&h, "ctx", 1, true)?;
+        let h = self.stage(&h, 2)?;
+        let c3 = self.stage(&h, 3)?;
+        let c4 = self.stage(&c3, 4)?;
+        // Two scales: the stride-16 features brought back to stride 8 and added.
+        let ly = &self.l["up4"];
+        let up = ops::bias_act(&ops::conv_transpose2d(&c4, &ly.w, 2, 0)?, &ly.b, true)?;
+        let f = self.conv(&(c3 + up)?, "fuse", 1, true)?;
         let hd = self.conv(&f, "head", 1, true)?;
         Ok(SegOutputs {
             heat: self.conv(&hd, "heat", 1, false)?,
@@ -215,6 +317,7 @@ impl SegNet {
         let f = features.get(n)?;
         let r = roi_align(&f, boxes, self.cfg.roi_size)?;
         let m = self.conv(&r, "mask1", 1, true)?;
+        let m = self.conv(&m, "mask1b", 1, true)?;
         let ly = &self.l["mask2"];
         let m = ops::bias_act(&ops::conv_transpose2d(&m, &ly.w, 2, 1)?, &ly.b, true)?;
         self.conv(&m, "mask3", 1, false)
@@ -227,6 +330,31 @@ pub fn build(cfg: &SegNetConfig, classes: usize, vm: &VarMap) -> Result<SegNet> 
         classes,
         VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu),
     )
+}
+
+/// Image normalisation of the network input: `(v / 255 − MEAN) / STD` per channel.
+pub const INPUT_MEAN: f32 = 0.5;
+pub const INPUT_STD: f32 = 0.25;
+
+/// An image already at network size as a normalised `[3, H, W]` input.
+pub fn normalise_image(rgb: &image::RgbImage) -> Vec<f32> {
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    let plane = w * h;
+    let mut out = vec![0f32; 3 * plane];
+    for (i, p) in rgb.pixels().enumerate() {
+        for c in 0..3 {
+            out[c * plane + i] = (p.0[c] as f32 / 255.0 - INPUT_MEAN) / INPUT_STD;
+        }
+    }
+    out
+}
+
+/// A training image at network resolution with its instances.
+#[derive(Debug, Clone)]
+pub struct SegSample {
+    /// `[3, H, W]` normalised.
+    pub input: Vec<f32>,
+    pub targets: Vec<SegTarget>,
 }
 
 /// A ground-truth instance at network input resolution.

@@ -3,6 +3,7 @@
 //! held-out images, atomic checkpoints and exact resume.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use candle_core::{Device, Tensor};
@@ -12,6 +13,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamParams};
+pub use super::segnet::SegSample;
 use super::segnet::{
     build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget,
 };
@@ -20,6 +22,7 @@ use crate::base::mask::Mask;
 use crate::data::augment::{paste_on_background, Cutout};
 use crate::data::bop::BopDataset;
 use crate::data::synth::procedural_texture;
+use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 
 /// Instances with fewer visible pixels are not GT targets.
 pub const MIN_INSTANCE_PIXELS: usize = 60;
@@ -92,7 +95,7 @@ impl Default for SegTrainConfig {
             val_fraction: 0.2,
             val_every: 100,
             save_every: 200,
-            score_threshold: 0.3,
+            score_threshold: 0.1,
             nms_iou: 0.5,
             max_detections: 20,
             mask_weight: 1.0,
@@ -106,22 +109,21 @@ impl Default for SegTrainConfig {
 pub struct SegConfig {
     pub net: SegNetConfig,
     pub train: SegTrainConfig,
+    pub stream: SegStreamConfig,
 }
 
-/// A training image at network resolution.
-#[derive(Debug, Clone)]
-pub struct SegSample {
-    /// `[3, H, W]` normalised.
-    pub input: Vec<f32>,
-    pub targets: Vec<SegTarget>,
-}
 
 /// A held-out image at full resolution with its GT instances (class, mask).
 #[derive(Debug, Clone)]
 pub struct SegVal {
     pub rgb: RgbImage,
     pub gts: Vec<(usize, Mask)>,
+    /// Visible fraction of each GT instance (`scene_gt_info.json`; 1 when unknown).
+    pub visib: Vec<f64>,
 }
+
+/// Instances at least this visible count for the recall figure.
+pub const RECALL_MIN_VISIB: f64 = 0.5;
 
 /// Resizes an image to the network input, normalised `[3, H, W]`.
 pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
@@ -134,7 +136,8 @@ pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
             let sy = (((y as f64 + 0.5) * ih as f64 / h as f64) as u32).min(ih - 1);
             let p = rgb.get_pixel(sx, sy).0;
             for c in 0..3 {
-                out[c * plane + y * w + x] = (p[c] as f32 / 255.0 - 0.5) / 0.25;
+                out[c * plane + y * w + x] =
+                    (p[c] as f32 / 255.0 - super::segnet::INPUT_MEAN) / super::segnet::INPUT_STD;
             }
         }
     }
@@ -191,6 +194,7 @@ pub fn prepare(
             }
             let frame = s.load_frame(im)?;
             let mut gts = Vec::new();
+            let mut visib = Vec::new();
             for (gi, g) in
                 s.gt.get(&im)
                     .map(|v| v.as_slice())
@@ -212,12 +216,14 @@ pub fn prepare(
                         cutouts.push(c);
                     }
                 }
+                visib.push(s.info(im, gi).map(|i| i.visib_fract).unwrap_or(1.0));
                 gts.push((cls, m));
             }
             if is_val {
                 val.push(SegVal {
                     rgb: frame.rgb,
                     gts,
+                    visib,
                 });
             } else {
                 let targets = gts
@@ -277,6 +283,9 @@ pub struct SegCheckpointMeta {
     pub seed: u64,
     /// (step, loss, box AP50, mask AP50)
     pub history: Vec<(u64, f64, Option<f64>, Option<f64>)>,
+    /// (step, box AP50, mask AP50, recall of ≥50%-visible instances) on `--val-dataset`.
+    #[serde(default)]
+    pub history_ood: Vec<(u64, f64, f64, f64)>,
 }
 
 pub fn seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
@@ -294,6 +303,16 @@ pub struct SegMetrics {
     pub mask_ap50: Vec<Option<f64>>,
     pub mean_box_ap50: f64,
     pub mean_mask_ap50: f64,
+    /// GT instances at least [`RECALL_MIN_VISIB`] visible...
+    pub instances_visible: usize,
+    /// ...found: a detection of the right class with mask IoU ≥ 0.5,
+    pub recall50_visible: f64,
+    /// a detection of any class with box IoU ≥ 0.5 (where the rest is lost: localisation
+    /// versus classification),
+    pub box_recall_any_class: f64,
+    /// and a detection of the right class with box IoU ≥ 0.5 (mask quality is the gap to
+    /// `recall50_visible`).
+    pub box_recall: f64,
 }
 
 /// Scores detections against the validation images.
@@ -353,12 +372,102 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
         let x: Vec<f64> = v.iter().flatten().cloned().collect();
         x.iter().sum::<f64>() / x.len().max(1) as f64
     };
+    // Recall of the well-visible instances, and where it is lost.
+    let (mut n, mut found, mut loc, mut loc_cls) = (0usize, 0usize, 0usize, 0usize);
+    for (p, v) in preds.iter().zip(val) {
+        for (gi, (c, m)) in v.gts.iter().enumerate() {
+            if v.visib.get(gi).copied().unwrap_or(1.0) < RECALL_MIN_VISIB {
+                continue;
+            }
+            n += 1;
+            let [x, y, w, h] = m.bbox();
+            let gb = [x as f64, y as f64, w as f64, h as f64];
+            let biou = |d: &Instance| {
+                crate::base::detection::box_iou(
+                    &[
+                        d.bbox[0] as f64,
+                        d.bbox[1] as f64,
+                        (d.bbox[2] - d.bbox[0]) as f64,
+                        (d.bbox[3] - d.bbox[1]) as f64,
+                    ],
+                    &gb,
+                )
+            };
+            loc += p.iter().any(|d| biou(d) >= 0.5) as usize;
+            loc_cls += p.iter().any(|d| d.class == *c && biou(d) >= 0.5) as usize;
+            found += p.iter().any(|d| {
+                d.class == *c
+                    && d.mask.len() == m.data.len()
+                    && crate::base::mask::iou(&d.mask, &m.data) >= 0.5
+            }) as usize;
+        }
+    }
+    let frac = |a: usize| a as f64 / n.max(1) as f64;
     SegMetrics {
         mean_box_ap50: mean(&box_ap),
         mean_mask_ap50: mean(&mask_ap),
         box_ap50: box_ap,
         mask_ap50: mask_ap,
+        instances_visible: n,
+        recall50_visible: frac(found),
+        box_recall_any_class: frac(loc),
+        box_recall: frac(loc_cls),
     }
+}
+
+/// Every image of a dataset with its GT instances of `obj_ids` (in class order), for held-out
+/// validation on another dataset; `max_images` caps the count. The dataset's models must be
+/// the same objects (names and diameters within 1%) where it has them.
+pub fn val_images(
+    ds: &BopDataset,
+    models: &[&crate::base::object::ObjectModel],
+    max_images: usize,
+) -> Result<Vec<SegVal>> {
+    if let Ok(theirs) = ds.models() {
+        for m in models {
+            if let Some(t) = theirs.iter().find(|t| t.id == m.id) {
+                let (a, b) = (t.diameter(), m.diameter());
+                if (a - b).abs() > 0.01 * a.max(b) {
+                    bail!(
+                        "{}: object id {} is '{}' (diameter {a:.1} mm), not '{}' ({b:.1} mm)",
+                        ds.root.display(),
+                        m.id,
+                        t.name,
+                        m.name
+                    );
+                }
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for (si, im) in ds.images().into_iter().take(max_images) {
+        let s = &ds.scenes[si];
+        let frame = s.load_frame(im)?;
+        let (mut gts, mut visib) = (Vec::new(), Vec::new());
+        for (gi, g) in s.gt.get(&im).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
+            let Some(c) = models.iter().position(|m| m.id == g.obj_id) else {
+                continue;
+            };
+            let m = s.load_mask(im, gi, true)?;
+            if m.count() < MIN_INSTANCE_PIXELS {
+                continue;
+            }
+            gts.push((c, m));
+            visib.push(s.info(im, gi).map(|i| i.visib_fract).unwrap_or(1.0));
+        }
+        out.push(SegVal {
+            rgb: frame.rgb,
+            gts,
+            visib,
+        });
+    }
+    if out.iter().all(|v| v.gts.is_empty()) {
+        bail!(
+            "{}: no instance of the trained objects to validate on",
+            ds.root.display()
+        );
+    }
+    Ok(out)
 }
 
 pub struct SegTrainer {
@@ -368,6 +477,10 @@ pub struct SegTrainer {
     pub adam: Adam,
     pub pool: Vec<SegSample>,
     pub val: Vec<SegVal>,
+    /// Held-out images of another dataset (`--val-dataset`).
+    pub ood: Vec<SegVal>,
+    gen: Option<Arc<SegGenerator>>,
+    stream: Option<Stream<SegGenerator>>,
 }
 
 impl SegTrainer {
@@ -397,6 +510,7 @@ impl SegTrainer {
             step: 0,
             seed,
             history: Vec::new(),
+            history_ood: Vec::new(),
         };
         Ok(Self {
             meta,
@@ -405,7 +519,29 @@ impl SegTrainer {
             adam,
             pool,
             val,
+            ood: Vec::new(),
+            gen: None,
+            stream: None,
         })
+    }
+
+    /// Trains on `gen`'s stream (mixed with the pool at the config's `dataset_ratio`).
+    pub fn with_stream(mut self, gen: SegGenerator) -> Self {
+        self.gen = Some(Arc::new(gen));
+        self
+    }
+
+    /// Stream images per batch: all of it without a pool, none without a stream.
+    fn stream_per_batch(&self) -> usize {
+        let b = self.meta.config.train.batch_size;
+        match (&self.gen, self.pool.is_empty()) {
+            (None, _) => 0,
+            (Some(_), true) => b,
+            (Some(_), false) => {
+                let r = self.meta.config.stream.dataset_ratio;
+                ((b as f64 * (1.0 - r)).round() as usize).min(b)
+            }
+        }
     }
 
     /// One step; returns (total, focal, regression, mask) losses.
@@ -414,20 +550,34 @@ impl SegTrainer {
         let mut rng =
             StdRng::seed_from_u64(self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5E6);
         let b = self.meta.config.train.batch_size;
-        let idx: Vec<usize> = (0..b)
-            .map(|_| rng.random_range(0..self.pool.len()))
-            .collect();
+        let ns = self.stream_per_batch();
         let (w, h) = (
             self.meta.config.net.input_width,
             self.meta.config.net.input_height,
         );
-        let x: Vec<f32> = idx
+        // Stream images t·ns … t·ns + ns − 1, then pool images drawn by the step's generator.
+        let mut samples: Vec<SegSample> = Vec::with_capacity(b);
+        if ns > 0 {
+            let pos = t * ns as u64;
+            if self.stream.as_ref().map(|s| s.position()) != Some(pos) {
+                let g = self.gen.clone().expect("stream_per_batch > 0 needs a generator");
+                let workers = worker_count(self.meta.config.stream.workers);
+                self.stream = Some(Stream::start(g, pos, workers));
+            }
+            let st = self.stream.as_mut().expect("started");
+            for _ in 0..ns {
+                samples.push(st.take()?);
+            }
+        }
+        for _ in ns..b {
+            samples.push(self.pool[rng.random_range(0..self.pool.len())].clone());
+        }
+        let x: Vec<f32> = samples
             .iter()
-            .flat_map(|&i| self.pool[i].input.iter().cloned())
+            .flat_map(|s| s.input.iter().cloned())
             .collect();
         let x = Tensor::from_vec(x, (b, 3, h, w), &Device::Cpu)?;
-        let targets: Vec<Vec<SegTarget>> =
-            idx.iter().map(|&i| self.pool[i].targets.clone()).collect();
+        let targets: Vec<Vec<SegTarget>> = samples.into_iter().map(|s| s.targets).collect();
         let (f, r, m) = losses(&self.net, &x, &targets, &mut rng)?;
         let tc = &self.meta.config.train;
         let total = ((&f + (&r * tc.reg_weight)?)? + (&m * tc.mask_weight)?)?;
@@ -447,15 +597,23 @@ impl SegTrainer {
     }
 
     pub fn validate(&self) -> Result<Option<SegMetrics>> {
-        if self.val.is_empty() {
+        self.validate_on(&self.val)
+    }
+
+    /// Box and mask AP@0.5 and recall on the other dataset's images (`None` without one).
+    pub fn validate_ood(&self) -> Result<Option<SegMetrics>> {
+        self.validate_on(&self.ood)
+    }
+
+    fn validate_on(&self, set: &[SegVal]) -> Result<Option<SegMetrics>> {
+        if set.is_empty() {
             return Ok(None);
         }
-        let preds = self
-            .val
+        let preds = set
             .iter()
             .map(|v| self.predict(&v.rgb))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Some(ap50(&preds, &self.val, self.meta.obj_ids.len())))
+        Ok(Some(ap50(&preds, set, self.meta.obj_ids.len())))
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
@@ -483,6 +641,8 @@ impl SegTrainer {
         self.adam.load(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;
+        self.meta.history_ood = meta.history_ood;
+        self.stream = None;
         Ok(())
     }
 }

@@ -27,12 +27,17 @@ mod config;
 mod dataset;
 mod masks;
 mod scene;
+mod seg;
 
 use dataset::{load_patches, Patch};
 use masks::jitter_mask;
 
 pub use config::StreamConfig;
 pub use scene::crop_intrinsics;
+pub use seg::{
+    DrawnObject, SegGenerator, SegGeneratorSpec, SegInspection, SegStreamConfig,
+    SEG_STREAM_FACES,
+};
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Condvar, Mutex};
@@ -390,33 +395,56 @@ impl Generator {
     }
 }
 
-struct Queue {
+/// Something that makes sample `i` of an endless stream from its index alone (so the stream
+/// is the same for any number of workers), shared by the worker threads of a [`Stream`].
+pub trait SampleSource: Send + Sync + 'static {
+    type Sample: Send + 'static;
+    /// Sample `i`.
+    fn make(&self, i: u64) -> Result<Self::Sample>;
+    /// Samples generated ahead of the consumer.
+    fn queue_len(&self) -> usize;
+}
+
+impl SampleSource for Generator {
+    type Sample = CoordSample;
+    fn make(&self, i: u64) -> Result<CoordSample> {
+        self.sample(i)
+    }
+    fn queue_len(&self) -> usize {
+        self.cfg.queue
+    }
+}
+
+struct Queue<T> {
     next_job: u64,
     taken: u64,
-    ready: BTreeMap<u64, Result<CoordSample, String>>,
+    ready: BTreeMap<u64, Result<T, String>>,
     stop: bool,
 }
 
-struct Shared {
-    gen: Arc<Generator>,
-    q: Mutex<Queue>,
+struct Shared<G: SampleSource> {
+    gen: Arc<G>,
+    q: Mutex<Queue<G::Sample>>,
     cv_ready: Condvar,
     cv_space: Condvar,
     cap: u64,
 }
 
-/// Samples `start, start + 1, …` of a [`Generator`], produced ahead by worker threads and
+/// Samples `start, start + 1, …` of a [`SampleSource`], produced ahead by worker threads and
 /// handed out in order.
-pub struct CoordStream {
-    shared: Arc<Shared>,
+pub struct Stream<G: SampleSource> {
+    shared: Arc<Shared<G>>,
     workers: Vec<std::thread::JoinHandle<()>>,
     next: u64,
 }
 
-impl CoordStream {
+/// The coordinate network's stream.
+pub type CoordStream = Stream<Generator>;
+
+impl<G: SampleSource> Stream<G> {
     /// Starts `workers` threads (0 = generate on the caller's thread) at sample `start`.
-    pub fn start(gen: Arc<Generator>, start: u64, workers: usize) -> Self {
-        let cap = gen.cfg.queue.max(1) as u64;
+    pub fn start(gen: Arc<G>, start: u64, workers: usize) -> Self {
+        let cap = gen.queue_len().max(1) as u64;
         let shared = Arc::new(Shared {
             gen,
             q: Mutex::new(Queue {
@@ -442,17 +470,17 @@ impl CoordStream {
         }
     }
 
-    /// Index of the next sample [`CoordStream::take`] returns.
+    /// Index of the next sample [`Stream::take`] returns.
     pub fn position(&self) -> u64 {
         self.next
     }
 
     /// The next sample (waits for a worker if needed).
-    pub fn take(&mut self) -> Result<CoordSample> {
+    pub fn take(&mut self) -> Result<G::Sample> {
         let i = self.next;
         self.next += 1;
         if self.workers.is_empty() {
-            return self.shared.gen.sample(i);
+            return self.shared.gen.make(i);
         }
         let mut q = self.shared.q.lock().expect("stream queue");
         let r = loop {
@@ -467,7 +495,7 @@ impl CoordStream {
     }
 }
 
-fn worker(sh: &Shared) {
+fn worker<G: SampleSource>(sh: &Shared<G>) {
     loop {
         let job = {
             let mut q = sh.q.lock().expect("stream queue");
@@ -480,14 +508,14 @@ fn worker(sh: &Shared) {
             q.next_job += 1;
             q.next_job - 1
         };
-        let r = sh.gen.sample(job).map_err(|e| format!("{e:#}"));
+        let r = sh.gen.make(job).map_err(|e| format!("{e:#}"));
         let mut q = sh.q.lock().expect("stream queue");
         q.ready.insert(job, r);
         sh.cv_ready.notify_all();
     }
 }
 
-impl Drop for CoordStream {
+impl<G: SampleSource> Drop for Stream<G> {
     fn drop(&mut self) {
         if let Ok(mut q) = self.shared.q.lock() {
             q.stop = true;

@@ -7,7 +7,7 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::Rng;
 
-use super::{Generator, View, COARSE_SIZE};
+use super::{Generator, StreamConfig, View, COARSE_SIZE};
 use crate::base::camera::Intrinsics;
 use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, Pose};
@@ -231,7 +231,15 @@ impl Generator {
     }
 
     fn random_lighting(&self, w2c: &Pose, rng: &mut StdRng) -> Lighting {
-        let cfg = &self.cfg;
+        random_lighting(&self.cfg, w2c, rng)
+    }
+}
+
+/// Random lighting of a sample seen through world-to-camera `w2c` (world +z up): ambient
+/// plus `cfg.lights` coloured directional lights, mostly from above and from the camera's
+/// side, with a specular term.
+pub(super) fn random_lighting(cfg: &StreamConfig, w2c: &Pose, rng: &mut StdRng) -> Lighting {
+    {
         let up = w2c.rotation * Vector3::z();
         let n = rng.random_range(cfg.lights[0].max(1)..=cfg.lights[1].max(1));
         let tint = |rng: &mut StdRng| {

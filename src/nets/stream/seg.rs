@@ -1,0 +1,648 @@
+//! The segmentation network's endless stream: whole images at network resolution, each a
+//! new random scene, with every instance's mask and box.
+//!
+//! Two kinds of scene, as in the paper's training data:
+//! * **tabletop**: 1–8 target objects (and non-target distractors) standing upright on a table
+//!   at random positions, seen from the upper hemisphere; in `occlusion_prob` of the images
+//!   one object gets the object-centric occluders (other objects on the ground plane in the
+//!   90° cone in front of it, towards the camera);
+//! * **pasted**: objects at random 3D orientations and image positions over a photo (the
+//!   paper's objects-on-photos composites).
+//!
+//! Both are rendered straight at network resolution through intrinsics scaled from the
+//! dataset's camera with a random focal factor and principal-point shift (scale and crop
+//! augmentation), lit with random ambient and coloured lights with a specular term, with
+//! random material gains, over a random photo crop (or a procedural texture), then passed
+//! through the camera-response randomisation of [`crate::data::appearance`]. Masks are the
+//! rendered instance labels, so they match the image exactly.
+//!
+//! Sample `i` depends only on the seed and `i`.
+
+use std::f64::consts::{FRAC_PI_4, TAU};
+
+use anyhow::{anyhow, bail, Result};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::scene::random_lighting;
+use super::{sub_rng, SampleSource, StreamConfig};
+use crate::base::camera::Intrinsics;
+use crate::base::mesh::Mesh;
+use crate::base::object::ObjectModel;
+use crate::base::pose::{look_at, random_rotation, Pose};
+use crate::data::appearance::{augment, AppearanceConfig};
+use crate::data::synth::{footprint_radius, Backgrounds};
+use crate::nets::segnet::{SegSample, SegTarget};
+use crate::render::{RenderItem, RenderOptions, Renderer};
+
+/// Faces of each object's mesh as the stream renders it (a 256×192 image gains nothing from
+/// more).
+pub const SEG_STREAM_FACES: usize = 3000;
+/// Draws per sample before giving up.
+const MAX_DRAWS: usize = 16;
+/// Seed domain of the segmentation stream.
+const SEG_SALT: u64 = 0x5E6_57EA;
+/// Seed domain of held-out in-domain validation images.
+const SEG_VAL_SALT: u64 = 0x5E6_7A11;
+/// Side of the table texture (pixels).
+const TABLE_TEXTURE: u32 = 128;
+/// Distractor shapes made from the built-in objects not among the targets.
+const DISTRACTOR_VARIANTS: usize = 3;
+
+/// Settings of the segmentation stream (`[stream]` of `configs/segnet.toml`). Lengths in mm,
+/// angles in degrees.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegStreamConfig {
+    /// Train on the stream (`false`: only the dataset images and the fixed composites).
+    pub enabled: bool,
+    /// Generator threads (0 = one per two cores, at least one).
+    pub workers: usize,
+    /// Images generated ahead of the trainer.
+    pub queue: usize,
+    /// Share of each batch taken from the dataset's own images (when it has any).
+    pub dataset_ratio: f64,
+    /// Target objects per image (inclusive range).
+    pub objects: [usize; 2],
+    /// Non-target distractor shapes per image (inclusive range).
+    pub distractors: [usize; 2],
+    /// Share of pasted (objects over a photo) images; the rest are tabletop scenes.
+    pub paste_prob: f64,
+    /// Share of tabletop images where one object gets object-centric occluders.
+    pub occlusion_prob: f64,
+    pub distance_mm: [f64; 2],
+    pub elevation_deg: [f64; 2],
+    /// In-plane camera roll: ±this.
+    pub roll_deg: f64,
+    /// Focal length factor (scale augmentation).
+    pub focal_jitter: [f64; 2],
+    /// Principal point shift: ± this fraction of the image size (crop augmentation).
+    pub center_shift: f64,
+    /// Instances with fewer pixels at network resolution are not targets.
+    pub min_pixels: usize,
+    pub lights: [usize; 2],
+    pub ambient: [f32; 2],
+    pub light_intensity: [f32; 2],
+    pub light_tint: f32,
+    pub specular: [f32; 2],
+    pub albedo_jitter: f32,
+    pub appearance: AppearanceConfig,
+}
+
+impl Default for SegStreamConfig {
+    fn default() -> Self {
+        let s = StreamConfig::default();
+        Self {
+            enabled: true,
+            workers: 0,
+            queue: 16,
+            dataset_ratio: 0.25,
+            objects: [1, 8],
+            distractors: [0, 3],
+            paste_prob: 0.3,
+            occlusion_prob: 0.5,
+            distance_mm: [400.0, 1200.0],
+            elevation_deg: [10.0, 80.0],
+            roll_deg: 25.0,
+            focal_jitter: [0.8, 1.25],
+            center_shift: 0.1,
+            min_pixels: 12,
+            lights: s.lights,
+            ambient: s.ambient,
+            light_intensity: s.light_intensity,
+            light_tint: s.light_tint,
+            specular: s.specular,
+            albedo_jitter: s.albedo_jitter,
+            appearance: s.appearance,
+        }
+    }
+}
+
+impl SegStreamConfig {
+    /// Checks every range; the error names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        self.look().validate()?;
+        let range = |name: &str, r: [f64; 2], lo: f64, hi: f64| {
+            if !(r[0] <= r[1] && r[0] >= lo && r[1] <= hi) {
+                Err(format!(
+                    "stream.{name} = {r:?}: needs {lo} ≤ min ≤ max ≤ {hi}"
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        range("focal_jitter", self.focal_jitter, 0.2, 5.0)?;
+        if self.objects[0] == 0 || self.objects[0] > self.objects[1] || self.objects[1] > 32 {
+            return Err(format!(
+                "stream.objects = {:?}: needs 1 ≤ min ≤ max ≤ 32",
+                self.objects
+            ));
+        }
+        if self.distractors[0] > self.distractors[1] || self.distractors[1] > 32 {
+            return Err(format!(
+                "stream.distractors = {:?}: needs min ≤ max ≤ 32",
+                self.distractors
+            ));
+        }
+        for (name, p) in [
+            ("dataset_ratio", self.dataset_ratio),
+            ("paste_prob", self.paste_prob),
+            ("occlusion_prob", self.occlusion_prob),
+            ("center_shift", self.center_shift),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(format!("stream.{name} = {p}: needs 0 ≤ value ≤ 1"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The coordinate stream's config carrying these lighting and camera settings (what the
+    /// shared lighting code reads).
+    fn look(&self) -> StreamConfig {
+        StreamConfig {
+            queue: self.queue.max(1),
+            distance_mm: self.distance_mm,
+            elevation_deg: self.elevation_deg,
+            roll_deg: self.roll_deg,
+            lights: self.lights,
+            ambient: self.ambient,
+            light_intensity: self.light_intensity,
+            light_tint: self.light_tint,
+            specular: self.specular,
+            albedo_jitter: self.albedo_jitter,
+            appearance: self.appearance.clone(),
+            ..StreamConfig::default()
+        }
+    }
+}
+
+struct Shape {
+    mesh: Mesh,
+    /// Model-frame centre of the bounding box and base height (`min_z`).
+    centre: Point3<f64>,
+    min_z: f64,
+    radius: f64,
+    cullable: bool,
+}
+
+impl Shape {
+    fn of(m: &ObjectModel, faces: usize) -> Self {
+        let mesh = m.mesh.decimated(faces);
+        Self {
+            centre: Point3::from(m.info.min() + m.info.size() / 2.0),
+            min_z: m.info.min_z,
+            radius: footprint_radius(m),
+            cullable: m.cullable,
+            mesh,
+        }
+    }
+}
+
+/// Everything the generator is built from.
+pub struct SegGeneratorSpec<'a> {
+    pub cfg: SegStreamConfig,
+    /// Network input size.
+    pub width: usize,
+    pub height: usize,
+    /// The dataset's camera at full resolution.
+    pub k: Intrinsics,
+    /// Target objects, in class order.
+    pub models: &'a [ObjectModel],
+    /// Non-target shapes (any models; they get random colours).
+    pub distractors: Vec<ObjectModel>,
+    pub backgrounds: Backgrounds,
+    pub seed: u64,
+}
+
+/// The segmentation stream's generator.
+pub struct SegGenerator {
+    pub cfg: SegStreamConfig,
+    look: StreamConfig,
+    pub width: usize,
+    pub height: usize,
+    k: Intrinsics,
+    /// Width of the dataset's images.
+    full_width: u32,
+    targets: Vec<Shape>,
+    distractors: Vec<Shape>,
+    backgrounds: Backgrounds,
+    pub seed: u64,
+}
+
+/// An object drawn in an image.
+#[derive(Debug, Clone)]
+pub struct DrawnObject {
+    /// Class (index into the target models), `None` for a distractor.
+    pub class: Option<usize>,
+    pub pose: Pose,
+    /// Rendered pixels of this object at network resolution (row-major).
+    pub pixels: usize,
+}
+
+/// A sample with what made it: the image as drawn, its intrinsics and the objects.
+pub struct SegInspection {
+    pub sample: SegSample,
+    pub rgb: image::RgbImage,
+    pub k: Intrinsics,
+    pub objects: Vec<DrawnObject>,
+    /// Which object (index into `objects`) each pixel shows, if any.
+    pub labels: Vec<Option<usize>>,
+}
+
+impl SegGenerator {
+    pub fn new(spec: SegGeneratorSpec) -> Result<Self> {
+        spec.cfg.validate().map_err(|e| anyhow!("config: {e}"))?;
+        if spec.models.is_empty() {
+            bail!("the segmentation stream needs at least one target object");
+        }
+        let sx = spec.width as f64 / spec.k.width as f64;
+        let sy = spec.height as f64 / spec.k.height as f64;
+        let k = Intrinsics {
+            fx: spec.k.fx * sx,
+            fy: spec.k.fy * sy,
+            cx: (spec.k.cx + 0.5) * sx - 0.5,
+            cy: (spec.k.cy + 0.5) * sy - 0.5,
+            width: spec.width as u32,
+            height: spec.height as u32,
+        };
+        let targets = spec
+            .models
+            .iter()
+            .map(|m| Shape::of(m, SEG_STREAM_FACES))
+            .collect();
+        // Distractors: each shape at a few non-uniform scales, in one random colour each.
+        let mut rng = StdRng::seed_from_u64(spec.seed ^ 0xD15_7AC7);
+        let mut distractors = Vec::new();
+        for m in &spec.distractors {
+            for _ in 0..DISTRACTOR_VARIANTS {
+                let s = [0; 3].map(|_| rng.random_range(0.5..1.6));
+                let c = [0; 3].map(|_| rng.random_range(0.05..0.95f32));
+                let mut mesh = m.mesh.decimated(SEG_STREAM_FACES);
+                for v in &mut mesh.vertices {
+                    v.x *= s[0];
+                    v.y *= s[1];
+                    v.z *= s[2];
+                }
+                for col in &mut mesh.colors {
+                    *col = c;
+                }
+                let om = ObjectModel::new(0, "distractor", mesh, None);
+                distractors.push(Shape::of(&om, SEG_STREAM_FACES));
+            }
+        }
+        Ok(Self {
+            look: spec.cfg.look(),
+            cfg: spec.cfg,
+            width: spec.width,
+            height: spec.height,
+            k,
+            full_width: spec.k.width,
+            targets,
+            distractors,
+            backgrounds: spec.backgrounds,
+            seed: spec.seed,
+        })
+    }
+
+    /// Training image `i`.
+    pub fn sample(&self, i: u64) -> Result<SegSample> {
+        self.inspect(i, false).map(|x| x.sample)
+    }
+
+    /// Image `i` with what was drawn; `validation` draws from a seed domain training never
+    /// uses.
+    pub fn inspect(&self, i: u64, validation: bool) -> Result<SegInspection> {
+        let salt = if validation { SEG_VAL_SALT } else { SEG_SALT };
+        let mut rng = sub_rng(self.seed, i, salt);
+        let mut r = Renderer::new();
+        for _ in 0..MAX_DRAWS {
+            if let Some(x) = self.draw(&mut r, &mut rng) {
+                return Ok(x);
+            }
+        }
+        bail!("could not draw a segmentation image with a visible object in {MAX_DRAWS} tries")
+    }
+
+    fn draw(&self, r: &mut Renderer, rng: &mut StdRng) -> Option<SegInspection> {
+        let cfg = &self.cfg;
+        let (w, h) = (self.width, self.height);
+        let f = rng.random_range(cfg.focal_jitter[0]..=cfg.focal_jitter[1]);
+        let k = Intrinsics {
+            fx: self.k.fx * f,
+            fy: self.k.fy * f,
+            cx: self.k.cx + rng.random_range(-1.0..=1.0) * cfg.center_shift * w as f64,
+            cy: self.k.cy + rng.random_range(-1.0..=1.0) * cfg.center_shift * h as f64,
+            ..self.k
+        };
+        let n_t = rng.random_range(cfg.objects[0]..=cfg.objects[1]);
+        let n_d = if self.distractors.is_empty() {
+            0
+        } else {
+            rng.random_range(cfg.distractors[0]..=cfg.distractors[1])
+        };
+        // (shape, class) of each object to draw.
+        let mut picks: Vec<(&Shape, Option<usize>)> = (0..n_t)
+            .map(|_| {
+                let c = rng.random_range(0..self.targets.len());
+                (&self.targets[c], Some(c))
+            })
+            .collect();
+        picks.extend((0..n_d).map(|_| {
+            (
+                &self.distractors[rng.random_range(0..self.distractors.len())],
+                None,
+            )
+        }));
+        let pasted = rng.random::<f64>() < cfg.paste_prob;
+        let (placed, w2c) = if pasted {
+            self.pasted(&picks, &k, rng)
+        } else {
+            self.tabletop(&picks, &k, rng)?
+        };
+        // Tabletop scenes stand on a textured table of finite size (the photo shows beyond).
+        let table = (!pasted).then(|| {
+            let spread = placed
+                .iter()
+                .map(|(s, _, p)| (w2c.inverse() * p).translation.vector.xy().norm() + s.radius)
+                .fold(0.0, f64::max);
+            let half = [0; 2].map(|_| spread * rng.random_range(1.2..4.0) + 100.0);
+            let tex = if rng.random::<bool>() {
+                self.backgrounds.sample(TABLE_TEXTURE, TABLE_TEXTURE, rng)
+            } else {
+                crate::data::synth::procedural_texture(TABLE_TEXTURE, TABLE_TEXTURE, rng)
+            };
+            // Texture pixels per mm, and a brightness towards a white table.
+            let per_mm = TABLE_TEXTURE as f64 / (rng.random_range(0.5..2.0) * half[0].max(half[1]));
+            let lift = rng.random_range(0.0..0.6f32);
+            (half, tex, per_mm, lift)
+        });
+        if placed.is_empty() {
+            return None;
+        }
+        let items: Vec<RenderItem> = placed
+            .iter()
+            .enumerate()
+            .map(|(i, (s, _, p))| RenderItem {
+                mesh: &s.mesh,
+                pose: *p,
+                label: i as u16 + 1,
+            })
+            .collect();
+        let cull = placed.iter().all(|(s, _, _)| s.cullable);
+        r.render(
+            &items,
+            &k,
+            &RenderOptions {
+                cull_back_faces: cull,
+                ..Default::default()
+            },
+        );
+        let np = w * h;
+        let mut labels = vec![None; np];
+        let mut counts = vec![0usize; placed.len()];
+        for y in 0..h {
+            for x in 0..w {
+                let l = r.label(x as u32, y as u32) as usize;
+                if l > 0 && l <= placed.len() {
+                    labels[y * w + x] = Some(l - 1);
+                    counts[l - 1] += 1;
+                }
+            }
+        }
+        let mut targets = Vec::new();
+        for (i, (_, class, _)) in placed.iter().enumerate() {
+            let Some(c) = class else { continue };
+            if counts[i] < cfg.min_pixels {
+                continue;
+            }
+            let mask: Vec<bool> = labels.iter().map(|l| *l == Some(i)).collect();
+            targets.push(SegTarget {
+                class: *c,
+                bbox: mask_box(&mask, w),
+                mask,
+            });
+        }
+        if targets.is_empty() {
+            return None;
+        }
+        // Shading over a background photo.
+        let lighting = random_lighting(&self.look, &w2c, rng);
+        let materials: Vec<([f32; 3], f32)> = (0..items.len())
+            .map(|_| {
+                let j = cfg.albedo_jitter;
+                (
+                    [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * j),
+                    1.0 + rng.random_range(-1.0..=1.0f32) * j,
+                )
+            })
+            .collect();
+        let bg = self.backgrounds.sample(w as u32, h as u32, rng);
+        let mut buf: Vec<[f32; 3]> = bg.pixels().map(|p| p.0.map(|v| v as f32 / 255.0)).collect();
+        let c2w = w2c.inverse();
+        let up_cam = w2c.rotation * Vector3::z();
+        for y in 0..h as u32 {
+            for x in 0..w as u32 {
+                if let Some((half, tex, per_mm, lift)) = &table {
+                    if labels[y as usize * w + x as usize].is_none() {
+                        let dir = c2w.rotation * k.ray(x as f64, y as f64);
+                        let cam = c2w.translation.vector;
+                        if dir.z < -1e-9 {
+                            let t = -cam.z / dir.z;
+                            let p = cam + dir * t;
+                            if p.x.abs() < half[0] && p.y.abs() < half[1] {
+                                let (tw, th) = (tex.width() as f64, tex.height() as f64);
+                                let u = ((p.x + half[0]) * per_mm).rem_euclid(tw) as u32;
+                                let v = ((p.y + half[1]) * per_mm).rem_euclid(th) as u32;
+                                let c = tex.get_pixel(u.min(tex.width() - 1), v.min(tex.height() - 1)).0;
+                                let alb = c.map(|v| v as f32 / 255.0 * (1.0 - lift) + lift);
+                                let sp = crate::render::SurfacePoint {
+                                    item: 0,
+                                    albedo: alb,
+                                    normal: up_cam,
+                                    position: Point3::from(w2c.rotation * (dir * t)),
+                                };
+                                buf[y as usize * w + x as usize] =
+                                    lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
+                            }
+                        }
+                    }
+                }
+                if let Some(sp) = r.surface_point(&items, &k, x, y) {
+                    let (gain, sat) = materials[sp.item];
+                    let a = sp.albedo;
+                    let g = (a[0] + a[1] + a[2]) / 3.0;
+                    let alb = [0, 1, 2].map(|c| ((g + (a[c] - g) * sat) * gain[c]).clamp(0.0, 1.0));
+                    buf[y as usize * w + x as usize] =
+                        lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
+                }
+            }
+        }
+        // Blur radii are in image pixels; a network pixel spans several.
+        let scale = (self.full_width as f32 / w as f32).max(1.0);
+        let rgb = augment(&mut buf, w, h, scale, &cfg.appearance, rng);
+        let input = crate::nets::segnet::normalise_image(&rgb);
+        let objects = placed
+            .iter()
+            .zip(&counts)
+            .map(|((_, c, p), &n)| DrawnObject {
+                class: *c,
+                pose: *p,
+                pixels: n,
+            })
+            .collect();
+        Some(SegInspection {
+            sample: SegSample { input, targets },
+            rgb,
+            k,
+            objects,
+            labels,
+        })
+    }
+
+    /// Objects at random orientations and image positions in front of the camera.
+    #[allow(clippy::type_complexity)]
+    fn pasted<'s>(
+        &self,
+        picks: &[(&'s Shape, Option<usize>)],
+        k: &Intrinsics,
+        rng: &mut StdRng,
+    ) -> (Vec<(&'s Shape, Option<usize>, Pose)>, Pose) {
+        let cfg = &self.cfg;
+        let placed = picks
+            .iter()
+            .map(|&(s, c)| {
+                let rot = random_rotation(rng);
+                let z = rng.random_range(cfg.distance_mm[0]..=cfg.distance_mm[1]);
+                let u = rng.random_range(0.05..0.95) * k.width as f64;
+                let v = rng.random_range(0.05..0.95) * k.height as f64;
+                let p = k.backproject(u, v, z);
+                let t = p.coords - rot * s.centre.coords;
+                (s, c, Isometry3::from_parts(Translation3::from(t), rot))
+            })
+            .collect();
+        // "Up" is the image's up direction (camera −y).
+        let w2c = Isometry3::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
+        );
+        (placed, w2c)
+    }
+
+    /// Objects standing on a table (world z = 0) at random positions, seen from the upper
+    /// hemisphere; with `occlusion_prob`, object-centric occluders in front of one of them.
+    #[allow(clippy::type_complexity)]
+    fn tabletop<'s>(
+        &self,
+        picks: &[(&'s Shape, Option<usize>)],
+        k: &Intrinsics,
+        rng: &mut StdRng,
+    ) -> Option<(Vec<(&'s Shape, Option<usize>, Pose)>, Pose)> {
+        let cfg = &self.cfg;
+        let standing = |s: &Shape, yaw: f64, at: (f64, f64)| -> Pose {
+            let base = Vector3::new(s.centre.x, s.centre.y, s.min_z);
+            let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+            Isometry3::from_parts(
+                Translation3::from(Vector3::new(at.0, at.1, 0.0) - rot * base),
+                rot,
+            )
+        };
+        let mean_r = picks.iter().map(|(s, _)| s.radius).sum::<f64>() / picks.len() as f64;
+        let spread = mean_r * (1.0 + 1.3 * (picks.len() as f64).sqrt());
+        let mut spots: Vec<(usize, (f64, f64))> = Vec::new();
+        let clear = |spots: &[(usize, (f64, f64))], at: (f64, f64), r: f64| {
+            spots.iter().all(|(j, p)| {
+                ((p.0 - at.0).powi(2) + (p.1 - at.1).powi(2)).sqrt() > picks[*j].0.radius + r
+            })
+        };
+        let az = rng.random_range(0.0..TAU);
+        for (i, (s, _)) in picks.iter().enumerate() {
+            for _ in 0..12 {
+                let (a, d) = (rng.random_range(0.0..TAU), spread * rng.random::<f64>().sqrt());
+                let at = (d * a.cos(), d * a.sin());
+                if clear(&spots, at, s.radius) {
+                    spots.push((i, at));
+                    break;
+                }
+            }
+        }
+        // Object-centric occluders: in the 90° cone in front of one target, towards the camera.
+        if rng.random::<f64>() < cfg.occlusion_prob && !spots.is_empty() {
+            let (ti, tp) = spots[rng.random_range(0..spots.len())];
+            let occluders: Vec<usize> = (0..picks.len())
+                .filter(|j| !spots.iter().any(|(i, _)| i == j))
+                .collect();
+            for _ in 0..rng.random_range(1..=2) {
+                // An object not yet placed, else a new pick of an existing shape.
+                let j = if let Some(&j) = occluders.first() {
+                    j
+                } else {
+                    rng.random_range(0..picks.len())
+                };
+                let rb = picks[j].0.radius;
+                for _ in 0..12 {
+                    let phi = az + rng.random_range(-FRAC_PI_4..=FRAC_PI_4);
+                    let d = rng.random_range(1.05..=2.2) * (picks[ti].0.radius + rb);
+                    let at = (tp.0 + d * phi.cos(), tp.1 + d * phi.sin());
+                    if clear(&spots, at, rb) {
+                        spots.push((j, at));
+                        break;
+                    }
+                }
+            }
+        }
+        let el = rng
+            .random_range(cfg.elevation_deg[0]..=cfg.elevation_deg[1])
+            .to_radians();
+        let dist = rng.random_range(cfg.distance_mm[0]..=cfg.distance_mm[1]);
+        let look_at_pt = Point3::new(
+            rng.random_range(-0.4..0.4) * spread,
+            rng.random_range(-0.4..0.4) * spread,
+            0.0,
+        );
+        let eye = look_at_pt + Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * dist;
+        let roll = rng.random_range(-1.0..=1.0) * cfg.roll_deg.to_radians();
+        let w2c = Isometry3::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll),
+        ) * look_at(&eye, &look_at_pt, &Vector3::z());
+        let placed = spots
+            .iter()
+            .map(|&(i, at)| {
+                let (s, c) = picks[i];
+                (s, c, w2c * standing(s, rng.random_range(0.0..TAU), at))
+            })
+            .filter(|(_, _, p)| {
+                // In front of the camera.
+                p.translation.vector.z > 50.0
+            })
+            .collect::<Vec<_>>();
+        let _ = k;
+        Some((placed, w2c))
+    }
+}
+
+impl SampleSource for SegGenerator {
+    type Sample = SegSample;
+    fn make(&self, i: u64) -> Result<SegSample> {
+        self.sample(i)
+    }
+    fn queue_len(&self) -> usize {
+        self.cfg.queue
+    }
+}
+
+/// `[x0, y0, x1, y1]` (pixel edges) of a non-empty row-major mask `w` wide.
+fn mask_box(mask: &[bool], w: usize) -> [f32; 4] {
+    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+    for (i, _) in mask.iter().enumerate().filter(|(_, &b)| b) {
+        let (x, y) = (i % w, i / w);
+        x0 = x0.min(x);
+        y0 = y0.min(y);
+        x1 = x1.max(x);
+        y1 = y1.max(y);
+    }
+    [x0 as f32, y0 as f32, x1 as f32 + 1.0, y1 as f32 + 1.0]
+}

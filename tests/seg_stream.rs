@@ -1,0 +1,105 @@
+//! The segmentation stream: every target's mask is exactly the pixels where that object is
+//! drawn in front, boxes are the masks' boxes, classes are the drawn objects', masks are
+//! disjoint, occlusions happen, and sample `i` is the same every time.
+//! `IPOSE_DUMP=DIR` writes the images and their label maps for a look.
+
+use ipose::base::camera::Intrinsics;
+use ipose::data::builtin::builtin_models;
+use ipose::data::synth::Backgrounds;
+use ipose::nets::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
+use ipose::render::{RenderItem, RenderOptions, Renderer};
+
+fn generator(workers_seed: u64) -> SegGenerator {
+    let models = ipose::data::lmo::models().unwrap();
+    let bg = ipose::util::shared_or_skip("backgrounds")
+        .map(|p| Backgrounds::load(Some(&p)).unwrap())
+        .unwrap_or_else(|| Backgrounds::load(None).unwrap());
+    SegGenerator::new(SegGeneratorSpec {
+        cfg: SegStreamConfig::default(),
+        width: 256,
+        height: 192,
+        k: Intrinsics::linemod(),
+        models: &models,
+        distractors: builtin_models(),
+        backgrounds: bg,
+        seed: workers_seed,
+    })
+    .unwrap()
+}
+
+#[test]
+fn stream_masks_and_boxes_are_what_is_drawn() {
+    let g = generator(7);
+    let dump = std::env::var("IPOSE_DUMP").ok();
+    let models = ipose::data::lmo::models().unwrap();
+    let mut r = Renderer::new();
+    let (mut targets, mut occluded, mut distractors) = (0, 0, 0);
+    for i in 0..16 {
+        let x = g.inspect(i, false).unwrap();
+        let (w, h) = (g.width, g.height);
+        assert_eq!(x.sample.input.len(), 3 * w * h);
+        distractors += x.objects.iter().filter(|o| o.class.is_none()).count();
+        let mut seen = vec![false; w * h];
+        for t in &x.sample.targets {
+            // The object this mask belongs to: the one whose label fills it.
+            let first = t.mask.iter().position(|&b| b).unwrap();
+            let oi = x.labels[first].unwrap();
+            let o = &x.objects[oi];
+            assert_eq!(o.class, Some(t.class), "image {i}: class");
+            for (p, &b) in t.mask.iter().enumerate() {
+                assert_eq!(b, x.labels[p] == Some(oi), "image {i}: mask ≠ drawn pixels");
+                assert!(!(b && seen[p]), "image {i}: masks overlap");
+                seen[p] |= b;
+            }
+            let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
+            for (p, _) in t.mask.iter().enumerate().filter(|(_, &b)| b) {
+                x0 = x0.min(p % w);
+                y0 = y0.min(p / w);
+                x1 = x1.max(p % w + 1);
+                y1 = y1.max(p / w + 1);
+            }
+            assert_eq!(t.bbox, [x0 as f32, y0 as f32, x1 as f32, y1 as f32], "image {i}");
+            // Drawn alone, the object covers at least its mask; fewer pixels = occluded.
+            let mesh = &models[t.class].mesh;
+            r.render(
+                &[RenderItem { mesh, pose: o.pose, label: 1 }],
+                &x.k,
+                &RenderOptions::default(),
+            );
+            let alone = (0..w * h)
+                .filter(|&p| r.label((p % w) as u32, (p / w) as u32) == 1)
+                .count();
+            let inside = t
+                .mask
+                .iter()
+                .enumerate()
+                .filter(|(p, &b)| b && r.label((p % w) as u32, (p / w) as u32) == 1)
+                .count();
+            let n = t.mask.iter().filter(|&&b| b).count();
+            // The stream renders a decimated mesh: allow a rim of a few pixels.
+            assert!(inside as f64 >= 0.9 * n as f64, "image {i}: mask outside the object");
+            targets += 1;
+            if (n as f64) < 0.8 * alone as f64 {
+                occluded += 1;
+            }
+        }
+        if let Some(d) = &dump {
+            std::fs::create_dir_all(d).unwrap();
+            x.rgb.save(format!("{d}/{i:03}.png")).unwrap();
+            let lab = image::RgbImage::from_fn(w as u32, h as u32, |xx, yy| {
+                let l = x.labels[yy as usize * w + xx as usize];
+                let c = l.map(|l| (l as u8 + 1).wrapping_mul(57)).unwrap_or(0);
+                image::Rgb([c, c.wrapping_mul(3), c.wrapping_mul(7)])
+            });
+            lab.save(format!("{d}/{i:03}_labels.png")).unwrap();
+        }
+    }
+    assert!(targets >= 30, "only {targets} targets in 16 images");
+    assert!(occluded >= 5, "only {occluded} of {targets} targets occluded");
+    assert!(distractors > 0, "no distractors drawn");
+    // Sample i is a function of the seed and i.
+    let a = g.sample(3).unwrap();
+    let b = generator(7).sample(3).unwrap();
+    assert_eq!(a.input, b.input);
+    assert_ne!(a.input, g.sample(4).unwrap().input);
+}
