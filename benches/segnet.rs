@@ -96,7 +96,11 @@ fn main() {
     });
     println!(
         "segmentation stream {w}×{h} (LM-O, {}): {:.1} images/s on one thread",
-        if photos { "photo backgrounds" } else { "procedural backgrounds" },
+        if photos {
+            "photo backgrounds"
+        } else {
+            "procedural backgrounds"
+        },
         1e3 / median(&t)
     );
 }

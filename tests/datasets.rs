@@ -424,8 +424,14 @@ fn numbers_that_cannot_be_a_camera_or_a_pose_are_errors_naming_the_file() {
     let first = |v: &mut serde_json::Value| -> serde_json::Value { v["0"].clone() };
     // A reflection, a scaled matrix, a NaN translation, an object behind the camera.
     for (r, what) in [
-        (vec![-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], "det = -1"),
-        (vec![2.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 2.0], "not a rotation"),
+        (
+            vec![-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            "det = -1",
+        ),
+        (
+            vec![2.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 2.0],
+            "not a rotation",
+        ),
     ] {
         let e = edit("scene_gt.json", &|v| {
             let _ = first(v);
@@ -436,15 +442,24 @@ fn numbers_that_cannot_be_a_camera_or_a_pose_are_errors_naming_the_file() {
     let e = edit("scene_gt.json", &|v| {
         v["0"][0]["cam_t_m2c"] = serde_json::json!([0.0, 0.0, -500.0])
     });
-    assert!(e.contains("scene_gt.json") && e.contains("in front of the camera"), "{e}");
+    assert!(
+        e.contains("scene_gt.json") && e.contains("in front of the camera"),
+        "{e}"
+    );
     let e = edit("scene_camera.json", &|v| {
         v["0"]["cam_K"][4] = serde_json::json!(-572.0)
     });
-    assert!(e.contains("scene_camera.json") && e.contains("focal"), "{e}");
+    assert!(
+        e.contains("scene_camera.json") && e.contains("focal"),
+        "{e}"
+    );
     let e = edit("scene_gt_info.json", &|v| {
         v["0"][0]["visib_fract"] = serde_json::json!(1.5)
     });
-    assert!(e.contains("scene_gt_info.json") && e.contains("visib_fract"), "{e}");
+    assert!(
+        e.contains("scene_gt_info.json") && e.contains("visib_fract"),
+        "{e}"
+    );
     // The unedited files still load.
     BopDataset::open(&root, "train").unwrap();
     // models_info: a symmetry that is not rigid.
@@ -461,5 +476,8 @@ fn numbers_that_cannot_be_a_camera_or_a_pose_are_errors_naming_the_file() {
         .models()
         .unwrap_err()
         .to_string();
-    assert!(e.contains("models_info.json") && e.contains("symmetries_discrete"), "{e}");
+    assert!(
+        e.contains("models_info.json") && e.contains("symmetries_discrete"),
+        "{e}"
+    );
 }

@@ -21,7 +21,10 @@ fn mask(rows: &[&str]) -> Mask {
     Mask {
         width: w,
         height: h,
-        data: rows.iter().flat_map(|r| r.bytes().map(|b| b == b'1')).collect(),
+        data: rows
+            .iter()
+            .flat_map(|r| r.bytes().map(|b| b == b'1'))
+            .collect(),
     }
 }
 
@@ -58,7 +61,12 @@ fn rle_matches_hand_worked_examples() {
     let j: RleJson = serde_json::from_str(r#"{"size": [2, 3], "counts": [2, 3, 1]}"#).unwrap();
     assert_eq!(j.to_mask().unwrap(), m);
     // Counts that do not cover the image, and foreign characters, are errors.
-    assert!(decode(&Rle { height: 2, width: 3, counts: vec![2, 3] }).is_err());
+    assert!(decode(&Rle {
+        height: 2,
+        width: 3,
+        counts: vec![2, 3]
+    })
+    .is_err());
     assert!(counts_from_string("2 3").is_err());
     assert!(RleJson {
         size: [2, 3],
@@ -118,7 +126,9 @@ fn detections_files_round_trip_and_bad_ones_name_the_entry() {
         let s = &ds.scenes[si];
         for (gi, g) in s.gt[&im].iter().enumerate() {
             let m = s.load_mask(im, gi, true).unwrap();
-            recs.push(DetectionRecord::new(s.scene_id, im, g.obj_id, 0.9, &m, 0.01));
+            recs.push(DetectionRecord::new(
+                s.scene_id, im, g.obj_id, 0.9, &m, 0.01,
+            ));
             masks.push((s.scene_id, im, g.obj_id, m));
         }
     }
@@ -129,7 +139,9 @@ fn detections_files_round_trip_and_bad_ones_name_the_entry() {
         let dets = set.image(*sid, *im, m.width, m.height).unwrap();
         assert!(dets.iter().any(|d| d.obj_id == *obj && d.mask == *m));
         let [x, y, w, h] = m.bbox();
-        assert!(dets.iter().any(|d| d.bbox == [x as f32, y as f32, (x + w) as f32, (y + h) as f32]));
+        assert!(dets
+            .iter()
+            .any(|d| d.bbox == [x as f32, y as f32, (x + w) as f32, (y + h) as f32]));
     }
     // An image the file does not list has no detections; a mask of another size is an error.
     assert!(set.image(7, 7, 640, 480).unwrap().is_empty());
@@ -166,7 +178,9 @@ fn eval_with_a_detections_file_gives_the_results_of_its_masks() {
                     fp.data[(y * m.width + x) as usize] = true;
                 }
             }
-            recs.push(DetectionRecord::new(s.scene_id, im, g.obj_id, 0.1, &fp, 0.0));
+            recs.push(DetectionRecord::new(
+                s.scene_id, im, g.obj_id, 0.1, &fp, 0.0,
+            ));
         }
     }
     let p = root.join("gt_dets.json");
@@ -218,11 +232,20 @@ fn eval_with_a_detections_file_gives_the_results_of_its_masks() {
         serde_json::from_slice(&std::fs::read(root.join("ablate/ablation.json")).unwrap()).unwrap();
     let rows = t["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 2, "{rows:?}");
-    assert!(rows[1]["variant"].as_str().unwrap().contains("seg=detections"));
+    assert!(rows[1]["variant"]
+        .as_str()
+        .unwrap()
+        .contains("seg=detections"));
     assert_eq!(rows[0]["values"], rows[1]["values"]);
     // Asking for the source without a file is an error, not a table of zeros.
     let o = Command::new(env!("CARGO_BIN_EXE_ipose"))
-        .args(["eval", "--dataset", root.to_str().unwrap(), "--seg", "detections"])
+        .args([
+            "eval",
+            "--dataset",
+            root.to_str().unwrap(),
+            "--seg",
+            "detections",
+        ])
         .output()
         .unwrap();
     assert!(!o.status.success());

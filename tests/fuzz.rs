@@ -174,12 +174,16 @@ impl Tally {
             Err(_) => self.failures.push(format!("{what} case {seed}: panicked")),
         }
         if dt > TIME_CAP {
-            self.failures
-                .push(format!("{what} case {seed}: took {:.1} s", dt.as_secs_f64()));
+            self.failures.push(format!(
+                "{what} case {seed}: took {:.1} s",
+                dt.as_secs_f64()
+            ));
         }
         if big > ALLOC_CAP {
-            self.failures
-                .push(format!("{what} case {seed}: allocated {} MiB at once", big >> 20));
+            self.failures.push(format!(
+                "{what} case {seed}: allocated {} MiB at once",
+                big >> 20
+            ));
         }
     }
 }
@@ -235,14 +239,17 @@ element face 4\nproperty list uchar int vertex_indices\nend_header\n"
     b
 }
 
-const OBJ: &str = "# cube\nv 0 0 0\nv 40 0 0\nv 40 40 0\nv 0 40 0\nv 0 0 40\nv 40 0 40\nv 40 40 40\n\
+const OBJ: &str =
+    "# cube\nv 0 0 0\nv 40 0 0\nv 40 40 0\nv 0 40 0\nv 0 0 40\nv 40 0 40\nv 40 40 40\n\
 v 0 40 40\nvn 0 0 1\nvt 0 0\nvt 1 0\nvt 1 1\nf 1/1/1 2/2/1 3/3/1 4/1/1\nf 5 6 7\nf -1 -2 -3\n\
 f 1 5 8 4\nf 2 3 7 6\n";
 
 fn check_mesh(m: &ipose::data::Mesh) -> Result<(), String> {
     let n = m.vertices.len();
     if m.faces.iter().flatten().any(|&i| i as usize >= n)
-        || m.vertices.iter().any(|v| !v.coords.iter().all(|c| c.is_finite()))
+        || m.vertices
+            .iter()
+            .any(|v| !v.coords.iter().all(|c| c.is_finite()))
     {
         return Err("invalid mesh accepted".into());
     }
@@ -282,8 +289,24 @@ pool_size = 2\nval_images = 1\nbatch_size = 2\n",
     .unwrap();
     let ck = dir.join("ck");
     for args in [
-        vec!["train", "--object", "pebble", "--steps", "1", "--config", "coord.toml"],
-        vec!["train-seg", "--dataset", "ds", "--steps", "1", "--config", "seg.toml"],
+        vec![
+            "train",
+            "--object",
+            "pebble",
+            "--steps",
+            "1",
+            "--config",
+            "coord.toml",
+        ],
+        vec![
+            "train-seg",
+            "--dataset",
+            "ds",
+            "--steps",
+            "1",
+            "--config",
+            "seg.toml",
+        ],
     ] {
         let out = Command::new(env!("CARGO_BIN_EXE_ipose"))
             .current_dir(dir)
@@ -324,7 +347,11 @@ fn run_harness(n: u64) -> Tally {
     let (ds, ck) = fixtures(&dir);
     let mut t = Tally::default();
     let rng_for = |what: &str, i: u64| {
-        StdRng::seed_from_u64(i ^ what.bytes().fold(0u64, |h, b| h.wrapping_mul(31) ^ b as u64))
+        StdRng::seed_from_u64(
+            i ^ what
+                .bytes()
+                .fold(0u64, |h, b| h.wrapping_mul(31) ^ b as u64),
+        )
     };
     // Meshes.
     let ascii_ply = std::fs::read(ds.join("models/obj_000001.ply")).unwrap();
@@ -444,8 +471,9 @@ fn run_harness(n: u64) -> Tally {
                 });
                 // With a manifest, no changed weights or sidecar may be accepted.
                 if !legacy && changed && accepted && !f.ends_with("manifest.json") {
-                    t.failures
-                        .push(format!("{what} case {i}: a changed file passed the manifest"));
+                    t.failures.push(format!(
+                        "{what} case {i}: a changed file passed the manifest"
+                    ));
                 }
             }
         }
@@ -476,5 +504,8 @@ fn mutated_files_give_errors_or_valid_values_never_panics() {
         t.failures.len(),
         &t.failures[..t.failures.len().min(10)]
     );
-    assert!(t.errors > 0 && t.accepted > 0, "the mutations exercised nothing");
+    assert!(
+        t.errors > 0 && t.accepted > 0,
+        "the mutations exercised nothing"
+    );
 }

@@ -106,7 +106,10 @@ fn group_norm_matches_candle_ops() {
                 .unwrap();
             let gamma = gb.get(0).unwrap().reshape((1, c, 1, 1)).unwrap();
             let beta = gb.get(1).unwrap().reshape((1, c, 1, 1)).unwrap();
-            xn.broadcast_mul(&gamma).unwrap().broadcast_add(&beta).unwrap()
+            xn.broadcast_mul(&gamma)
+                .unwrap()
+                .broadcast_add(&beta)
+                .unwrap()
         };
         compare(
             &shape,

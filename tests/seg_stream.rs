@@ -58,11 +58,19 @@ fn stream_masks_and_boxes_are_what_is_drawn() {
                 x1 = x1.max(p % w + 1);
                 y1 = y1.max(p / w + 1);
             }
-            assert_eq!(t.bbox, [x0 as f32, y0 as f32, x1 as f32, y1 as f32], "image {i}");
+            assert_eq!(
+                t.bbox,
+                [x0 as f32, y0 as f32, x1 as f32, y1 as f32],
+                "image {i}"
+            );
             // Drawn alone, the object covers at least its mask; fewer pixels = occluded.
             let mesh = &models[t.class].mesh;
             r.render(
-                &[RenderItem { mesh, pose: o.pose, label: 1 }],
+                &[RenderItem {
+                    mesh,
+                    pose: o.pose,
+                    label: 1,
+                }],
                 &x.k,
                 &RenderOptions::default(),
             );
@@ -77,7 +85,10 @@ fn stream_masks_and_boxes_are_what_is_drawn() {
                 .count();
             let n = t.mask.iter().filter(|&&b| b).count();
             // The stream renders a decimated mesh: allow a rim of a few pixels.
-            assert!(inside as f64 >= 0.9 * n as f64, "image {i}: mask outside the object");
+            assert!(
+                inside as f64 >= 0.9 * n as f64,
+                "image {i}: mask outside the object"
+            );
             targets += 1;
             if (n as f64) < 0.8 * alone as f64 {
                 occluded += 1;
@@ -95,7 +106,10 @@ fn stream_masks_and_boxes_are_what_is_drawn() {
         }
     }
     assert!(targets >= 30, "only {targets} targets in 16 images");
-    assert!(occluded >= 5, "only {occluded} of {targets} targets occluded");
+    assert!(
+        occluded >= 5,
+        "only {occluded} of {targets} targets occluded"
+    );
     assert!(distractors > 0, "no distractors drawn");
     // Sample i is a function of the seed and i.
     let a = g.sample(3).unwrap();

@@ -131,9 +131,9 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
     let ids: Vec<u32> = models.iter().map(|m| m.id).collect();
     let cfg = SegConfig {
         net: SegNetConfig {
-            input_width: 160,
-            input_height: 120,
-            channels: vec![16, 32, 48, 48],
+            input_width: 128,
+            input_height: 96,
+            channels: vec![16, 32, 48, 64],
             ..Default::default()
         },
         train: SegTrainConfig {
@@ -155,8 +155,8 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
     let k = ds.scenes[0].load_frame(0).unwrap().k;
     let gen = SegGenerator::new(SegGeneratorSpec {
         cfg: cfg.stream.clone(),
-        width: 160,
-        height: 120,
+        width: 128,
+        height: 96,
         k,
         models: &models,
         distractors: Vec::new(),
@@ -180,7 +180,7 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
     tr.ood = held_out.clone();
     let before = tr.validate_ood().unwrap().unwrap();
     let mut hist = Vec::new();
-    for _ in 0..250 {
+    for _ in 0..STEPS {
         hist.push(tr.step().unwrap());
     }
     let avg = |r: std::ops::Range<usize>, f: fn(&(f64, f64, f64, f64)) -> f64| {
@@ -208,7 +208,10 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         before.recall50_visible,
         m.recall50_visible
     );
-    assert!(before.mean_box_ap50 < 0.05, "an untrained net already scores");
+    assert!(
+        before.mean_box_ap50 < 0.05,
+        "an untrained net already scores"
+    );
     assert!(
         m.mean_box_ap50 > THRESH_BOX,
         "box mAP@0.5 on unseen images {:.3}",
@@ -219,8 +222,18 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         "mask mAP@0.5 on unseen images {:.3}",
         m.mean_mask_ap50
     );
+    assert!(
+        m.recall50_visible > THRESH_RECALL,
+        "recall of well-visible instances in unseen images {:.3}",
+        m.recall50_visible
+    );
     let _ = std::fs::remove_dir_all(&root);
 }
 
-const THRESH_BOX: f64 = 0.0;
-const THRESH_MASK: f64 = 0.0;
+/// Training steps of the tiny run.
+const STEPS: usize = 300;
+/// Held-out figures the tiny run must beat (an untrained network scores 0; this run reaches
+/// box 0.06, mask 0.08, recall 0.34).
+const THRESH_BOX: f64 = 0.02;
+const THRESH_MASK: f64 = 0.03;
+const THRESH_RECALL: f64 = 0.15;

@@ -142,8 +142,12 @@ fn checkpoint_round_trip_and_exact_resume() {
 
 /// The checkpoint files of `ck` (weights, optimiser, sidecar) as bytes.
 fn set_bytes(ck: &std::path::Path) -> [Vec<u8>; 3] {
-    ["block_rgb.safetensors", "block_rgb.optim.safetensors", "block_rgb.json"]
-        .map(|f| std::fs::read(ck.join(f)).unwrap())
+    [
+        "block_rgb.safetensors",
+        "block_rgb.optim.safetensors",
+        "block_rgb.json",
+    ]
+    .map(|f| std::fs::read(ck.join(f)).unwrap())
 }
 
 fn leftovers(ck: &std::path::Path) -> Vec<String> {
@@ -196,7 +200,11 @@ fn a_checkpoint_set_survives_an_interrupted_save_and_a_mixed_set_is_refused() {
         let set = CheckpointSet::new(&checkpoint_paths(&ck, "block", Modality::Rgb));
         write_set(&set, &new_files, 6, stop).unwrap();
         assert_eq!(resumed_step(&ck), Ok(want), "kill after {stop:?}");
-        assert!(leftovers(&ck).is_empty(), "{stop:?} left {:?}", leftovers(&ck));
+        assert!(
+            leftovers(&ck).is_empty(),
+            "{stop:?} left {:?}",
+            leftovers(&ck)
+        );
         if want == 6 {
             assert_eq!(set_bytes(&ck), new_files, "{stop:?}: not the new set");
         }
@@ -228,7 +236,11 @@ fn a_checkpoint_set_survives_an_interrupted_save_and_a_mixed_set_is_refused() {
         let other = new.join("other.txt");
         ipose::util::write_atomic(&other, b"x").unwrap();
         let mode = |p: &std::path::Path| std::fs::metadata(p).unwrap().permissions().mode();
-        for f in ["block_rgb.safetensors", "block_rgb.optim.safetensors", "block_rgb.json"] {
+        for f in [
+            "block_rgb.safetensors",
+            "block_rgb.optim.safetensors",
+            "block_rgb.json",
+        ] {
             assert_eq!(mode(&new.join(f)), mode(&other), "{f}");
         }
         assert_eq!(mode(&new.join("block_rgb.manifest.json")), mode(&other));

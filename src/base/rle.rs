@@ -144,7 +144,10 @@ pub fn counts_from_string(s: &str) -> Result<Vec<u32>, RleError> {
             x += counts[m - 2] as i64;
         }
         if !(0..=u32::MAX as i64).contains(&x) {
-            return Err(RleError::BadString(format!("count {x} at {} is out of range", m)));
+            return Err(RleError::BadString(format!(
+                "count {x} at {} is out of range",
+                m
+            )));
         }
         counts.push(x as u32);
     }

@@ -164,7 +164,12 @@ pub fn run(args: &DemoArgs) -> Result<String> {
     let test = crate::data::bop::BopDataset::open(&data, "test")?;
     let test_models = test.models()?;
     let mut pipe = crate::pipeline::Pipeline::new(&test_models, &ck);
-    let det = crate::eval::runner::detection_ap(&test, &mut pipe, crate::pipeline::SegSource::Net, &Default::default())?;
+    let det = crate::eval::runner::detection_ap(
+        &test,
+        &mut pipe,
+        crate::pipeline::SegSource::Net,
+        &Default::default(),
+    )?;
     say(format!(
         "  segmentation on the test set: box mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%",
         100.0 * det.mean_box_ap50,

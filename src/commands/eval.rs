@@ -145,7 +145,8 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         modality: args.modality,
         stages: args.stages,
     };
-    if let Some(why) = missing_sources(&v, &objects, &args.checkpoints, args.detections.as_deref()) {
+    if let Some(why) = missing_sources(&v, &objects, &args.checkpoints, args.detections.as_deref())
+    {
         return Err(anyhow!("{}: {why}", v.label()));
     }
     if args.detections.is_some() && args.seg != SegSource::Detections {
@@ -252,7 +253,8 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     } else {
         (None, None)
     };
-    let json = serde_json::json!({ "summary": s, "detection_ap50": detection_ap, "instances": records });
+    let json =
+        serde_json::json!({ "summary": s, "detection_ap50": detection_ap, "instances": records });
     crate::util::write_atomic(
         &args.out.join("metrics.json"),
         serde_json::to_string_pretty(&json)?.as_bytes(),

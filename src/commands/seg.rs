@@ -175,31 +175,32 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     let total = cfg.train.steps;
     let pb = super::synth::progress_bar(total as usize, "train-seg", args.quiet);
     pb.set_position(tr.meta.step);
-    let report = crate::nets::seg_run::run(&mut tr, total, args.minutes, &args.checkpoints, &mut |p| {
-        let fmt = |m: &crate::nets::train_seg::SegMetrics| {
-            format!(
-                "box AP50 {:.2} mask AP50 {:.2} recall {:.2}",
-                m.mean_box_ap50, m.mean_mask_ap50, m.recall50_visible
-            )
-        };
-        pb.set_message(format!(
-            "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {:.0} ms/step{}{}",
-            p.loss.0,
-            p.loss.1,
-            p.loss.2,
-            p.loss.3,
-            p.ms_per_step,
-            p.validation
-                .as_ref()
-                .map(|m| format!(" | {}", fmt(m)))
-                .unwrap_or_default(),
-            p.validation_ood
-                .as_ref()
-                .map(|m| format!(" | ood {}", fmt(m)))
-                .unwrap_or_default()
-        ));
-        pb.set_position(p.step);
-    })?;
+    let report =
+        crate::nets::seg_run::run(&mut tr, total, args.minutes, &args.checkpoints, &mut |p| {
+            let fmt = |m: &crate::nets::train_seg::SegMetrics| {
+                format!(
+                    "box AP50 {:.2} mask AP50 {:.2} recall {:.2}",
+                    m.mean_box_ap50, m.mean_mask_ap50, m.recall50_visible
+                )
+            };
+            pb.set_message(format!(
+                "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {:.0} ms/step{}{}",
+                p.loss.0,
+                p.loss.1,
+                p.loss.2,
+                p.loss.3,
+                p.ms_per_step,
+                p.validation
+                    .as_ref()
+                    .map(|m| format!(" | {}", fmt(m)))
+                    .unwrap_or_default(),
+                p.validation_ood
+                    .as_ref()
+                    .map(|m| format!(" | ood {}", fmt(m)))
+                    .unwrap_or_default()
+            ));
+            pb.set_position(p.step);
+        })?;
     pb.finish_and_clear();
     Ok(report)
 }

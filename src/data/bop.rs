@@ -202,7 +202,10 @@ impl BopScene {
         for (id, insts) in &gt {
             for (k, g) in insts.iter().enumerate() {
                 crate::base::pose::check_rotation(&g.cam_r_m2c).map_err(|e| {
-                    BopError::invalid(&gt_path, format!("image {id}, instance {k}: cam_R_m2c: {e}"))
+                    BopError::invalid(
+                        &gt_path,
+                        format!("image {id}, instance {k}: cam_R_m2c: {e}"),
+                    )
                 })?;
                 if g.cam_t_m2c.iter().any(|v| !v.is_finite()) || !(g.cam_t_m2c[2] > 0.0) {
                     return Err(BopError::invalid(

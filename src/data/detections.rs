@@ -66,7 +66,14 @@ pub struct DetectionSet {
 
 impl DetectionRecord {
     /// An entry for a detection with mask `mask`.
-    pub fn new(scene_id: u32, image_id: u32, obj_id: u32, score: f64, mask: &Mask, time: f64) -> Self {
+    pub fn new(
+        scene_id: u32,
+        image_id: u32,
+        obj_id: u32,
+        score: f64,
+        mask: &Mask,
+        time: f64,
+    ) -> Self {
         let [x, y, w, h] = mask.bbox();
         Self {
             scene_id,

@@ -125,7 +125,10 @@ fn check_info(v: &ModelInfo) -> Result<(), String> {
     }
     for (i, m) in v.symmetries_discrete.iter().enumerate() {
         if m.len() != 16 {
-            return Err(format!("symmetries_discrete[{i}] has {} values, not 16", m.len()));
+            return Err(format!(
+                "symmetries_discrete[{i}] has {} values, not 16",
+                m.len()
+            ));
         }
         let r = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
         crate::base::pose::check_rotation(&r)

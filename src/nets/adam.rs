@@ -129,10 +129,7 @@ pub fn named_vars(vm: &candle_nn::VarMap) -> Vec<(String, Var)> {
 
 /// Adam state as safetensors bytes: `m.NAME` and `v.NAME` (flat f32, candle
 /// layout) per parameter `(NAME, m, v)`, and the step count `t`.
-pub(crate) fn moments_bytes(
-    entries: &[(&str, &[f32], &[f32])],
-    t: u64,
-) -> anyhow::Result<Vec<u8>> {
+pub(crate) fn moments_bytes(entries: &[(&str, &[f32], &[f32])], t: u64) -> anyhow::Result<Vec<u8>> {
     let mut map: BTreeMap<String, Tensor> = BTreeMap::new();
     for (name, m, v) in entries {
         map.insert(

@@ -180,9 +180,13 @@ pub fn save<M: Serialize>(
 
 /// The save protocol (see the module docs) for `[weights, optimiser, sidecar]` bytes.
 #[doc(hidden)]
-pub fn write_set(set: &CheckpointSet, files: &[Vec<u8>; 3], step: u64, stop: StopAfter) -> Result<()> {
-    std::fs::create_dir_all(&set.dir)
-        .with_context(|| format!("creating {}", set.dir.display()))?;
+pub fn write_set(
+    set: &CheckpointSet,
+    files: &[Vec<u8>; 3],
+    step: u64,
+    stop: StopAfter,
+) -> Result<()> {
+    std::fs::create_dir_all(&set.dir).with_context(|| format!("creating {}", set.dir.display()))?;
     recover(set)?;
     let mut entries = Vec::new();
     for (path, bytes) in set.files().into_iter().zip(files) {

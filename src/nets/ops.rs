@@ -910,7 +910,10 @@ impl candle_core::CustomOp3 for GroupNorm {
         let (_, c, h, w) = dims4(l1, "group norm input")?;
         let g = self.groups;
         if g == 0 || c % g != 0 || gamma.len() != c || beta.len() != c {
-            candle_core::bail!("group norm: {c} channels, {g} groups, {} scales", gamma.len());
+            candle_core::bail!(
+                "group norm: {c} channels, {g} groups, {} scales",
+                gamma.len()
+            );
         }
         let hw = h * w;
         let len = c / g * hw;
@@ -998,7 +1001,11 @@ impl candle_core::CustomOp3 for GroupNorm {
             })
         })?;
         let to = |v: Vec<f64>| -> Result<Tensor> {
-            Tensor::from_vec(v.into_iter().map(|x| x as f32).collect::<Vec<_>>(), c, x.device())
+            Tensor::from_vec(
+                v.into_iter().map(|x| x as f32).collect::<Vec<_>>(),
+                c,
+                x.device(),
+            )
         };
         Ok((
             Some(Tensor::from_vec(gx, (n, c, h, w), x.device())?),
@@ -1010,7 +1017,13 @@ impl candle_core::CustomOp3 for GroupNorm {
 
 /// Group normalisation of `[N, C, H, W]` over `groups` groups of channels, then
 /// `gamma[c] · x̂ + beta[c]`.
-pub fn group_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, groups: usize, eps: f64) -> Result<Tensor> {
+pub fn group_norm(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    groups: usize,
+    eps: f64,
+) -> Result<Tensor> {
     x.contiguous()?.apply_op3(
         &gamma.contiguous()?,
         &beta.contiguous()?,

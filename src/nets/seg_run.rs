@@ -60,7 +60,8 @@ pub fn run(
         validation: None,
         validation_ood: None,
     };
-    let out_of_time = |t0: &Instant| minutes.is_some_and(|m| t0.elapsed().as_secs_f64() >= m * 60.0);
+    let out_of_time =
+        |t0: &Instant| minutes.is_some_and(|m| t0.elapsed().as_secs_f64() >= m * 60.0);
     while tr.meta.step < total {
         let ts = Instant::now();
         p.loss = tr.step()?;

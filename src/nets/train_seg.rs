@@ -17,12 +17,12 @@ pub use super::segnet::SegSample;
 use super::segnet::{
     build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget,
 };
+use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 use crate::base::detection::average_precision_by;
 use crate::base::mask::Mask;
 use crate::data::augment::{paste_on_background, Cutout};
 use crate::data::bop::BopDataset;
 use crate::data::synth::procedural_texture;
-use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 
 /// Instances with fewer visible pixels are not GT targets.
 pub const MIN_INSTANCE_PIXELS: usize = 60;
@@ -111,7 +111,6 @@ pub struct SegConfig {
     pub train: SegTrainConfig,
     pub stream: SegStreamConfig,
 }
-
 
 /// A held-out image at full resolution with its GT instances (class, mask).
 #[derive(Debug, Clone)]
@@ -444,7 +443,13 @@ pub fn val_images(
         let s = &ds.scenes[si];
         let frame = s.load_frame(im)?;
         let (mut gts, mut visib) = (Vec::new(), Vec::new());
-        for (gi, g) in s.gt.get(&im).map(|v| v.as_slice()).unwrap_or(&[]).iter().enumerate() {
+        for (gi, g) in
+            s.gt.get(&im)
+                .map(|v| v.as_slice())
+                .unwrap_or(&[])
+                .iter()
+                .enumerate()
+        {
             let Some(c) = models.iter().position(|m| m.id == g.obj_id) else {
                 continue;
             };
@@ -560,7 +565,10 @@ impl SegTrainer {
         if ns > 0 {
             let pos = t * ns as u64;
             if self.stream.as_ref().map(|s| s.position()) != Some(pos) {
-                let g = self.gen.clone().expect("stream_per_batch > 0 needs a generator");
+                let g = self
+                    .gen
+                    .clone()
+                    .expect("stream_per_batch > 0 needs a generator");
                 let workers = worker_count(self.meta.config.stream.workers);
                 self.stream = Some(Stream::start(g, pos, workers));
             }

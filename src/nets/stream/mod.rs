@@ -35,8 +35,7 @@ use masks::jitter_mask;
 pub use config::StreamConfig;
 pub use scene::crop_intrinsics;
 pub use seg::{
-    DrawnObject, SegGenerator, SegGeneratorSpec, SegInspection, SegStreamConfig,
-    SEG_STREAM_FACES,
+    DrawnObject, SegGenerator, SegGeneratorSpec, SegInspection, SegStreamConfig, SEG_STREAM_FACES,
 };
 
 use std::collections::BTreeMap;

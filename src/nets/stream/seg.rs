@@ -456,7 +456,9 @@ impl SegGenerator {
                                 let (tw, th) = (tex.width() as f64, tex.height() as f64);
                                 let u = ((p.x + half[0]) * per_mm).rem_euclid(tw) as u32;
                                 let v = ((p.y + half[1]) * per_mm).rem_euclid(th) as u32;
-                                let c = tex.get_pixel(u.min(tex.width() - 1), v.min(tex.height() - 1)).0;
+                                let c = tex
+                                    .get_pixel(u.min(tex.width() - 1), v.min(tex.height() - 1))
+                                    .0;
                                 let alb = c.map(|v| v as f32 / 255.0 * (1.0 - lift) + lift);
                                 let sp = crate::render::SurfacePoint {
                                     item: 0,
@@ -560,7 +562,10 @@ impl SegGenerator {
         let az = rng.random_range(0.0..TAU);
         for (i, (s, _)) in picks.iter().enumerate() {
             for _ in 0..12 {
-                let (a, d) = (rng.random_range(0.0..TAU), spread * rng.random::<f64>().sqrt());
+                let (a, d) = (
+                    rng.random_range(0.0..TAU),
+                    spread * rng.random::<f64>().sqrt(),
+                );
                 let at = (d * a.cos(), d * a.sin());
                 if clear(&spots, at, s.radius) {
                     spots.push((i, at));
@@ -602,7 +607,8 @@ impl SegGenerator {
             rng.random_range(-0.4..0.4) * spread,
             0.0,
         );
-        let eye = look_at_pt + Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * dist;
+        let eye =
+            look_at_pt + Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * dist;
         let roll = rng.random_range(-1.0..=1.0) * cfg.roll_deg.to_radians();
         let w2c = Isometry3::from_parts(
             Translation3::identity(),
