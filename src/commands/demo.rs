@@ -46,7 +46,7 @@ impl Default for DemoArgs {
             backgrounds: None,
             out: PathBuf::from("out/demo"),
             steps: 400,
-            seg_steps: 1200,
+            seg_steps: 900,
             train_images: 48,
             test_images: 12,
             seed: 0,
