@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use image::RgbImage;
 use rand::rngs::StdRng;
@@ -687,7 +687,13 @@ impl SegPredictor {
             super::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
         let w = paths.0;
         let mut vm = init_varmap(&meta.config.net, meta.obj_ids.len(), 0)?;
-        super::checkpoint::load_weights(&mut vm, &w)?;
+        super::checkpoint::load_weights(&mut vm, &w).with_context(|| {
+            format!(
+                "{} does not fit the current network layout (a checkpoint of an earlier \
+                 ipose?): train it again with `ipose train-seg`",
+                w.display()
+            )
+        })?;
         let net = build(&meta.config.net, meta.obj_ids.len(), &vm)?;
         Ok(Self { meta, net, _vm: vm })
     }
