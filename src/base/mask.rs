@@ -34,6 +34,15 @@ impl Mask {
             data: vec![false; (width * height) as usize],
         }
     }
+    /// Sets the pixels `x0 ≤ x < x1`, `y0 ≤ y < y1`, clipped to the mask.
+    pub fn fill_rect(&mut self, x0: i64, y0: i64, x1: i64, y1: i64) {
+        let (w, h) = (self.width as i64, self.height as i64);
+        for y in y0.max(0)..y1.min(h) {
+            for x in x0.max(0)..x1.min(w) {
+                self.data[(y * w + x) as usize] = true;
+            }
+        }
+    }
     pub fn count(&self) -> usize {
         self.data.iter().filter(|&&b| b).count()
     }

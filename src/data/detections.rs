@@ -154,14 +154,13 @@ impl DetectionSet {
                 let mut d = d.clone();
                 if d.mask.width == 0 && d.mask.height == 0 {
                     let mut m = Mask::new(width, height);
-                    let (x0, y0) = (d.bbox[0].max(0.0) as u32, d.bbox[1].max(0.0) as u32);
-                    let x1 = (d.bbox[2].ceil().max(0.0) as u32).min(width);
-                    let y1 = (d.bbox[3].ceil().max(0.0) as u32).min(height);
-                    for y in y0..y1 {
-                        for x in x0..x1 {
-                            m.data[(y * width + x) as usize] = true;
-                        }
-                    }
+                    let b = d.bbox;
+                    m.fill_rect(
+                        b[0].max(0.0) as i64,
+                        b[1].max(0.0) as i64,
+                        b[2].ceil() as i64,
+                        b[3].ceil() as i64,
+                    );
                     d.mask = m;
                 } else if d.mask.width != width || d.mask.height != height {
                     return Err(DetectionsError::Invalid {

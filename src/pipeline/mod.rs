@@ -506,13 +506,8 @@ pub fn source_mask(seg: SegSource, visib: &Mask, bbox_visib: [i64; 4]) -> Result
         SegSource::Box => {
             let mut m = Mask::new(visib.width, visib.height);
             let [x, y, w, h] = bbox_visib;
-            if x < 0 {
-                return Ok(m);
-            }
-            for yy in y.max(0)..(y + h).min(visib.height as i64) {
-                for xx in x.max(0)..(x + w).min(visib.width as i64) {
-                    m.data[(yy as u32 * visib.width + xx as u32) as usize] = true;
-                }
+            if x >= 0 {
+                m.fill_rect(x, y, x + w, y + h);
             }
             Ok(m)
         }

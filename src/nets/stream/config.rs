@@ -87,22 +87,13 @@ impl Default for StreamConfig {
 impl StreamConfig {
     /// Checks every range; the error names the key.
     pub fn validate(&self) -> Result<(), String> {
-        let range = |name: &str, r: [f64; 2], lo: f64, hi: f64| {
-            if !(r[0] <= r[1] && r[0] >= lo && r[1] <= hi) {
-                Err(format!(
-                    "stream.{name} = {r:?}: needs {lo} ≤ min ≤ max ≤ {hi}"
-                ))
-            } else {
-                Ok(())
-            }
-        };
-        range("distance_mm", self.distance_mm, 50.0, 1e5)?;
-        range("elevation_deg", self.elevation_deg, 0.0, 89.0)?;
-        range("crop_scale", self.crop_scale, 0.3, 4.0)?;
+        check_range("distance_mm", self.distance_mm, 50.0, 1e5)?;
+        check_range("elevation_deg", self.elevation_deg, 0.0, 89.0)?;
+        check_range("crop_scale", self.crop_scale, 0.3, 4.0)?;
         let f = |a: [f32; 2]| [a[0] as f64, a[1] as f64];
-        range("ambient", f(self.ambient), 0.0, 2.0)?;
-        range("light_intensity", f(self.light_intensity), 0.0, 5.0)?;
-        range("specular", f(self.specular), 0.0, 2.0)?;
+        check_range("ambient", f(self.ambient), 0.0, 2.0)?;
+        check_range("light_intensity", f(self.light_intensity), 0.0, 5.0)?;
+        check_range("specular", f(self.specular), 0.0, 2.0)?;
         for (name, r) in [
             ("behind", self.behind),
             ("occluders", self.occluders),
@@ -133,5 +124,16 @@ impl StreamConfig {
         }
         self.appearance.validate()?;
         self.depth_sensor.validate()
+    }
+}
+
+/// `stream.NAME = [min, max]` must satisfy `lo ≤ min ≤ max ≤ hi`; the error names the key.
+pub(super) fn check_range(name: &str, r: [f64; 2], lo: f64, hi: f64) -> Result<(), String> {
+    if !(r[0] <= r[1] && r[0] >= lo && r[1] <= hi) {
+        Err(format!(
+            "stream.{name} = {r:?}: needs {lo} ≤ min ≤ max ≤ {hi}"
+        ))
+    } else {
+        Ok(())
     }
 }

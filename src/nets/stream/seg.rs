@@ -26,6 +26,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+use super::config::check_range;
 use super::scene::random_lighting;
 use super::{sub_rng, SampleSource, StreamConfig};
 use crate::base::camera::Intrinsics;
@@ -124,16 +125,7 @@ impl SegStreamConfig {
     /// Checks every range; the error names the key.
     pub fn validate(&self) -> Result<(), String> {
         self.look().validate()?;
-        let range = |name: &str, r: [f64; 2], lo: f64, hi: f64| {
-            if !(r[0] <= r[1] && r[0] >= lo && r[1] <= hi) {
-                Err(format!(
-                    "stream.{name} = {r:?}: needs {lo} ≤ min ≤ max ≤ {hi}"
-                ))
-            } else {
-                Ok(())
-            }
-        };
-        range("focal_jitter", self.focal_jitter, 0.2, 5.0)?;
+        check_range("focal_jitter", self.focal_jitter, 0.2, 5.0)?;
         if self.objects[0] == 0 || self.objects[0] > self.objects[1] || self.objects[1] > 32 {
             return Err(format!(
                 "stream.objects = {:?}: needs 1 ≤ min ≤ max ≤ 32",
@@ -360,7 +352,7 @@ impl SegGenerator {
         let (placed, w2c) = if pasted {
             self.pasted(&picks, &k, rng)
         } else {
-            self.tabletop(&picks, &k, rng)?
+            self.tabletop(&picks, rng)
         };
         // Tabletop scenes stand on a textured table of finite size (the photo shows beyond).
         let table = (!pasted).then(|| {
@@ -539,9 +531,8 @@ impl SegGenerator {
     fn tabletop<'s>(
         &self,
         picks: &[(&'s Shape, Option<usize>)],
-        k: &Intrinsics,
         rng: &mut StdRng,
-    ) -> Option<(Vec<(&'s Shape, Option<usize>, Pose)>, Pose)> {
+    ) -> (Vec<(&'s Shape, Option<usize>, Pose)>, Pose) {
         let cfg = &self.cfg;
         let standing = |s: &Shape, yaw: f64, at: (f64, f64)| -> Pose {
             let base = Vector3::new(s.centre.x, s.centre.y, s.min_z);
@@ -625,8 +616,7 @@ impl SegGenerator {
                 p.translation.vector.z > 50.0
             })
             .collect::<Vec<_>>();
-        let _ = k;
-        Some((placed, w2c))
+        (placed, w2c)
     }
 }
 
