@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::Result;
 use serde::Serialize;
 
+use super::coord_run::BUDGET_PROBE_STEPS;
 use super::train_seg::{seg_paths, SegMetrics, SegTrainer};
 
 /// What a progress callback sees.
@@ -17,6 +18,8 @@ pub struct SegProgress {
     /// Total, heatmap, box and mask losses of the last step.
     pub loss: (f64, f64, f64, f64),
     pub ms_per_step: f64,
+    /// Learning rate of the last step.
+    pub lr: f64,
     /// The last held-out box and mask AP@0.5 (the dataset's held-out images).
     pub validation: Option<SegMetrics>,
     /// The same on another dataset's images (`--val-dataset`).
@@ -38,7 +41,9 @@ pub struct SegTrainReport {
 
 /// Trains `tr` up to step `total` (or until `minutes` have passed), validating every
 /// `val_every` steps and at the end, saving every `save_every` steps and at the end (into
-/// `checkpoints`).
+/// `checkpoints`). Under a time budget the learning-rate schedule spans the steps the budget
+/// is estimated to allow (re-estimated every [`BUDGET_PROBE_STEPS`] steps, at most `total`),
+/// so that a cosine decay ends when the time does.
 pub fn run(
     tr: &mut SegTrainer,
     total: u64,
@@ -57,16 +62,31 @@ pub fn run(
         total,
         loss: (f64::NAN, f64::NAN, f64::NAN, f64::NAN),
         ms_per_step: 0.0,
+        lr: 0.0,
         validation: None,
         validation_ood: None,
     };
     let out_of_time =
         |t0: &Instant| minutes.is_some_and(|m| t0.elapsed().as_secs_f64() >= m * 60.0);
+    let mut span = match minutes {
+        Some(_) => (start + BUDGET_PROBE_STEPS).min(total),
+        None => total,
+    };
     while tr.meta.step < total {
         let ts = Instant::now();
+        tr.meta.total_steps = span;
         p.loss = tr.step()?;
+        p.lr = tr.adam.params.lr;
         p.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
+        if let Some(m) = minutes {
+            let done = s - start;
+            if done % BUDGET_PROBE_STEPS == 0 {
+                let spent = t0.elapsed().as_secs_f64();
+                let left = (m * 60.0 - spent).max(0.0);
+                span = (s + (left * done as f64 / spent.max(1e-6)) as u64).min(total);
+            }
+        }
         p.step = s;
         let last = s == total || out_of_time(&t0);
         let m = if s % val_every == 0 || last {

@@ -76,21 +76,41 @@ pub enum LrSchedule {
     Cosine,
 }
 
+/// Learning rate of step `t` (0-based) of a run of `total` steps: a linear warm-up from 0 to
+/// `lr` over `warmup` steps, then `schedule` (cosine: down to `lr × min_factor` at `total`).
+pub fn scheduled_lr(
+    lr: f64,
+    schedule: LrSchedule,
+    warmup: u64,
+    min_factor: f64,
+    t: u64,
+    total: u64,
+) -> f64 {
+    if t < warmup {
+        return lr * (t + 1) as f64 / warmup as f64;
+    }
+    match schedule {
+        LrSchedule::Constant => lr,
+        LrSchedule::Cosine => {
+            let span = total.saturating_sub(warmup).max(1) as f64;
+            let f = ((t - warmup) as f64 / span).min(1.0);
+            let lo = lr * min_factor;
+            lo + 0.5 * (lr - lo) * (1.0 + (std::f64::consts::PI * f).cos())
+        }
+    }
+}
+
 impl TrainConfig {
     /// Learning rate of step `t` (0-based) of a run of `total` steps.
     pub fn lr_at(&self, t: u64, total: u64) -> f64 {
-        if t < self.warmup_steps {
-            return self.lr * (t + 1) as f64 / self.warmup_steps as f64;
-        }
-        match self.lr_schedule {
-            LrSchedule::Constant => self.lr,
-            LrSchedule::Cosine => {
-                let span = total.saturating_sub(self.warmup_steps).max(1) as f64;
-                let f = ((t - self.warmup_steps) as f64 / span).min(1.0);
-                let lo = self.lr * self.min_lr_factor;
-                lo + 0.5 * (self.lr - lo) * (1.0 + (std::f64::consts::PI * f).cos())
-            }
-        }
+        scheduled_lr(
+            self.lr,
+            self.lr_schedule,
+            self.warmup_steps,
+            self.min_lr_factor,
+            t,
+            total,
+        )
     }
 
     /// Probability that a training sample gets the object-centric occlusion (0 when off).

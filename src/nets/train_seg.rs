@@ -18,6 +18,7 @@ use super::segnet::{
     build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget,
 };
 use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
+use super::train_coord::{scheduled_lr, LrSchedule};
 use crate::base::detection::average_precision_by;
 use crate::base::mask::Mask;
 use crate::data::augment::{paste_on_background, Cutout};
@@ -46,9 +47,27 @@ pub struct SegTrainConfig {
     pub max_detections: usize,
     pub mask_weight: f64,
     pub reg_weight: f64,
+    /// Learning-rate schedule after the warm-up.
+    pub lr_schedule: LrSchedule,
+    /// Steps of linear warm-up from 0 to `lr`.
+    pub warmup_steps: u64,
+    /// The cosine schedule ends at `lr × min_lr_factor`.
+    pub min_lr_factor: f64,
 }
 
 impl SegTrainConfig {
+    /// Learning rate of step `t` (0-based) of a run of `total` steps.
+    pub fn lr_at(&self, t: u64, total: u64) -> f64 {
+        scheduled_lr(
+            self.lr,
+            self.lr_schedule,
+            self.warmup_steps,
+            self.min_lr_factor,
+            t,
+            total,
+        )
+    }
+
     /// Checks the values a run depends on; the error names the key and the allowed range.
     pub fn validate(&self) -> std::result::Result<(), String> {
         for (k, v) in [
@@ -68,6 +87,7 @@ impl SegTrainConfig {
         for (k, v) in [
             ("paste_fraction", self.paste_fraction),
             ("val_fraction", self.val_fraction),
+            ("min_lr_factor", self.min_lr_factor),
             ("score_threshold", self.score_threshold as f64),
             ("nms_iou", self.nms_iou as f64),
         ] {
@@ -100,6 +120,9 @@ impl Default for SegTrainConfig {
             max_detections: 20,
             mask_weight: 1.0,
             reg_weight: 1.0,
+            lr_schedule: LrSchedule::Cosine,
+            warmup_steps: 100,
+            min_lr_factor: 0.05,
         }
     }
 }
@@ -285,6 +308,10 @@ pub struct SegCheckpointMeta {
     /// (step, box AP50, mask AP50, recall of ≥50%-visible instances) on `--val-dataset`.
     #[serde(default)]
     pub history_ood: Vec<(u64, f64, f64, f64)>,
+    /// Steps the learning-rate schedule spans (the run's total; under a time budget the
+    /// latest estimate). 0 in sidecars of earlier ipose: then `train.steps`.
+    #[serde(default)]
+    pub total_steps: u64,
 }
 
 pub fn seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
@@ -508,6 +535,7 @@ impl SegTrainer {
                 ..Default::default()
             },
         );
+        let total_steps = cfg.train.steps;
         let meta = SegCheckpointMeta {
             obj_ids,
             names,
@@ -516,6 +544,7 @@ impl SegTrainer {
             seed,
             history: Vec::new(),
             history_ood: Vec::new(),
+            total_steps,
         };
         Ok(Self {
             meta,
@@ -588,6 +617,12 @@ impl SegTrainer {
         let targets: Vec<Vec<SegTarget>> = samples.into_iter().map(|s| s.targets).collect();
         let (f, r, m) = losses(&self.net, &x, &targets, &mut rng)?;
         let tc = &self.meta.config.train;
+        let span = if self.meta.total_steps > 0 {
+            self.meta.total_steps
+        } else {
+            tc.steps
+        };
+        self.adam.params.lr = tc.lr_at(t, span);
         let total = ((&f + (&r * tc.reg_weight)?)? + (&m * tc.mask_weight)?)?;
         let sc = |t: &Tensor| -> Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
         let v = (sc(&total)?, sc(&f)?, sc(&r)?, sc(&m)?);
@@ -650,6 +685,9 @@ impl SegTrainer {
         self.meta.step = meta.step;
         self.meta.history = meta.history;
         self.meta.history_ood = meta.history_ood;
+        if meta.total_steps > 0 {
+            self.meta.total_steps = meta.total_steps;
+        }
         self.stream = None;
         Ok(())
     }

@@ -73,6 +73,9 @@ pub struct SegStreamConfig {
     pub paste_prob: f64,
     /// Share of tabletop images where one object gets object-centric occluders.
     pub occlusion_prob: f64,
+    /// Camera distance to the scene (tabletop: to the point looked at; pasted: each object's
+    /// depth), drawn log-uniformly so that every apparent size is equally likely. The default
+    /// is LM-O's test range (346–1500 mm, the BOP toolkit's dataset parameters).
     pub distance_mm: [f64; 2],
     pub elevation_deg: [f64; 2],
     /// In-plane camera roll: ±this.
@@ -104,7 +107,7 @@ impl Default for SegStreamConfig {
             distractors: [0, 3],
             paste_prob: 0.3,
             occlusion_prob: 0.5,
-            distance_mm: [400.0, 1200.0],
+            distance_mm: [350.0, 1500.0],
             elevation_deg: [10.0, 80.0],
             roll_deg: 25.0,
             focal_jitter: [0.8, 1.25],
@@ -509,7 +512,7 @@ impl SegGenerator {
             .iter()
             .map(|&(s, c)| {
                 let rot = random_rotation(rng);
-                let z = rng.random_range(cfg.distance_mm[0]..=cfg.distance_mm[1]);
+                let z = log_uniform(rng, cfg.distance_mm);
                 let u = rng.random_range(0.05..0.95) * k.width as f64;
                 let v = rng.random_range(0.05..0.95) * k.height as f64;
                 let p = k.backproject(u, v, z);
@@ -592,7 +595,7 @@ impl SegGenerator {
         let el = rng
             .random_range(cfg.elevation_deg[0]..=cfg.elevation_deg[1])
             .to_radians();
-        let dist = rng.random_range(cfg.distance_mm[0]..=cfg.distance_mm[1]);
+        let dist = log_uniform(rng, cfg.distance_mm);
         let look_at_pt = Point3::new(
             rng.random_range(-0.4..0.4) * spread,
             rng.random_range(-0.4..0.4) * spread,
@@ -628,6 +631,11 @@ impl SampleSource for SegGenerator {
     fn queue_len(&self) -> usize {
         self.cfg.queue
     }
+}
+
+/// A draw from `[lo, hi]` uniform in log scale (`0 < lo ≤ hi`).
+fn log_uniform(rng: &mut StdRng, [lo, hi]: [f64; 2]) -> f64 {
+    (rng.random_range(lo.ln()..=hi.ln())).exp()
 }
 
 /// `[x0, y0, x1, y1]` (pixel edges) of a non-empty row-major mask `w` wide.
