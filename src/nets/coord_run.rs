@@ -13,6 +13,13 @@ use super::train_coord::CoordTrainer;
 /// of that count.
 pub const BUDGET_PROBE_STEPS: u64 = 20;
 
+/// The step a run that began at step `start` and is at step `step` after `spent_s` seconds
+/// reaches when `minutes` are spent at the speed so far.
+pub fn budget_end_step(start: u64, step: u64, spent_s: f64, minutes: f64) -> u64 {
+    let left = (minutes * 60.0 - spent_s).max(0.0);
+    step + (left * (step - start) as f64 / spent_s.max(1e-6)) as u64
+}
+
 /// How long to train.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Budget {
@@ -108,11 +115,8 @@ pub fn run(
         last.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
         if let Some(m) = minutes {
-            let done = s - start;
-            if done % BUDGET_PROBE_STEPS == 0 {
-                let spent = t0.elapsed().as_secs_f64();
-                let left = (m * 60.0 - spent).max(0.0);
-                total = s + (left * done as f64 / spent.max(1e-6)) as u64;
+            if (s - start) % BUDGET_PROBE_STEPS == 0 {
+                total = budget_end_step(start, s, t0.elapsed().as_secs_f64(), m);
             }
         }
         last.step = s;

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Result;
 use serde::Serialize;
 
-use super::coord_run::BUDGET_PROBE_STEPS;
+use super::coord_run::{budget_end_step, BUDGET_PROBE_STEPS};
 use super::train_seg::{seg_paths, SegMetrics, SegTrainer};
 
 /// What a progress callback sees.
@@ -80,11 +80,8 @@ pub fn run(
         p.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
         if let Some(m) = minutes {
-            let done = s - start;
-            if done % BUDGET_PROBE_STEPS == 0 {
-                let spent = t0.elapsed().as_secs_f64();
-                let left = (m * 60.0 - spent).max(0.0);
-                span = (s + (left * done as f64 / spent.max(1e-6)) as u64).min(total);
+            if (s - start) % BUDGET_PROBE_STEPS == 0 {
+                span = budget_end_step(start, s, t0.elapsed().as_secs_f64(), m).min(total);
             }
         }
         p.step = s;

@@ -217,28 +217,15 @@ pub fn prepare(
             let frame = s.load_frame(im)?;
             let mut gts = Vec::new();
             let mut visib = Vec::new();
-            for (gi, g) in
-                s.gt.get(&im)
-                    .map(|v| v.as_slice())
-                    .unwrap_or(&[])
-                    .iter()
-                    .enumerate()
-            {
-                let Some(cls) = obj_ids.iter().position(|&o| o == g.obj_id) else {
-                    continue;
-                };
-                let m = s.load_mask(im, gi, true)?;
-                if m.count() < MIN_INSTANCE_PIXELS {
-                    continue;
-                }
-                if !is_val && s.info(im, gi).map(|i| i.visib_fract > 0.8).unwrap_or(false) {
+            for (cls, m, vf) in instances(s, im, |id| obj_ids.iter().position(|&o| o == id))? {
+                if !is_val && vf.is_some_and(|v| v > 0.8) {
                     if let Some(c) =
                         Cutout::from_instance(&frame, &m, cls as u32, MIN_INSTANCE_PIXELS)
                     {
                         cutouts.push(c);
                     }
                 }
-                visib.push(s.info(im, gi).map(|i| i.visib_fract).unwrap_or(1.0));
+                visib.push(vf.unwrap_or(1.0));
                 gts.push((cls, m));
             }
             if is_val {
@@ -312,6 +299,33 @@ pub struct SegCheckpointMeta {
     /// latest estimate). 0 in sidecars of earlier ipose: then `train.steps`.
     #[serde(default)]
     pub total_steps: u64,
+}
+
+/// The GT instances of image `im` that count as targets: (class, visible mask, visible
+/// fraction when `scene_gt_info.json` gives one) of each instance whose object `class_of`
+/// maps to a class and whose visible mask has at least [`MIN_INSTANCE_PIXELS`] pixels.
+fn instances(
+    s: &crate::data::bop::BopScene,
+    im: u32,
+    class_of: impl Fn(u32) -> Option<usize>,
+) -> Result<Vec<(usize, Mask, Option<f64>)>> {
+    let mut out = Vec::new();
+    for (gi, g) in
+        s.gt.get(&im)
+            .map(|v| v.as_slice())
+            .unwrap_or(&[])
+            .iter()
+            .enumerate()
+    {
+        let Some(c) = class_of(g.obj_id) else {
+            continue;
+        };
+        let m = s.load_mask(im, gi, true)?;
+        if m.count() >= MIN_INSTANCE_PIXELS {
+            out.push((c, m, s.info(im, gi).map(|i| i.visib_fract)));
+        }
+    }
+    Ok(out)
 }
 
 pub fn seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
@@ -470,22 +484,9 @@ pub fn val_images(
         let s = &ds.scenes[si];
         let frame = s.load_frame(im)?;
         let (mut gts, mut visib) = (Vec::new(), Vec::new());
-        for (gi, g) in
-            s.gt.get(&im)
-                .map(|v| v.as_slice())
-                .unwrap_or(&[])
-                .iter()
-                .enumerate()
-        {
-            let Some(c) = models.iter().position(|m| m.id == g.obj_id) else {
-                continue;
-            };
-            let m = s.load_mask(im, gi, true)?;
-            if m.count() < MIN_INSTANCE_PIXELS {
-                continue;
-            }
+        for (c, m, vf) in instances(s, im, |id| models.iter().position(|m| m.id == id))? {
             gts.push((c, m));
-            visib.push(s.info(im, gi).map(|i| i.visib_fract).unwrap_or(1.0));
+            visib.push(vf.unwrap_or(1.0));
         }
         out.push(SegVal {
             rgb: frame.rgb,

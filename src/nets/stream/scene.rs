@@ -179,14 +179,8 @@ impl Generator {
         );
         // Lighting and materials of this sample.
         let lighting = self.random_lighting(&w2c, rng);
-        let materials: Vec<([f32; 3], f32)> = (0..items.len())
-            .map(|_| {
-                let j = cfg.albedo_jitter;
-                (
-                    [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * j),
-                    1.0 + rng.random_range(-1.0..=1.0f32) * j,
-                )
-            })
+        let materials: Vec<Material> = (0..items.len())
+            .map(|_| Material::random(cfg.albedo_jitter, rng))
             .collect();
         let bg = self
             .backgrounds
@@ -202,11 +196,7 @@ impl Generator {
                 let i = y as usize * n + x as usize;
                 match r.surface_point(&items, &kv, x, y) {
                     Some(sp) => {
-                        let (gain, sat) = materials[sp.item];
-                        let a = sp.albedo;
-                        let g = (a[0] + a[1] + a[2]) / 3.0;
-                        let alb =
-                            [0, 1, 2].map(|c| ((g + (a[c] - g) * sat) * gain[c]).clamp(0.0, 1.0));
+                        let alb = materials[sp.item].albedo(sp.albedo);
                         view.rgb[i] = lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
                         view.lum[i] = 0.299 * alb[0] + 0.587 * alb[1] + 0.114 * alb[2];
                         view.depth[i] = sp.position.z as f32;
@@ -232,6 +222,28 @@ impl Generator {
 
     fn random_lighting(&self, w2c: &Pose, rng: &mut StdRng) -> Lighting {
         random_lighting(&self.cfg, w2c, rng)
+    }
+}
+
+/// A random change of a surface's material: per-channel albedo gains and a saturation
+/// factor, each `1 ± jitter`.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Material {
+    gain: [f32; 3],
+    saturation: f32,
+}
+
+impl Material {
+    pub(super) fn random(jitter: f32, rng: &mut StdRng) -> Self {
+        let gain = [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * jitter);
+        let saturation = 1.0 + rng.random_range(-1.0..=1.0f32) * jitter;
+        Self { gain, saturation }
+    }
+
+    /// The albedo `a` (RGB in [0, 1]) under this material, clamped to [0, 1].
+    pub(super) fn albedo(&self, a: [f32; 3]) -> [f32; 3] {
+        let g = (a[0] + a[1] + a[2]) / 3.0;
+        [0, 1, 2].map(|c| ((g + (a[c] - g) * self.saturation) * self.gain[c]).clamp(0.0, 1.0))
     }
 }
 

@@ -27,7 +27,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::config::check_range;
-use super::scene::random_lighting;
+use super::scene::{random_lighting, Material};
 use super::{sub_rng, SampleSource, StreamConfig};
 use crate::base::camera::Intrinsics;
 use crate::base::mesh::Mesh;
@@ -425,14 +425,8 @@ impl SegGenerator {
         }
         // Shading over a background photo.
         let lighting = random_lighting(&self.look, &w2c, rng);
-        let materials: Vec<([f32; 3], f32)> = (0..items.len())
-            .map(|_| {
-                let j = cfg.albedo_jitter;
-                (
-                    [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * j),
-                    1.0 + rng.random_range(-1.0..=1.0f32) * j,
-                )
-            })
+        let materials: Vec<Material> = (0..items.len())
+            .map(|_| Material::random(cfg.albedo_jitter, rng))
             .collect();
         let bg = self.backgrounds.sample(w as u32, h as u32, rng);
         let mut buf: Vec<[f32; 3]> = bg.pixels().map(|p| p.0.map(|v| v as f32 / 255.0)).collect();
@@ -468,10 +462,7 @@ impl SegGenerator {
                     }
                 }
                 if let Some(sp) = r.surface_point(&items, &k, x, y) {
-                    let (gain, sat) = materials[sp.item];
-                    let a = sp.albedo;
-                    let g = (a[0] + a[1] + a[2]) / 3.0;
-                    let alb = [0, 1, 2].map(|c| ((g + (a[c] - g) * sat) * gain[c]).clamp(0.0, 1.0));
+                    let alb = materials[sp.item].albedo(sp.albedo);
                     buf[y as usize * w + x as usize] =
                         lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
                 }
