@@ -74,6 +74,17 @@ fn main() {
         "segnet inference (10 detections, masks at 640×480): median {:.1} ms per image",
         median(&t)
     );
+    // Inference at scale 1.5 (`infer_scales = [1.5]`: small, distant objects).
+    let (w15, h15) = ipose::nets::train_seg::scaled_input_size(&cfg, 1.5);
+    let x15 = Tensor::zeros((1, 3, h15, w15), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let t = time_ms(2, 20, || {
+        let out = net.dense(&x15).unwrap();
+        let _ = detect(&net, &out, 0, 640, 480, 0.0, 0.5, 10).unwrap();
+    });
+    println!(
+        "segnet inference at scale 1.5 ({w15}×{h15}; 10 detections, masks at 640×480): median {:.1} ms per image",
+        median(&t)
+    );
     let models = ipose::data::lmo::models().unwrap();
     let bg_dir = ipose::util::shared_dir().join("backgrounds");
     let photos = bg_dir.exists();

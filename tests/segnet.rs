@@ -9,7 +9,9 @@ use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::roi::{nms, roi_align};
 use ipose::nets::segnet::SegNetConfig;
 use ipose::nets::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
-use ipose::nets::train_seg::{prepare, val_images, SegConfig, SegTrainConfig, SegTrainer};
+use ipose::nets::train_seg::{
+    prepare, val_images, SegConfig, SegLosses, SegTrainConfig, SegTrainer,
+};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -192,17 +194,14 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
     for (t, lr) in lrs.iter().enumerate() {
         assert_eq!(*lr, tc.lr_at(t as u64, STEPS as u64), "lr of step {t}");
     }
-    let avg = |r: std::ops::Range<usize>, f: fn(&(f64, f64, f64, f64)) -> f64| {
+    let avg = |r: std::ops::Range<usize>, f: fn(&SegLosses) -> f64| {
         hist[r.clone()].iter().map(f).sum::<f64>() / r.len() as f64
     };
     let n = hist.len();
     for (name, f) in [
-        (
-            "focal",
-            (|h: &(f64, f64, f64, f64)| h.1) as fn(&(f64, f64, f64, f64)) -> f64,
-        ),
-        ("box", |h| h.2),
-        ("mask", |h| h.3),
+        ("focal", (|h: &SegLosses| h.heat) as fn(&SegLosses) -> f64),
+        ("box", |h| h.reg),
+        ("mask", |h| h.mask),
     ] {
         let (a, b) = (avg(0..20, f), avg(n - 20..n, f));
         assert!(b < 0.8 * a, "{name} loss {a:.3} → {b:.3} did not drop");
@@ -236,13 +235,31 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         "recall of well-visible instances in unseen images {:.3}",
         m.recall50_visible
     );
+    // Multi-scale inference on an unseen full-size image: detections merged by NMS, best
+    // first, masks at full resolution, no more than the configured maximum.
+    let frame = test.scenes[0].load_frame(0).unwrap();
+    let (fw, fh) = frame.rgb.dimensions();
+    let single = tr.predict(&frame.rgb).unwrap();
+    tr.meta.config.train.infer_scales = vec![1.0, 1.5];
+    let multi = tr.predict(&frame.rgb).unwrap();
+    let max_det = tr.meta.config.train.max_detections;
+    assert!(!multi.is_empty() && multi.len() <= max_det);
+    assert!(multi.len() >= single.len().min(max_det) / 2);
+    for w in multi.windows(2) {
+        assert!(w[0].score >= w[1].score, "detections not sorted by score");
+    }
+    for d in &multi {
+        assert_eq!(d.mask.len(), (fw * fh) as usize);
+        assert_eq!(d.mask_pixels, d.mask.iter().filter(|&&v| v).count());
+        assert!(d.class < ids.len());
+    }
     let _ = std::fs::remove_dir_all(&root);
 }
 
 /// Training steps of the tiny run.
 const STEPS: usize = 300;
 /// Held-out figures the tiny run must beat: an untrained network scores 0; this run reaches
-/// box 0.033, mask 0.042, recall 0.141 on 16 images of other scenes. The thresholds sit at
+/// box 0.032, mask 0.033, recall 0.109 on 16 images of other scenes. The thresholds sit at
 /// about half of that, because small changes of the stream or the schedule move these
 /// figures of a 300-step run by ±50% (measured: box 0.03–0.06, mask 0.01–0.08).
 const THRESH_BOX: f64 = 0.015;

@@ -31,6 +31,10 @@ pub struct EvalArgs {
     /// BOP detections file (JSON list with COCO RLE masks) for `--seg detections`.
     #[arg(long)]
     pub detections: Option<PathBuf>,
+    /// Inference scales of the segmentation network (comma-separated, e.g. `1,1.5`; scales
+    /// above 1 help with small, distant objects); default: the checkpoint's `infer_scales`.
+    #[arg(long, value_delimiter = ',')]
+    pub seg_scales: Vec<f32>,
     /// Coordinate source.
     #[arg(long, value_enum, default_value = "gt")]
     pub coords: CoordSource,
@@ -139,6 +143,9 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     let models = ds.models()?;
     let (objects, selection) = scored_objects(&ds, &models, &args.objects)?;
     let mut pipe = Pipeline::new(&models, &args.checkpoints);
+    if !args.seg_scales.is_empty() {
+        pipe.seg_scales = Some(args.seg_scales.clone());
+    }
     let v = Variant {
         seg: args.seg,
         coords: args.coords,

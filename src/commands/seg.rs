@@ -73,6 +73,10 @@ pub struct SegmentArgs {
     /// Image id written to `detections.json`.
     #[arg(long, default_value_t = 0)]
     pub image_id: u32,
+    /// Inference scales (comma-separated, e.g. `1,1.5`; scales above 1 help with small,
+    /// distant objects); default: the checkpoint's `infer_scales`.
+    #[arg(long, value_delimiter = ',')]
+    pub scales: Vec<f32>,
 }
 
 impl Default for TrainSegArgs {
@@ -185,10 +189,10 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             };
             pb.set_message(format!(
                 "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {:.0} ms/step{}{}",
-                p.loss.0,
-                p.loss.1,
-                p.loss.2,
-                p.loss.3,
+                p.loss.total,
+                p.loss.heat,
+                p.loss.reg,
+                p.loss.mask,
                 p.ms_per_step,
                 p.validation
                     .as_ref()
@@ -219,7 +223,10 @@ const PALETTE: [[u8; 3]; 8] = [
 pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     let (image, checkpoints, out) = (&args.image, &args.checkpoints, &args.out);
     let rgb: RgbImage = load_image(image)?.to_rgb8();
-    let p = SegPredictor::load(checkpoints)?;
+    let mut p = SegPredictor::load(checkpoints)?;
+    if !args.scales.is_empty() {
+        p.set_scales(&args.scales)?;
+    }
     let t0 = std::time::Instant::now();
     let dets = p.predict(&rgb)?;
     let secs = t0.elapsed().as_secs_f64();

@@ -8,15 +8,15 @@ use anyhow::Result;
 use serde::Serialize;
 
 use super::coord_run::{budget_end_step, BUDGET_PROBE_STEPS};
-use super::train_seg::{seg_paths, SegMetrics, SegTrainer};
+use super::train_seg::{seg_paths, SegLosses, SegMetrics, SegTrainer};
 
 /// What a progress callback sees.
 #[derive(Debug, Clone, Serialize)]
 pub struct SegProgress {
     pub step: u64,
     pub total: u64,
-    /// Total, heatmap, box and mask losses of the last step.
-    pub loss: (f64, f64, f64, f64),
+    /// The losses of the last step.
+    pub loss: SegLosses,
     pub ms_per_step: f64,
     /// Learning rate of the last step.
     pub lr: f64,
@@ -60,7 +60,7 @@ pub fn run(
     let mut p = SegProgress {
         step: start,
         total,
-        loss: (f64::NAN, f64::NAN, f64::NAN, f64::NAN),
+        loss: SegLosses::NONE,
         ms_per_step: 0.0,
         lr: 0.0,
         validation: None,
@@ -106,7 +106,7 @@ pub fn run(
         }
         tr.meta.history.push((
             s,
-            p.loss.0,
+            p.loss.total,
             m.as_ref().map(|m| m.mean_box_ap50),
             m.as_ref().map(|m| m.mean_mask_ap50),
         ));
@@ -125,7 +125,7 @@ pub fn run(
     Ok(SegTrainReport {
         objects: tr.meta.names.clone(),
         steps: tr.meta.step,
-        final_loss: p.loss.0,
+        final_loss: p.loss.total,
         validation: p.validation,
         validation_ood: p.validation_ood,
         train_seconds: secs,

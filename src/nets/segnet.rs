@@ -589,8 +589,10 @@ pub fn detect(
     let probs = candle_nn::ops::sigmoid(&logits)?
         .flatten_all()?
         .to_vec1::<f32>()?;
-    let sx = full_w as f32 / net.cfg.input_width as f32;
-    let sy = full_h as f32 / net.cfg.input_height as f32;
+    // The input size is the feature size times the stride (any multiple of the deep stride
+    // works: the network is fully convolutional).
+    let sx = full_w as f32 / (wf * STRIDE) as f32;
+    let sy = full_h as f32 / (hf * STRIDE) as f32;
     let mut res = Vec::new();
     for (r, &i) in keep.iter().enumerate() {
         let fb = boxes[i];

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamParams};
 pub use super::segnet::SegSample;
 use super::segnet::{
-    build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget,
+    build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget, DEEP_STRIDE,
 };
 use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 use super::train_coord::{scheduled_lr, LrSchedule};
@@ -27,6 +27,35 @@ use crate::data::synth::procedural_texture;
 
 /// Instances with fewer visible pixels are not GT targets.
 pub const MIN_INSTANCE_PIXELS: usize = 60;
+
+/// The losses of one training step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SegLosses {
+    /// The weighted sum that is minimised.
+    pub total: f64,
+    /// Centre heatmap focal loss.
+    pub heat: f64,
+    /// Box size and offset L1.
+    pub reg: f64,
+    /// Mask binary cross-entropy.
+    pub mask: f64,
+}
+
+impl SegLosses {
+    /// All NaN: no step taken yet.
+    pub const NONE: Self = Self {
+        total: f64::NAN,
+        heat: f64::NAN,
+        reg: f64::NAN,
+        mask: f64::NAN,
+    };
+}
+
+/// Most inference scales a config may list.
+pub const MAX_INFER_SCALES: usize = 4;
+/// Smallest and largest inference scale.
+pub const MIN_INFER_SCALE: f32 = 0.25;
+pub const MAX_INFER_SCALE: f32 = 4.0;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -45,6 +74,9 @@ pub struct SegTrainConfig {
     pub score_threshold: f32,
     pub nms_iou: f32,
     pub max_detections: usize,
+    /// Inference scales: the image is run at the training input size times each, and the
+    /// detections are merged by NMS. Scales above 1 give small objects more pixels.
+    pub infer_scales: Vec<f32>,
     pub mask_weight: f64,
     pub reg_weight: f64,
     /// Learning-rate schedule after the warm-up.
@@ -95,6 +127,19 @@ impl SegTrainConfig {
                 return Err(format!("train.{k} = {v}: needs 0 ≤ value ≤ 1"));
             }
         }
+        if self.infer_scales.is_empty()
+            || self.infer_scales.len() > MAX_INFER_SCALES
+            || self
+                .infer_scales
+                .iter()
+                .any(|s| !(MIN_INFER_SCALE..=MAX_INFER_SCALE).contains(s))
+        {
+            return Err(format!(
+                "train.infer_scales = {:?}: needs 1 to {MAX_INFER_SCALES} scales, each in \
+                 {MIN_INFER_SCALE}..={MAX_INFER_SCALE}",
+                self.infer_scales
+            ));
+        }
         if !(self.mask_weight >= 0.0 && self.reg_weight >= 0.0) {
             return Err("train.mask_weight and train.reg_weight must be ≥ 0".into());
         }
@@ -118,6 +163,7 @@ impl Default for SegTrainConfig {
             score_threshold: 0.1,
             nms_iou: 0.5,
             max_detections: 20,
+            infer_scales: vec![1.0],
             mask_weight: 1.0,
             reg_weight: 1.0,
             lr_schedule: LrSchedule::Cosine,
@@ -579,8 +625,8 @@ impl SegTrainer {
         }
     }
 
-    /// One step; returns (total, focal, regression, mask) losses.
-    pub fn step(&mut self) -> Result<(f64, f64, f64, f64)> {
+    /// One step; returns its losses.
+    pub fn step(&mut self) -> Result<SegLosses> {
         let t = self.meta.step;
         let mut rng =
             StdRng::seed_from_u64(self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5E6);
@@ -626,8 +672,13 @@ impl SegTrainer {
         self.adam.params.lr = tc.lr_at(t, span);
         let total = ((&f + (&r * tc.reg_weight)?)? + (&m * tc.mask_weight)?)?;
         let sc = |t: &Tensor| -> Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
-        let v = (sc(&total)?, sc(&f)?, sc(&r)?, sc(&m)?);
-        if !v.0.is_finite() {
+        let v = SegLosses {
+            total: sc(&total)?,
+            heat: sc(&f)?,
+            reg: sc(&r)?,
+            mask: sc(&m)?,
+        };
+        if !v.total.is_finite() {
             bail!("segmentation training diverged at step {t}");
         }
         let g = total.backward()?;
@@ -694,22 +745,45 @@ impl SegTrainer {
     }
 }
 
-/// Runs the network on one full-resolution image.
+/// Runs the network on one full-resolution image at each of the config's inference scales
+/// and merges the detections (per-class NMS on the full-resolution boxes).
 pub fn predict(net: &SegNet, cfg: &SegConfig, rgb: &RgbImage) -> Result<Vec<Instance>> {
-    let (w, h) = (cfg.net.input_width, cfg.net.input_height);
-    let x = Tensor::from_vec(image_input(rgb, w, h), (1, 3, h, w), &Device::Cpu)?;
-    let out = net.dense(&x)?;
     let t = &cfg.train;
-    Ok(detect(
-        net,
-        &out,
-        0,
-        rgb.width(),
-        rgb.height(),
-        t.score_threshold,
-        t.nms_iou,
-        t.max_detections,
-    )?)
+    let scales = &t.infer_scales;
+    let mut all = Vec::new();
+    for &s in scales {
+        let (w, h) = scaled_input_size(&cfg.net, s);
+        let x = Tensor::from_vec(image_input(rgb, w, h), (1, 3, h, w), &Device::Cpu)?;
+        let out = net.dense(&x)?;
+        all.extend(detect(
+            net,
+            &out,
+            0,
+            rgb.width(),
+            rgb.height(),
+            t.score_threshold,
+            t.nms_iou,
+            t.max_detections,
+        )?);
+    }
+    if scales.len() == 1 {
+        return Ok(all);
+    }
+    let boxes: Vec<[f32; 4]> = all.iter().map(|d| d.bbox).collect();
+    let scores: Vec<f32> = all.iter().map(|d| d.score).collect();
+    let classes: Vec<usize> = all.iter().map(|d| d.class).collect();
+    let mut keep = super::roi::nms(&boxes, &scores, &classes, t.nms_iou);
+    keep.truncate(t.max_detections);
+    let mut slots: Vec<Option<Instance>> = all.into_iter().map(Some).collect();
+    Ok(keep.into_iter().filter_map(|i| slots[i].take()).collect())
+}
+
+/// The network input size at inference scale `s`: the training size times `s`, rounded to a
+/// multiple of the deep stride (the network is fully convolutional).
+pub fn scaled_input_size(net: &SegNetConfig, s: f32) -> (usize, usize) {
+    let r =
+        |v: usize| (((v as f32 * s) / DEEP_STRIDE as f32).round() as usize).max(1) * DEEP_STRIDE;
+    (r(net.input_width), r(net.input_height))
 }
 
 /// A trained segmentation network for inference.
@@ -738,5 +812,15 @@ impl SegPredictor {
     }
     pub fn predict(&self, rgb: &RgbImage) -> Result<Vec<Instance>> {
         predict(&self.net, &self.meta.config, rgb)
+    }
+
+    /// Runs inference at these scales instead of the checkpoint's `infer_scales`.
+    pub fn set_scales(&mut self, scales: &[f32]) -> Result<()> {
+        let mut t = self.meta.config.train.clone();
+        t.infer_scales = scales.to_vec();
+        t.validate()
+            .map_err(|e| anyhow::anyhow!("segmentation scales: {e}"))?;
+        self.meta.config.train = t;
+        Ok(())
     }
 }

@@ -168,6 +168,8 @@ pub struct Pipeline<'a> {
     /// When set, every frame's detections (net or file) are recorded here in the BOP format.
     pub detection_log: Option<Vec<DetectionRecord>>,
     pub checkpoints: PathBuf,
+    /// Inference scales of the segmentation network instead of its checkpoint's.
+    pub seg_scales: Option<Vec<f32>>,
     renderer: Renderer,
     pub rgb_params: RgbPoseParams,
     pub rgbd_params: RgbdPoseParams,
@@ -183,6 +185,7 @@ impl<'a> Pipeline<'a> {
             external: None,
             detection_log: None,
             checkpoints: checkpoints.to_path_buf(),
+            seg_scales: None,
             renderer: Renderer::new(),
             rgb_params: RgbPoseParams::default(),
             rgbd_params: RgbdPoseParams::default(),
@@ -216,9 +219,12 @@ impl<'a> Pipeline<'a> {
     /// frame: instances with their object ids.
     pub fn segment(&mut self, frame: &Frame) -> Result<Vec<(u32, Instance)>> {
         if self.segnet.is_none() {
-            let p = SegPredictor::load(&self.checkpoints).map_err(|e| {
+            let mut p = SegPredictor::load(&self.checkpoints).map_err(|e| {
                 anyhow!("segmentation network not available in {}: {e:#}; train it with `ipose train-seg`", self.checkpoints.display())
             })?;
+            if let Some(s) = &self.seg_scales {
+                p.set_scales(s)?;
+            }
             self.segnet = Some(p);
         }
         let p = self.segnet.as_ref().expect("loaded");

@@ -39,6 +39,9 @@ pub struct StreamConfig {
     pub specular: [f32; 2],
     /// Material: per-channel albedo gain 1 ± this, saturation 1 ± this.
     pub albedo_jitter: f32,
+    /// Material: albedo raised to a power drawn log-uniformly from this range (colours read
+    /// as sRGB or as linear by another renderer, another camera's tone curve); `[1, 1]`: off.
+    pub albedo_gamma: [f32; 2],
     /// Crop window: centre shift up to ± this fraction of its side...
     pub crop_shift: f64,
     /// ...and side scaled by a factor in this range.
@@ -73,6 +76,7 @@ impl Default for StreamConfig {
             light_tint: 0.25,
             specular: [0.0, 0.5],
             albedo_jitter: 0.15,
+            albedo_gamma: [1.0, 1.0],
             crop_shift: 0.08,
             crop_scale: [0.9, 1.25],
             mask_jitter_prob: 0.6,
@@ -94,6 +98,12 @@ impl StreamConfig {
         check_range("ambient", f(self.ambient), 0.0, 2.0)?;
         check_range("light_intensity", f(self.light_intensity), 0.0, 5.0)?;
         check_range("specular", f(self.specular), 0.0, 2.0)?;
+        check_range(
+            "albedo_gamma",
+            f(self.albedo_gamma),
+            MIN_ALBEDO_GAMMA,
+            MAX_ALBEDO_GAMMA,
+        )?;
         for (name, r) in [
             ("behind", self.behind),
             ("occluders", self.occluders),
@@ -128,6 +138,10 @@ impl StreamConfig {
 }
 
 /// `stream.NAME = [min, max]` must satisfy `lo ≤ min ≤ max ≤ hi`; the error names the key.
+/// Bounds of the albedo power range a config may ask for.
+pub const MIN_ALBEDO_GAMMA: f64 = 0.2;
+pub const MAX_ALBEDO_GAMMA: f64 = 5.0;
+
 pub(super) fn check_range(name: &str, r: [f64; 2], lo: f64, hi: f64) -> Result<(), String> {
     if !(r[0] <= r[1] && r[0] >= lo && r[1] <= hi) {
         Err(format!(

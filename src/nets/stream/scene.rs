@@ -180,7 +180,7 @@ impl Generator {
         // Lighting and materials of this sample.
         let lighting = self.random_lighting(&w2c, rng);
         let materials: Vec<Material> = (0..items.len())
-            .map(|_| Material::random(cfg.albedo_jitter, rng))
+            .map(|_| Material::random(cfg.albedo_jitter, cfg.albedo_gamma, rng))
             .collect();
         let bg = self
             .backgrounds
@@ -225,23 +225,39 @@ impl Generator {
     }
 }
 
-/// A random change of a surface's material: per-channel albedo gains and a saturation
-/// factor, each `1 ± jitter`.
+/// A random change of a surface's material: the albedo raised to a power drawn
+/// log-uniformly from `gamma` (no draw when the range is a single value), then per-channel
+/// gains and a saturation factor, each `1 ± jitter`.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Material {
+    gamma: f32,
     gain: [f32; 3],
     saturation: f32,
 }
 
 impl Material {
-    pub(super) fn random(jitter: f32, rng: &mut StdRng) -> Self {
+    pub(super) fn random(jitter: f32, gamma: [f32; 2], rng: &mut StdRng) -> Self {
+        let gamma = if gamma[0] < gamma[1] {
+            rng.random_range(gamma[0].ln()..=gamma[1].ln()).exp()
+        } else {
+            gamma[0]
+        };
         let gain = [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * jitter);
         let saturation = 1.0 + rng.random_range(-1.0..=1.0f32) * jitter;
-        Self { gain, saturation }
+        Self {
+            gamma,
+            gain,
+            saturation,
+        }
     }
 
     /// The albedo `a` (RGB in [0, 1]) under this material, clamped to [0, 1].
     pub(super) fn albedo(&self, a: [f32; 3]) -> [f32; 3] {
+        let a = if self.gamma == 1.0 {
+            a
+        } else {
+            a.map(|v| v.max(0.0).powf(self.gamma))
+        };
         let g = (a[0] + a[1] + a[2]) / 3.0;
         [0, 1, 2].map(|c| ((g + (a[c] - g) * self.saturation) * self.gain[c]).clamp(0.0, 1.0))
     }
@@ -341,4 +357,33 @@ fn projected_box(m: &ObjectModel, pose: &Pose, k: &Intrinsics) -> Option<(f64, f
     let r = crate::data::augment::projected_box(m, pose, k)?;
     let inside = r.2 > 0.0 && r.3 > 0.0 && r.0 < k.width as f64 && r.1 < k.height as f64;
     inside.then_some(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn material_gamma_raises_the_albedo_to_its_power_and_a_single_value_draws_nothing() {
+        let mut a = StdRng::seed_from_u64(3);
+        let mut b = StdRng::seed_from_u64(3);
+        // No jitter, a fixed power of 2.2 (sRGB decoding): 0.5 → 0.5^2.2, hue kept.
+        let m = Material::random(0.0, [2.2, 2.2], &mut a);
+        let v = m.albedo([0.5, 0.25, 1.0]);
+        for (got, x) in v.iter().zip([0.5f32, 0.25, 1.0]) {
+            assert!((got - x.powf(2.2)).abs() < 1e-6, "{got} vs {}", x.powf(2.2));
+        }
+        // A single-valued range draws no number: only the 3 gains and the saturation.
+        for _ in 0..4 {
+            let _ = b.random_range(-1.0..=1.0f32);
+        }
+        assert_eq!(a.random::<u64>(), b.random::<u64>());
+        // A range draws log-uniformly inside it.
+        let mut r = StdRng::seed_from_u64(9);
+        for _ in 0..200 {
+            let m = Material::random(0.0, [0.5, 2.0], &mut r);
+            assert!((0.5..=2.0).contains(&m.gamma));
+        }
+    }
 }

@@ -51,6 +51,9 @@ const SEG_VAL_SALT: u64 = 0x5E6_7A11;
 const TABLE_TEXTURE: u32 = 128;
 /// Distractor shapes made from the built-in objects not among the targets.
 const DISTRACTOR_VARIANTS: usize = 3;
+/// Default albedo power range of the segmentation stream: from sRGB-encoded (≈ 1/2.2) to
+/// sRGB-decoded (2.2) colours, the two ways renderers and cameras commonly differ.
+pub const SEG_ALBEDO_GAMMA: [f32; 2] = [0.4545, 2.2];
 
 /// Settings of the segmentation stream (`[stream]` of `configs/segnet.toml`). Lengths in mm,
 /// angles in degrees.
@@ -92,6 +95,7 @@ pub struct SegStreamConfig {
     pub light_tint: f32,
     pub specular: [f32; 2],
     pub albedo_jitter: f32,
+    pub albedo_gamma: [f32; 2],
     pub appearance: AppearanceConfig,
 }
 
@@ -119,6 +123,7 @@ impl Default for SegStreamConfig {
             light_tint: s.light_tint,
             specular: s.specular,
             albedo_jitter: s.albedo_jitter,
+            albedo_gamma: SEG_ALBEDO_GAMMA,
             appearance: s.appearance,
         }
     }
@@ -168,6 +173,7 @@ impl SegStreamConfig {
             light_tint: self.light_tint,
             specular: self.specular,
             albedo_jitter: self.albedo_jitter,
+            albedo_gamma: self.albedo_gamma,
             appearance: self.appearance.clone(),
             ..StreamConfig::default()
         }
@@ -426,7 +432,7 @@ impl SegGenerator {
         // Shading over a background photo.
         let lighting = random_lighting(&self.look, &w2c, rng);
         let materials: Vec<Material> = (0..items.len())
-            .map(|_| Material::random(cfg.albedo_jitter, rng))
+            .map(|_| Material::random(cfg.albedo_jitter, cfg.albedo_gamma, rng))
             .collect();
         let bg = self.backgrounds.sample(w as u32, h as u32, rng);
         let mut buf: Vec<[f32; 3]> = bg.pixels().map(|p| p.0.map(|v| v as f32 / 255.0)).collect();
