@@ -252,6 +252,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         let p = args.out.join("detections.json");
         write_detections(&p, &log)?;
         let mut scored = Pipeline::new(&models, &args.checkpoints);
+        scored.seg_scales = pipe.seg_scales.clone();
         if let Some(d) = &args.detections {
             scored.use_detections(DetectionSet::load(d)?);
         }
