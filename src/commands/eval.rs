@@ -251,12 +251,8 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         let log = pipe.detection_log.take().unwrap_or_default();
         let p = args.out.join("detections.json");
         write_detections(&p, &log)?;
-        let mut scored = Pipeline::new(&models, &args.checkpoints);
-        scored.seg_scales = pipe.seg_scales.clone();
-        if let Some(d) = &args.detections {
-            scored.use_detections(DetectionSet::load(d)?);
-        }
-        let ap = crate::eval::runner::detection_ap(&ds, &mut scored, args.seg, &opts)?;
+        // The same pipeline: its network (with its scales) or its detections file.
+        let ap = crate::eval::runner::detection_ap(&ds, &mut pipe, args.seg, &opts)?;
         (Some(p.display().to_string()), Some(ap))
     } else {
         (None, None)

@@ -137,11 +137,11 @@ impl StreamConfig {
     }
 }
 
-/// `stream.NAME = [min, max]` must satisfy `lo ≤ min ≤ max ≤ hi`; the error names the key.
 /// Bounds of the albedo power range a config may ask for.
 pub const MIN_ALBEDO_GAMMA: f64 = 0.2;
 pub const MAX_ALBEDO_GAMMA: f64 = 5.0;
 
+/// `stream.NAME = [min, max]` must satisfy `lo ≤ min ≤ max ≤ hi`; the error names the key.
 pub(super) fn check_range(name: &str, r: [f64; 2], lo: f64, hi: f64) -> Result<(), String> {
     if !(r[0] <= r[1] && r[0] >= lo && r[1] <= hi) {
         Err(format!(
