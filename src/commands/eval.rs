@@ -91,6 +91,39 @@ pub fn scored_objects<'m>(
 }
 
 /// Markdown table of a summary.
+/// Stage 1's detection figures as markdown: AP, recall and where it is lost, recall by size,
+/// and what the detections are.
+pub fn detection_markdown(m: &crate::nets::train_seg::SegMetrics) -> String {
+    let pc = |v: f64| 100.0 * v;
+    let mut md = format!(
+        "\n## detection (stage 1)\n\nbox mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%; of {} instances ≥ 50% visible: {:.1}% found (mask IoU ≥ 0.5), {:.1}% with a box of the right class, {:.1}% of any class\n\n| visible box side (px) | instances | box recall |\n|---|---|---|\n",
+        pc(m.mean_box_ap50),
+        pc(m.mean_mask_ap50),
+        m.instances_visible,
+        pc(m.recall50_visible),
+        pc(m.box_recall),
+        pc(m.box_recall_any_class),
+    );
+    for (lo, hi, n, r) in &m.box_recall_by_size {
+        let hi = if hi.is_finite() {
+            format!("{hi:.0}")
+        } else {
+            "∞".into()
+        };
+        md.push_str(&format!("| {lo:.0}–{hi} | {n} | {:.1}% |\n", pc(*r)));
+    }
+    let k = &m.detections;
+    md.push_str(&format!(
+        "\n| detections | right | wrong class | mislocalised | background |\n|---|---|---|---|---|\n| {} | {} | {} | {} | {} |\n",
+        k.right + k.wrong_class + k.mislocalised + k.background,
+        k.right,
+        k.wrong_class,
+        k.mislocalised,
+        k.background
+    ));
+    md
+}
+
 pub fn summary_markdown(s: &Summary) -> String {
     let mut md = format!("## {}\n\n| object | instances | ADD(-S) | 2D proj 5px | 2D proj 10px | AR MSSD | AR MSPD | coord inliers |\n|---|---|---|---|---|---|---|---|\n", s.variant);
     let row = |name: &str, a: &crate::eval::metrics::Accuracy| {
@@ -263,10 +296,11 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         &args.out.join("metrics.json"),
         serde_json::to_string_pretty(&json)?.as_bytes(),
     )?;
-    crate::util::write_atomic(
-        &args.out.join("metrics.md"),
-        summary_markdown(&s).as_bytes(),
-    )?;
+    let mut md = summary_markdown(&s);
+    if let Some(ap) = &detection_ap {
+        md.push_str(&detection_markdown(ap));
+    }
+    crate::util::write_atomic(&args.out.join("metrics.md"), md.as_bytes())?;
     let labels: Vec<String> = s
         .by_visibility
         .iter()
@@ -287,7 +321,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         &bar_chart(&[add, p5], &labels),
     )?;
     if !args.quiet {
-        println!("{}", summary_markdown(&s));
+        println!("{md}");
     }
     Ok(EvalReport {
         variant: v.label(),

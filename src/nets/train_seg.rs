@@ -399,6 +399,30 @@ pub struct SegMetrics {
     /// and a detection of the right class with box IoU ≥ 0.5 (mask quality is the gap to
     /// `recall50_visible`).
     pub box_recall: f64,
+    /// That box recall by the instance's visible size: `(lo, hi, instances, recall)` per bin
+    /// of `√(area of the visible box)` in image pixels (bins [`SIZE_BINS`]).
+    pub box_recall_by_size: Vec<(f64, f64, usize, f64)>,
+    /// What the detections are (each counted once), which says where precision is lost.
+    pub detections: DetectionKinds,
+}
+
+/// Bin edges (image pixels, `√` of the visible box area) of [`SegMetrics::box_recall_by_size`].
+pub const SIZE_BINS: [f64; 5] = [0.0, 32.0, 64.0, 128.0, f64::INFINITY];
+/// A false detection whose box overlaps a GT box at least this much (IoU) is mislocalised,
+/// one with less overlap with every GT box is on the background.
+pub const MISLOCALISED_IOU: f64 = 0.1;
+
+/// Every detection sorted into one kind, by its box against the GT boxes of its image.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct DetectionKinds {
+    /// Box IoU ≥ 0.5 with a GT instance of its class (second detections of one instance too).
+    pub right: usize,
+    /// Otherwise box IoU ≥ 0.5 with an instance of another class: class confusion.
+    pub wrong_class: usize,
+    /// Otherwise box IoU in [`MISLOCALISED_IOU`], 0.5) with some instance: a bad box.
+    pub mislocalised: usize,
+    /// Box IoU below [`MISLOCALISED_IOU`] with every instance: background or a distractor.
+    pub background: usize,
 }
 
 /// Scores detections against the validation images.
@@ -489,6 +513,7 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
         }
     }
     let frac = |a: usize| a as f64 / n.max(1) as f64;
+    let (by_size, kinds) = detection_diagnostics(preds, val);
     SegMetrics {
         mean_box_ap50: mean(&box_ap),
         mean_mask_ap50: mean(&mask_ap),
@@ -498,7 +523,84 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
         recall50_visible: frac(found),
         box_recall_any_class: frac(loc),
         box_recall: frac(loc_cls),
+        box_recall_by_size: by_size,
+        detections: kinds,
     }
+}
+
+/// `[x, y, w, h]` of a detection's `[x0, y0, x1, y1]` box.
+fn xywh(d: &Instance) -> [f64; 4] {
+    [
+        d.bbox[0] as f64,
+        d.bbox[1] as f64,
+        (d.bbox[2] - d.bbox[0]) as f64,
+        (d.bbox[3] - d.bbox[1]) as f64,
+    ]
+}
+
+/// Box recall of the well-visible instances by size, and the kinds of the detections.
+fn detection_diagnostics(
+    preds: &[Vec<Instance>],
+    val: &[SegVal],
+) -> (Vec<(f64, f64, usize, f64)>, DetectionKinds) {
+    let mut bins = vec![(0usize, 0usize); SIZE_BINS.len() - 1];
+    let mut kinds = DetectionKinds::default();
+    for (p, v) in preds.iter().zip(val) {
+        let gt_boxes: Vec<(usize, [f64; 4])> = v
+            .gts
+            .iter()
+            .map(|(c, m)| {
+                let [x, y, w, h] = m.bbox();
+                (*c, [x as f64, y as f64, w as f64, h as f64])
+            })
+            .collect();
+        for (gi, (c, gb)) in gt_boxes.iter().enumerate() {
+            if v.visib.get(gi).copied().unwrap_or(1.0) < RECALL_MIN_VISIB || gb[2] <= 0.0 {
+                continue;
+            }
+            let side = (gb[2] * gb[3]).sqrt();
+            let b = SIZE_BINS[1..].iter().position(|&hi| side < hi).unwrap_or(0);
+            bins[b].0 += 1;
+            bins[b].1 += p
+                .iter()
+                .any(|d| d.class == *c && crate::base::detection::box_iou(&xywh(d), gb) >= 0.5)
+                as usize;
+        }
+        for d in p {
+            let db = xywh(d);
+            let (mut same, mut other) = (0f64, 0f64);
+            for (c, gb) in &gt_boxes {
+                let iou = crate::base::detection::box_iou(&db, gb);
+                if *c == d.class {
+                    same = same.max(iou);
+                } else {
+                    other = other.max(iou);
+                }
+            }
+            if same >= 0.5 {
+                kinds.right += 1;
+            } else if other >= 0.5 {
+                kinds.wrong_class += 1;
+            } else if same.max(other) >= MISLOCALISED_IOU {
+                kinds.mislocalised += 1;
+            } else {
+                kinds.background += 1;
+            }
+        }
+    }
+    let by_size = bins
+        .iter()
+        .enumerate()
+        .map(|(i, &(n, f))| {
+            (
+                SIZE_BINS[i],
+                SIZE_BINS[i + 1],
+                n,
+                f as f64 / n.max(1) as f64,
+            )
+        })
+        .collect();
+    (by_size, kinds)
 }
 
 /// Every image of a dataset with its GT instances of `obj_ids` (in class order), for held-out
@@ -822,5 +924,76 @@ impl SegPredictor {
             .map_err(|e| anyhow::anyhow!("segmentation scales: {e}"))?;
         self.meta.config.train = t;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::base::mask::Mask;
+
+    /// A 200×100 mask with the box `[x0, x1) × [y0, y1)` set.
+    fn rect(x0: u32, y0: u32, x1: u32, y1: u32) -> Mask {
+        Mask {
+            width: 200,
+            height: 100,
+            data: (0..200 * 100)
+                .map(|i| (x0..x1).contains(&(i % 200)) && (y0..y1).contains(&(i / 200)))
+                .collect(),
+        }
+    }
+
+    fn det(class: usize, score: f32, m: &Mask) -> Instance {
+        let [x, y, w, h] = m.bbox();
+        Instance {
+            class,
+            score,
+            bbox: [x as f32, y as f32, (x + w) as f32, (y + h) as f32],
+            mask_pixels: m.count(),
+            mask: m.data.clone(),
+        }
+    }
+
+    #[test]
+    fn detections_are_sorted_into_kinds_and_recall_into_sizes() {
+        // Class 0: a 20×20 instance (bin 0–32) and a 80×80 one (bin 64–128); class 1: a
+        // 40×40 instance (bin 32–64) and a 30% visible one that is not a recall target.
+        let small = rect(10, 10, 30, 30);
+        let large = rect(100, 10, 180, 90);
+        let mid = rect(40, 50, 80, 90);
+        let hidden = rect(185, 0, 200, 15);
+        let val = vec![SegVal {
+            rgb: RgbImage::new(0, 0),
+            gts: vec![
+                (0, small.clone()),
+                (0, large.clone()),
+                (1, mid.clone()),
+                (1, hidden),
+            ],
+            visib: vec![1.0, 0.9, 0.6, 0.3],
+        }];
+        let preds = vec![vec![
+            det(0, 0.9, &small),                // right
+            det(0, 0.8, &small),                // right (a second detection of it)
+            det(0, 0.7, &mid),                  // wrong class on the class-1 instance
+            det(1, 0.6, &rect(40, 50, 60, 70)), // mislocalised: IoU 0.25 with `mid`
+            det(1, 0.5, &rect(0, 60, 30, 95)),  // background
+        ]];
+        let m = ap50(&preds, &val, 2);
+        assert_eq!(
+            m.detections,
+            DetectionKinds {
+                right: 2,
+                wrong_class: 1,
+                mislocalised: 1,
+                background: 1
+            }
+        );
+        assert_eq!(m.instances_visible, 3);
+        let by: Vec<(usize, f64)> = m.box_recall_by_size.iter().map(|b| (b.2, b.3)).collect();
+        assert_eq!(by, vec![(1, 1.0), (1, 0.0), (1, 0.0), (0, 0.0)]);
+        assert_eq!(m.box_recall_by_size[1].0, 32.0);
+        assert!((m.box_recall - 1.0 / 3.0).abs() < 1e-9);
+        assert!((m.box_recall_any_class - 2.0 / 3.0).abs() < 1e-9);
     }
 }
