@@ -90,16 +90,16 @@ pub fn scored_objects<'m>(
     Ok((objects, sel))
 }
 
-/// Markdown table of a summary.
 /// Stage 1's detection figures as markdown: AP, recall and where it is lost, recall by size,
 /// and what the detections are.
 pub fn detection_markdown(m: &crate::nets::train_seg::SegMetrics) -> String {
     let pc = |v: f64| 100.0 * v;
     let mut md = format!(
-        "\n## detection (stage 1)\n\nbox mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%; of {} instances ≥ 50% visible: {:.1}% found (mask IoU ≥ 0.5), {:.1}% with a box of the right class, {:.1}% of any class\n\n| visible box side (px) | instances | box recall |\n|---|---|---|\n",
+        "\n## detection (stage 1)\n\nbox mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%; of {} instances ≥ {:.0}% visible: {:.1}% found (mask IoU ≥ 0.5), {:.1}% with a box of the right class, {:.1}% of any class\n\n| visible box side (px) | instances | box recall |\n|---|---|---|\n",
         pc(m.mean_box_ap50),
         pc(m.mean_mask_ap50),
         m.instances_visible,
+        pc(crate::nets::train_seg::RECALL_MIN_VISIB),
         pc(m.recall50_visible),
         pc(m.box_recall),
         pc(m.box_recall_any_class),
@@ -124,6 +124,7 @@ pub fn detection_markdown(m: &crate::nets::train_seg::SegMetrics) -> String {
     md
 }
 
+/// Markdown table of a summary.
 pub fn summary_markdown(s: &Summary) -> String {
     let mut md = format!("## {}\n\n| object | instances | ADD(-S) | 2D proj 5px | 2D proj 10px | AR MSSD | AR MSPD | coord inliers |\n|---|---|---|---|---|---|---|---|\n", s.variant);
     let row = |name: &str, a: &crate::eval::metrics::Accuracy| {

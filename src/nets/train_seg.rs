@@ -457,15 +457,11 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
             &dets,
             &counts,
             |di, gj| {
-                let d = refs[di];
                 let [x, y, w, h] = gts[dets[di].0][gj].bbox();
-                let db = [
-                    d.bbox[0] as f64,
-                    d.bbox[1] as f64,
-                    (d.bbox[2] - d.bbox[0]) as f64,
-                    (d.bbox[3] - d.bbox[1]) as f64,
-                ];
-                crate::base::detection::box_iou(&db, &[x as f64, y as f64, w as f64, h as f64])
+                crate::base::detection::box_iou(
+                    &xywh(refs[di]),
+                    &[x as f64, y as f64, w as f64, h as f64],
+                )
             },
             0.5,
         );
@@ -492,17 +488,7 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
             n += 1;
             let [x, y, w, h] = m.bbox();
             let gb = [x as f64, y as f64, w as f64, h as f64];
-            let biou = |d: &Instance| {
-                crate::base::detection::box_iou(
-                    &[
-                        d.bbox[0] as f64,
-                        d.bbox[1] as f64,
-                        (d.bbox[2] - d.bbox[0]) as f64,
-                        (d.bbox[3] - d.bbox[1]) as f64,
-                    ],
-                    &gb,
-                )
-            };
+            let biou = |d: &Instance| crate::base::detection::box_iou(&xywh(d), &gb);
             loc += p.iter().any(|d| biou(d) >= 0.5) as usize;
             loc_cls += p.iter().any(|d| d.class == *c && biou(d) >= 0.5) as usize;
             found += p.iter().any(|d| {
