@@ -478,8 +478,9 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
         let x: Vec<f64> = v.iter().flatten().cloned().collect();
         x.iter().sum::<f64>() / x.len().max(1) as f64
     };
-    // Recall of the well-visible instances, and where it is lost.
+    // Recall of the well-visible instances, and where it is lost; (instances, boxed) by size.
     let (mut n, mut found, mut loc, mut loc_cls) = (0usize, 0usize, 0usize, 0usize);
+    let mut bins = vec![(0usize, 0usize); SIZE_BINS.len() - 1];
     for (p, v) in preds.iter().zip(val) {
         for (gi, (c, m)) in v.gts.iter().enumerate() {
             if v.visib.get(gi).copied().unwrap_or(1.0) < RECALL_MIN_VISIB {
@@ -490,7 +491,12 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
             let gb = [x as f64, y as f64, w as f64, h as f64];
             let biou = |d: &Instance| crate::base::detection::box_iou(&xywh(d), &gb);
             loc += p.iter().any(|d| biou(d) >= 0.5) as usize;
-            loc_cls += p.iter().any(|d| d.class == *c && biou(d) >= 0.5) as usize;
+            let boxed = p.iter().any(|d| d.class == *c && biou(d) >= 0.5) as usize;
+            loc_cls += boxed;
+            let side = (gb[2].max(0.0) * gb[3].max(0.0)).sqrt();
+            let b = SIZE_BINS[1..].iter().position(|&hi| side < hi).unwrap_or(0);
+            bins[b].0 += 1;
+            bins[b].1 += boxed;
             found += p.iter().any(|d| {
                 d.class == *c
                     && d.mask.len() == m.data.len()
@@ -499,7 +505,18 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
         }
     }
     let frac = |a: usize| a as f64 / n.max(1) as f64;
-    let (by_size, kinds) = detection_diagnostics(preds, val);
+    let by_size = bins
+        .iter()
+        .enumerate()
+        .map(|(i, &(k, f))| {
+            (
+                SIZE_BINS[i],
+                SIZE_BINS[i + 1],
+                k,
+                f as f64 / k.max(1) as f64,
+            )
+        })
+        .collect();
     SegMetrics {
         mean_box_ap50: mean(&box_ap),
         mean_mask_ap50: mean(&mask_ap),
@@ -510,7 +527,7 @@ pub fn ap50(preds: &[Vec<Instance>], val: &[SegVal], classes: usize) -> SegMetri
         box_recall_any_class: frac(loc),
         box_recall: frac(loc_cls),
         box_recall_by_size: by_size,
-        detections: kinds,
+        detections: detection_kinds(preds, val),
     }
 }
 
@@ -524,12 +541,8 @@ fn xywh(d: &Instance) -> [f64; 4] {
     ]
 }
 
-/// Box recall of the well-visible instances by size, and the kinds of the detections.
-fn detection_diagnostics(
-    preds: &[Vec<Instance>],
-    val: &[SegVal],
-) -> (Vec<(f64, f64, usize, f64)>, DetectionKinds) {
-    let mut bins = vec![(0usize, 0usize); SIZE_BINS.len() - 1];
+/// Every detection sorted into one kind by its box against the GT boxes of its image.
+fn detection_kinds(preds: &[Vec<Instance>], val: &[SegVal]) -> DetectionKinds {
     let mut kinds = DetectionKinds::default();
     for (p, v) in preds.iter().zip(val) {
         let gt_boxes: Vec<(usize, [f64; 4])> = v
@@ -540,18 +553,6 @@ fn detection_diagnostics(
                 (*c, [x as f64, y as f64, w as f64, h as f64])
             })
             .collect();
-        for (gi, (c, gb)) in gt_boxes.iter().enumerate() {
-            if v.visib.get(gi).copied().unwrap_or(1.0) < RECALL_MIN_VISIB || gb[2] <= 0.0 {
-                continue;
-            }
-            let side = (gb[2] * gb[3]).sqrt();
-            let b = SIZE_BINS[1..].iter().position(|&hi| side < hi).unwrap_or(0);
-            bins[b].0 += 1;
-            bins[b].1 += p
-                .iter()
-                .any(|d| d.class == *c && crate::base::detection::box_iou(&xywh(d), gb) >= 0.5)
-                as usize;
-        }
         for d in p {
             let db = xywh(d);
             let (mut same, mut other) = (0f64, 0f64);
@@ -574,19 +575,7 @@ fn detection_diagnostics(
             }
         }
     }
-    let by_size = bins
-        .iter()
-        .enumerate()
-        .map(|(i, &(n, f))| {
-            (
-                SIZE_BINS[i],
-                SIZE_BINS[i + 1],
-                n,
-                f as f64 / n.max(1) as f64,
-            )
-        })
-        .collect();
-    (by_size, kinds)
+    kinds
 }
 
 /// Every image of a dataset with its GT instances of `obj_ids` (in class order), for held-out
