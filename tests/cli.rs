@@ -1,6 +1,6 @@
 //! The binary as a user runs it: an LM-O object name trains from a clean folder with no files
-//! outside it, `--objects` restricts what eval scores, and a missing network is an error, not
-//! a table of zeros.
+//! outside it, `--objects` restricts what eval scores, a missing network is an error, not
+//! a table of zeros, and a missing dataset an error that names it and says why once.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -180,6 +180,27 @@ fn objects_restrict_eval_and_missing_networks_are_errors() {
     );
     let msg = String::from_utf8_lossy(&net.stderr);
     assert!(msg.contains("no rgb coordinate network"), "{msg}");
+    // A dataset that is not there: the error names the folder and says why, once.
+    let gone = ipose()
+        .current_dir(&dir)
+        .args([
+            "eval",
+            "--dataset",
+            "no_such_dataset",
+            "--seg",
+            "gt",
+            "--coords",
+            "gt",
+        ])
+        .output()
+        .unwrap();
+    assert!(!gone.status.success());
+    let msg = String::from_utf8_lossy(&gone.stderr);
+    assert!(msg.contains("no_such_dataset"), "{msg}");
+    assert!(
+        msg.matches("os error 2").count() == 1,
+        "the cause should be said once: {msg}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -1,6 +1,6 @@
 //! Stage 1: RoIAlign against a direct bilinear computation and finite differences, NMS on
-//! hand-made boxes, and a tiny training run of the segmentation network on its image stream
-//! that finds the objects in images of scenes it never saw.
+//! hand-made boxes, a tiny training run of the segmentation network on its image stream that
+//! finds the objects in images of scenes it never saw, and an exact resume of its training.
 
 use candle_core::{Device, Tensor, Var};
 use ipose::data::bop::BopDataset;
@@ -265,3 +265,91 @@ const STEPS: usize = 300;
 const THRESH_BOX: f64 = 0.015;
 const THRESH_MASK: f64 = 0.02;
 const THRESH_RECALL: f64 = 0.07;
+
+/// A tiny trainer on the stream alone (no dataset pool).
+fn stream_trainer(models: &[ipose::base::object::ObjectModel]) -> SegTrainer {
+    let cfg = SegConfig {
+        net: SegNetConfig {
+            input_width: 64,
+            input_height: 48,
+            channels: vec![8, 16, 16, 32],
+            ..Default::default()
+        },
+        train: SegTrainConfig {
+            batch_size: 2,
+            steps: 8,
+            warmup_steps: 2,
+            ..Default::default()
+        },
+        stream: SegStreamConfig {
+            workers: 1,
+            objects: [1, 3],
+            ..Default::default()
+        },
+    };
+    let gen = SegGenerator::new(SegGeneratorSpec {
+        cfg: cfg.stream.clone(),
+        width: 64,
+        height: 48,
+        k: ipose::base::camera::Intrinsics::default(),
+        models,
+        distractors: Vec::new(),
+        backgrounds: Backgrounds::load(None).unwrap(),
+        seed: 11,
+    })
+    .unwrap();
+    SegTrainer::new(
+        cfg,
+        models.iter().map(|m| m.id).collect(),
+        models.iter().map(|m| m.name.clone()).collect(),
+        Vec::new(),
+        Vec::new(),
+        7,
+    )
+    .unwrap()
+    .with_stream(gen)
+}
+
+#[test]
+fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
+    let models = builtin_models();
+    let dir = std::env::temp_dir().join(format!("ipose-seg-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (straight, cut) = (dir.join("straight"), dir.join("cut"));
+    // Eight uninterrupted steps …
+    let mut a = stream_trainer(&models);
+    let la: Vec<f64> = (0..8).map(|_| a.step().unwrap().total).collect();
+    a.save(&straight).unwrap();
+    // … against four, a save, a fresh trainer that resumes, and four more.
+    let mut b = stream_trainer(&models);
+    let mut lb: Vec<f64> = (0..4).map(|_| b.step().unwrap().total).collect();
+    b.save(&cut).unwrap();
+    let mut c = stream_trainer(&models);
+    c.resume(&cut).unwrap();
+    assert_eq!(c.meta.step, 4);
+    lb.extend((0..4).map(|_| c.step().unwrap().total));
+    c.save(&cut).unwrap();
+    assert_eq!(la, lb, "resumed training differs");
+    for f in ["segnet.safetensors", "segnet.optim.safetensors"] {
+        assert!(
+            std::fs::read(straight.join(f)).unwrap() == std::fs::read(cut.join(f)).unwrap(),
+            "{f} differs after the resume"
+        );
+    }
+    // A predictor loaded from the checkpoint detects exactly what the trainer does.
+    let img = image::RgbImage::from_fn(160, 120, |x, y| {
+        image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 128])
+    });
+    let mut p = ipose::nets::train_seg::SegPredictor::load(&straight).unwrap();
+    // Every peak counts, so that the barely trained net detects something.
+    a.meta.config.train.score_threshold = 0.0;
+    p.meta.config.train.score_threshold = 0.0;
+    let (da, dp) = (a.predict(&img).unwrap(), p.predict(&img).unwrap());
+    assert!(!da.is_empty());
+    assert_eq!(da.len(), dp.len());
+    for (x, y) in da.iter().zip(&dp) {
+        assert_eq!((x.class, x.bbox, x.score), (y.class, y.bbox, y.score));
+        assert!(x.mask == y.mask);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -22,10 +22,11 @@ use crate::util::{save_png_atomic, write_atomic};
 
 #[derive(Debug, Error)]
 pub enum BopError {
-    #[error("{path}: {source}")]
+    #[error("{path}: {err}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        /// In the message, not a `source`, so that a printed error chain says it once.
+        err: std::io::Error,
     },
     #[error("{path}: {msg}")]
     Invalid { path: PathBuf, msg: String },
@@ -107,7 +108,7 @@ pub struct Frame {
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, BopError> {
     let text = std::fs::read_to_string(path).map_err(|e| BopError::Io {
         path: path.to_path_buf(),
-        source: e,
+        err: e,
     })?;
     serde_json::from_str(&text).map_err(|e| BopError::invalid(path, format!("bad JSON: {e}")))
 }
@@ -116,7 +117,7 @@ fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), BopError> {
     let text = serde_json::to_string_pretty(v).expect("serialisable");
     write_atomic(path, text.as_bytes()).map_err(|e| BopError::Io {
         path: path.to_path_buf(),
-        source: e,
+        err: e,
     })
 }
 
@@ -135,12 +136,12 @@ pub fn load_image(path: &Path) -> Result<image::DynamicImage, BopError> {
     let reader = image::ImageReader::open(path)
         .map_err(|e| BopError::Io {
             path: path.to_path_buf(),
-            source: e,
+            err: e,
         })?
         .with_guessed_format()
         .map_err(|e| BopError::Io {
             path: path.to_path_buf(),
-            source: e,
+            err: e,
         })?;
     reader
         .decode()
@@ -372,7 +373,7 @@ impl BopDataset {
         let sdir = root.join(split);
         let rd = std::fs::read_dir(&sdir).map_err(|e| BopError::Io {
             path: sdir.clone(),
-            source: e,
+            err: e,
         })?;
         let mut dirs: Vec<PathBuf> = rd
             .filter_map(|e| e.ok())
@@ -441,7 +442,7 @@ impl SceneWriter {
         let dir = split_dir.join(format!("{scene_id:06}"));
         for sub in ["rgb", "depth", "mask", "mask_visib"] {
             let p = dir.join(sub);
-            std::fs::create_dir_all(&p).map_err(|e| BopError::Io { path: p, source: e })?;
+            std::fs::create_dir_all(&p).map_err(|e| BopError::Io { path: p, err: e })?;
         }
         Ok(Self {
             dir,

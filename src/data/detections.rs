@@ -16,10 +16,11 @@ use crate::base::rle::RleJson;
 
 #[derive(Debug, Error)]
 pub enum DetectionsError {
-    #[error("{path}: {source}")]
+    #[error("{path}: {err}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        /// In the message, not a `source`, so that a printed error chain says it once.
+        err: std::io::Error,
     },
     #[error("{path}: {msg}")]
     Invalid { path: PathBuf, msg: String },
@@ -96,7 +97,7 @@ impl DetectionSet {
     pub fn load(path: &Path) -> Result<Self, DetectionsError> {
         let text = std::fs::read_to_string(path).map_err(|e| DetectionsError::Io {
             path: path.to_path_buf(),
-            source: e,
+            err: e,
         })?;
         let bad = |msg: String| DetectionsError::Invalid {
             path: path.to_path_buf(),
@@ -185,6 +186,6 @@ pub fn write_detections(path: &Path, recs: &[DetectionRecord]) -> Result<(), Det
     })?;
     crate::util::write_atomic(path, text.as_bytes()).map_err(|e| DetectionsError::Io {
         path: path.to_path_buf(),
-        source: e,
+        err: e,
     })
 }

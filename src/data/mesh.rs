@@ -10,10 +10,11 @@ pub use crate::base::mesh::{Aabb, Mesh};
 
 #[derive(Debug, Error)]
 pub enum MeshError {
-    #[error("{path}: {source}")]
+    #[error("{path}: {err}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        /// In the message, not a `source`, so that a printed error chain says it once.
+        err: std::io::Error,
     },
     #[error("{path}: {msg}")]
     Invalid { path: PathBuf, msg: String },

@@ -90,7 +90,7 @@ pub fn linemod_id(name: &str) -> Option<u32> {
 pub fn load_models_info(path: &Path) -> Result<BTreeMap<u32, ModelInfo>, MeshError> {
     let text = std::fs::read_to_string(path).map_err(|e| MeshError::Io {
         path: path.to_path_buf(),
-        source: e,
+        err: e,
     })?;
     parse_models_info(&text, path)
 }
@@ -170,13 +170,13 @@ pub fn load_models_dir(dir: &Path) -> Result<Vec<ObjectModel>, MeshError> {
     };
     let rd = std::fs::read_dir(dir).map_err(|e| MeshError::Io {
         path: dir.to_path_buf(),
-        source: e,
+        err: e,
     })?;
     let mut files: Vec<(u32, PathBuf)> = Vec::new();
     for entry in rd {
         let entry = entry.map_err(|e| MeshError::Io {
             path: dir.to_path_buf(),
-            source: e,
+            err: e,
         })?;
         let name = entry.file_name().to_string_lossy().into_owned();
         if let Some(id) = name
@@ -199,7 +199,7 @@ pub fn load_models_dir(dir: &Path) -> Result<Vec<ObjectModel>, MeshError> {
     let names: BTreeMap<String, String> = if names_path.exists() {
         let t = std::fs::read_to_string(&names_path).map_err(|e| MeshError::Io {
             path: names_path.clone(),
-            source: e,
+            err: e,
         })?;
         serde_json::from_str(&t)
             .map_err(|e| MeshError::invalid(&names_path, format!("bad JSON: {e}")))?

@@ -77,7 +77,7 @@ enum Format {
 pub fn read_ply(path: &Path) -> Result<Mesh, MeshError> {
     let bytes = std::fs::read(path).map_err(|e| MeshError::Io {
         path: path.to_path_buf(),
-        source: e,
+        err: e,
     })?;
     parse_ply(&bytes).map_err(|m| MeshError::invalid(path, m))
 }
@@ -440,6 +440,6 @@ pub fn write_ply(path: &Path, mesh: &Mesh) -> Result<(), MeshError> {
     }
     crate::util::write_atomic(path, &out).map_err(|e| MeshError::Io {
         path: path.to_path_buf(),
-        source: e,
+        err: e,
     })
 }
