@@ -98,6 +98,7 @@ fn main() {
         distractors: ipose::data::builtin::builtin_models(),
         backgrounds: bg,
         seed: 0,
+        depth: false,
     })
     .unwrap();
     let mut i = 0;

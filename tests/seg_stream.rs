@@ -1,6 +1,8 @@
 //! The segmentation stream: every target's mask is exactly the pixels where that object is
 //! drawn in front, boxes are the masks' boxes, classes are the drawn objects', masks are
-//! disjoint, occlusions happen, and sample `i` is the same every time.
+//! disjoint, occlusions happen, and sample `i` is the same every time; with depth, each
+//! target's depth is the drawn surface's (up to the sensor model) and the input's depth planes
+//! say which pixels have one.
 //! `IPOSE_DUMP=DIR` writes the images and their label maps for a look.
 
 use ipose::base::camera::Intrinsics;
@@ -10,6 +12,10 @@ use ipose::nets::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
 use ipose::render::{RenderItem, RenderOptions, Renderer};
 
 fn generator(workers_seed: u64) -> SegGenerator {
+    generator_with(workers_seed, false)
+}
+
+fn generator_with(workers_seed: u64, depth: bool) -> SegGenerator {
     let models = ipose::data::lmo::models().unwrap();
     let bg = ipose::util::shared_or_skip("backgrounds")
         .map(|p| Backgrounds::load(Some(&p)).unwrap())
@@ -23,6 +29,7 @@ fn generator(workers_seed: u64) -> SegGenerator {
         distractors: builtin_models(),
         backgrounds: bg,
         seed: workers_seed,
+        depth,
     })
     .unwrap()
 }
@@ -116,4 +123,79 @@ fn stream_masks_and_boxes_are_what_is_drawn() {
     let b = generator(7).sample(3).unwrap();
     assert_eq!(a.input, b.input);
     assert_ne!(a.input, g.sample(4).unwrap().input);
+}
+
+#[test]
+fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
+    use ipose::nets::segnet::{depth_planes, DEPTH_PLANES};
+    let g = generator_with(7, true);
+    let rgb_only = generator(7);
+    let models = ipose::data::lmo::models().unwrap();
+    let (w, h) = (g.width, g.height);
+    let mut r = Renderer::new();
+    let (mut checked, mut far_images, mut open_images, mut blanked) = (0, 0, 0, 0);
+    for i in 0..12 {
+        let x = g.inspect(i, false).unwrap();
+        let d = x.depth.as_ref().expect("depth rendered");
+        assert_eq!(x.sample.input.len(), (3 + DEPTH_PLANES) * w * h);
+        // The RGB part is what the stream draws without depth, or blanked (`rgb_dropout`);
+        // the planes are the depth's.
+        let colour = &x.sample.input[..3 * w * h];
+        if colour.iter().all(|&v| v == 0.0) {
+            blanked += 1;
+        } else {
+            assert_eq!(colour, &rgb_only.sample(i).unwrap().input[..]);
+        }
+        assert_eq!(
+            x.sample.input[3 * w * h..],
+            depth_planes(d, w, h, w, h).unwrap()[..]
+        );
+        // With a floor or a wall beyond the scene nearly every pixel has a depth (but the
+        // sensor's dropouts); without, what lies beyond the table has none.
+        let coverage = d.iter().filter(|&&v| v > 0.0).count() as f64 / (w * h) as f64;
+        if coverage > 0.95 {
+            far_images += 1;
+        } else if coverage < 0.9 {
+            open_images += 1;
+        }
+        for t in &x.sample.targets {
+            let first = t.mask.iter().position(|&b| b).unwrap();
+            let o = &x.objects[x.labels[first].unwrap()];
+            r.render(
+                &[RenderItem {
+                    mesh: &models[t.class].mesh,
+                    pose: o.pose,
+                    label: 1,
+                }],
+                &x.k,
+                &RenderOptions::default(),
+            );
+            // Where the object is drawn and the sensor kept a depth, the depth is the
+            // surface's: the noise is 1–5 mm at 0.35–1.5 m and the decimated mesh differs
+            // from the full one by a few mm.
+            let mut errs: Vec<f32> = t
+                .mask
+                .iter()
+                .enumerate()
+                .filter(|(p, &b)| b && d[*p] > 0.0 && r.label((p % w) as u32, (p / w) as u32) == 1)
+                .map(|(p, _)| (d[p] - r.depth((p % w) as u32, (p / w) as u32)).abs())
+                .collect();
+            if errs.len() < 20 {
+                continue;
+            }
+            errs.sort_by(f32::total_cmp);
+            let med = errs[errs.len() / 2];
+            assert!(med < 8.0, "image {i}: median depth error {med} mm");
+            checked += 1;
+        }
+    }
+    assert!(checked >= 20, "only {checked} targets checked");
+    assert!(
+        (1..12).contains(&blanked),
+        "{blanked} of 12 images without colour"
+    );
+    assert!(
+        far_images >= 2 && open_images >= 2,
+        "of 12 images {far_images} have a depth nearly everywhere, {open_images} miss it beyond the scene"
+    );
 }

@@ -1,6 +1,7 @@
 //! Stage 1: RoIAlign against a direct bilinear computation and finite differences, NMS on
 //! hand-made boxes, a tiny training run of the segmentation network on its image stream that
-//! finds the objects in images of scenes it never saw, and an exact resume of its training.
+//! finds the objects in images of scenes it never saw, an exact resume of its training, and
+//! the depth input of an RGB-D network (its planes on hand-made depth, and errors without).
 
 use candle_core::{Device, Tensor, Var};
 use ipose::data::bop::BopDataset;
@@ -165,6 +166,7 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         distractors: Vec::new(),
         backgrounds: Backgrounds::load(None).unwrap(),
         seed: 5,
+        depth: false,
     })
     .unwrap();
     let test = BopDataset::open(&root, "test").unwrap();
@@ -239,9 +241,9 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
     // first, masks at full resolution, no more than the configured maximum.
     let frame = test.scenes[0].load_frame(0).unwrap();
     let (fw, fh) = frame.rgb.dimensions();
-    let single = tr.predict(&frame.rgb).unwrap();
+    let single = tr.predict(&frame.rgb, None).unwrap();
     tr.meta.config.train.infer_scales = vec![1.0, 1.5];
-    let multi = tr.predict(&frame.rgb).unwrap();
+    let multi = tr.predict(&frame.rgb, None).unwrap();
     let max_det = tr.meta.config.train.max_detections;
     assert!(!multi.is_empty() && multi.len() <= max_det);
     assert!(multi.len() >= single.len().min(max_det) / 2);
@@ -266,13 +268,14 @@ const THRESH_BOX: f64 = 0.015;
 const THRESH_MASK: f64 = 0.02;
 const THRESH_RECALL: f64 = 0.07;
 
-/// A tiny trainer on the stream alone (no dataset pool).
-fn stream_trainer(models: &[ipose::base::object::ObjectModel]) -> SegTrainer {
+/// A tiny trainer on the stream alone (no dataset pool); `depth`: an RGB-D network.
+fn stream_trainer(models: &[ipose::base::object::ObjectModel], depth: bool) -> SegTrainer {
     let cfg = SegConfig {
         net: SegNetConfig {
             input_width: 64,
             input_height: 48,
             channels: vec![8, 16, 16, 32],
+            depth,
             ..Default::default()
         },
         train: SegTrainConfig {
@@ -296,6 +299,7 @@ fn stream_trainer(models: &[ipose::base::object::ObjectModel]) -> SegTrainer {
         distractors: Vec::new(),
         backgrounds: Backgrounds::load(None).unwrap(),
         seed: 11,
+        depth,
     })
     .unwrap();
     SegTrainer::new(
@@ -317,14 +321,14 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
     let _ = std::fs::remove_dir_all(&dir);
     let (straight, cut) = (dir.join("straight"), dir.join("cut"));
     // Eight uninterrupted steps …
-    let mut a = stream_trainer(&models);
+    let mut a = stream_trainer(&models, false);
     let la: Vec<f64> = (0..8).map(|_| a.step().unwrap().total).collect();
     a.save(&straight).unwrap();
     // … against four, a save, a fresh trainer that resumes, and four more.
-    let mut b = stream_trainer(&models);
+    let mut b = stream_trainer(&models, false);
     let mut lb: Vec<f64> = (0..4).map(|_| b.step().unwrap().total).collect();
     b.save(&cut).unwrap();
-    let mut c = stream_trainer(&models);
+    let mut c = stream_trainer(&models, false);
     c.resume(&cut).unwrap();
     assert_eq!(c.meta.step, 4);
     lb.extend((0..4).map(|_| c.step().unwrap().total));
@@ -344,12 +348,156 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
     // Every peak counts, so that the barely trained net detects something.
     a.meta.config.train.score_threshold = 0.0;
     p.meta.config.train.score_threshold = 0.0;
-    let (da, dp) = (a.predict(&img).unwrap(), p.predict(&img).unwrap());
+    let (da, dp) = (
+        a.predict(&img, None).unwrap(),
+        p.predict(&img, None).unwrap(),
+    );
     assert!(!da.is_empty());
     assert_eq!(da.len(), dp.len());
     for (x, y) in da.iter().zip(&dp) {
         assert_eq!((x.class, x.bbox, x.score), (y.class, y.bbox, y.score));
         assert!(x.mask == y.mask);
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn depth_planes_are_relative_to_the_median_and_mark_missing_pixels() {
+    use ipose::nets::segnet::{depth_planes, DepthInputError, DEPTH_CLAMP, DEPTH_UNIT_MM};
+    // 4×2 depth (mm), one missing pixel; sampled to 2×1 the nearest pixels are columns 1
+    // and 3 of row 1 (centres at 1.0 and 3.0 source pixels).
+    let d = [800.0, 900.0, 1000.0, 0.0, 1100.0, 1200.0, 0.0, 5000.0];
+    let full = depth_planes(&d, 4, 2, 4, 2).unwrap();
+    assert_eq!(full.len(), 2 * 8);
+    // Valid values 800 900 1000 1100 1200 5000: the upper median is 1100.
+    let want = |v: f32| ((v - 1100.0) / DEPTH_UNIT_MM).clamp(-DEPTH_CLAMP, DEPTH_CLAMP);
+    for (i, &v) in d.iter().enumerate() {
+        if v > 0.0 {
+            assert!(
+                (full[i] - want(v)).abs() < 1e-6,
+                "pixel {i}: {} vs {}",
+                full[i],
+                want(v)
+            );
+            assert_eq!(full[8 + i], 1.0);
+        } else {
+            assert_eq!((full[i], full[8 + i]), (0.0, -1.0), "pixel {i}");
+        }
+    }
+    assert_eq!(full[7], DEPTH_CLAMP, "a far wall is clamped");
+    let small = depth_planes(&d, 4, 2, 2, 1).unwrap();
+    // Samples 1200 and 5000; median (upper) 5000.
+    assert_eq!(small[1], 0.0);
+    assert!((small[0] - ((1200.0 - 5000.0) / DEPTH_UNIT_MM).max(-DEPTH_CLAMP)).abs() < 1e-6);
+    assert_eq!(
+        depth_planes(&[0.0; 8], 4, 2, 4, 2),
+        Err(DepthInputError::Empty)
+    );
+    assert_eq!(
+        depth_planes(&[f32::NAN, -1.0], 2, 1, 2, 1),
+        Err(DepthInputError::Empty)
+    );
+    assert!(matches!(
+        depth_planes(&d, 3, 2, 4, 2),
+        Err(DepthInputError::Size {
+            got: 8,
+            need: 6,
+            ..
+        })
+    ));
+}
+
+#[test]
+fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
+    let models = builtin_models();
+    let dir = std::env::temp_dir().join(format!("ipose-seg-depth-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut tr = stream_trainer(&models, true);
+    let losses: Vec<f64> = (0..6).map(|_| tr.step().unwrap().total).collect();
+    assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
+    tr.save(&dir).unwrap();
+    assert!(ipose::nets::train_seg::seg_takes_depth(&dir));
+    let mut p = ipose::nets::train_seg::SegPredictor::load(&dir).unwrap();
+    assert!(p.takes_depth());
+    p.meta.config.train.score_threshold = 0.0;
+    let (w, h) = (160usize, 120usize);
+    let img = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+        image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 128])
+    });
+    let err = p.predict(&img, None).unwrap_err().to_string();
+    assert!(err.contains("takes depth"), "{err}");
+    let err = format!(
+        "{:#}",
+        p.predict(&img, Some(&vec![0.0; w * h])).unwrap_err()
+    );
+    assert!(err.contains("no valid pixel"), "{err}");
+    let err = format!("{:#}", p.predict(&img, Some(&[900.0; 10])).unwrap_err());
+    assert!(err.contains("needs"), "{err}");
+    // A table 900 mm away with a box standing out of it: detections, and they depend on
+    // the depth (the same image with a flat depth gives other scores).
+    let bump: Vec<f32> = (0..w * h)
+        .map(|i| {
+            if (60..100).contains(&(i % w)) && (40..80).contains(&(i / w)) {
+                820.0
+            } else {
+                900.0
+            }
+        })
+        .collect();
+    let with_bump = p.predict(&img, Some(&bump)).unwrap();
+    let flat = p.predict(&img, Some(&vec![900.0; w * h])).unwrap();
+    assert!(!with_bump.is_empty());
+    let scores =
+        |d: &[ipose::nets::segnet::Instance]| d.iter().map(|x| x.score).collect::<Vec<_>>();
+    assert_ne!(
+        scores(&with_bump),
+        scores(&flat),
+        "the depth planes change nothing"
+    );
+    // `ipose segment` asks for the depth, and with it writes the detections.
+    let png = dir.join("img.png");
+    img.save(&png).unwrap();
+    let dpng = dir.join("depth.png");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(w as u32, h as u32, |x, y| {
+        image::Luma([(bump[y as usize * w + x as usize] * 10.0) as u16])
+    })
+    .save(&dpng)
+    .unwrap();
+    let segment = |extra: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_ipose"))
+            .args(["segment", "--image"])
+            .arg(&png)
+            .arg("--checkpoints")
+            .arg(&dir)
+            .arg("--out")
+            .arg(dir.join("out"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let no_depth = segment(&[]);
+    assert!(!no_depth.status.success());
+    let msg = String::from_utf8_lossy(&no_depth.stderr);
+    assert!(
+        msg.contains("takes depth") && msg.contains("--depth"),
+        "{msg}"
+    );
+    let d = dpng.to_str().unwrap();
+    let ok = segment(&["--depth", d, "--depth-scale", "0.1"]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(dir.join("out/detections.json").exists());
+    let bad = segment(&["--depth", png.to_str().unwrap(), "--depth-scale", "0.1"]);
+    let msg = String::from_utf8_lossy(&bad.stderr);
+    assert!(msg.contains("16-bit"), "{msg}");
+    // An RGB network is unaffected by a depth it does not take.
+    let mut rgb = stream_trainer(&models, false);
+    rgb.step().unwrap();
+    rgb.meta.config.train.score_threshold = 0.0;
+    let a = scores(&rgb.predict(&img, None).unwrap());
+    assert_eq!(a, scores(&rgb.predict(&img, Some(&bump)).unwrap()));
     let _ = std::fs::remove_dir_all(&dir);
 }

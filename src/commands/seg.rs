@@ -77,6 +77,13 @@ pub struct SegmentArgs {
     /// distant objects); default: the checkpoint's `infer_scales`.
     #[arg(long, value_delimiter = ',')]
     pub scales: Vec<f32>,
+    /// Depth image (16-bit PNG, the size of `--image`) for a network trained with depth
+    /// (`[net] depth = true`).
+    #[arg(long, requires = "depth_scale")]
+    pub depth: Option<PathBuf>,
+    /// Depth PNG value × this = mm (BOP's `depth_scale`; never assumed).
+    #[arg(long, requires = "depth")]
+    pub depth_scale: Option<f64>,
 }
 
 impl Default for TrainSegArgs {
@@ -160,6 +167,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             distractors,
             backgrounds: crate::data::synth::Backgrounds::load(args.backgrounds.as_deref())?,
             seed: args.seed,
+            depth: cfg.net.depth,
         })?;
         tr = tr.with_stream(gen);
     }
@@ -209,6 +217,31 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     Ok(report)
 }
 
+/// A 16-bit depth PNG as mm (× `scale`), checked to be `dims` large.
+fn load_depth(path: &std::path::Path, scale: f64, dims: (u32, u32)) -> Result<Vec<f32>> {
+    if !(scale.is_finite() && scale > 0.0) {
+        bail!("--depth-scale {scale}: needs a positive number");
+    }
+    let image::DynamicImage::ImageLuma16(d) = load_image(path)? else {
+        bail!(
+            "{}: depth must be a 16-bit single-channel PNG",
+            path.display()
+        );
+    };
+    if d.dimensions() != dims {
+        bail!(
+            "{}: depth is {:?}, the colour image {:?}",
+            path.display(),
+            d.dimensions(),
+            dims
+        );
+    }
+    Ok(d.into_raw()
+        .into_iter()
+        .map(|v| (v as f64 * scale) as f32)
+        .collect())
+}
+
 const PALETTE: [[u8; 3]; 8] = [
     [230, 25, 75],
     [60, 180, 75],
@@ -227,8 +260,20 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     if !args.scales.is_empty() {
         p.set_scales(&args.scales)?;
     }
+    let depth = match (&args.depth, args.depth_scale) {
+        (Some(d), Some(scale)) => Some(load_depth(d, scale, rgb.dimensions())?),
+        _ => None,
+    };
+    if p.takes_depth() && depth.is_none() {
+        bail!(
+            "the segmentation network in {} takes depth ([net] depth = true): give --depth FILE --depth-scale S",
+            checkpoints.display()
+        );
+    }
     let t0 = std::time::Instant::now();
-    let dets = p.predict(&rgb)?;
+    let dets = p
+        .predict(&rgb, depth.as_deref())
+        .with_context(|| format!("segmenting {}", image.display()))?;
     let secs = t0.elapsed().as_secs_f64();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     // Masks of an earlier run in this folder would mix with this run's: remove them.

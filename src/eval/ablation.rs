@@ -109,6 +109,12 @@ pub fn missing_sources(
             checkpoints.display()
         ));
     }
+    if v.seg == SegSource::Net
+        && v.modality == Modality::Rgb
+        && crate::nets::train_seg::seg_takes_depth(checkpoints)
+    {
+        why.push(crate::nets::train_seg::depth_net_for_rgb(checkpoints));
+    }
     if v.coords == CoordSource::Net {
         let missing: Vec<&str> = objects
             .iter()

@@ -97,6 +97,12 @@ pub fn evaluate_variant(
             },
         );
     }
+    if variant.seg == crate::pipeline::SegSource::Net
+        && variant.modality == crate::nets::coordnet::Modality::Rgb
+        && crate::nets::train_seg::seg_takes_depth(&pipe.checkpoints)
+    {
+        anyhow::bail!(crate::nets::train_seg::depth_net_for_rgb(&pipe.checkpoints));
+    }
     let mut out = Vec::new();
     let total = images.len();
     for (done, &(si, im_id)) in images.iter().enumerate() {
@@ -293,6 +299,7 @@ pub fn detection_ap(
         );
         vals.push(crate::nets::train_seg::SegVal {
             rgb: image::RgbImage::new(0, 0),
+            depth: None,
             gts,
             visib,
         });

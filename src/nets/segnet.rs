@@ -43,6 +43,9 @@ pub struct SegNetConfig {
     pub norm_groups: usize,
     pub roi_size: usize,
     pub mask_size: usize,
+    /// RGB-D input: the depth image as two more input channels (see [`depth_planes`]). A
+    /// network trained so needs depth at inference and serves the RGB-D pipeline only.
+    pub depth: bool,
 }
 
 impl Default for SegNetConfig {
@@ -55,6 +58,7 @@ impl Default for SegNetConfig {
             norm_groups: 8,
             roi_size: 14,
             mask_size: 28,
+            depth: false,
         }
     }
 }
@@ -105,6 +109,15 @@ impl SegNetConfig {
         (self.input_width / STRIDE, self.input_height / STRIDE)
     }
 
+    /// Input channels: RGB, and with `depth` the two depth planes.
+    pub fn in_channels(&self) -> usize {
+        if self.depth {
+            3 + DEPTH_PLANES
+        } else {
+            3
+        }
+    }
+
     /// Width of the fused stride-8 features (heads and mask head).
     pub fn feat_channels(&self) -> usize {
         self.channels[2]
@@ -119,7 +132,7 @@ impl SegNetConfig {
             v.push((format!("{name}.weight"), vec![o, i, k, k], i * k * k));
             v.push((format!("{name}.bias"), vec![o], i * k * k));
         };
-        conv("enc1", c[0], 3, 3);
+        conv("enc1", c[0], self.in_channels(), 3);
         conv("enc2", c[1], c[0], 3);
         conv("enc3", c[2], c[1], 3);
         conv("enc4", c[3], c[2], 3);
@@ -349,10 +362,82 @@ pub fn normalise_image(rgb: &image::RgbImage) -> Vec<f32> {
     out
 }
 
+/// Input planes a depth image adds: the depth relative to the image's median, and whether a
+/// pixel has a depth.
+pub const DEPTH_PLANES: usize = 2;
+/// Depth differences are divided by this (mm) in the depth plane: a 100 mm object stands
+/// 0.33 above its table.
+pub const DEPTH_UNIT_MM: f32 = 300.0;
+/// The depth plane is clamped to ± this (a far wall does not swamp the objects).
+pub const DEPTH_CLAMP: f32 = 4.0;
+
+/// Why a depth image cannot be a network input.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum DepthInputError {
+    #[error("depth has {got} values, the image {w}×{h} needs {need}")]
+    Size {
+        got: usize,
+        w: usize,
+        h: usize,
+        need: usize,
+    },
+    #[error("depth has no valid pixel (all zero, negative or not finite)")]
+    Empty,
+}
+
+/// The depth planes of a network input `w × h` from a depth image `dw × dh` (mm, row-major,
+/// 0 = missing), sampled at the nearest pixel (no mixing of missing and valid values):
+/// `[(d − median) / DEPTH_UNIT_MM clamped to ±DEPTH_CLAMP, 0 where missing]` then
+/// `[1 where valid, −1 where missing]`. Relative to the image's median valid depth, so the
+/// planes say how a surface stands out from its surroundings, not how far the camera is.
+pub fn depth_planes(
+    depth: &[f32],
+    dw: usize,
+    dh: usize,
+    w: usize,
+    h: usize,
+) -> std::result::Result<Vec<f32>, DepthInputError> {
+    if depth.len() != dw * dh || dw == 0 || dh == 0 {
+        return Err(DepthInputError::Size {
+            got: depth.len(),
+            w: dw,
+            h: dh,
+            need: dw * dh,
+        });
+    }
+    let valid = |v: f32| v.is_finite() && v > 0.0;
+    let plane = w * h;
+    let mut sampled = vec![0f32; plane];
+    for y in 0..h {
+        let sy = (((y as f64 + 0.5) * dh as f64 / h as f64) as usize).min(dh - 1);
+        for x in 0..w {
+            let sx = (((x as f64 + 0.5) * dw as f64 / w as f64) as usize).min(dw - 1);
+            sampled[y * w + x] = depth[sy * dw + sx];
+        }
+    }
+    let mut vals: Vec<f32> = sampled.iter().copied().filter(|&v| valid(v)).collect();
+    if vals.is_empty() {
+        return Err(DepthInputError::Empty);
+    }
+    let mid = vals.len() / 2;
+    let median = *vals.select_nth_unstable_by(mid, f32::total_cmp).1;
+    let mut out = vec![0f32; DEPTH_PLANES * plane];
+    for (i, &v) in sampled.iter().enumerate() {
+        if valid(v) {
+            out[i] = ((v - median) / DEPTH_UNIT_MM).clamp(-DEPTH_CLAMP, DEPTH_CLAMP);
+            out[plane + i] = 1.0;
+        } else {
+            out[plane + i] = -1.0;
+        }
+    }
+    Ok(out)
+}
+
 /// A training image at network resolution with its instances.
 #[derive(Debug, Clone)]
 pub struct SegSample {
-    /// `[3, H, W]` normalised.
+    /// `[C, H, W]` normalised (`C` = [`SegNetConfig::in_channels`]: RGB, then the depth
+    /// planes).
     pub input: Vec<f32>,
     pub targets: Vec<SegTarget>,
 }

@@ -15,7 +15,8 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamParams};
 pub use super::segnet::SegSample;
 use super::segnet::{
-    build, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget, DEEP_STRIDE,
+    build, depth_planes, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget,
+    DEEP_STRIDE,
 };
 use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 use super::train_coord::{scheduled_lr, LrSchedule};
@@ -185,6 +186,8 @@ pub struct SegConfig {
 #[derive(Debug, Clone)]
 pub struct SegVal {
     pub rgb: RgbImage,
+    /// Depth in mm (row-major, 0 = missing) for networks with depth input.
+    pub depth: Option<Vec<f32>>,
     pub gts: Vec<(usize, Mask)>,
     /// Visible fraction of each GT instance (`scene_gt_info.json`; 1 when unknown).
     pub visib: Vec<f64>,
@@ -210,6 +213,28 @@ pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
         }
     }
     out
+}
+
+/// The network input `[C, H, W]` of a full-resolution image (and its depth in mm, needed
+/// when the network takes depth), resized to `w × h`.
+pub fn net_input(
+    net: &SegNetConfig,
+    rgb: &RgbImage,
+    depth: Option<&[f32]>,
+    w: usize,
+    h: usize,
+) -> Result<Vec<f32>> {
+    let mut x = image_input(rgb, w, h);
+    if net.depth {
+        let d = depth.ok_or_else(|| {
+            anyhow::anyhow!(
+                "this segmentation network takes depth ([net] depth = true) and the image has none"
+            )
+        })?;
+        let (iw, ih) = rgb.dimensions();
+        x.extend(depth_planes(d, iw as usize, ih as usize, w, h)?);
+    }
+    Ok(x)
 }
 
 fn target_of(mask: &Mask, class: usize, w: usize, h: usize) -> Option<SegTarget> {
@@ -261,6 +286,12 @@ pub fn prepare(
                 continue;
             }
             let frame = s.load_frame(im)?;
+            if cfg.net.depth && frame.depth.is_none() {
+                bail!(
+                    "{}: image {im} has no depth, and the segmentation network takes depth ([net] depth = true)",
+                    s.dir.display()
+                );
+            }
             let mut gts = Vec::new();
             let mut visib = Vec::new();
             for (cls, m, vf) in instances(s, im, |id| obj_ids.iter().position(|&o| o == id))? {
@@ -277,6 +308,7 @@ pub fn prepare(
             if is_val {
                 val.push(SegVal {
                     rgb: frame.rgb,
+                    depth: frame.depth,
                     gts,
                     visib,
                 });
@@ -285,10 +317,9 @@ pub fn prepare(
                     .iter()
                     .filter_map(|(c, m)| target_of(m, *c, w, h))
                     .collect();
-                train.push(SegSample {
-                    input: image_input(&frame.rgb, w, h),
-                    targets,
-                });
+                let input = net_input(&cfg.net, &frame.rgb, frame.depth.as_deref(), w, h)
+                    .with_context(|| format!("{}: image {im}", s.dir.display()))?;
+                train.push(SegSample { input, targets });
             }
         }
     }
@@ -302,8 +333,9 @@ pub fn prepare(
         .load_frame(ds.scenes[0].image_ids()[0])?
         .rgb
         .dimensions();
+    // The composites have no depth: a depth network learns from the stream's scenes instead.
     for _ in 0..n_paste.min(4 * cfg.train.pool_size) {
-        if cutouts.is_empty() {
+        if cutouts.is_empty() || cfg.net.depth {
             break;
         }
         let bg = procedural_texture(fw, fh, &mut rng);
@@ -379,6 +411,23 @@ pub fn seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
         dir.join("segnet.safetensors"),
         dir.join("segnet.json"),
         dir.join("segnet.optim.safetensors"),
+    )
+}
+
+/// Whether the segmentation network in `dir` takes depth (`[net] depth = true` in its
+/// sidecar); `false` when there is none or it cannot be read (loading it says why).
+pub fn seg_takes_depth(dir: &Path) -> bool {
+    std::fs::read_to_string(seg_paths(dir).1)
+        .ok()
+        .and_then(|t| serde_json::from_str::<SegCheckpointMeta>(&t).ok())
+        .is_some_and(|m| m.config.net.depth)
+}
+
+/// Why an RGB pipeline cannot use the segmentation network in `dir` (it takes depth).
+pub fn depth_net_for_rgb(dir: &Path) -> String {
+    format!(
+        "the segmentation network in {} takes depth ([net] depth = true): it serves RGB-D only; RGB needs one trained without depth (another --checkpoints folder)",
+        dir.display()
     )
 }
 
@@ -613,6 +662,7 @@ pub fn val_images(
         }
         out.push(SegVal {
             rgb: frame.rgb,
+            depth: frame.depth,
             gts,
             visib,
         });
@@ -737,7 +787,8 @@ impl SegTrainer {
             .iter()
             .flat_map(|s| s.input.iter().cloned())
             .collect();
-        let x = Tensor::from_vec(x, (b, 3, h, w), &Device::Cpu)?;
+        let c = self.meta.config.net.in_channels();
+        let x = Tensor::from_vec(x, (b, c, h, w), &Device::Cpu)?;
         let targets: Vec<Vec<SegTarget>> = samples.into_iter().map(|s| s.targets).collect();
         let (f, r, m) = losses(&self.net, &x, &targets, &mut rng)?;
         let tc = &self.meta.config.train;
@@ -764,8 +815,8 @@ impl SegTrainer {
         Ok(v)
     }
 
-    pub fn predict(&self, rgb: &RgbImage) -> Result<Vec<Instance>> {
-        predict(&self.net, &self.meta.config, rgb)
+    pub fn predict(&self, rgb: &RgbImage, depth: Option<&[f32]>) -> Result<Vec<Instance>> {
+        predict(&self.net, &self.meta.config, rgb, depth)
     }
 
     pub fn validate(&self) -> Result<Option<SegMetrics>> {
@@ -783,7 +834,7 @@ impl SegTrainer {
         }
         let preds = set
             .iter()
-            .map(|v| self.predict(&v.rgb))
+            .map(|v| self.predict(&v.rgb, v.depth.as_deref()))
             .collect::<Result<Vec<_>>>()?;
         Ok(Some(ap50(&preds, set, self.meta.obj_ids.len())))
     }
@@ -823,14 +874,26 @@ impl SegTrainer {
 }
 
 /// Runs the network on one full-resolution image at each of the config's inference scales
-/// and merges the detections (per-class NMS on the full-resolution boxes).
-pub fn predict(net: &SegNet, cfg: &SegConfig, rgb: &RgbImage) -> Result<Vec<Instance>> {
+/// and merges the detections (per-class NMS on the full-resolution boxes). `depth` (mm,
+/// row-major at the image's size, 0 = missing) is needed by a network with depth input and
+/// ignored by the others.
+pub fn predict(
+    net: &SegNet,
+    cfg: &SegConfig,
+    rgb: &RgbImage,
+    depth: Option<&[f32]>,
+) -> Result<Vec<Instance>> {
     let t = &cfg.train;
     let scales = &t.infer_scales;
     let mut all = Vec::new();
     for &s in scales {
         let (w, h) = scaled_input_size(&cfg.net, s);
-        let x = Tensor::from_vec(image_input(rgb, w, h), (1, 3, h, w), &Device::Cpu)?;
+        let c = cfg.net.in_channels();
+        let x = Tensor::from_vec(
+            net_input(&cfg.net, rgb, depth, w, h)?,
+            (1, c, h, w),
+            &Device::Cpu,
+        )?;
         let out = net.dense(&x)?;
         all.extend(detect(
             net,
@@ -887,8 +950,14 @@ impl SegPredictor {
         let net = build(&meta.config.net, meta.obj_ids.len(), &vm)?;
         Ok(Self { meta, net, _vm: vm })
     }
-    pub fn predict(&self, rgb: &RgbImage) -> Result<Vec<Instance>> {
-        predict(&self.net, &self.meta.config, rgb)
+    /// Detections in a full-resolution image; `depth` as for [`predict`].
+    pub fn predict(&self, rgb: &RgbImage, depth: Option<&[f32]>) -> Result<Vec<Instance>> {
+        predict(&self.net, &self.meta.config, rgb, depth)
+    }
+
+    /// Whether the network takes depth (then it serves RGB-D only).
+    pub fn takes_depth(&self) -> bool {
+        self.meta.config.net.depth
     }
 
     /// Runs inference at these scales instead of the checkpoint's `infer_scales`.
@@ -939,6 +1008,7 @@ mod tests {
         let hidden = rect(185, 0, 200, 15);
         let val = vec![SegVal {
             rgb: RgbImage::new(0, 0),
+            depth: None,
             gts: vec![
                 (0, small.clone()),
                 (0, large.clone()),

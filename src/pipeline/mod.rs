@@ -228,7 +228,7 @@ impl<'a> Pipeline<'a> {
             self.segnet = Some(p);
         }
         let p = self.segnet.as_ref().expect("loaded");
-        let dets = p.predict(&frame.rgb)?;
+        let dets = p.predict(&frame.rgb, frame.depth.as_deref())?;
         Ok(dets
             .into_iter()
             .map(|d| (p.meta.obj_ids[d.class], d))

@@ -16,6 +16,12 @@
 //! through the camera-response randomisation of [`crate::data::appearance`]. Masks are the
 //! rendered instance labels, so they match the image exactly.
 //!
+//! For a network with depth input the same scene is also rendered as depth (objects, table,
+//! sometimes a floor or a wall beyond) through the coordinate stream's sensor model at a
+//! per-image strength, and appended to the input as the network's depth planes; the colour
+//! is blanked in `rgb_dropout` of those images. RGB networks get exactly the images they got
+//! before (the depth's random draws come after the colour's).
+//!
 //! Sample `i` depends only on the seed and `i`.
 
 use std::f64::consts::{FRAC_PI_4, TAU};
@@ -33,7 +39,7 @@ use crate::base::camera::Intrinsics;
 use crate::base::mesh::Mesh;
 use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, random_rotation, Pose};
-use crate::data::appearance::{augment, AppearanceConfig};
+use crate::data::appearance::{augment, depth_sensor, AppearanceConfig, DepthSensorConfig};
 use crate::data::synth::{footprint_radius, Backgrounds};
 use crate::nets::segnet::{SegSample, SegTarget};
 use crate::render::{RenderItem, RenderOptions, Renderer};
@@ -54,6 +60,8 @@ const DISTRACTOR_VARIANTS: usize = 3;
 /// Default albedo power range of the segmentation stream: from sRGB-encoded (≈ 1/2.2) to
 /// sRGB-decoded (2.2) colours, the two ways renderers and cameras commonly differ.
 pub const SEG_ALBEDO_GAMMA: [f32; 2] = [0.4545, 2.2];
+/// Depth beyond this (mm) is out of the sensor's range: missing.
+const MAX_SENSOR_DEPTH_MM: f64 = 5000.0;
 
 /// Settings of the segmentation stream (`[stream]` of `configs/segnet.toml`). Lengths in mm,
 /// angles in degrees.
@@ -97,6 +105,21 @@ pub struct SegStreamConfig {
     pub albedo_jitter: f32,
     pub albedo_gamma: [f32; 2],
     pub appearance: AppearanceConfig,
+    /// Depth images (for a network with depth input): the share of images where what lies
+    /// beyond the objects and the table has a depth (a floor below the table, a wall behind
+    /// pasted objects); in the others it is missing, as where a sensor sees nothing in range.
+    pub far_depth_prob: f64,
+    /// Drop of the floor below the table (mm), when it has a depth.
+    pub floor_drop_mm: [f64; 2],
+    /// The depth sensor model of the coordinate stream (noise, quantisation, dropouts).
+    pub depth_sensor: DepthSensorConfig,
+    /// Per image, the sensor's noise and dropout probabilities are scaled by a factor drawn
+    /// from this range: from a clean depth (0) to the full model (1), so that no sensor's
+    /// artefact (a ring of missing pixels around every object) becomes what marks an object.
+    pub sensor_strength: [f64; 2],
+    /// Depth images: the share of images whose colour planes are blanked (mid grey), so that
+    /// the network learns to find objects by their shape alone, which no renderer changes.
+    pub rgb_dropout: f64,
 }
 
 impl Default for SegStreamConfig {
@@ -125,6 +148,11 @@ impl Default for SegStreamConfig {
             albedo_jitter: s.albedo_jitter,
             albedo_gamma: SEG_ALBEDO_GAMMA,
             appearance: s.appearance,
+            far_depth_prob: 0.5,
+            floor_drop_mm: [0.0, 900.0],
+            depth_sensor: s.depth_sensor,
+            rgb_dropout: 0.2,
+            sensor_strength: [0.0, 1.0],
         }
     }
 }
@@ -151,11 +179,21 @@ impl SegStreamConfig {
             ("paste_prob", self.paste_prob),
             ("occlusion_prob", self.occlusion_prob),
             ("center_shift", self.center_shift),
+            ("far_depth_prob", self.far_depth_prob),
+            ("rgb_dropout", self.rgb_dropout),
         ] {
             if !(0.0..=1.0).contains(&p) {
                 return Err(format!("stream.{name} = {p}: needs 0 ≤ value ≤ 1"));
             }
         }
+        check_range(
+            "floor_drop_mm",
+            self.floor_drop_mm,
+            0.0,
+            MAX_SENSOR_DEPTH_MM,
+        )?;
+        check_range("sensor_strength", self.sensor_strength, 0.0, 1.0)?;
+        self.depth_sensor.validate()?;
         Ok(())
     }
 
@@ -216,6 +254,8 @@ pub struct SegGeneratorSpec<'a> {
     pub distractors: Vec<ObjectModel>,
     pub backgrounds: Backgrounds,
     pub seed: u64,
+    /// Render depth too (the network's two depth planes follow the RGB in each input).
+    pub depth: bool,
 }
 
 /// The segmentation stream's generator.
@@ -231,6 +271,7 @@ pub struct SegGenerator {
     distractors: Vec<Shape>,
     backgrounds: Backgrounds,
     pub seed: u64,
+    depth: bool,
 }
 
 /// An object drawn in an image.
@@ -251,6 +292,8 @@ pub struct SegInspection {
     pub objects: Vec<DrawnObject>,
     /// Which object (index into `objects`) each pixel shows, if any.
     pub labels: Vec<Option<usize>>,
+    /// The depth image as the sensor gave it (mm, 0 = missing), when the stream renders depth.
+    pub depth: Option<Vec<f32>>,
 }
 
 impl SegGenerator {
@@ -305,6 +348,7 @@ impl SegGenerator {
             distractors,
             backgrounds: spec.backgrounds,
             seed: spec.seed,
+            depth: spec.depth,
         })
     }
 
@@ -438,6 +482,10 @@ impl SegGenerator {
         let mut buf: Vec<[f32; 3]> = bg.pixels().map(|p| p.0.map(|v| v as f32 / 255.0)).collect();
         let c2w = w2c.inverse();
         let up_cam = w2c.rotation * Vector3::z();
+        // Clean depth (mm) and albedo luminance of what each pixel shows (depth only).
+        let mut depth = vec![0f32; if self.depth { np } else { 0 }];
+        let mut lum = vec![1f32; depth.len()];
+        let luminance = |a: [f32; 3]| 0.299 * a[0] + 0.587 * a[1] + 0.114 * a[2];
         for y in 0..h as u32 {
             for x in 0..w as u32 {
                 if let Some((half, tex, per_mm, lift)) = &table {
@@ -463,6 +511,11 @@ impl SegGenerator {
                                 };
                                 buf[y as usize * w + x as usize] =
                                     lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
+                                if self.depth {
+                                    let i = y as usize * w + x as usize;
+                                    depth[i] = sp.position.z as f32;
+                                    lum[i] = luminance(alb);
+                                }
                             }
                         }
                     }
@@ -471,13 +524,44 @@ impl SegGenerator {
                     let alb = materials[sp.item].albedo(sp.albedo);
                     buf[y as usize * w + x as usize] =
                         lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
+                    if self.depth {
+                        let i = y as usize * w + x as usize;
+                        depth[i] = sp.position.z as f32;
+                        lum[i] = luminance(alb);
+                    }
                 }
             }
         }
         // Blur radii are in image pixels; a network pixel spans several.
         let scale = (self.full_width as f32 / w as f32).max(1.0);
         let rgb = augment(&mut buf, w, h, scale, &cfg.appearance, rng);
-        let input = crate::nets::segnet::normalise_image(&rgb);
+        let mut input = crate::nets::segnet::normalise_image(&rgb);
+        let depth = if self.depth {
+            if rng.random::<f64>() < cfg.far_depth_prob {
+                self.far_depth(&mut depth, &k, &w2c, pasted, rng);
+            }
+            let [lo, hi] = cfg.sensor_strength;
+            let s = if hi > lo {
+                rng.random_range(lo..=hi)
+            } else {
+                lo
+            };
+            let sensor = DepthSensorConfig {
+                noise_mm: cfg.depth_sensor.noise_mm.map(|v| v * s),
+                edge_drop_prob: cfg.depth_sensor.edge_drop_prob * s,
+                dark_drop_prob: cfg.depth_sensor.dark_drop_prob * s,
+                dropout: cfg.depth_sensor.dropout * s,
+                ..cfg.depth_sensor.clone()
+            };
+            depth_sensor(&mut depth, &lum, w, h, &sensor, rng);
+            if rng.random::<f64>() < cfg.rgb_dropout {
+                input.fill(0.0);
+            }
+            input.extend(crate::nets::segnet::depth_planes(&depth, w, h, w, h).ok()?);
+            Some(depth)
+        } else {
+            None
+        };
         let objects = placed
             .iter()
             .zip(&counts)
@@ -493,7 +577,58 @@ impl SegGenerator {
             k,
             objects,
             labels,
+            depth,
         })
+    }
+
+    /// Fills the pixels without depth with what lies beyond the scene: for a tabletop, a
+    /// floor (world plane z = −drop) below the table; for pasted objects, a wall facing the
+    /// camera (tilted by up to ±27° about each image axis) 0.1–1 m behind the farthest
+    /// surface. Depth past the sensor's range stays missing.
+    fn far_depth(
+        &self,
+        depth: &mut [f32],
+        k: &Intrinsics,
+        w2c: &Pose,
+        pasted: bool,
+        rng: &mut StdRng,
+    ) {
+        let w = self.width;
+        if pasted {
+            let far = depth.iter().copied().fold(0f32, f32::max) as f64;
+            let z0 = far + rng.random_range(100.0..1000.0);
+            // Plane n·X = z0 with n = (a, b, 1): depth along the ray (x', y', 1) is z0 / (a·x' + b·y' + 1).
+            let (a, b) = (rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5));
+            for (i, d) in depth.iter_mut().enumerate() {
+                if *d > 0.0 {
+                    continue;
+                }
+                let ray = k.ray((i % w) as f64, (i / w) as f64);
+                let den = a * ray.x + b * ray.y + 1.0;
+                let z = z0 / den;
+                if den > 1e-3 && z < MAX_SENSOR_DEPTH_MM {
+                    *d = z as f32;
+                }
+            }
+        } else {
+            let drop = rng.random_range(self.cfg.floor_drop_mm[0]..=self.cfg.floor_drop_mm[1]);
+            let c2w = w2c.inverse();
+            let cam = c2w.translation.vector;
+            for (i, d) in depth.iter_mut().enumerate() {
+                if *d > 0.0 {
+                    continue;
+                }
+                let ray = k.ray((i % w) as f64, (i / w) as f64);
+                let dir = c2w.rotation * ray;
+                if dir.z < -1e-9 {
+                    // ray.z = 1: the ray parameter is the camera depth.
+                    let z = -(cam.z + drop) / dir.z;
+                    if z < MAX_SENSOR_DEPTH_MM {
+                        *d = z as f32;
+                    }
+                }
+            }
+        }
     }
 
     /// Objects at random orientations and image positions in front of the camera.
