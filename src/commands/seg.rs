@@ -217,31 +217,6 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     Ok(report)
 }
 
-/// A 16-bit depth PNG as mm (× `scale`), checked to be `dims` large.
-fn load_depth(path: &std::path::Path, scale: f64, dims: (u32, u32)) -> Result<Vec<f32>> {
-    if !(scale.is_finite() && scale > 0.0) {
-        bail!("--depth-scale {scale}: needs a positive number");
-    }
-    let image::DynamicImage::ImageLuma16(d) = load_image(path)? else {
-        bail!(
-            "{}: depth must be a 16-bit single-channel PNG",
-            path.display()
-        );
-    };
-    if d.dimensions() != dims {
-        bail!(
-            "{}: depth is {:?}, the colour image {:?}",
-            path.display(),
-            d.dimensions(),
-            dims
-        );
-    }
-    Ok(d.into_raw()
-        .into_iter()
-        .map(|v| (v as f64 * scale) as f32)
-        .collect())
-}
-
 const PALETTE: [[u8; 3]; 8] = [
     [230, 25, 75],
     [60, 180, 75],
@@ -261,7 +236,12 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
         p.set_scales(&args.scales)?;
     }
     let depth = match (&args.depth, args.depth_scale) {
-        (Some(d), Some(scale)) => Some(load_depth(d, scale, rgb.dimensions())?),
+        (Some(d), Some(scale)) => {
+            if !(scale.is_finite() && scale > 0.0) {
+                bail!("--depth-scale {scale}: needs a positive number");
+            }
+            Some(crate::data::bop::load_depth(d, scale, rgb.dimensions())?)
+        }
         _ => None,
     };
     if p.takes_depth() && depth.is_none() {

@@ -131,6 +131,36 @@ fn keyed<T>(path: &Path, raw: BTreeMap<String, T>) -> Result<BTreeMap<u32, T>, B
         .collect()
 }
 
+/// A depth image: a 16-bit single-channel PNG of `dims` (the colour image's size), as mm
+/// (PNG value × `depth_scale`).
+pub fn load_depth(path: &Path, depth_scale: f64, dims: (u32, u32)) -> Result<Vec<f32>, BopError> {
+    let d16 = match load_image(path)? {
+        image::DynamicImage::ImageLuma16(b) => b,
+        other => {
+            return Err(BopError::invalid(
+                path,
+                format!(
+                    "depth must be a 16-bit single-channel PNG, found {:?}",
+                    other.color()
+                ),
+            ))
+        }
+    };
+    if d16.dimensions() != dims {
+        return Err(BopError::invalid(
+            path,
+            format!(
+                "depth is {:?}, colour image is {}×{}",
+                d16.dimensions(),
+                dims.0,
+                dims.1
+            ),
+        ));
+    }
+    let s = depth_scale as f32;
+    Ok(d16.into_raw().into_iter().map(|v| v as f32 * s).collect())
+}
+
 /// Loads an image file, with an error naming the file.
 pub fn load_image(path: &Path) -> Result<image::DynamicImage, BopError> {
     let reader = image::ImageReader::open(path)
@@ -298,27 +328,7 @@ impl BopScene {
         let k = Intrinsics::from_k(&cam.cam_k, w, h);
         let dpath = self.dir.join("depth").join(format!("{im_id:06}.png"));
         let depth = if dpath.exists() {
-            let d = load_image(&dpath)?;
-            let d16 = match d {
-                image::DynamicImage::ImageLuma16(b) => b,
-                other => {
-                    return Err(BopError::invalid(
-                        &dpath,
-                        format!(
-                            "depth must be a 16-bit single-channel PNG, found {:?}",
-                            other.color()
-                        ),
-                    ))
-                }
-            };
-            if d16.dimensions() != (w, h) {
-                return Err(BopError::invalid(
-                    &dpath,
-                    format!("depth is {:?}, colour image is {w}×{h}", d16.dimensions()),
-                ));
-            }
-            let s = cam.depth_scale as f32;
-            Some(d16.into_raw().into_iter().map(|v| v as f32 * s).collect())
+            Some(load_depth(&dpath, cam.depth_scale, (w, h))?)
         } else {
             None
         };
