@@ -109,12 +109,7 @@ pub fn missing_sources(
             checkpoints.display()
         ));
     }
-    if v.seg == SegSource::Net
-        && v.modality == Modality::Rgb
-        && crate::nets::train_seg::seg_takes_depth(checkpoints)
-    {
-        why.push(crate::nets::train_seg::depth_net_for_rgb(checkpoints));
-    }
+    why.extend(super::runner::depth_net_refusal(v, checkpoints));
     if v.coords == CoordSource::Net {
         let missing: Vec<&str> = objects
             .iter()

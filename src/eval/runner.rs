@@ -97,11 +97,8 @@ pub fn evaluate_variant(
             },
         );
     }
-    if variant.seg == crate::pipeline::SegSource::Net
-        && variant.modality == crate::nets::coordnet::Modality::Rgb
-        && crate::nets::train_seg::seg_takes_depth(&pipe.checkpoints)
-    {
-        anyhow::bail!(crate::nets::train_seg::depth_net_for_rgb(&pipe.checkpoints));
+    if let Some(why) = depth_net_refusal(variant, &pipe.checkpoints) {
+        anyhow::bail!(why);
     }
     let mut out = Vec::new();
     let total = images.len();
@@ -305,4 +302,18 @@ pub fn detection_ap(
         });
     }
     Ok(crate::nets::train_seg::ap50(&preds, &vals, ids.len()))
+}
+
+/// Why `v` cannot run with the segmentation network in `checkpoints`: an RGB variant with
+/// `seg = net` when that network takes depth (it serves RGB-D only). `None` otherwise.
+pub fn depth_net_refusal(v: &Variant, checkpoints: &std::path::Path) -> Option<String> {
+    (v.seg == crate::pipeline::SegSource::Net
+        && v.modality == crate::nets::coordnet::Modality::Rgb
+        && crate::nets::train_seg::seg_takes_depth(checkpoints))
+    .then(|| {
+        format!(
+            "the segmentation network in {} takes depth ([net] depth = true): it serves RGB-D only; RGB needs one trained without depth (another --checkpoints folder)",
+            checkpoints.display()
+        )
+    })
 }

@@ -423,14 +423,6 @@ pub fn seg_takes_depth(dir: &Path) -> bool {
         .is_some_and(|m| m.config.net.depth)
 }
 
-/// Why an RGB pipeline cannot use the segmentation network in `dir` (it takes depth).
-pub fn depth_net_for_rgb(dir: &Path) -> String {
-    format!(
-        "the segmentation network in {} takes depth ([net] depth = true): it serves RGB-D only; RGB needs one trained without depth (another --checkpoints folder)",
-        dir.display()
-    )
-}
-
 /// Box and mask AP@0.5 per class, and their means over classes present.
 #[derive(Debug, Clone, Serialize)]
 pub struct SegMetrics {
