@@ -8,16 +8,33 @@ mod common;
 use candle_core::{Device, Tensor};
 use common::{median, time_ms};
 use ipose::nets::adam::{Adam, AdamParams};
-use ipose::nets::segnet::{build, detect, init_varmap, losses, SegNetConfig, SegTarget};
+use ipose::nets::segnet::{
+    build, detect, init_varmap, losses, DetectParams, SegNetConfig, SegTarget,
+};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 fn main() {
     ipose::util::tune_allocator();
-    let cfg = SegNetConfig::default();
+    for roi_classifier in [false, true] {
+        network(&SegNetConfig {
+            roi_classifier,
+            ..Default::default()
+        });
+    }
+    stream(&SegNetConfig::default());
+}
+
+/// Training and inference speed of one network layout.
+fn network(cfg: &SegNetConfig) {
+    let variant = if cfg.roi_classifier {
+        "with RoI classifier"
+    } else {
+        "heatmap classes"
+    };
     let classes = 8;
-    let vm = init_varmap(&cfg, classes, 0).unwrap();
-    let net = build(&cfg, classes, &vm).unwrap();
+    let vm = init_varmap(cfg, classes, 0).unwrap();
+    let net = build(cfg, classes, &vm).unwrap();
     let (w, h) = (cfg.input_width, cfg.input_height);
     let mut rng = StdRng::seed_from_u64(0);
     let batch = 4;
@@ -53,38 +70,49 @@ fn main() {
                 .collect()
         })
         .collect();
+    // Every detection is kept (threshold 0), so the masks and the RoI classifier see 10 boxes.
+    let bench_params = DetectParams {
+        score_threshold: 0.0,
+        max_detections: 10,
+        ..Default::default()
+    };
     let vars = ipose::nets::adam::named_vars(&vm);
     let mut adam = Adam::new(vars, AdamParams::default());
     let t = time_ms(1, 8, || {
-        let (f, r, m) = losses(&net, &x, &targets, &mut rng).unwrap();
-        let l = ((f + r).unwrap() + m).unwrap();
+        let lt = losses(&net, &x, &targets, &mut rng).unwrap();
+        let l = (((lt.heat + lt.reg).unwrap() + lt.mask).unwrap() + lt.cls).unwrap();
         let g = l.backward().unwrap();
         adam.step(&g).unwrap();
     });
     println!(
-        "segnet train fwd+bwd+Adam {w}×{h} batch {batch}: {:.1} images/s",
+        "segnet ({variant}) train fwd+bwd+Adam {w}×{h} batch {batch}: {:.1} images/s",
         batch as f64 * 1e3 / median(&t)
     );
     let x1 = x.narrow(0, 0, 1).unwrap();
     let t = time_ms(2, 20, || {
         let out = net.dense(&x1).unwrap();
-        let _ = detect(&net, &out, 0, 640, 480, 0.0, 0.5, 10).unwrap();
+        let _ = detect(&net, &out, 0, 640, 480, &bench_params).unwrap();
     });
     println!(
-        "segnet inference (10 detections, masks at 640×480): median {:.1} ms per image",
+        "segnet ({variant}) inference (10 detections, masks at 640×480): median {:.1} ms per image",
         median(&t)
     );
     // Inference at scale 1.5 (`infer_scales = [1.5]`: small, distant objects).
-    let (w15, h15) = ipose::nets::train_seg::scaled_input_size(&cfg, 1.5);
+    let (w15, h15) = ipose::nets::train_seg::scaled_input_size(cfg, 1.5);
     let x15 = Tensor::zeros((1, 3, h15, w15), candle_core::DType::F32, &Device::Cpu).unwrap();
     let t = time_ms(2, 20, || {
         let out = net.dense(&x15).unwrap();
-        let _ = detect(&net, &out, 0, 640, 480, 0.0, 0.5, 10).unwrap();
+        let _ = detect(&net, &out, 0, 640, 480, &bench_params).unwrap();
     });
     println!(
-        "segnet inference at scale 1.5 ({w15}×{h15}; 10 detections, masks at 640×480): median {:.1} ms per image",
+        "segnet ({variant}) inference at scale 1.5 ({w15}×{h15}; 10 detections, masks at 640×480): median {:.1} ms per image",
         median(&t)
     );
+}
+
+/// The image stream's speed on one thread.
+fn stream(cfg: &SegNetConfig) {
+    let (w, h) = (cfg.input_width, cfg.input_height);
     let models = ipose::data::lmo::models().unwrap();
     let bg_dir = ipose::util::shared_dir().join("backgrounds");
     let photos = bg_dir.exists();

@@ -35,6 +35,10 @@ pub struct EvalArgs {
     /// above 1 help with small, distant objects); default: the checkpoint's `infer_scales`.
     #[arg(long, value_delimiter = ',')]
     pub seg_scales: Vec<f32>,
+    /// Re-label the detections with the segmentation network's RoI classifier (`true` or
+    /// `false`); default: the checkpoint's `roi_rescore`. Networks without one ignore it.
+    #[arg(long)]
+    pub seg_rescore: Option<bool>,
     /// Coordinate source.
     #[arg(long, value_enum, default_value = "gt")]
     pub coords: CoordSource,
@@ -180,6 +184,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     if !args.seg_scales.is_empty() {
         pipe.seg_scales = Some(args.seg_scales.clone());
     }
+    pipe.seg_rescore = args.seg_rescore;
     let v = Variant {
         seg: args.seg,
         coords: args.coords,

@@ -187,6 +187,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     let total = cfg.train.steps;
     let pb = super::synth::progress_bar(total as usize, "train-seg", args.quiet);
     pb.set_position(tr.meta.step);
+    let has_cls = tr.meta.config.net.roi_classifier;
     let report =
         crate::nets::seg_run::run(&mut tr, total, args.minutes, &args.checkpoints, &mut |p| {
             let fmt = |m: &crate::nets::train_seg::SegMetrics| {
@@ -195,8 +196,13 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
                     m.mean_box_ap50, m.mean_mask_ap50, m.recall50_visible
                 )
             };
+            let cls = if has_cls {
+                format!(" class {:.3}", p.loss.cls)
+            } else {
+                String::new()
+            };
             pb.set_message(format!(
-                "loss {:.3} (heat {:.3} box {:.3} mask {:.3}) {:.0} ms/step{}{}",
+                "loss {:.3} (heat {:.3} box {:.3} mask {:.3}{cls}) {:.0} ms/step{}{}",
                 p.loss.total,
                 p.loss.heat,
                 p.loss.reg,

@@ -1,20 +1,32 @@
 //! RoIAlign (bilinear, one sample at each bin centre), differentiable with respect to the
-//! features: built from `index_select` of the four bilinear corners with fixed weights (candle
-//! has no roi_align), and non-maximum suppression.
+//! features: a custom op that gathers the four bilinear corners with fixed weights and
+//! scatter-adds them back in its backward pass (candle has no roi_align), and non-maximum
+//! suppression.
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{Result, Tensor};
+use rayon::prelude::*;
 
 /// A box in feature-map coordinates `[x0, y0, x1, y1]` (pixel centres at integers).
 pub type RoiBox = [f32; 4];
 
 /// Samples `out × out` bins of `feat [C, H, W]` for each box → `[R, C, out, out]`.
 pub fn roi_align(feat: &Tensor, boxes: &[RoiBox], out: usize) -> Result<Tensor> {
-    let (c, h, w) = feat.dims3()?;
-    let r = boxes.len();
+    let rois: Vec<(usize, RoiBox)> = boxes.iter().map(|b| (0, *b)).collect();
+    roi_align_batch(&feat.unsqueeze(0)?, &rois, out)
+}
+
+/// Samples `out × out` bins of `feat [N, C, H, W]` for each `(image, box)` →
+/// `[R, C, out, out]`: one op for the RoIs of a whole batch.
+pub fn roi_align_batch(feat: &Tensor, rois: &[(usize, RoiBox)], out: usize) -> Result<Tensor> {
+    let (nimg, c, h, w) = feat.dims4()?;
+    if let Some((i, _)) = rois.iter().find(|(i, _)| *i >= nimg) {
+        candle_core::bail!("roi_align: RoI of image {i} in a batch of {nimg}");
+    }
+    let r = rois.len();
     let n = r * out * out;
     let mut idx = vec![[0u32; 4]; n];
     let mut wts = vec![[0f32; 4]; n];
-    for (bi, b) in boxes.iter().enumerate() {
+    for (bi, (_, b)) in rois.iter().enumerate() {
         let (bw, bh) = ((b[2] - b[0]).max(1e-3), (b[3] - b[1]).max(1e-3));
         for j in 0..out {
             for i in 0..out {
@@ -39,29 +51,97 @@ pub fn roi_align(feat: &Tensor, boxes: &[RoiBox], out: usize) -> Result<Tensor> 
             }
         }
     }
-    let flat = feat.reshape((c, h * w))?;
-    let mut acc: Option<Tensor> = None;
-    for corner in 0..4 {
-        let ids = Tensor::from_vec(
-            idx.iter().map(|v| v[corner]).collect::<Vec<u32>>(),
-            n,
-            &Device::Cpu,
-        )?;
-        let wt = Tensor::from_vec(
-            wts.iter().map(|v| v[corner]).collect::<Vec<f32>>(),
-            (1, n),
-            &Device::Cpu,
-        )?;
-        let g = flat.index_select(&ids, 1)?.broadcast_mul(&wt)?; // [C, n]
-        acc = Some(match acc {
-            None => g,
-            Some(a) => (a + g)?,
-        });
+    feat.contiguous()?.apply_op1(RoiAlignOp {
+        c,
+        hw: h * w,
+        r,
+        bins: out * out,
+        img: rois.iter().map(|(i, _)| *i).collect(),
+        idx,
+        wts,
+    })
+}
+
+/// The gather of [`roi_align_batch`] as one op with its own backward (a scatter-add per
+/// channel plane). Built from candle's `index_select` instead, its backward took ~10× longer
+/// for 14 RoIs per image than for 4, and more than the layers after it.
+struct RoiAlignOp {
+    c: usize,
+    hw: usize,
+    r: usize,
+    /// Bins per RoI (`out²`).
+    bins: usize,
+    /// Image of each RoI.
+    img: Vec<usize>,
+    /// Flat pixel index and bilinear weight of the four corners of every bin
+    /// (`[R · out · out]`, RoI-major).
+    idx: Vec<[u32; 4]>,
+    wts: Vec<[f32; 4]>,
+}
+
+impl candle_core::CustomOp1 for RoiAlignOp {
+    fn name(&self) -> &'static str {
+        "ipose-roi-align"
     }
-    acc.expect("four corners")
-        .reshape((c, r, out, out))?
-        .transpose(0, 1)?
-        .contiguous()
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = match (s, l.contiguous_offsets()) {
+            (candle_core::CpuStorage::F32(v), Some((a, b))) => &v[a..b],
+            _ => candle_core::bail!("roi_align: needs contiguous f32 features"),
+        };
+        let (c, hw, bins) = (self.c, self.hw, self.bins);
+        let mut y = vec![0f32; self.r * c * bins];
+        y.par_chunks_mut(c * bins)
+            .enumerate()
+            .for_each(|(ri, roi)| {
+                let (idx, wts) = (
+                    &self.idx[ri * bins..(ri + 1) * bins],
+                    &self.wts[ri * bins..(ri + 1) * bins],
+                );
+                let base = self.img[ri] * c * hw;
+                for (ch, plane) in roi.chunks_mut(bins).enumerate() {
+                    let src = &x[base + ch * hw..base + (ch + 1) * hw];
+                    for ((o, id), wt) in plane.iter_mut().zip(idx).zip(wts) {
+                        *o = src[id[0] as usize] * wt[0]
+                            + src[id[1] as usize] * wt[1]
+                            + src[id[2] as usize] * wt[2]
+                            + src[id[3] as usize] * wt[3];
+                    }
+                }
+            });
+        Ok((
+            candle_core::CpuStorage::F32(y),
+            candle_core::Shape::from((self.r, c, bins.isqrt(), bins.isqrt())),
+        ))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (c, hw, bins) = (self.c, self.hw, self.bins);
+        let gx = super::ops::with_f32(grad, "roi_align gradient", |g| {
+            let mut gx = vec![0f32; arg.elem_count()];
+            gx.par_chunks_mut(hw).enumerate().for_each(|(p, plane)| {
+                let (im, ch) = (p / c, p % c);
+                for ri in (0..self.r).filter(|&ri| self.img[ri] == im) {
+                    let gy = &g[(ri * c + ch) * bins..(ri * c + ch + 1) * bins];
+                    let (idx, wts) = (
+                        &self.idx[ri * bins..(ri + 1) * bins],
+                        &self.wts[ri * bins..(ri + 1) * bins],
+                    );
+                    for ((&gv, id), wt) in gy.iter().zip(idx).zip(wts) {
+                        for k in 0..4 {
+                            plane[id[k] as usize] += gv * wt[k];
+                        }
+                    }
+                }
+            });
+            Ok(gx)
+        })?;
+        Ok(Some(Tensor::from_vec(gx, arg.shape(), arg.device())?))
+    }
 }
 
 /// Intersection over union of `[x0, y0, x1, y1]` boxes.

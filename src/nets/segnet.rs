@@ -14,7 +14,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::ops;
-use super::roi::{nms, roi_align, RoiBox};
+use super::roi::{nms, roi_align_batch, RoiBox};
 
 /// Output stride of the backbone.
 pub const STRIDE: usize = 8;
@@ -46,6 +46,16 @@ pub struct SegNetConfig {
     /// RGB-D input: the depth image as two more input channels (see [`depth_planes`]). A
     /// network trained so needs depth at inference and serves the RGB-D pipeline only.
     pub depth: bool,
+    /// A second-stage RoI classifier (the box head of Faster/Mask R-CNN): RoIAlign on the
+    /// fused features → two 3×3 convolutions (the first of stride 2) → a fully connected layer
+    /// → the object classes plus background. At inference it re-labels and re-scores each
+    /// heatmap detection from the features over the whole box (the centre heatmap decides
+    /// from its centre cell's receptive field alone). A checkpoint of an earlier ipose, which
+    /// lacks the key, has none.
+    #[serde(default)]
+    pub roi_classifier: bool,
+    /// Width of the RoI classifier's hidden fully connected layer.
+    pub roi_classifier_hidden: usize,
 }
 
 impl Default for SegNetConfig {
@@ -59,6 +69,8 @@ impl Default for SegNetConfig {
             roi_size: 14,
             mask_size: 28,
             depth: false,
+            roi_classifier: false,
+            roi_classifier_hidden: 256,
         }
     }
 }
@@ -100,6 +112,14 @@ impl SegNetConfig {
         if self.channels[2] < 2 {
             return Err("seg net.channels[2] must be at least 2".into());
         }
+        if self.roi_classifier
+            && (self.roi_classifier_hidden == 0 || self.roi_classifier_hidden > MAX_WIDTH)
+        {
+            return Err(format!(
+                "seg net.roi_classifier_hidden = {}: needs 1 to {MAX_WIDTH}",
+                self.roi_classifier_hidden
+            ));
+        }
         if self.mask_size != 2 * self.roi_size {
             return Err("mask_size must be twice roi_size".into());
         }
@@ -121,6 +141,12 @@ impl SegNetConfig {
     /// Width of the fused stride-8 features (heads and mask head).
     pub fn feat_channels(&self) -> usize {
         self.channels[2]
+    }
+
+    /// Side of the RoI classifier's feature grid (RoIAlign output after its stride-2
+    /// convolution).
+    pub fn cls_grid(&self) -> usize {
+        self.roi_size.div_ceil(2)
     }
 
     /// (name, shape, fan_in) of all parameters.
@@ -156,6 +182,20 @@ impl SegNetConfig {
         v.push(("mask2.bias".into(), vec![f / 2], f * 4));
         v.push(("mask3.weight".into(), vec![classes, f / 2, 1, 1], f / 2));
         v.push(("mask3.bias".into(), vec![classes], f / 2));
+        if self.roi_classifier {
+            let (g, hid) = (self.cls_grid(), self.roi_classifier_hidden);
+            let mut conv = |name: &str, o: usize, i: usize, k: usize| {
+                v.push((format!("{name}.weight"), vec![o, i, k, k], i * k * k));
+                v.push((format!("{name}.bias"), vec![o], i * k * k));
+            };
+            conv("cls1", f, f, 3);
+            conv("cls2", f, f, 3);
+            // Fully connected layers: weights [out, in].
+            v.push(("cls_fc.weight".into(), vec![hid, f * g * g], f * g * g));
+            v.push(("cls_fc.bias".into(), vec![hid], f * g * g));
+            v.push(("cls_out.weight".into(), vec![classes + 1, hid], hid));
+            v.push(("cls_out.bias".into(), vec![classes + 1], hid));
+        }
         // Group-norm scales and shifts (the second of each block starts at 0: the block
         // starts as the identity).
         for (stage, w) in [(3, c[2]), (4, c[3])] {
@@ -327,13 +367,35 @@ impl SegNet {
 
     /// Mask logits `[R, classes, M, M]` for boxes (feature coordinates) on image `n`'s features.
     pub fn masks(&self, features: &Tensor, n: usize, boxes: &[RoiBox]) -> Result<Tensor> {
-        let f = features.get(n)?;
-        let r = roi_align(&f, boxes, self.cfg.roi_size)?;
+        let rois: Vec<(usize, RoiBox)> = boxes.iter().map(|b| (n, *b)).collect();
+        self.masks_of(features, &rois)
+    }
+
+    /// Mask logits `[R, classes, M, M]` for `(image, box)` RoIs of a batch.
+    pub fn masks_of(&self, features: &Tensor, rois: &[(usize, RoiBox)]) -> Result<Tensor> {
+        let r = roi_align_batch(features, rois, self.cfg.roi_size)?;
         let m = self.conv(&r, "mask1", 1, true)?;
         let m = self.conv(&m, "mask1b", 1, true)?;
         let ly = &self.l["mask2"];
         let m = ops::bias_act(&ops::conv_transpose2d(&m, &ly.w, 2, 1)?, &ly.b, true)?;
         self.conv(&m, "mask3", 1, false)
+    }
+}
+
+impl SegNet {
+    /// RoI classifier logits `[R, classes + 1]` (the last column is background) for
+    /// `(image, box)` RoIs (feature coordinates) of a batch. Needs `roi_classifier`.
+    pub fn roi_class_logits(&self, features: &Tensor, rois: &[(usize, RoiBox)]) -> Result<Tensor> {
+        if !self.cfg.roi_classifier {
+            candle_core::bail!("this segmentation network has no RoI classifier");
+        }
+        let r = roi_align_batch(features, rois, self.cfg.roi_size)?;
+        let h = self.conv(&r, "cls1", 2, true)?;
+        let h = self.conv(&h, "cls2", 1, true)?.flatten_from(1)?;
+        let fc = &self.l["cls_fc"];
+        let h = h.matmul(&fc.w.t()?)?.broadcast_add(&fc.b)?.relu()?;
+        let o = &self.l["cls_out"];
+        h.matmul(&o.w.t()?)?.broadcast_add(&o.b)
     }
 }
 
@@ -458,13 +520,104 @@ pub fn bce_with_logits(x: &Tensor, t: &Tensor) -> Result<Tensor> {
     (x.relu()? - (x * t)?)? + (e + 1.0)?.log()?
 }
 
-/// Losses of one batch: (heatmap focal, size + offset L1, mask BCE).
+/// The loss terms of one batch (scalars).
+pub struct LossTerms {
+    /// Centre heatmap focal loss.
+    pub heat: Tensor,
+    /// Box size and offset L1.
+    pub reg: Tensor,
+    /// Mask binary cross-entropy.
+    pub mask: Tensor,
+    /// RoI classifier cross-entropy (0 without one).
+    pub cls: Tensor,
+}
+
+/// RoIs per image the RoI classifier trains on, besides one jittered box per instance: the
+/// strongest heatmap peaks (the detections it will re-label, hard negatives included)...
+pub const CLS_PEAK_ROIS: usize = 8;
+/// ... and boxes at random (background, mostly).
+pub const CLS_RANDOM_ROIS: usize = 2;
+/// A RoI is labelled with the class of the instance it overlaps at least this much (IoU)...
+pub const CLS_POS_IOU: f32 = 0.5;
+/// ... background below this, and left out between the two.
+pub const CLS_NEG_IOU: f32 = 0.4;
+/// Jitter of the instance boxes: centre shift as a share of the side, and log-scale.
+const CLS_JITTER_SHIFT: f32 = 0.12;
+const CLS_JITTER_LOG_SCALE: f32 = 0.2;
+
+/// The RoIs the classifier trains on for one image (feature coordinates) and their labels
+/// (`classes` = background): jittered instance boxes, the strongest peaks of the current
+/// heatmap, random boxes.
+fn classifier_rois(
+    gts: &[(RoiBox, usize)],
+    peaks_of_image: &[Peak],
+    classes: usize,
+    hf: usize,
+    wf: usize,
+    rng: &mut StdRng,
+) -> (Vec<RoiBox>, Vec<usize>) {
+    let mut cand: Vec<RoiBox> = Vec::new();
+    for (b, _) in gts {
+        let (w, h) = (b[2] - b[0], b[3] - b[1]);
+        let (cx, cy) = (
+            (b[0] + b[2]) / 2.0 + rng.random_range(-CLS_JITTER_SHIFT..CLS_JITTER_SHIFT) * w,
+            (b[1] + b[3]) / 2.0 + rng.random_range(-CLS_JITTER_SHIFT..CLS_JITTER_SHIFT) * h,
+        );
+        let sw = rng
+            .random_range(-CLS_JITTER_LOG_SCALE..CLS_JITTER_LOG_SCALE)
+            .exp();
+        let sh = rng
+            .random_range(-CLS_JITTER_LOG_SCALE..CLS_JITTER_LOG_SCALE)
+            .exp();
+        cand.push([
+            cx - w * sw / 2.0,
+            cy - h * sh / 2.0,
+            cx + w * sw / 2.0,
+            cy + h * sh / 2.0,
+        ]);
+    }
+    let mut order: Vec<&Peak> = peaks_of_image.iter().collect();
+    order.sort_by(|a, b| {
+        b.score
+            .partial_cmp(&a.score)
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    cand.extend(order.iter().take(CLS_PEAK_ROIS).map(|q| q.bbox));
+    let side = (wf.min(hf) as f32).max(2.0);
+    for _ in 0..CLS_RANDOM_ROIS {
+        let w = rng.random_range(1.0f32.ln()..(side / 2.0).ln()).exp();
+        let h = (w * rng.random_range(0.5f32..2.0)).min(hf as f32);
+        let x0 = rng.random_range(0.0..(wf as f32 - w).max(0.01));
+        let y0 = rng.random_range(0.0..(hf as f32 - h).max(0.01));
+        cand.push([x0, y0, x0 + w, y0 + h]);
+    }
+    let mut boxes = Vec::new();
+    let mut labels = Vec::new();
+    for b in cand {
+        let best = gts
+            .iter()
+            .map(|(g, cl)| (super::roi::iou_xyxy(&b, g), *cl))
+            .fold((0.0f32, classes), |a, v| if v.0 > a.0 { v } else { a });
+        let label = if best.0 >= CLS_POS_IOU {
+            best.1
+        } else if best.0 < CLS_NEG_IOU {
+            classes
+        } else {
+            continue;
+        };
+        boxes.push(b);
+        labels.push(label);
+    }
+    (boxes, labels)
+}
+
+/// Losses of one batch.
 pub fn losses(
     net: &SegNet,
     x: &Tensor,
     targets: &[Vec<SegTarget>],
     rng: &mut StdRng,
-) -> Result<(Tensor, Tensor, Tensor)> {
+) -> Result<LossTerms> {
     let out = net.dense(x)?;
     let (n, c, hf, wf) = out.heat.dims4()?;
     let cells = hf * wf;
@@ -543,15 +696,13 @@ pub fn losses(
     // Masks on jittered GT boxes.
     let ms = net.cfg.mask_size;
     let (iw, ih) = (net.cfg.input_width, net.cfg.input_height);
-    let mut mask_losses = Vec::new();
+    // All images' RoIs go through the mask head at once; the loss is the mean over images of
+    // per-image means.
+    let mut rois: Vec<(usize, RoiBox)> = Vec::new();
+    let mut mt = Vec::new();
+    let mut sel = Vec::new();
     for (bi, ts) in targets.iter().enumerate() {
-        if ts.is_empty() {
-            continue;
-        }
-        let mut boxes = Vec::new();
-        let mut mt = Vec::new();
-        let mut sel = Vec::new();
-        for (ri, t) in ts.iter().enumerate() {
+        for t in ts {
             let (w, h) = (t.bbox[2] - t.bbox[0], t.bbox[3] - t.bbox[1]);
             let j = |r: &mut StdRng, s: f32| r.random_range(-0.08f32..0.08) * s;
             let b = [
@@ -560,7 +711,8 @@ pub fn losses(
                 t.bbox[2] + j(rng, w),
                 t.bbox[3] + j(rng, h),
             ];
-            boxes.push(b.map(|v| v / STRIDE as f32));
+            sel.push((rois.len() * c + t.class) as u32);
+            rois.push((bi, b.map(|v| v / STRIDE as f32)));
             for yy in 0..ms {
                 for xx in 0..ms {
                     let px = (b[0] + (xx as f32 + 0.5) * (b[2] - b[0]) / ms as f32).round();
@@ -573,22 +725,89 @@ pub fn losses(
                     });
                 }
             }
-            sel.push((ri * c + t.class) as u32);
         }
-        let r = boxes.len();
+    }
+    let mask = if rois.is_empty() {
+        Tensor::zeros((), DType::F32, dev)?
+    } else {
+        let r = rois.len();
         let logits = net
-            .masks(&out.features, bi, &boxes)?
+            .masks_of(&out.features, &rois)?
             .reshape((r * c, ms * ms))?;
         let picked = logits.index_select(&Tensor::from_vec(sel, r, dev)?, 0)?;
         let tgt = Tensor::from_vec(mt, (r, ms * ms), dev)?;
-        mask_losses.push(bce_with_logits(&picked, &tgt)?.mean_all()?);
-    }
-    let mask = if mask_losses.is_empty() {
-        Tensor::zeros((), DType::F32, dev)?
-    } else {
-        (Tensor::stack(&mask_losses, 0)?.mean_all())?
+        let bce = bce_with_logits(&picked, &tgt)?;
+        let mut per_image = Vec::new();
+        let mut start = 0;
+        for ts in targets.iter().filter(|ts| !ts.is_empty()) {
+            per_image.push(bce.narrow(0, start, ts.len())?.mean_all()?);
+            start += ts.len();
+        }
+        Tensor::stack(&per_image, 0)?.mean_all()?
     };
-    Ok((focal, reg, mask))
+    let cls = if net.cfg.roi_classifier {
+        classifier_loss(net, &out, targets, rng)?
+    } else {
+        Tensor::zeros((), DType::F32, dev)?
+    };
+    Ok(LossTerms {
+        heat: focal,
+        reg,
+        mask,
+        cls,
+    })
+}
+
+/// Cross-entropy of the RoI classifier over [`classifier_rois`] of every image (the mean over
+/// images of per-image means, as for the masks).
+fn classifier_loss(
+    net: &SegNet,
+    out: &SegOutputs,
+    targets: &[Vec<SegTarget>],
+    rng: &mut StdRng,
+) -> Result<Tensor> {
+    let dev = &Device::Cpu;
+    let (n, c, hf, wf) = out.heat.dims4()?;
+    let heat = candle_nn::ops::sigmoid(&out.heat.detach())?;
+    let mut per_image = Vec::new();
+    for (bi, ts) in targets.iter().enumerate().take(n) {
+        let hv = heat.get(bi)?.flatten_all()?.to_vec1::<f32>()?;
+        let sv = out.size.get(bi)?.detach().flatten_all()?.to_vec1::<f32>()?;
+        let ov = out
+            .offset
+            .get(bi)?
+            .detach()
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let found = peaks(&hv, &sv, &ov, c, hf, wf, 0.0);
+        let gts: Vec<(RoiBox, usize)> = ts
+            .iter()
+            .map(|t| (t.bbox.map(|v| v / STRIDE as f32), t.class))
+            .collect();
+        let (boxes, labels) = classifier_rois(&gts, &found, c, hf, wf, rng);
+        if !boxes.is_empty() {
+            per_image.push((bi, boxes, labels));
+        }
+    }
+    if per_image.is_empty() {
+        return Tensor::zeros((), DType::F32, dev);
+    }
+    let mut rois = Vec::new();
+    let mut onehot = Vec::new();
+    for (bi, boxes, labels) in &per_image {
+        let w = 1.0 / (boxes.len() * per_image.len()) as f32;
+        for (b, &l) in boxes.iter().zip(labels) {
+            rois.push((*bi, *b));
+            let mut row = vec![0f32; c + 1];
+            row[l] = w;
+            onehot.extend(row);
+        }
+    }
+    let r = rois.len();
+    let logits = net.roi_class_logits(&out.features, &rois)?;
+    let weighted = Tensor::from_vec(onehot, (r, c + 1), dev)?;
+    let lsm = candle_nn::ops::log_softmax(&logits, 1)?;
+    (lsm * weighted)?.sum_all()?.neg()
 }
 
 /// One detected instance at full image resolution.
@@ -603,34 +822,61 @@ pub struct Instance {
     pub mask_pixels: usize,
 }
 
-/// Decodes detections for image `n` of a batch; masks pasted at `full_w × full_h`.
-#[allow(clippy::too_many_arguments)]
-pub fn detect(
-    net: &SegNet,
-    out: &SegOutputs,
-    n: usize,
-    full_w: u32,
-    full_h: u32,
-    score_thr: f32,
-    nms_iou: f32,
-    max_det: usize,
-) -> Result<Vec<Instance>> {
-    let (_, c, hf, wf) = out.heat.dims4()?;
-    let heat = candle_nn::ops::sigmoid(&out.heat.get(n)?)?
-        .flatten_all()?
-        .to_vec1::<f32>()?;
-    let size = out.size.get(n)?.flatten_all()?.to_vec1::<f32>()?;
-    let off = out.offset.get(n)?.flatten_all()?.to_vec1::<f32>()?;
+/// How heatmap peaks become detections.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DetectParams {
+    /// Smallest centre-heatmap probability of a peak.
+    pub score_threshold: f32,
+    /// Per-class NMS overlap.
+    pub nms_iou: f32,
+    pub max_detections: usize,
+    /// Re-label and re-score with the RoI classifier (when the network has one).
+    pub roi_rescore: bool,
+}
+
+impl Default for DetectParams {
+    fn default() -> Self {
+        Self {
+            score_threshold: 0.1,
+            nms_iou: 0.5,
+            max_detections: 20,
+            roi_rescore: true,
+        }
+    }
+}
+
+/// A class the RoI classifier gives a box at least this probability becomes a detection of
+/// that box (so a box keeps a second guess when the classifier is unsure).
+pub const ROI_MIN_CLASS_PROB: f32 = 0.1;
+
+/// A centre-heatmap peak, decoded to a box in feature cells.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Peak {
+    pub class: usize,
+    pub score: f32,
+    /// `[x0, y0, x1, y1]` in feature cells.
+    pub bbox: RoiBox,
+}
+
+/// Local maxima (3×3) of each class plane of `heat` (probabilities, `[c, hf, wf]`) at or
+/// above `threshold`, with their boxes from `size` (log w, h) and `off` (sub-cell offset).
+pub fn peaks(
+    heat: &[f32],
+    size: &[f32],
+    off: &[f32],
+    c: usize,
+    hf: usize,
+    wf: usize,
+    threshold: f32,
+) -> Vec<Peak> {
     let cells = hf * wf;
-    let mut boxes = Vec::new();
-    let mut scores = Vec::new();
-    let mut classes = Vec::new();
+    let mut res = Vec::new();
     for cl in 0..c {
         let plane = &heat[cl * cells..(cl + 1) * cells];
         for y in 0..hf {
             for x in 0..wf {
                 let v = plane[y * wf + x];
-                if v < score_thr {
+                if v < threshold {
                     continue;
                 }
                 let mut peak = true;
@@ -657,16 +903,64 @@ pub fn detect(
                     size[i].clamp(-3.0, 5.0).exp(),
                     size[cells + i].clamp(-3.0, 5.0).exp(),
                 );
-                boxes.push([cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0]);
-                scores.push(v);
-                classes.push(cl);
+                res.push(Peak {
+                    class: cl,
+                    score: v,
+                    bbox: [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0],
+                });
             }
         }
     }
-    let mut keep = nms(&boxes, &scores, &classes, nms_iou);
-    keep.truncate(max_det);
+    res
+}
+
+/// Decodes detections for image `n` of a batch; masks pasted at `full_w × full_h`.
+pub fn detect(
+    net: &SegNet,
+    out: &SegOutputs,
+    n: usize,
+    full_w: u32,
+    full_h: u32,
+    p: &DetectParams,
+) -> Result<Vec<Instance>> {
+    let (_, c, hf, wf) = out.heat.dims4()?;
+    let heat = candle_nn::ops::sigmoid(&out.heat.get(n)?)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let size = out.size.get(n)?.flatten_all()?.to_vec1::<f32>()?;
+    let off = out.offset.get(n)?.flatten_all()?.to_vec1::<f32>()?;
+    let found = peaks(&heat, &size, &off, c, hf, wf, p.score_threshold);
+    let mut boxes: Vec<RoiBox> = found.iter().map(|q| q.bbox).collect();
+    let mut scores: Vec<f32> = found.iter().map(|q| q.score).collect();
+    let mut classes: Vec<usize> = found.iter().map(|q| q.class).collect();
+    let mut keep = nms(&boxes, &scores, &classes, p.nms_iou);
+    keep.truncate(p.max_detections);
     if keep.is_empty() {
         return Ok(Vec::new());
+    }
+    if p.roi_rescore && net.cfg.roi_classifier {
+        // Every class the RoI classifier finds likely becomes a detection of the box, scored
+        // by the geometric mean of the peak's and the classifier's probabilities; then NMS
+        // again, since peaks of several class planes on one object now share a class.
+        let kb: Vec<(usize, RoiBox)> = keep.iter().map(|&i| (n, boxes[i])).collect();
+        let probs = candle_nn::ops::softmax(&net.roi_class_logits(&out.features, &kb)?, 1)?
+            .to_vec2::<f32>()?;
+        let (mut nb, mut ns, mut nc) = (Vec::new(), Vec::new(), Vec::new());
+        for (r, &i) in keep.iter().enumerate() {
+            for (cl, &pc) in probs[r][..c].iter().enumerate() {
+                if pc >= ROI_MIN_CLASS_PROB {
+                    nb.push(boxes[i]);
+                    ns.push((scores[i] * pc).sqrt());
+                    nc.push(cl);
+                }
+            }
+        }
+        (boxes, scores, classes) = (nb, ns, nc);
+        keep = nms(&boxes, &scores, &classes, p.nms_iou);
+        keep.truncate(p.max_detections);
+        if keep.is_empty() {
+            return Ok(Vec::new());
+        }
     }
     let kb: Vec<RoiBox> = keep.iter().map(|&i| boxes[i]).collect();
     let logits = net.masks(&out.features, n, &kb)?;

@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamParams};
 pub use super::segnet::SegSample;
 use super::segnet::{
-    build, depth_planes, detect, init_varmap, losses, Instance, SegNet, SegNetConfig, SegTarget,
-    DEEP_STRIDE,
+    build, depth_planes, detect, init_varmap, losses, DetectParams, Instance, SegNet, SegNetConfig,
+    SegTarget, DEEP_STRIDE,
 };
 use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 use super::train_coord::{scheduled_lr, LrSchedule};
@@ -40,6 +40,8 @@ pub struct SegLosses {
     pub reg: f64,
     /// Mask binary cross-entropy.
     pub mask: f64,
+    /// RoI classifier cross-entropy (0 without one).
+    pub cls: f64,
 }
 
 impl SegLosses {
@@ -49,6 +51,7 @@ impl SegLosses {
         heat: f64::NAN,
         reg: f64::NAN,
         mask: f64::NAN,
+        cls: f64::NAN,
     };
 }
 
@@ -80,6 +83,11 @@ pub struct SegTrainConfig {
     pub infer_scales: Vec<f32>,
     pub mask_weight: f64,
     pub reg_weight: f64,
+    /// Weight of the RoI classifier's loss (`net.roi_classifier`).
+    pub cls_weight: f64,
+    /// Re-label and re-score the detections with the RoI classifier at inference (when the
+    /// network has one).
+    pub roi_rescore: bool,
     /// Learning-rate schedule after the warm-up.
     pub lr_schedule: LrSchedule,
     /// Steps of linear warm-up from 0 to `lr`.
@@ -99,6 +107,16 @@ impl SegTrainConfig {
             t,
             total,
         )
+    }
+
+    /// The inference settings.
+    pub fn detect_params(&self) -> DetectParams {
+        DetectParams {
+            score_threshold: self.score_threshold,
+            nms_iou: self.nms_iou,
+            max_detections: self.max_detections,
+            roi_rescore: self.roi_rescore,
+        }
     }
 
     /// Checks the values a run depends on; the error names the key and the allowed range.
@@ -141,8 +159,8 @@ impl SegTrainConfig {
                 self.infer_scales
             ));
         }
-        if !(self.mask_weight >= 0.0 && self.reg_weight >= 0.0) {
-            return Err("train.mask_weight and train.reg_weight must be ≥ 0".into());
+        if !(self.mask_weight >= 0.0 && self.reg_weight >= 0.0 && self.cls_weight >= 0.0) {
+            return Err("train.mask_weight, reg_weight and cls_weight must be ≥ 0".into());
         }
         Ok(())
     }
@@ -167,6 +185,8 @@ impl Default for SegTrainConfig {
             infer_scales: vec![1.0],
             mask_weight: 1.0,
             reg_weight: 1.0,
+            cls_weight: 1.0,
+            roi_rescore: true,
             lr_schedule: LrSchedule::Cosine,
             warmup_steps: 100,
             min_lr_factor: 0.05,
@@ -782,7 +802,7 @@ impl SegTrainer {
         let c = self.meta.config.net.in_channels();
         let x = Tensor::from_vec(x, (b, c, h, w), &Device::Cpu)?;
         let targets: Vec<Vec<SegTarget>> = samples.into_iter().map(|s| s.targets).collect();
-        let (f, r, m) = losses(&self.net, &x, &targets, &mut rng)?;
+        let lt = losses(&self.net, &x, &targets, &mut rng)?;
         let tc = &self.meta.config.train;
         let span = if self.meta.total_steps > 0 {
             self.meta.total_steps
@@ -790,13 +810,15 @@ impl SegTrainer {
             tc.steps
         };
         self.adam.params.lr = tc.lr_at(t, span);
-        let total = ((&f + (&r * tc.reg_weight)?)? + (&m * tc.mask_weight)?)?;
+        let total = (((&lt.heat + (&lt.reg * tc.reg_weight)?)? + (&lt.mask * tc.mask_weight)?)?
+            + (&lt.cls * tc.cls_weight)?)?;
         let sc = |t: &Tensor| -> Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
         let v = SegLosses {
             total: sc(&total)?,
-            heat: sc(&f)?,
-            reg: sc(&r)?,
-            mask: sc(&m)?,
+            heat: sc(&lt.heat)?,
+            reg: sc(&lt.reg)?,
+            mask: sc(&lt.mask)?,
+            cls: sc(&lt.cls)?,
         };
         if !v.total.is_finite() {
             bail!("segmentation training diverged at step {t}");
@@ -893,9 +915,7 @@ pub fn predict(
             0,
             rgb.width(),
             rgb.height(),
-            t.score_threshold,
-            t.nms_iou,
-            t.max_detections,
+            &t.detect_params(),
         )?);
     }
     if scales.len() == 1 {
@@ -960,6 +980,17 @@ impl SegPredictor {
             .map_err(|e| anyhow::anyhow!("segmentation scales: {e}"))?;
         self.meta.config.train = t;
         Ok(())
+    }
+
+    /// Whether the network has a RoI classifier ([`SegNetConfig::roi_classifier`]).
+    pub fn has_roi_classifier(&self) -> bool {
+        self.meta.config.net.roi_classifier
+    }
+
+    /// Turns the RoI classifier's re-labelling at inference on or off (the checkpoint's
+    /// `roi_rescore` otherwise); off gives the heatmap's own classes and scores.
+    pub fn set_roi_rescore(&mut self, on: bool) {
+        self.meta.config.train.roi_rescore = on;
     }
 }
 

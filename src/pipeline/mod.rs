@@ -170,6 +170,9 @@ pub struct Pipeline<'a> {
     pub checkpoints: PathBuf,
     /// Inference scales of the segmentation network instead of its checkpoint's.
     pub seg_scales: Option<Vec<f32>>,
+    /// Whether the segmentation network's RoI classifier re-labels its detections, instead
+    /// of its checkpoint's setting.
+    pub seg_rescore: Option<bool>,
     renderer: Renderer,
     pub rgb_params: RgbPoseParams,
     pub rgbd_params: RgbdPoseParams,
@@ -186,6 +189,7 @@ impl<'a> Pipeline<'a> {
             detection_log: None,
             checkpoints: checkpoints.to_path_buf(),
             seg_scales: None,
+            seg_rescore: None,
             renderer: Renderer::new(),
             rgb_params: RgbPoseParams::default(),
             rgbd_params: RgbdPoseParams::default(),
@@ -224,6 +228,9 @@ impl<'a> Pipeline<'a> {
             })?;
             if let Some(s) = &self.seg_scales {
                 p.set_scales(s)?;
+            }
+            if let Some(on) = self.seg_rescore {
+                p.set_roi_rescore(on);
             }
             self.segnet = Some(p);
         }
