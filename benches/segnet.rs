@@ -74,7 +74,7 @@ fn network(cfg: &SegNetConfig) {
     let bench_params = DetectParams {
         score_threshold: 0.0,
         max_detections: 10,
-        ..Default::default()
+        ..ipose::nets::train_seg::SegTrainConfig::default().detect_params()
     };
     let vars = ipose::nets::adam::named_vars(&vm);
     let mut adam = Adam::new(vars, AdamParams::default());

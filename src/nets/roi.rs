@@ -55,7 +55,7 @@ pub fn roi_align_batch(feat: &Tensor, rois: &[(usize, RoiBox)], out: usize) -> R
         c,
         hw: h * w,
         r,
-        bins: out * out,
+        out,
         img: rois.iter().map(|(i, _)| *i).collect(),
         idx,
         wts,
@@ -69,8 +69,8 @@ struct RoiAlignOp {
     c: usize,
     hw: usize,
     r: usize,
-    /// Bins per RoI (`out²`).
-    bins: usize,
+    /// Bins per RoI side.
+    out: usize,
     /// Image of each RoI.
     img: Vec<usize>,
     /// Flat pixel index and bilinear weight of the four corners of every bin
@@ -89,11 +89,8 @@ impl candle_core::CustomOp1 for RoiAlignOp {
         s: &candle_core::CpuStorage,
         l: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let x = match (s, l.contiguous_offsets()) {
-            (candle_core::CpuStorage::F32(v), Some((a, b))) => &v[a..b],
-            _ => candle_core::bail!("roi_align: needs contiguous f32 features"),
-        };
-        let (c, hw, bins) = (self.c, self.hw, self.bins);
+        let x = super::ops::f32_slice(s, l, "roi_align features")?;
+        let (c, hw, bins) = (self.c, self.hw, self.out * self.out);
         let mut y = vec![0f32; self.r * c * bins];
         y.par_chunks_mut(c * bins)
             .enumerate()
@@ -115,12 +112,12 @@ impl candle_core::CustomOp1 for RoiAlignOp {
             });
         Ok((
             candle_core::CpuStorage::F32(y),
-            candle_core::Shape::from((self.r, c, bins.isqrt(), bins.isqrt())),
+            candle_core::Shape::from((self.r, c, self.out, self.out)),
         ))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let (c, hw, bins) = (self.c, self.hw, self.bins);
+        let (c, hw, bins) = (self.c, self.hw, self.out * self.out);
         let gx = super::ops::with_f32(grad, "roi_align gradient", |g| {
             let mut gx = vec![0f32; arg.elem_count()];
             gx.par_chunks_mut(hw).enumerate().for_each(|(p, plane)| {

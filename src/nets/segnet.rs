@@ -154,10 +154,7 @@ impl SegNetConfig {
         let c = &self.channels;
         let f = c[2];
         let mut v = Vec::new();
-        let mut conv = |name: &str, o: usize, i: usize, k: usize| {
-            v.push((format!("{name}.weight"), vec![o, i, k, k], i * k * k));
-            v.push((format!("{name}.bias"), vec![o], i * k * k));
-        };
+        let mut conv = |name: &str, o: usize, i: usize, k: usize| conv_spec(&mut v, name, o, i, k);
         conv("enc1", c[0], self.in_channels(), 3);
         conv("enc2", c[1], c[0], 3);
         conv("enc3", c[2], c[1], 3);
@@ -184,12 +181,8 @@ impl SegNetConfig {
         v.push(("mask3.bias".into(), vec![classes], f / 2));
         if self.roi_classifier {
             let (g, hid) = (self.cls_grid(), self.roi_classifier_hidden);
-            let mut conv = |name: &str, o: usize, i: usize, k: usize| {
-                v.push((format!("{name}.weight"), vec![o, i, k, k], i * k * k));
-                v.push((format!("{name}.bias"), vec![o], i * k * k));
-            };
-            conv("cls1", f, f, 3);
-            conv("cls2", f, f, 3);
+            conv_spec(&mut v, "cls1", f, f, 3);
+            conv_spec(&mut v, "cls2", f, f, 3);
             // Fully connected layers: weights [out, in].
             v.push(("cls_fc.weight".into(), vec![hid, f * g * g], f * g * g));
             v.push(("cls_fc.bias".into(), vec![hid], f * g * g));
@@ -208,6 +201,12 @@ impl SegNetConfig {
         }
         v
     }
+}
+
+/// Appends the (name, shape, fan_in) of a `k × k` convolution `i → o` and its bias.
+fn conv_spec(v: &mut Vec<(String, Vec<usize>, usize)>, name: &str, o: usize, i: usize, k: usize) {
+    v.push((format!("{name}.weight"), vec![o, i, k, k], i * k * k));
+    v.push((format!("{name}.bias"), vec![o], i * k * k));
 }
 
 /// First stage with residual blocks.
@@ -380,9 +379,7 @@ impl SegNet {
         let m = ops::bias_act(&ops::conv_transpose2d(&m, &ly.w, 2, 1)?, &ly.b, true)?;
         self.conv(&m, "mask3", 1, false)
     }
-}
 
-impl SegNet {
     /// RoI classifier logits `[R, classes + 1]` (the last column is background) for
     /// `(image, box)` RoIs (feature coordinates) of a batch. Needs `roi_classifier`.
     pub fn roi_class_logits(&self, features: &Tensor, rois: &[(usize, RoiBox)]) -> Result<Tensor> {
@@ -768,18 +765,9 @@ fn classifier_loss(
 ) -> Result<Tensor> {
     let dev = &Device::Cpu;
     let (n, c, hf, wf) = out.heat.dims4()?;
-    let heat = candle_nn::ops::sigmoid(&out.heat.detach())?;
     let mut per_image = Vec::new();
     for (bi, ts) in targets.iter().enumerate().take(n) {
-        let hv = heat.get(bi)?.flatten_all()?.to_vec1::<f32>()?;
-        let sv = out.size.get(bi)?.detach().flatten_all()?.to_vec1::<f32>()?;
-        let ov = out
-            .offset
-            .get(bi)?
-            .detach()
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let found = peaks(&hv, &sv, &ov, c, hf, wf, 0.0);
+        let found = image_peaks(out, bi, 0.0)?;
         let gts: Vec<(RoiBox, usize)> = ts
             .iter()
             .map(|t| (t.bbox.map(|v| v / STRIDE as f32), t.class))
@@ -834,14 +822,13 @@ pub struct DetectParams {
     pub roi_rescore: bool,
 }
 
-impl Default for DetectParams {
-    fn default() -> Self {
-        Self {
-            score_threshold: 0.1,
-            nms_iou: 0.5,
-            max_detections: 20,
-            roi_rescore: true,
-        }
+impl DetectParams {
+    /// Per-class NMS, then at most `max_detections`: indices of the kept detections, best
+    /// first.
+    pub fn select(&self, boxes: &[RoiBox], scores: &[f32], classes: &[usize]) -> Vec<usize> {
+        let mut keep = nms(boxes, scores, classes, self.nms_iou);
+        keep.truncate(self.max_detections);
+        keep
     }
 }
 
@@ -914,6 +901,17 @@ pub fn peaks(
     res
 }
 
+/// The heatmap peaks of image `n` of a batch at or above `threshold` (no gradient).
+pub fn image_peaks(out: &SegOutputs, n: usize, threshold: f32) -> Result<Vec<Peak>> {
+    let (_, c, hf, wf) = out.heat.dims4()?;
+    let heat = candle_nn::ops::sigmoid(&out.heat.get(n)?.detach())?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let size = out.size.get(n)?.flatten_all()?.to_vec1::<f32>()?;
+    let off = out.offset.get(n)?.flatten_all()?.to_vec1::<f32>()?;
+    Ok(peaks(&heat, &size, &off, c, hf, wf, threshold))
+}
+
 /// Decodes detections for image `n` of a batch; masks pasted at `full_w × full_h`.
 pub fn detect(
     net: &SegNet,
@@ -924,17 +922,11 @@ pub fn detect(
     p: &DetectParams,
 ) -> Result<Vec<Instance>> {
     let (_, c, hf, wf) = out.heat.dims4()?;
-    let heat = candle_nn::ops::sigmoid(&out.heat.get(n)?)?
-        .flatten_all()?
-        .to_vec1::<f32>()?;
-    let size = out.size.get(n)?.flatten_all()?.to_vec1::<f32>()?;
-    let off = out.offset.get(n)?.flatten_all()?.to_vec1::<f32>()?;
-    let found = peaks(&heat, &size, &off, c, hf, wf, p.score_threshold);
+    let found = image_peaks(out, n, p.score_threshold)?;
     let mut boxes: Vec<RoiBox> = found.iter().map(|q| q.bbox).collect();
     let mut scores: Vec<f32> = found.iter().map(|q| q.score).collect();
     let mut classes: Vec<usize> = found.iter().map(|q| q.class).collect();
-    let mut keep = nms(&boxes, &scores, &classes, p.nms_iou);
-    keep.truncate(p.max_detections);
+    let mut keep = p.select(&boxes, &scores, &classes);
     if keep.is_empty() {
         return Ok(Vec::new());
     }
@@ -956,8 +948,7 @@ pub fn detect(
             }
         }
         (boxes, scores, classes) = (nb, ns, nc);
-        keep = nms(&boxes, &scores, &classes, p.nms_iou);
-        keep.truncate(p.max_detections);
+        keep = p.select(&boxes, &scores, &classes);
         if keep.is_empty() {
             return Ok(Vec::new());
         }

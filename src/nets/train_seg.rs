@@ -924,8 +924,7 @@ pub fn predict(
     let boxes: Vec<[f32; 4]> = all.iter().map(|d| d.bbox).collect();
     let scores: Vec<f32> = all.iter().map(|d| d.score).collect();
     let classes: Vec<usize> = all.iter().map(|d| d.class).collect();
-    let mut keep = super::roi::nms(&boxes, &scores, &classes, t.nms_iou);
-    keep.truncate(t.max_detections);
+    let keep = t.detect_params().select(&boxes, &scores, &classes);
     let mut slots: Vec<Option<Instance>> = all.into_iter().map(Some).collect();
     Ok(keep.into_iter().filter_map(|i| slots[i].take()).collect())
 }
@@ -980,11 +979,6 @@ impl SegPredictor {
             .map_err(|e| anyhow::anyhow!("segmentation scales: {e}"))?;
         self.meta.config.train = t;
         Ok(())
-    }
-
-    /// Whether the network has a RoI classifier ([`SegNetConfig::roi_classifier`]).
-    pub fn has_roi_classifier(&self) -> bool {
-        self.meta.config.net.roi_classifier
     }
 
     /// Turns the RoI classifier's re-labelling at inference on or off (the checkpoint's
