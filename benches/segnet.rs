@@ -127,6 +127,7 @@ fn stream(cfg: &SegNetConfig) {
         backgrounds: bg,
         seed: 0,
         depth: false,
+        depth_relief: false,
     })
     .unwrap();
     let mut i = 0;

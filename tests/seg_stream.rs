@@ -30,6 +30,8 @@ fn generator_with(workers_seed: u64, depth: bool) -> SegGenerator {
         backgrounds: bg,
         seed: workers_seed,
         depth,
+        // As `[net] depth_relief` is by default.
+        depth_relief: depth,
     })
     .unwrap()
 }
@@ -127,7 +129,7 @@ fn stream_masks_and_boxes_are_what_is_drawn() {
 
 #[test]
 fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
-    use ipose::nets::segnet::{depth_planes, DEPTH_PLANES};
+    use ipose::nets::segnet::{depth_input, DEPTH_PLANES};
     let g = generator_with(7, true);
     let rgb_only = generator(7);
     let models = ipose::data::lmo::models().unwrap();
@@ -137,9 +139,9 @@ fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
     for i in 0..12 {
         let x = g.inspect(i, false).unwrap();
         let d = x.depth.as_ref().expect("depth rendered");
-        assert_eq!(x.sample.input.len(), (3 + DEPTH_PLANES) * w * h);
+        assert_eq!(x.sample.input.len(), (3 + DEPTH_PLANES + 1) * w * h);
         // The RGB part is what the stream draws without depth, or blanked (`rgb_dropout`);
-        // the planes are the depth's.
+        // the planes (two and the relief) are the depth's.
         let colour = &x.sample.input[..3 * w * h];
         if colour.iter().all(|&v| v == 0.0) {
             blanked += 1;
@@ -148,7 +150,7 @@ fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
         }
         assert_eq!(
             x.sample.input[3 * w * h..],
-            depth_planes(d, w, h, w, h).unwrap()[..]
+            depth_input(d, w, h, w, h, true).unwrap()[..]
         );
         // With a floor or a wall beyond the scene nearly every pixel has a depth (but the
         // sensor's dropouts); without, what lies beyond the table has none.

@@ -167,6 +167,7 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         backgrounds: Backgrounds::load(None).unwrap(),
         seed: 5,
         depth: false,
+        depth_relief: false,
     })
     .unwrap();
     let test = BopDataset::open(&root, "test").unwrap();
@@ -289,7 +290,12 @@ fn stream_trainer_with(
     models: &[ipose::base::object::ObjectModel],
     net: SegNetConfig,
 ) -> SegTrainer {
-    let (width, height, depth) = (net.input_width, net.input_height, net.depth);
+    let (width, height, depth, depth_relief) = (
+        net.input_width,
+        net.input_height,
+        net.depth,
+        net.depth_relief,
+    );
     let cfg = SegConfig {
         net,
         train: SegTrainConfig {
@@ -314,6 +320,7 @@ fn stream_trainer_with(
         backgrounds: Backgrounds::load(None).unwrap(),
         seed: 11,
         depth,
+        depth_relief,
     })
     .unwrap();
     SegTrainer::new(
@@ -373,6 +380,46 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
         assert!(x.mask == y.mask);
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
+    use ipose::nets::segnet::{depth_input, depth_planes, RELIEF_CLAMP, RELIEF_UNIT_MM};
+    // A table 1000 mm away with a 3×3 bump 50 mm nearer at (9..12, 9..12), one missing pixel.
+    let (w, h) = (20, 20);
+    let mut d = vec![1000f32; w * h];
+    for y in 9..12 {
+        for x in 9..12 {
+            d[y * w + x] = 950.0;
+        }
+    }
+    d[0] = 0.0;
+    let x = depth_input(&d, w, h, w, h, true).unwrap();
+    assert_eq!(x.len(), 3 * w * h);
+    let planes = depth_planes(&d, w, h, w, h).unwrap();
+    assert_eq!(
+        &x[..2 * w * h],
+        &planes[..],
+        "the two depth planes come first"
+    );
+    assert_eq!(depth_input(&d, w, h, w, h, false).unwrap(), planes);
+    let r = &x[2 * w * h..];
+    // At the bump's centre the 9×9 neighbourhood holds 9 bump pixels and 72 table pixels.
+    let mean = (9.0 * 950.0 + 72.0 * 1000.0) / 81.0;
+    let want = (mean - 950.0) / RELIEF_UNIT_MM;
+    assert!(
+        (r[10 * w + 10] - want).abs() < 1e-4,
+        "{} vs {want}",
+        r[10 * w + 10]
+    );
+    // In the depth plane the same bump is a ripple of 50 / 300 = 0.17.
+    assert!(r[10 * w + 10] > 1.5 && r[10 * w + 10] <= RELIEF_CLAMP);
+    // Beside the bump the table reads as lying behind its neighbourhood.
+    assert!(r[10 * w + 13] < 0.0);
+    // Far from the bump, and at the missing pixel, nothing.
+    assert_eq!(r[3 * w + 17], 0.0);
+    assert_eq!(r[0], 0.0);
+    assert_eq!(r[1], 0.0, "a missing neighbour is left out of the mean");
 }
 
 #[test]
@@ -530,6 +577,7 @@ fn roi_class_accuracy(tr: &SegTrainer, models: &[ipose::base::object::ObjectMode
         backgrounds: Backgrounds::load(None).unwrap(),
         seed: 1234,
         depth: false,
+        depth_relief: false,
     })
     .unwrap();
     let (w, h) = (cfg.net.input_width, cfg.net.input_height);
@@ -644,10 +692,35 @@ const CLS_STEPS: u64 = 300;
 const CLS_MIN_ACCURACY: f64 = 0.35;
 
 #[test]
-fn a_checkpoint_config_without_the_roi_classifier_key_has_none() {
+fn a_checkpoint_config_without_the_roi_classifier_or_relief_keys_has_neither() {
     // Sidecars written before the classifier existed lack the key: their networks have none.
     let cfg: SegNetConfig = serde_json::from_str(r#"{"input_width": 256}"#).unwrap();
     assert!(!cfg.roi_classifier);
+    // Nor the depth relief plane, which is on by default for new configs: a depth network
+    // of then takes 3 + 2 planes.
+    let fresh: SegNetConfig = serde_json::from_str(r#"{"depth": true}"#).unwrap();
+    assert!(fresh.depth_relief);
+    assert_eq!(fresh.in_channels(), 6);
+    let sidecar = |net: &str| {
+        format!(
+            r#"{{"obj_ids": [1], "names": ["ape"], "step": 10, "seed": 0, "history": [],
+                "config": {{"net": {net}, "train": {{}}, "stream": {{}}}}}}"#
+        )
+    };
+    let old: ipose::nets::train_seg::SegCheckpointMeta =
+        serde_json::from_str(&sidecar(r#"{"depth": true}"#)).unwrap();
+    assert!(!old.config.net.depth_relief);
+    assert_eq!(old.config.net.in_channels(), 5);
+    let new: ipose::nets::train_seg::SegCheckpointMeta =
+        serde_json::from_str(&sidecar(r#"{"depth": true, "depth_relief": true}"#)).unwrap();
+    assert_eq!(new.config.net.in_channels(), 6);
+    // Without depth the key changes nothing.
+    let rgb = SegNetConfig {
+        depth: false,
+        ..fresh
+    };
+    assert_eq!(rgb.in_channels(), 3);
+    assert!(rgb.validate().is_ok());
     let p = ipose::nets::segnet::init_varmap(&cfg, 3, 0).unwrap();
     assert!(!p
         .data()

@@ -95,8 +95,9 @@ pub fn scored_objects<'m>(
 }
 
 /// Stage 1's detection figures as markdown: AP, recall and where it is lost, recall by size,
-/// and what the detections are.
-pub fn detection_markdown(m: &crate::nets::train_seg::SegMetrics) -> String {
+/// what the detections are, and which objects are taken for which (`names`: the detector's
+/// class names, in class order).
+pub fn detection_markdown(m: &crate::nets::train_seg::SegMetrics, names: &[String]) -> String {
     let pc = |v: f64| 100.0 * v;
     let mut md = format!(
         "\n## detection (stage 1)\n\nbox mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%; of {} instances ≥ {:.0}% visible: {:.1}% found (mask IoU ≥ 0.5), {:.1}% with a box of the right class, {:.1}% of any class\n\n| visible box side (px) | instances | box recall |\n|---|---|---|\n",
@@ -125,8 +126,36 @@ pub fn detection_markdown(m: &crate::nets::train_seg::SegMetrics) -> String {
         k.mislocalised,
         k.background
     ));
+    if !k.confusions.is_empty() {
+        let name = |c: usize| {
+            names
+                .get(c)
+                .cloned()
+                .unwrap_or_else(|| format!("class {c}"))
+        };
+        md.push_str(
+            "\n| wrong-class detections: instance of | detected as | detections |\n|---|---|---|\n",
+        );
+        for c in k.confusions.iter().take(MAX_CONFUSION_ROWS) {
+            md.push_str(&format!(
+                "| {} | {} | {} |\n",
+                name(c.truth),
+                name(c.detected),
+                c.count
+            ));
+        }
+        if k.confusions.len() > MAX_CONFUSION_ROWS {
+            md.push_str(&format!(
+                "\n({} rarer pairs in `metrics.json`)\n",
+                k.confusions.len() - MAX_CONFUSION_ROWS
+            ));
+        }
+    }
     md
 }
+
+/// Class confusions listed in `metrics.md` (all are in `metrics.json`).
+const MAX_CONFUSION_ROWS: usize = 10;
 
 /// Markdown table of a summary.
 pub fn summary_markdown(s: &Summary) -> String {
@@ -304,7 +333,8 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     )?;
     let mut md = summary_markdown(&s);
     if let Some(ap) = &detection_ap {
-        md.push_str(&detection_markdown(ap));
+        let names: Vec<String> = pipe.models.iter().map(|m| m.name.clone()).collect();
+        md.push_str(&detection_markdown(ap, &names));
     }
     crate::util::write_atomic(&args.out.join("metrics.md"), md.as_bytes())?;
     let labels: Vec<String> = s

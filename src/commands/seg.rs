@@ -168,6 +168,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             backgrounds: crate::data::synth::Backgrounds::load(args.backgrounds.as_deref())?,
             seed: args.seed,
             depth: cfg.net.depth,
+            depth_relief: cfg.net.depth_relief,
         })?;
         tr = tr.with_stream(gen);
     }
@@ -220,6 +221,12 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             pb.set_position(p.step);
         })?;
     pb.finish_and_clear();
+    if std::env::var("IPOSE_PROFILE").is_ok() {
+        eprint!(
+            "where the time went:\n{}",
+            crate::nets::ops::profile_report(report.steps)
+        );
+    }
     Ok(report)
 }
 

@@ -43,9 +43,17 @@ pub struct SegNetConfig {
     pub norm_groups: usize,
     pub roi_size: usize,
     pub mask_size: usize,
-    /// RGB-D input: the depth image as two more input channels (see [`depth_planes`]). A
-    /// network trained so needs depth at inference and serves the RGB-D pipeline only.
+    /// RGB-D input: the depth image as two more input channels (see [`depth_planes`]), three
+    /// with `depth_relief`. A network trained so needs depth at inference and serves the
+    /// RGB-D pipeline only.
     pub depth: bool,
+    /// With `depth` (ignored without): one more input plane, the depth's local relief (see
+    /// [`relief_plane`]): how each pixel stands out of its 9×9 neighbourhood, in units of
+    /// [`RELIEF_UNIT_MM`], so that an object's own shape (a handle, a rim, a curved side)
+    /// shows at full contrast rather than as a small ripple on the scene's depth range. On by
+    /// default; a checkpoint of an earlier ipose, whose sidecar lacks the key, has none (see
+    /// `train_seg::SegCheckpointMeta`).
+    pub depth_relief: bool,
     /// A second-stage RoI classifier (the box head of Faster/Mask R-CNN): RoIAlign on the
     /// fused features → two 3×3 convolutions (the first of stride 2) → a fully connected layer
     /// → the object classes plus background. At inference it re-labels and re-scores each
@@ -69,6 +77,7 @@ impl Default for SegNetConfig {
             roi_size: 14,
             mask_size: 28,
             depth: false,
+            depth_relief: true,
             roi_classifier: false,
             roi_classifier_hidden: 256,
         }
@@ -132,7 +141,7 @@ impl SegNetConfig {
     /// Input channels: RGB, and with `depth` the two depth planes.
     pub fn in_channels(&self) -> usize {
         if self.depth {
-            3 + DEPTH_PLANES
+            3 + DEPTH_PLANES + self.depth_relief as usize
         } else {
             3
         }
@@ -422,13 +431,90 @@ pub fn normalise_image(rgb: &image::RgbImage) -> Vec<f32> {
 }
 
 /// Input planes a depth image adds: the depth relative to the image's median, and whether a
-/// pixel has a depth.
+/// pixel has a depth (and with `[net] depth_relief` one more, [`relief_plane`]).
 pub const DEPTH_PLANES: usize = 2;
 /// Depth differences are divided by this (mm) in the depth plane: a 100 mm object stands
 /// 0.33 above its table.
 pub const DEPTH_UNIT_MM: f32 = 300.0;
 /// The depth plane is clamped to ± this (a far wall does not swamp the objects).
 pub const DEPTH_CLAMP: f32 = 4.0;
+
+/// The relief plane's unit (mm): a surface 25 mm in front of its neighbourhood's mean reads 1.
+pub const RELIEF_UNIT_MM: f32 = 25.0;
+/// The relief plane is clamped to ± this (an object's outline against a far background).
+pub const RELIEF_CLAMP: f32 = 3.0;
+/// Half the side of the relief plane's neighbourhood (network pixels): 9×9.
+pub const RELIEF_RADIUS: usize = 4;
+
+/// The depth input of a network: [`depth_planes`], then with `relief` (`[net] depth_relief`)
+/// the [`relief_plane`] of them.
+pub fn depth_input(
+    depth: &[f32],
+    dw: usize,
+    dh: usize,
+    w: usize,
+    h: usize,
+    relief: bool,
+) -> std::result::Result<Vec<f32>, DepthInputError> {
+    let mut planes = depth_planes(depth, dw, dh, w, h)?;
+    if relief {
+        let r = relief_plane(&planes, w, h);
+        planes.extend(r);
+    }
+    Ok(planes)
+}
+
+/// Local relief of the depth planes `planes` (`[DEPTH_PLANES, h, w]` as [`depth_planes`]
+/// makes them): at each valid pixel, the mean depth of the valid pixels of its
+/// `(2·RELIEF_RADIUS + 1)²` neighbourhood minus its own depth (positive where the surface is
+/// nearer than its surroundings), in units of [`RELIEF_UNIT_MM`], clamped to ±[`RELIEF_CLAMP`];
+/// 0 where the depth is missing.
+pub fn relief_plane(planes: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let plane = w * h;
+    let (d, valid) = (&planes[..plane], &planes[plane..2 * plane]);
+    // Integral images of the valid depths and of their count.
+    let (iw, ih) = (w + 1, h + 1);
+    let mut sum = vec![0f64; iw * ih];
+    let mut cnt = vec![0u32; iw * ih];
+    for y in 0..h {
+        let (mut rs, mut rc) = (0f64, 0u32);
+        for x in 0..w {
+            if valid[y * w + x] > 0.0 {
+                rs += d[y * w + x] as f64;
+                rc += 1;
+            }
+            sum[(y + 1) * iw + x + 1] = sum[y * iw + x + 1] + rs;
+            cnt[(y + 1) * iw + x + 1] = cnt[y * iw + x + 1] + rc;
+        }
+    }
+    let scale = DEPTH_UNIT_MM / RELIEF_UNIT_MM;
+    let mut out = vec![0f32; plane];
+    for y in 0..h {
+        let (y0, y1) = (
+            y.saturating_sub(RELIEF_RADIUS),
+            (y + RELIEF_RADIUS + 1).min(h),
+        );
+        for x in 0..w {
+            let i = y * w + x;
+            if valid[i] <= 0.0 {
+                continue;
+            }
+            let (x0, x1) = (
+                x.saturating_sub(RELIEF_RADIUS),
+                (x + RELIEF_RADIUS + 1).min(w),
+            );
+            let box_of = |a: &dyn Fn(usize) -> f64| {
+                a(y1 * iw + x1) - a(y0 * iw + x1) - a(y1 * iw + x0) + a(y0 * iw + x0)
+            };
+            let s = box_of(&|k| sum[k]);
+            let n = box_of(&|k| cnt[k] as f64);
+            // n ≥ 1: the pixel itself is valid.
+            let mean = s / n;
+            out[i] = (((mean - d[i] as f64) as f32) * scale).clamp(-RELIEF_CLAMP, RELIEF_CLAMP);
+        }
+    }
+    out
+}
 
 /// Why a depth image cannot be a network input.
 #[derive(Debug, thiserror::Error, PartialEq)]

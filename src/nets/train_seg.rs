@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamParams};
 pub use super::segnet::SegSample;
 use super::segnet::{
-    build, depth_planes, detect, init_varmap, losses, DetectParams, Instance, SegNet, SegNetConfig,
-    SegTarget, DEEP_STRIDE,
+    build, detect, init_varmap, losses, DetectParams, Instance, SegNet, SegNetConfig, SegTarget,
+    DEEP_STRIDE,
 };
 use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 use super::train_coord::{scheduled_lr, LrSchedule};
@@ -252,7 +252,14 @@ pub fn net_input(
             )
         })?;
         let (iw, ih) = rgb.dimensions();
-        x.extend(depth_planes(d, iw as usize, ih as usize, w, h)?);
+        x.extend(super::segnet::depth_input(
+            d,
+            iw as usize,
+            ih as usize,
+            w,
+            h,
+            net.depth_relief,
+        )?);
     }
     Ok(x)
 }
@@ -385,6 +392,9 @@ pub fn prepare(
 pub struct SegCheckpointMeta {
     pub obj_ids: Vec<u32>,
     pub names: Vec<String>,
+    /// The run's config. A sidecar written before `[net] depth_relief` existed lacks the key:
+    /// its network has no relief plane, although the key is on by default for new configs.
+    #[serde(deserialize_with = "sidecar_config")]
     pub config: SegConfig,
     pub step: u64,
     pub seed: u64,
@@ -397,6 +407,25 @@ pub struct SegCheckpointMeta {
     /// latest estimate). 0 in sidecars of earlier ipose: then `train.steps`.
     #[serde(default)]
     pub total_steps: u64,
+}
+
+/// Reads a sidecar's config, where a missing `net.depth_relief` means off (see
+/// [`SegCheckpointMeta::config`]).
+fn sidecar_config<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<SegConfig, D::Error> {
+    let mut v = serde_json::Value::deserialize(d)?;
+    let Some(obj) = v.as_object_mut() else {
+        return Err(serde::de::Error::custom("the config is not a JSON object"));
+    };
+    let net = obj
+        .entry("net")
+        .or_insert_with(|| serde_json::Value::Object(Default::default()));
+    if let Some(net) = net.as_object_mut() {
+        net.entry("depth_relief")
+            .or_insert(serde_json::Value::Bool(false));
+    }
+    serde_json::from_value(v).map_err(serde::de::Error::custom)
 }
 
 /// The GT instances of image `im` that count as targets: (class, visible mask, visible
@@ -484,6 +513,19 @@ pub struct DetectionKinds {
     pub mislocalised: usize,
     /// Box IoU below [`MISLOCALISED_IOU`] with every instance: background or a distractor.
     pub background: usize,
+    /// The wrong-class detections by (true class, detected class), most frequent first: which
+    /// objects the detector takes for which. The true class is that of the instance the box
+    /// overlaps most.
+    pub confusions: Vec<Confusion>,
+}
+
+/// Wrong-class detections of one kind: `count` boxes of class `detected` on instances of class
+/// `truth` (class indices of the detector).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Confusion {
+    pub truth: usize,
+    pub detected: usize,
+    pub count: usize,
 }
 
 /// Scores detections against the validation images.
@@ -605,6 +647,7 @@ fn xywh(d: &Instance) -> [f64; 4] {
 /// Every detection sorted into one kind by its box against the GT boxes of its image.
 fn detection_kinds(preds: &[Vec<Instance>], val: &[SegVal]) -> DetectionKinds {
     let mut kinds = DetectionKinds::default();
+    let mut pairs: std::collections::BTreeMap<(usize, usize), usize> = Default::default();
     for (p, v) in preds.iter().zip(val) {
         let gt_boxes: Vec<(usize, [f64; 4])> = v
             .gts
@@ -616,19 +659,21 @@ fn detection_kinds(preds: &[Vec<Instance>], val: &[SegVal]) -> DetectionKinds {
             .collect();
         for d in p {
             let db = xywh(d);
-            let (mut same, mut other) = (0f64, 0f64);
+            let (mut same, mut other, mut other_class) = (0f64, 0f64, 0usize);
             for (c, gb) in &gt_boxes {
                 let iou = crate::base::detection::box_iou(&db, gb);
                 if *c == d.class {
                     same = same.max(iou);
-                } else {
-                    other = other.max(iou);
+                } else if iou > other {
+                    other = iou;
+                    other_class = *c;
                 }
             }
             if same >= 0.5 {
                 kinds.right += 1;
             } else if other >= 0.5 {
                 kinds.wrong_class += 1;
+                *pairs.entry((other_class, d.class)).or_default() += 1;
             } else if same.max(other) >= MISLOCALISED_IOU {
                 kinds.mislocalised += 1;
             } else {
@@ -636,6 +681,16 @@ fn detection_kinds(preds: &[Vec<Instance>], val: &[SegVal]) -> DetectionKinds {
             }
         }
     }
+    kinds.confusions = pairs
+        .into_iter()
+        .map(|((truth, detected), count)| Confusion {
+            truth,
+            detected,
+            count,
+        })
+        .collect();
+    // Most frequent first; ties in class order (the sort is stable).
+    kinds.confusions.sort_by_key(|c| std::cmp::Reverse(c.count));
     kinds
 }
 
@@ -788,9 +843,12 @@ impl SegTrainer {
                 self.stream = Some(Stream::start(g, pos, workers));
             }
             let st = self.stream.as_mut().expect("started");
-            for _ in 0..ns {
-                samples.push(st.take()?);
-            }
+            super::ops::timed("stream", || -> Result<()> {
+                for _ in 0..ns {
+                    samples.push(st.take()?);
+                }
+                Ok(())
+            })?;
         }
         for _ in ns..b {
             samples.push(self.pool[rng.random_range(0..self.pool.len())].clone());
@@ -802,7 +860,7 @@ impl SegTrainer {
         let c = self.meta.config.net.in_channels();
         let x = Tensor::from_vec(x, (b, c, h, w), &Device::Cpu)?;
         let targets: Vec<Vec<SegTarget>> = samples.into_iter().map(|s| s.targets).collect();
-        let lt = losses(&self.net, &x, &targets, &mut rng)?;
+        let lt = super::ops::timed("forward", || losses(&self.net, &x, &targets, &mut rng))?;
         let tc = &self.meta.config.train;
         let span = if self.meta.total_steps > 0 {
             self.meta.total_steps
@@ -823,7 +881,7 @@ impl SegTrainer {
         if !v.total.is_finite() {
             bail!("segmentation training diverged at step {t}");
         }
-        let g = total.backward()?;
+        let g = super::ops::timed("backward", || total.backward())?;
         self.adam.step(&g)?;
         self.meta.step += 1;
         Ok(v)
@@ -1048,7 +1106,12 @@ mod tests {
                 right: 2,
                 wrong_class: 1,
                 mislocalised: 1,
-                background: 1
+                background: 1,
+                confusions: vec![Confusion {
+                    truth: 1,
+                    detected: 0,
+                    count: 1
+                }],
             }
         );
         assert_eq!(m.instances_visible, 3);

@@ -256,6 +256,8 @@ pub struct SegGeneratorSpec<'a> {
     pub seed: u64,
     /// Render depth too (the network's two depth planes follow the RGB in each input).
     pub depth: bool,
+    /// With `depth`: add the relief plane (`[net] depth_relief`).
+    pub depth_relief: bool,
 }
 
 /// The segmentation stream's generator.
@@ -272,6 +274,7 @@ pub struct SegGenerator {
     backgrounds: Backgrounds,
     pub seed: u64,
     depth: bool,
+    depth_relief: bool,
 }
 
 /// An object drawn in an image.
@@ -349,6 +352,7 @@ impl SegGenerator {
             backgrounds: spec.backgrounds,
             seed: spec.seed,
             depth: spec.depth,
+            depth_relief: spec.depth_relief,
         })
     }
 
@@ -557,7 +561,9 @@ impl SegGenerator {
             if rng.random::<f64>() < cfg.rgb_dropout {
                 input.fill(0.0);
             }
-            input.extend(crate::nets::segnet::depth_planes(&depth, w, h, w, h).ok()?);
+            input.extend(
+                crate::nets::segnet::depth_input(&depth, w, h, w, h, self.depth_relief).ok()?,
+            );
             Some(depth)
         } else {
             None
