@@ -138,7 +138,7 @@ impl SegNetConfig {
         (self.input_width / STRIDE, self.input_height / STRIDE)
     }
 
-    /// Input channels: RGB, and with `depth` the two depth planes.
+    /// Input channels: RGB, and with `depth` the two depth planes (three with `depth_relief`).
     pub fn in_channels(&self) -> usize {
         if self.depth {
             3 + DEPTH_PLANES + self.depth_relief as usize
@@ -472,19 +472,18 @@ pub fn depth_input(
 pub fn relief_plane(planes: &[f32], w: usize, h: usize) -> Vec<f32> {
     let plane = w * h;
     let (d, valid) = (&planes[..plane], &planes[plane..2 * plane]);
-    // Integral images of the valid depths and of their count.
-    let (iw, ih) = (w + 1, h + 1);
-    let mut sum = vec![0f64; iw * ih];
-    let mut cnt = vec![0u32; iw * ih];
+    // Integral image of (sum of the valid depths, their count).
+    let iw = w + 1;
+    let mut integral = vec![[0f64; 2]; iw * (h + 1)];
     for y in 0..h {
-        let (mut rs, mut rc) = (0f64, 0u32);
+        let mut row = [0f64; 2];
         for x in 0..w {
             if valid[y * w + x] > 0.0 {
-                rs += d[y * w + x] as f64;
-                rc += 1;
+                row[0] += d[y * w + x] as f64;
+                row[1] += 1.0;
             }
-            sum[(y + 1) * iw + x + 1] = sum[y * iw + x + 1] + rs;
-            cnt[(y + 1) * iw + x + 1] = cnt[y * iw + x + 1] + rc;
+            let above = integral[y * iw + x + 1];
+            integral[(y + 1) * iw + x + 1] = [above[0] + row[0], above[1] + row[1]];
         }
     }
     let scale = DEPTH_UNIT_MM / RELIEF_UNIT_MM;
@@ -503,11 +502,10 @@ pub fn relief_plane(planes: &[f32], w: usize, h: usize) -> Vec<f32> {
                 x.saturating_sub(RELIEF_RADIUS),
                 (x + RELIEF_RADIUS + 1).min(w),
             );
-            let box_of = |a: &dyn Fn(usize) -> f64| {
-                a(y1 * iw + x1) - a(y0 * iw + x1) - a(y1 * iw + x0) + a(y0 * iw + x0)
-            };
-            let s = box_of(&|k| sum[k]);
-            let n = box_of(&|k| cnt[k] as f64);
+            let [s, n] = [0, 1].map(|k| {
+                integral[y1 * iw + x1][k] - integral[y0 * iw + x1][k] - integral[y1 * iw + x0][k]
+                    + integral[y0 * iw + x0][k]
+            });
             // n ≥ 1: the pixel itself is valid.
             let mean = s / n;
             out[i] = (((mean - d[i] as f64) as f32) * scale).clamp(-RELIEF_CLAMP, RELIEF_CLAMP);

@@ -254,7 +254,7 @@ pub struct SegGeneratorSpec<'a> {
     pub distractors: Vec<ObjectModel>,
     pub backgrounds: Backgrounds,
     pub seed: u64,
-    /// Render depth too (the network's two depth planes follow the RGB in each input).
+    /// Render depth too (the network's depth planes follow the RGB in each input).
     pub depth: bool,
     /// With `depth`: add the relief plane (`[net] depth_relief`).
     pub depth_relief: bool,
