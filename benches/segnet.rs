@@ -16,9 +16,10 @@ use rand::{Rng, SeedableRng};
 
 fn main() {
     ipose::util::tune_allocator();
-    for roi_classifier in [false, true] {
+    for (roi_classifier, mask_fine) in [(false, false), (true, false), (false, true)] {
         network(&SegNetConfig {
             roi_classifier,
+            mask_fine,
             ..Default::default()
         });
     }
@@ -27,10 +28,10 @@ fn main() {
 
 /// Training and inference speed of one network layout.
 fn network(cfg: &SegNetConfig) {
-    let variant = if cfg.roi_classifier {
-        "with RoI classifier"
-    } else {
-        "heatmap classes"
+    let variant = match (cfg.roi_classifier, cfg.mask_fine) {
+        (true, _) => "with RoI classifier",
+        (false, true) => "heatmap classes, stride-4 mask features",
+        (false, false) => "heatmap classes",
     };
     let classes = 8;
     let vm = init_varmap(cfg, classes, 0).unwrap();
@@ -127,7 +128,7 @@ fn stream(cfg: &SegNetConfig) {
         backgrounds: bg,
         seed: 0,
         depth: false,
-        depth_relief: false,
+        reliefs: Vec::new(),
     })
     .unwrap();
     let mut i = 0;

@@ -25,6 +25,18 @@ fn shipped_configs_equal_the_defaults() {
     same_as_default::<ipose::commands::ablate::AblateConfig>("ablate.toml");
 }
 
+/// The recipe of the README's 30-minute RGB-D stage-1 figures parses and is what it says.
+#[test]
+fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/recipes/segnet_rgbd_30min.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let cfg: ipose::nets::train_seg::SegConfig =
+        toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert!(cfg.net.depth && cfg.net.depth_relief && cfg.net.mask_fine);
+    assert!(cfg.net.validate().is_ok());
+    assert_eq!(cfg.net.in_channels(), 6);
+}
+
 /// A value that would panic or silently produce garbage is an error naming the key.
 #[test]
 fn zero_and_reversed_config_values_are_errors_naming_the_key() {

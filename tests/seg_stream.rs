@@ -8,6 +8,7 @@
 use ipose::base::camera::Intrinsics;
 use ipose::data::builtin::builtin_models;
 use ipose::data::synth::Backgrounds;
+use ipose::nets::segnet::SegNetConfig;
 use ipose::nets::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
 use ipose::render::{RenderItem, RenderOptions, Renderer};
 
@@ -30,8 +31,12 @@ fn generator_with(workers_seed: u64, depth: bool) -> SegGenerator {
         backgrounds: bg,
         seed: workers_seed,
         depth,
-        // As `[net] depth_relief` is by default.
-        depth_relief: depth,
+        // As `[net]` is by default.
+        reliefs: SegNetConfig {
+            depth,
+            ..Default::default()
+        }
+        .reliefs(),
     })
     .unwrap()
 }
@@ -129,7 +134,7 @@ fn stream_masks_and_boxes_are_what_is_drawn() {
 
 #[test]
 fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
-    use ipose::nets::segnet::{depth_input, DEPTH_PLANES};
+    use ipose::nets::segnet::{depth_input, DEPTH_PLANES, RELIEF};
     let g = generator_with(7, true);
     let rgb_only = generator(7);
     let models = ipose::data::lmo::models().unwrap();
@@ -150,7 +155,7 @@ fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
         }
         assert_eq!(
             x.sample.input[3 * w * h..],
-            depth_input(d, w, h, w, h, true).unwrap()[..]
+            depth_input(d, w, h, w, h, &[RELIEF]).unwrap()[..]
         );
         // With a floor or a wall beyond the scene nearly every pixel has a depth (but the
         // sensor's dropouts); without, what lies beyond the table has none.

@@ -167,7 +167,7 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         backgrounds: Backgrounds::load(None).unwrap(),
         seed: 5,
         depth: false,
-        depth_relief: false,
+        reliefs: Vec::new(),
     })
     .unwrap();
     let test = BopDataset::open(&root, "test").unwrap();
@@ -290,12 +290,8 @@ fn stream_trainer_with(
     models: &[ipose::base::object::ObjectModel],
     net: SegNetConfig,
 ) -> SegTrainer {
-    let (width, height, depth, depth_relief) = (
-        net.input_width,
-        net.input_height,
-        net.depth,
-        net.depth_relief,
-    );
+    let (width, height, depth, reliefs) =
+        (net.input_width, net.input_height, net.depth, net.reliefs());
     let cfg = SegConfig {
         net,
         train: SegTrainConfig {
@@ -320,7 +316,7 @@ fn stream_trainer_with(
         backgrounds: Backgrounds::load(None).unwrap(),
         seed: 11,
         depth,
-        depth_relief,
+        reliefs,
     })
     .unwrap();
     SegTrainer::new(
@@ -384,7 +380,9 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
 
 #[test]
 fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
-    use ipose::nets::segnet::{depth_input, depth_planes, RELIEF_CLAMP, RELIEF_UNIT_MM};
+    use ipose::nets::segnet::{
+        depth_input, depth_planes, RELIEF, RELIEF_CLAMP, RELIEF_UNIT_MM, RELIEF_WIDE,
+    };
     // A table 1000 mm away with a 3×3 bump 50 mm nearer at (9..12, 9..12), one missing pixel.
     let (w, h) = (20, 20);
     let mut d = vec![1000f32; w * h];
@@ -394,7 +392,7 @@ fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
         }
     }
     d[0] = 0.0;
-    let x = depth_input(&d, w, h, w, h, true).unwrap();
+    let x = depth_input(&d, w, h, w, h, &[RELIEF]).unwrap();
     assert_eq!(x.len(), 3 * w * h);
     let planes = depth_planes(&d, w, h, w, h).unwrap();
     assert_eq!(
@@ -402,7 +400,7 @@ fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
         &planes[..],
         "the two depth planes come first"
     );
-    assert_eq!(depth_input(&d, w, h, w, h, false).unwrap(), planes);
+    assert_eq!(depth_input(&d, w, h, w, h, &[]).unwrap(), planes);
     let r = &x[2 * w * h..];
     // At the bump's centre the 9×9 neighbourhood holds 9 bump pixels and 72 table pixels.
     let mean = (9.0 * 950.0 + 72.0 * 1000.0) / 81.0;
@@ -420,6 +418,21 @@ fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
     assert_eq!(r[3 * w + 17], 0.0);
     assert_eq!(r[0], 0.0);
     assert_eq!(r[1], 0.0, "a missing neighbour is left out of the mean");
+    // The object-scale relief follows, from the same two planes: at the bump's centre its
+    // 25×25 window is clipped to 20×20 (rows and columns 0..20), 399 valid pixels.
+    let both = depth_input(&d, w, h, w, h, &[RELIEF, RELIEF_WIDE]).unwrap();
+    assert_eq!(&both[..3 * w * h], &x[..]);
+    let wide = &both[3 * w * h..];
+    let mean = (9.0 * 950.0 + 390.0 * 1000.0) / 399.0;
+    let want = (mean - 950.0) / RELIEF_WIDE.unit_mm;
+    assert!(
+        (wide[10 * w + 10] - want).abs() < 1e-4,
+        "{} vs {want}",
+        wide[10 * w + 10]
+    );
+    // It sees the bump from pixels the 9×9 window does not reach.
+    assert!(wide[3 * w + 17] < 0.0);
+    assert_eq!(wide[0], 0.0);
 }
 
 #[test]
@@ -563,6 +576,71 @@ fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Steps of the fine-mask test's run.
+const FINE_STEPS: usize = 150;
+
+#[test]
+fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloads() {
+    use ipose::nets::segnet::{DEPTH_PLANES, RELIEF, RELIEF_WIDE};
+    let models = builtin_models();
+    let dir = std::env::temp_dir().join(format!("ipose-seg-fine-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let net = SegNetConfig {
+        input_width: 64,
+        input_height: 48,
+        channels: vec![8, 16, 16, 32],
+        depth: true,
+        depth_relief_wide: true,
+        mask_fine: true,
+        ..Default::default()
+    };
+    assert_eq!(net.reliefs(), vec![RELIEF, RELIEF_WIDE]);
+    assert_eq!(net.in_channels(), 3 + DEPTH_PLANES + 2);
+    let mut tr = stream_trainer_with(&models, net.clone());
+    tr.meta.total_steps = FINE_STEPS as u64;
+    // The mask head takes the fused stride-8 features and the stride-4 ones.
+    let mask1 = tr.varmap.data().lock().unwrap()["mask1.weight"]
+        .as_tensor()
+        .dims()
+        .to_vec();
+    assert_eq!(mask1, vec![16, 16 + 16, 3, 3]);
+    let masks: Vec<f64> = (0..FINE_STEPS).map(|_| tr.step().unwrap().mask).collect();
+    assert!(masks.iter().all(|l| l.is_finite()), "{masks:?}");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (mean(&masks[..10]), mean(&masks[FINE_STEPS - 10..]));
+    assert!(last < 0.8 * first, "mask loss {first:.3} → {last:.3}");
+    // The sidecar keeps both keys: a predictor rebuilds the same network and detects the same.
+    tr.save(&dir).unwrap();
+    let mut p = ipose::nets::train_seg::SegPredictor::load(&dir).unwrap();
+    assert_eq!(p.meta.config.net, net);
+    let (w, h) = (160usize, 120usize);
+    let img = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+        image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 128])
+    });
+    let depth: Vec<f32> = (0..w * h)
+        .map(|i| {
+            if (60..100).contains(&(i % w)) && (40..80).contains(&(i / w)) {
+                820.0
+            } else {
+                900.0
+            }
+        })
+        .collect();
+    tr.meta.config.train.score_threshold = 0.0;
+    p.meta.config.train.score_threshold = 0.0;
+    let (a, b) = (
+        tr.predict(&img, Some(&depth)).unwrap(),
+        p.predict(&img, Some(&depth)).unwrap(),
+    );
+    assert!(!a.is_empty());
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!((x.class, x.bbox, x.score), (y.class, y.bbox, y.score));
+        assert!(x.mask == y.mask);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Share of the instance boxes of `n` stream images from a seed domain training never drew
 /// whose most likely object class by the RoI classifier is their own.
 fn roi_class_accuracy(tr: &SegTrainer, models: &[ipose::base::object::ObjectModel], n: u64) -> f64 {
@@ -577,7 +655,7 @@ fn roi_class_accuracy(tr: &SegTrainer, models: &[ipose::base::object::ObjectMode
         backgrounds: Backgrounds::load(None).unwrap(),
         seed: 1234,
         depth: false,
-        depth_relief: false,
+        reliefs: Vec::new(),
     })
     .unwrap();
     let (w, h) = (cfg.net.input_width, cfg.net.input_height);
@@ -692,7 +770,7 @@ const CLS_STEPS: u64 = 300;
 const CLS_MIN_ACCURACY: f64 = 0.35;
 
 #[test]
-fn a_checkpoint_config_without_the_roi_classifier_or_relief_keys_has_neither() {
+fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
     // Sidecars written before the classifier existed lack the key: their networks have none.
     let cfg: SegNetConfig = serde_json::from_str(r#"{"input_width": 256}"#).unwrap();
     assert!(!cfg.roi_classifier);
@@ -711,9 +789,21 @@ fn a_checkpoint_config_without_the_roi_classifier_or_relief_keys_has_neither() {
         serde_json::from_str(&sidecar(r#"{"depth": true}"#)).unwrap();
     assert!(!old.config.net.depth_relief);
     assert_eq!(old.config.net.in_channels(), 5);
+    assert!(!old.config.net.depth_relief_wide);
+    // Nor the stride-4 mask features: its mask head takes the fused features alone.
+    assert!(!old.config.net.mask_fine);
+    assert_eq!(old.config.net.mask_fine_channels(), 0);
+    let fine: ipose::nets::train_seg::SegCheckpointMeta =
+        serde_json::from_str(&sidecar(r#"{"depth": true, "mask_fine": true}"#)).unwrap();
+    assert_eq!(fine.config.net.mask_fine_channels(), 32);
     let new: ipose::nets::train_seg::SegCheckpointMeta =
         serde_json::from_str(&sidecar(r#"{"depth": true, "depth_relief": true}"#)).unwrap();
     assert_eq!(new.config.net.in_channels(), 6);
+    let wide: ipose::nets::train_seg::SegCheckpointMeta = serde_json::from_str(&sidecar(
+        r#"{"depth": true, "depth_relief": true, "depth_relief_wide": true}"#,
+    ))
+    .unwrap();
+    assert_eq!(wide.config.net.in_channels(), 7);
     // Without depth the key changes nothing.
     let rgb = SegNetConfig {
         depth: false,

@@ -168,7 +168,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             backgrounds: crate::data::synth::Backgrounds::load(args.backgrounds.as_deref())?,
             seed: args.seed,
             depth: cfg.net.depth,
-            depth_relief: cfg.net.depth_relief,
+            reliefs: cfg.net.reliefs(),
         })?;
         tr = tr.with_stream(gen);
     }

@@ -18,6 +18,8 @@ use super::roi::{nms, roi_align_batch, RoiBox};
 
 /// Output stride of the backbone.
 pub const STRIDE: usize = 8;
+/// Stride of the backbone features a `mask_fine` mask head adds.
+pub const FINE_STRIDE: usize = 4;
 /// Largest input side a config may ask for.
 pub const MAX_INPUT_SIDE: usize = 4096;
 /// Largest layer width a config may ask for.
@@ -54,6 +56,18 @@ pub struct SegNetConfig {
     /// default; a checkpoint of an earlier ipose, whose sidecar lacks the key, has none (see
     /// `train_seg::SegCheckpointMeta`).
     pub depth_relief: bool,
+    /// With `depth` (ignored without): one more plane, the relief at an object's scale
+    /// ([`RELIEF_WIDE`]: against the 25×25 neighbourhood, in 50 mm units), which says which
+    /// surfaces stand in front of their surroundings as a whole (an object on its table)
+    /// where the 9×9 relief shows their own shape. Off by default.
+    pub depth_relief_wide: bool,
+    /// The mask head also sees the stride-4 backbone features (`channels[1]` wide, RoIAligned
+    /// beside the fused stride-8 ones), so that the outline of a small object is drawn from
+    /// twice as many feature cells. Off by default: it lifts mask mAP and recall of the
+    /// 30-minute RGB-D recipe out of domain (`configs/recipes/segnet_rgbd_30min.toml`), but
+    /// the 900-step RGB network of `ipose demo` ended lower with it (README). A sidecar that
+    /// lacks the key has none (see `train_seg::SegCheckpointMeta`).
+    pub mask_fine: bool,
     /// A second-stage RoI classifier (the box head of Faster/Mask R-CNN): RoIAlign on the
     /// fused features → two 3×3 convolutions (the first of stride 2) → a fully connected layer
     /// → the object classes plus background. At inference it re-labels and re-scores each
@@ -78,6 +92,8 @@ impl Default for SegNetConfig {
             mask_size: 28,
             depth: false,
             depth_relief: true,
+            depth_relief_wide: false,
+            mask_fine: false,
             roi_classifier: false,
             roi_classifier_hidden: 256,
         }
@@ -138,18 +154,43 @@ impl SegNetConfig {
         (self.input_width / STRIDE, self.input_height / STRIDE)
     }
 
-    /// Input channels: RGB, and with `depth` the two depth planes (three with `depth_relief`).
+    /// Input channels: RGB, and with `depth` the two depth planes and one per relief plane
+    /// ([`Self::reliefs`]).
     pub fn in_channels(&self) -> usize {
         if self.depth {
-            3 + DEPTH_PLANES + self.depth_relief as usize
+            3 + DEPTH_PLANES + self.reliefs().len()
         } else {
             3
         }
     }
 
+    /// The relief planes of the depth input (`depth_relief`, `depth_relief_wide`), in
+    /// channel order; none without `depth`.
+    pub fn reliefs(&self) -> Vec<Relief> {
+        if !self.depth {
+            return Vec::new();
+        }
+        [
+            (self.depth_relief, RELIEF),
+            (self.depth_relief_wide, RELIEF_WIDE),
+        ]
+        .into_iter()
+        .filter_map(|(on, r)| on.then_some(r))
+        .collect()
+    }
+
     /// Width of the fused stride-8 features (heads and mask head).
     pub fn feat_channels(&self) -> usize {
         self.channels[2]
+    }
+
+    /// Channels the mask head takes from the stride-4 features (`mask_fine`), 0 without.
+    pub fn mask_fine_channels(&self) -> usize {
+        if self.mask_fine {
+            self.channels[1]
+        } else {
+            0
+        }
     }
 
     /// Side of the RoI classifier's feature grid (RoIAlign output after its stride-2
@@ -179,7 +220,7 @@ impl SegNetConfig {
         conv("heat", classes, f, 1);
         conv("size", 2, f, 1);
         conv("offset", 2, f, 1);
-        conv("mask1", f, f, 3);
+        conv("mask1", f, f + self.mask_fine_channels(), 3);
         conv("mask1b", f, f, 3);
         // Transposed convolutions: weights [in, out, k, k].
         v.push(("up4.weight".into(), vec![c[3], f, 2, 2], c[3] * 4));
@@ -281,6 +322,9 @@ pub struct SegOutputs {
     pub size: Tensor,
     /// `[N, 2, Hf, Wf]` sub-cell centre offset
     pub offset: Tensor,
+    /// `[N, C2, 2·Hf, 2·Wf]`: the stride-4 backbone features, for the mask head of a
+    /// network with `mask_fine`.
+    pub fine: Option<Tensor>,
 }
 
 impl SegNet {
@@ -359,6 +403,7 @@ impl SegNet {
         let h = self.conv(x, "enc1", 2, true)?;
         let h = self.stage(&h, 2)?;
         let c3 = self.stage(&h, 3)?;
+        let fine = self.cfg.mask_fine.then_some(h);
         let c4 = self.stage(&c3, 4)?;
         // Two scales: the stride-16 features brought back to stride 8 and added.
         let ly = &self.l["up4"];
@@ -370,18 +415,32 @@ impl SegNet {
             size: self.conv(&hd, "size", 1, false)?,
             offset: self.conv(&hd, "offset", 1, false)?,
             features: f,
+            fine,
         })
     }
 
-    /// Mask logits `[R, classes, M, M]` for boxes (feature coordinates) on image `n`'s features.
-    pub fn masks(&self, features: &Tensor, n: usize, boxes: &[RoiBox]) -> Result<Tensor> {
+    /// Mask logits `[R, classes, M, M]` for boxes (feature coordinates) on image `n`.
+    pub fn masks(&self, out: &SegOutputs, n: usize, boxes: &[RoiBox]) -> Result<Tensor> {
         let rois: Vec<(usize, RoiBox)> = boxes.iter().map(|b| (n, *b)).collect();
-        self.masks_of(features, &rois)
+        self.masks_of(out, &rois)
     }
 
-    /// Mask logits `[R, classes, M, M]` for `(image, box)` RoIs of a batch.
-    pub fn masks_of(&self, features: &Tensor, rois: &[(usize, RoiBox)]) -> Result<Tensor> {
-        let r = roi_align_batch(features, rois, self.cfg.roi_size)?;
+    /// Mask logits `[R, classes, M, M]` for `(image, box)` RoIs (feature coordinates) of a
+    /// batch.
+    pub fn masks_of(&self, out: &SegOutputs, rois: &[(usize, RoiBox)]) -> Result<Tensor> {
+        let mut r = roi_align_batch(&out.features, rois, self.cfg.roi_size)?;
+        if self.cfg.mask_fine {
+            let Some(fine) = &out.fine else {
+                candle_core::bail!("mask_fine: the dense outputs lack the stride-4 features");
+            };
+            // Feature cells → stride-4 cells (the same convention: a cell's value at its
+            // top-left corner's coordinate).
+            let k = (STRIDE / FINE_STRIDE) as f32;
+            let fr: Vec<(usize, RoiBox)> =
+                rois.iter().map(|&(i, b)| (i, b.map(|v| v * k))).collect();
+            let rf = roi_align_batch(fine, &fr, self.cfg.roi_size)?;
+            r = Tensor::cat(&[&r, &rf], 1)?;
+        }
         let m = self.conv(&r, "mask1", 1, true)?;
         let m = self.conv(&m, "mask1b", 1, true)?;
         let ly = &self.l["mask2"];
@@ -446,30 +505,52 @@ pub const RELIEF_CLAMP: f32 = 3.0;
 /// Half the side of the relief plane's neighbourhood (network pixels): 9×9.
 pub const RELIEF_RADIUS: usize = 4;
 
-/// The depth input of a network: [`depth_planes`], then with `relief` (`[net] depth_relief`)
-/// the [`relief_plane`] of them.
+/// A relief plane's neighbourhood and unit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Relief {
+    /// Half the side of the neighbourhood (network pixels).
+    pub radius: usize,
+    /// Depth difference (mm) that reads 1.
+    pub unit_mm: f32,
+}
+
+/// The relief of an object's own shape (`[net] depth_relief`): 9×9, 25 mm.
+pub const RELIEF: Relief = Relief {
+    radius: RELIEF_RADIUS,
+    unit_mm: RELIEF_UNIT_MM,
+};
+
+/// The relief at an object's scale (`[net] depth_relief_wide`): 25×25 network pixels (an
+/// object of LM-O at 0.8 m spans about 30 at 256×192), 50 mm.
+pub const RELIEF_WIDE: Relief = Relief {
+    radius: 12,
+    unit_mm: 50.0,
+};
+
+/// The depth input of a network: [`depth_planes`], then the [`relief_plane`] of them at each
+/// of `reliefs` ([`SegNetConfig::reliefs`]).
 pub fn depth_input(
     depth: &[f32],
     dw: usize,
     dh: usize,
     w: usize,
     h: usize,
-    relief: bool,
+    reliefs: &[Relief],
 ) -> std::result::Result<Vec<f32>, DepthInputError> {
     let mut planes = depth_planes(depth, dw, dh, w, h)?;
-    if relief {
-        let r = relief_plane(&planes, w, h);
-        planes.extend(r);
+    for &r in reliefs {
+        let p = relief_plane(&planes[..DEPTH_PLANES * w * h], w, h, r);
+        planes.extend(p);
     }
     Ok(planes)
 }
 
 /// Local relief of the depth planes `planes` (`[DEPTH_PLANES, h, w]` as [`depth_planes`]
 /// makes them): at each valid pixel, the mean depth of the valid pixels of its
-/// `(2·RELIEF_RADIUS + 1)²` neighbourhood minus its own depth (positive where the surface is
-/// nearer than its surroundings), in units of [`RELIEF_UNIT_MM`], clamped to ±[`RELIEF_CLAMP`];
+/// `(2·r.radius + 1)²` neighbourhood minus its own depth (positive where the surface is
+/// nearer than its surroundings), in units of `r.unit_mm`, clamped to ±[`RELIEF_CLAMP`];
 /// 0 where the depth is missing.
-pub fn relief_plane(planes: &[f32], w: usize, h: usize) -> Vec<f32> {
+pub fn relief_plane(planes: &[f32], w: usize, h: usize, r: Relief) -> Vec<f32> {
     let plane = w * h;
     let (d, valid) = (&planes[..plane], &planes[plane..2 * plane]);
     // Integral image of (sum of the valid depths, their count).
@@ -486,22 +567,16 @@ pub fn relief_plane(planes: &[f32], w: usize, h: usize) -> Vec<f32> {
             integral[(y + 1) * iw + x + 1] = [above[0] + row[0], above[1] + row[1]];
         }
     }
-    let scale = DEPTH_UNIT_MM / RELIEF_UNIT_MM;
+    let (radius, scale) = (r.radius, DEPTH_UNIT_MM / r.unit_mm);
     let mut out = vec![0f32; plane];
     for y in 0..h {
-        let (y0, y1) = (
-            y.saturating_sub(RELIEF_RADIUS),
-            (y + RELIEF_RADIUS + 1).min(h),
-        );
+        let (y0, y1) = (y.saturating_sub(radius), (y + radius + 1).min(h));
         for x in 0..w {
             let i = y * w + x;
             if valid[i] <= 0.0 {
                 continue;
             }
-            let (x0, x1) = (
-                x.saturating_sub(RELIEF_RADIUS),
-                (x + RELIEF_RADIUS + 1).min(w),
-            );
+            let (x0, x1) = (x.saturating_sub(radius), (x + radius + 1).min(w));
             let [s, n] = [0, 1].map(|k| {
                 integral[y1 * iw + x1][k] - integral[y0 * iw + x1][k] - integral[y1 * iw + x0][k]
                     + integral[y0 * iw + x0][k]
@@ -812,9 +887,7 @@ pub fn losses(
         Tensor::zeros((), DType::F32, dev)?
     } else {
         let r = rois.len();
-        let logits = net
-            .masks_of(&out.features, &rois)?
-            .reshape((r * c, ms * ms))?;
+        let logits = net.masks_of(&out, &rois)?.reshape((r * c, ms * ms))?;
         let picked = logits.index_select(&Tensor::from_vec(sel, r, dev)?, 0)?;
         let tgt = Tensor::from_vec(mt, (r, ms * ms), dev)?;
         let bce = bce_with_logits(&picked, &tgt)?;
@@ -1038,7 +1111,7 @@ pub fn detect(
         }
     }
     let kb: Vec<RoiBox> = keep.iter().map(|&i| boxes[i]).collect();
-    let logits = net.masks(&out.features, n, &kb)?;
+    let logits = net.masks(out, n, &kb)?;
     let ms = net.cfg.mask_size;
     let probs = candle_nn::ops::sigmoid(&logits)?
         .flatten_all()?

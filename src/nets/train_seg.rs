@@ -258,7 +258,7 @@ pub fn net_input(
             ih as usize,
             w,
             h,
-            net.depth_relief,
+            &net.reliefs(),
         )?);
     }
     Ok(x)
@@ -392,8 +392,9 @@ pub fn prepare(
 pub struct SegCheckpointMeta {
     pub obj_ids: Vec<u32>,
     pub names: Vec<String>,
-    /// The run's config. A sidecar written before `[net] depth_relief` existed lacks the key:
-    /// its network has no relief plane, although the key is on by default for new configs.
+    /// The run's config. A sidecar written before `[net] depth_relief` (or `mask_fine`)
+    /// existed lacks the key: its network has no relief plane (no stride-4 mask features),
+    /// whatever the default for new configs.
     #[serde(deserialize_with = "sidecar_config")]
     pub config: SegConfig,
     pub step: u64,
@@ -409,7 +410,8 @@ pub struct SegCheckpointMeta {
     pub total_steps: u64,
 }
 
-/// Reads a sidecar's config, where a missing `net.depth_relief` means off (see
+/// Reads a sidecar's config, where a missing `net.depth_relief` (`depth_relief_wide`,
+/// `mask_fine`) means off (see
 /// [`SegCheckpointMeta::config`]).
 fn sidecar_config<'de, D: serde::Deserializer<'de>>(
     d: D,
@@ -422,8 +424,9 @@ fn sidecar_config<'de, D: serde::Deserializer<'de>>(
         .entry("net")
         .or_insert_with(|| serde_json::Value::Object(Default::default()));
     if let Some(net) = net.as_object_mut() {
-        net.entry("depth_relief")
-            .or_insert(serde_json::Value::Bool(false));
+        for key in ["depth_relief", "depth_relief_wide", "mask_fine"] {
+            net.entry(key).or_insert(serde_json::Value::Bool(false));
+        }
     }
     serde_json::from_value(v).map_err(serde::de::Error::custom)
 }

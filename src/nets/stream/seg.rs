@@ -256,8 +256,8 @@ pub struct SegGeneratorSpec<'a> {
     pub seed: u64,
     /// Render depth too (the network's depth planes follow the RGB in each input).
     pub depth: bool,
-    /// With `depth`: add the relief plane (`[net] depth_relief`).
-    pub depth_relief: bool,
+    /// With `depth`: the relief planes to add ([`crate::nets::segnet::SegNetConfig::reliefs`]).
+    pub reliefs: Vec<crate::nets::segnet::Relief>,
 }
 
 /// The segmentation stream's generator.
@@ -274,7 +274,7 @@ pub struct SegGenerator {
     backgrounds: Backgrounds,
     pub seed: u64,
     depth: bool,
-    depth_relief: bool,
+    reliefs: Vec<crate::nets::segnet::Relief>,
 }
 
 /// An object drawn in an image.
@@ -352,7 +352,7 @@ impl SegGenerator {
             backgrounds: spec.backgrounds,
             seed: spec.seed,
             depth: spec.depth,
-            depth_relief: spec.depth_relief,
+            reliefs: spec.reliefs,
         })
     }
 
@@ -561,9 +561,7 @@ impl SegGenerator {
             if rng.random::<f64>() < cfg.rgb_dropout {
                 input.fill(0.0);
             }
-            input.extend(
-                crate::nets::segnet::depth_input(&depth, w, h, w, h, self.depth_relief).ok()?,
-            );
+            input.extend(crate::nets::segnet::depth_input(&depth, w, h, w, h, &self.reliefs).ok()?);
             Some(depth)
         } else {
             None
