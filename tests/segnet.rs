@@ -331,6 +331,39 @@ fn stream_trainer_with(
     .with_stream(gen)
 }
 
+/// The 160×120 test image of the detection tests (a colour ramp).
+fn ramp_image() -> image::RgbImage {
+    image::RgbImage::from_fn(160, 120, |x, y| {
+        image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 128])
+    })
+}
+
+/// Depth (mm) of a `w × h` table 900 mm away with a 40×40 box standing 80 mm out of it.
+fn table_with_box(w: usize, h: usize) -> Vec<f32> {
+    (0..w * h)
+        .map(|i| {
+            if (60..100).contains(&(i % w)) && (40..80).contains(&(i / w)) {
+                820.0
+            } else {
+                900.0
+            }
+        })
+        .collect()
+}
+
+/// Two detection lists are the same, field for field and mask for mask, and not empty.
+fn assert_same_detections(
+    a: &[ipose::nets::segnet::Instance],
+    b: &[ipose::nets::segnet::Instance],
+) {
+    assert!(!a.is_empty());
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!((x.class, x.bbox, x.score), (y.class, y.bbox, y.score));
+        assert!(x.mask == y.mask);
+    }
+}
+
 #[test]
 fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
     let models = builtin_models();
@@ -358,23 +391,15 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
         );
     }
     // A predictor loaded from the checkpoint detects exactly what the trainer does.
-    let img = image::RgbImage::from_fn(160, 120, |x, y| {
-        image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 128])
-    });
+    let img = ramp_image();
     let mut p = ipose::nets::train_seg::SegPredictor::load(&straight).unwrap();
     // Every peak counts, so that the barely trained net detects something.
     a.meta.config.train.score_threshold = 0.0;
     p.meta.config.train.score_threshold = 0.0;
-    let (da, dp) = (
-        a.predict(&img, None).unwrap(),
-        p.predict(&img, None).unwrap(),
+    assert_same_detections(
+        &a.predict(&img, None).unwrap(),
+        &p.predict(&img, None).unwrap(),
     );
-    assert!(!da.is_empty());
-    assert_eq!(da.len(), dp.len());
-    for (x, y) in da.iter().zip(&dp) {
-        assert_eq!((x.class, x.bbox, x.score), (y.class, y.bbox, y.score));
-        assert!(x.mask == y.mask);
-    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -494,10 +519,8 @@ fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
     let mut p = ipose::nets::train_seg::SegPredictor::load(&dir).unwrap();
     assert!(p.takes_depth());
     p.meta.config.train.score_threshold = 0.0;
-    let (w, h) = (160usize, 120usize);
-    let img = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
-        image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 128])
-    });
+    let img = ramp_image();
+    let (w, h) = (img.width() as usize, img.height() as usize);
     let err = p.predict(&img, None).unwrap_err().to_string();
     assert!(err.contains("takes depth"), "{err}");
     let err = format!(
@@ -509,15 +532,7 @@ fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
     assert!(err.contains("needs"), "{err}");
     // A table 900 mm away with a box standing out of it: detections, and they depend on
     // the depth (the same image with a flat depth gives other scores).
-    let bump: Vec<f32> = (0..w * h)
-        .map(|i| {
-            if (60..100).contains(&(i % w)) && (40..80).contains(&(i / w)) {
-                820.0
-            } else {
-                900.0
-            }
-        })
-        .collect();
+    let bump = table_with_box(w, h);
     let with_bump = p.predict(&img, Some(&bump)).unwrap();
     let flat = p.predict(&img, Some(&vec![900.0; w * h])).unwrap();
     assert!(!with_bump.is_empty());
@@ -613,31 +628,15 @@ fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloa
     tr.save(&dir).unwrap();
     let mut p = ipose::nets::train_seg::SegPredictor::load(&dir).unwrap();
     assert_eq!(p.meta.config.net, net);
-    let (w, h) = (160usize, 120usize);
-    let img = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
-        image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 128])
-    });
-    let depth: Vec<f32> = (0..w * h)
-        .map(|i| {
-            if (60..100).contains(&(i % w)) && (40..80).contains(&(i / w)) {
-                820.0
-            } else {
-                900.0
-            }
-        })
-        .collect();
+    let img = ramp_image();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let depth = table_with_box(w, h);
     tr.meta.config.train.score_threshold = 0.0;
     p.meta.config.train.score_threshold = 0.0;
-    let (a, b) = (
-        tr.predict(&img, Some(&depth)).unwrap(),
-        p.predict(&img, Some(&depth)).unwrap(),
+    assert_same_detections(
+        &tr.predict(&img, Some(&depth)).unwrap(),
+        &p.predict(&img, Some(&depth)).unwrap(),
     );
-    assert!(!a.is_empty());
-    assert_eq!(a.len(), b.len());
-    for (x, y) in a.iter().zip(&b) {
-        assert_eq!((x.class, x.bbox, x.score), (y.class, y.bbox, y.score));
-        assert!(x.mask == y.mask);
-    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

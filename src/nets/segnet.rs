@@ -539,7 +539,8 @@ pub fn depth_input(
 ) -> std::result::Result<Vec<f32>, DepthInputError> {
     let mut planes = depth_planes(depth, dw, dh, w, h)?;
     for &r in reliefs {
-        let p = relief_plane(&planes[..DEPTH_PLANES * w * h], w, h, r);
+        // Each reads only the first two planes.
+        let p = relief_plane(&planes, w, h, r);
         planes.extend(p);
     }
     Ok(planes)
