@@ -9,7 +9,7 @@ use candle_core::{Device, Tensor};
 use common::{median, time_ms};
 use ipose::nets::adam::{Adam, AdamParams};
 use ipose::nets::segnet::{
-    build, detect, init_varmap, losses, DetectParams, SegNetConfig, SegTarget,
+    build, detect, detect_flipped, init_varmap, losses, DetectParams, SegNetConfig, SegTarget,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -107,6 +107,19 @@ fn network(cfg: &SegNetConfig) {
     });
     println!(
         "segnet ({variant}) inference at scale 1.5 ({w15}×{h15}; 10 detections, masks at 640×480): median {:.1} ms per image",
+        median(&t)
+    );
+    // The same with test-time flipping (`infer_flip`, the default): a second dense pass on
+    // the mirrored input and the mirrored mask head.
+    let t = time_ms(2, 20, || {
+        let out = net.dense(&x15).unwrap();
+        let m = net
+            .dense(&ipose::nets::segnet::mirror_w(&x15).unwrap())
+            .unwrap();
+        let _ = detect_flipped(&net, &out, Some(&m), 0, 640, 480, &bench_params).unwrap();
+    });
+    println!(
+        "segnet ({variant}) inference at scale 1.5 with test-time flipping: median {:.1} ms per image",
         median(&t)
     );
 }

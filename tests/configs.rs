@@ -27,7 +27,7 @@ fn shipped_configs_equal_the_defaults() {
 
 /// The recipe of the README's 30-minute RGB-D stage-1 figures parses and is what it says.
 #[test]
-fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks() {
+fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks_run_at_1_5() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/recipes/segnet_rgbd_30min.toml");
     let text = std::fs::read_to_string(&path).unwrap();
     let cfg: ipose::nets::train_seg::SegConfig =
@@ -35,6 +35,8 @@ fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks() {
     assert!(cfg.net.depth && cfg.net.depth_relief && cfg.net.mask_fine);
     assert!(cfg.net.validate().is_ok());
     assert_eq!(cfg.net.in_channels(), 6);
+    assert!(cfg.train.validate().is_ok());
+    assert_eq!(cfg.train.infer_scales, vec![1.5]);
 }
 
 /// A value that would panic or silently produce garbage is an error naming the key.

@@ -833,3 +833,143 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
         assert!(names.iter().any(|n| n == k), "{k} missing");
     }
 }
+
+/// `img` mirrored left-right.
+fn mirror_image(img: &image::RgbImage) -> image::RgbImage {
+    image::imageops::flip_horizontal(img)
+}
+
+/// Test-time flipping averages each view with the other mirrored back, so it is exactly
+/// mirror-equivariant: the flipped prediction on the mirror image is the mirror of the
+/// flipped prediction on the image (same classes and scores, boxes mirrored, masks
+/// mirrored). Without flipping the two differ, so the check can fail. Run at the network's
+/// input size, where the input resampling is the identity.
+#[test]
+fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
+    let models = builtin_models();
+    let net = SegNetConfig {
+        input_width: 64,
+        input_height: 48,
+        channels: vec![8, 16, 16, 32],
+        depth: true,
+        mask_fine: true,
+        ..Default::default()
+    };
+    let mut tr = stream_trainer_with(&models, net);
+    tr.meta.total_steps = 30;
+    for _ in 0..30 {
+        tr.step().unwrap();
+    }
+    let (w, h) = (64usize, 48usize);
+    let img = image::imageops::resize(&ramp_image(), w as u32, h as u32, image::imageops::Nearest);
+    let depth = table_with_box(w, h);
+    let depth_m: Vec<f32> = (0..w * h)
+        .map(|i| depth[i / w * w + (w - 1 - i % w)])
+        .collect();
+    let mirrored = mirror_image(&img);
+    let t = &mut tr.meta.config.train;
+    (t.score_threshold, t.infer_scales) = (0.0, vec![1.0]);
+    // Sorted by score, as detections come.
+    let run = |tr: &SegTrainer, flip: bool| {
+        let mut tr_flip = tr.meta.config.train.clone();
+        tr_flip.infer_flip = flip;
+        let cfg = SegConfig {
+            train: tr_flip,
+            ..tr.meta.config.clone()
+        };
+        let a = ipose::nets::train_seg::predict(&tr.net, &cfg, &img, Some(&depth)).unwrap();
+        let b = ipose::nets::train_seg::predict(&tr.net, &cfg, &mirrored, Some(&depth_m)).unwrap();
+        (a, b)
+    };
+    let (a, b) = run(&tr, true);
+    assert!(a.len() >= 3, "{} detections", a.len());
+    assert_eq!(a.len(), b.len());
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.class, y.class);
+        assert!(
+            (x.score - y.score).abs() < 1e-5,
+            "{} against {}",
+            x.score,
+            y.score
+        );
+        let mb = [
+            w as f32 - y.bbox[2],
+            y.bbox[1],
+            w as f32 - y.bbox[0],
+            y.bbox[3],
+        ];
+        for k in 0..4 {
+            assert!(
+                (x.bbox[k] - mb[k]).abs() < 1e-3,
+                "{:?} against {:?}",
+                x.bbox,
+                mb
+            );
+        }
+        // The mask mirrored back (pasting looks up pixel corners, not centres: a pixel's
+        // column may differ).
+        for i in 0..w * h {
+            let (p, q) = (x.mask[i], y.mask[i / w * w + (w - 1 - i % w)]);
+            inter += (p && q) as usize;
+            union += (p || q) as usize;
+        }
+    }
+    assert!(
+        union > 0 && inter as f64 >= 0.8 * union as f64,
+        "mask IoU {inter}/{union}"
+    );
+    // The mask logits themselves, for boxes anywhere: the mean of a box's logits in both
+    // views is the mirror of the mirrored box's mean on the mirror image.
+    let input = |im: &image::RgbImage, d: &[f32]| {
+        let v = ipose::nets::train_seg::net_input(&tr.meta.config.net, im, Some(d), w, h).unwrap();
+        let c = tr.meta.config.net.in_channels();
+        tr.net
+            .dense(&Tensor::from_vec(v, (1, c, h, w), &Device::Cpu).unwrap())
+            .unwrap()
+    };
+    let (o, om) = (input(&img, &depth), input(&mirrored, &depth_m));
+    let wf = (w / ipose::nets::segnet::STRIDE) as f32;
+    let boxes = [
+        [0.5f32, 0.5, 3.0, 4.0],
+        [2.25, 1.0, 7.5, 5.5],
+        [4.0, 0.0, 8.0, 6.0],
+    ];
+    let mboxes: Vec<[f32; 4]> = boxes
+        .iter()
+        .map(|b| [wf - b[2], b[1], wf - b[0], b[3]])
+        .collect();
+    let mean = |a: &Tensor, b: &Tensor| ((a + b).unwrap() * 0.5).unwrap();
+    let l = mean(
+        &tr.net.masks(&o, 0, &boxes).unwrap(),
+        &tr.net.masks_mirrored(&om, 0, &boxes).unwrap(),
+    );
+    let lm = mean(
+        &tr.net.masks(&om, 0, &mboxes).unwrap(),
+        &tr.net.masks_mirrored(&o, 0, &mboxes).unwrap(),
+    );
+    let diff = (l - ipose::nets::segnet::mirror_w(&lm).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(diff < 1e-4, "mask logits differ by {diff}");
+    // Without flipping the network alone is not mirror-equivariant: the scores differ.
+    let (a0, b0) = run(&tr, false);
+    let gap = a0
+        .iter()
+        .zip(&b0)
+        .map(|(x, y)| (x.score - y.score).abs())
+        .fold(0f32, f32::max);
+    assert!(gap > 1e-3, "unflipped scores agree to {gap}");
+    // And flipping changes what the network finds.
+    assert!(a
+        .iter()
+        .zip(&a0)
+        .any(|(x, y)| (x.score - y.score).abs() > 1e-3));
+}

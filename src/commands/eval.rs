@@ -39,6 +39,10 @@ pub struct EvalArgs {
     /// `false`); default: the checkpoint's `roi_rescore`. Networks without one ignore it.
     #[arg(long)]
     pub seg_rescore: Option<bool>,
+    /// Test-time flipping of the segmentation network (`true` or `false`: also run on the
+    /// mirrored image and average the two views); default: the checkpoint's `infer_flip`.
+    #[arg(long)]
+    pub seg_flip: Option<bool>,
     /// Coordinate source.
     #[arg(long, value_enum, default_value = "gt")]
     pub coords: CoordSource,
@@ -214,6 +218,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         pipe.seg_scales = Some(args.seg_scales.clone());
     }
     pipe.seg_rescore = args.seg_rescore;
+    pipe.seg_flip = args.seg_flip;
     let v = Variant {
         seg: args.seg,
         coords: args.coords,

@@ -77,6 +77,10 @@ pub struct SegmentArgs {
     /// distant objects); default: the checkpoint's `infer_scales`.
     #[arg(long, value_delimiter = ',')]
     pub scales: Vec<f32>,
+    /// Test-time flipping (`true` or `false`: also run on the mirrored image and average the
+    /// two views); default: the checkpoint's `infer_flip`.
+    #[arg(long)]
+    pub flip: Option<bool>,
     /// Depth image (16-bit PNG, the size of `--image`) for a network trained with depth
     /// (`[net] depth = true`).
     #[arg(long, requires = "depth_scale")]
@@ -247,6 +251,9 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     let mut p = SegPredictor::load(checkpoints)?;
     if !args.scales.is_empty() {
         p.set_scales(&args.scales)?;
+    }
+    if let Some(on) = args.flip {
+        p.set_flip(on);
     }
     let depth = match (&args.depth, args.depth_scale) {
         (Some(d), Some(scale)) => {

@@ -327,6 +327,35 @@ pub struct SegOutputs {
     pub fine: Option<Tensor>,
 }
 
+impl SegOutputs {
+    /// Test-time flip: these outputs averaged with those of the mirrored image (`mirrored`)
+    /// mapped back: heatmap, box sizes and centre offsets. A peak trains on the cell that
+    /// holds the object's centre at `(cell + offset)` (continuous coordinates, an edge at
+    /// an integer), and the mirror of centre `u` on a grid of `w` cells is `w − u`, so the
+    /// mirrored cells come back in reverse order with the x offset `1 − ox`. The features
+    /// stay these (the mask head reads both views' itself: [`SegNet::masks_mirrored`]).
+    pub fn with_mirror(&self, mirrored: &SegOutputs) -> Result<SegOutputs> {
+        let mean = |a: &Tensor, b: &Tensor| (a + b)? * 0.5;
+        let (ox, oy) = (self.offset.narrow(1, 0, 1)?, self.offset.narrow(1, 1, 1)?);
+        let m = mirror_w(&mirrored.offset)?;
+        let (mx, my) = (m.narrow(1, 0, 1)?.affine(-1.0, 1.0)?, m.narrow(1, 1, 1)?);
+        Ok(SegOutputs {
+            features: self.features.clone(),
+            heat: mean(&self.heat, &mirror_w(&mirrored.heat)?)?,
+            size: mean(&self.size, &mirror_w(&mirrored.size)?)?,
+            offset: Tensor::cat(&[mean(&ox, &mx)?, mean(&oy, &my)?], 1)?,
+            fine: self.fine.clone(),
+        })
+    }
+}
+
+/// `x` mirrored left-right (its last dimension reversed).
+pub fn mirror_w(x: &Tensor) -> Result<Tensor> {
+    let w = x.dim(candle_core::D::Minus1)?;
+    let idx = Tensor::from_vec((0..w as u32).rev().collect::<Vec<_>>(), w, x.device())?;
+    x.index_select(&idx, x.rank() - 1)
+}
+
 impl SegNet {
     pub fn new(cfg: &SegNetConfig, classes: usize, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::Msg)?;
@@ -428,17 +457,40 @@ impl SegNet {
     /// Mask logits `[R, classes, M, M]` for `(image, box)` RoIs (feature coordinates) of a
     /// batch.
     pub fn masks_of(&self, out: &SegOutputs, rois: &[(usize, RoiBox)]) -> Result<Tensor> {
+        // Feature cells → stride-4 cells (the same convention: a cell's value at its
+        // top-left corner's coordinate).
+        let k = (STRIDE / FINE_STRIDE) as f32;
+        let fr: Vec<(usize, RoiBox)> = rois.iter().map(|&(i, b)| (i, b.map(|v| v * k))).collect();
+        self.mask_logits(out, rois, &fr)
+    }
+
+    /// Mask logits of `out`, the dense outputs of the *mirrored* image, for boxes (feature
+    /// coordinates) of the unmirrored image `n`, mirrored back: what the network sees of
+    /// each box in the mirror image, for test-time flipping.
+    pub fn masks_mirrored(&self, out: &SegOutputs, n: usize, boxes: &[RoiBox]) -> Result<Tensor> {
+        // Box edges are continuous coordinates (edge u at input pixel edge STRIDE·u), so on
+        // a grid of `w` cells the mirror of edge u is w − u; the box's edges swap, and its M
+        // bins come out reversed.
+        let wf = out.heat.dim(3)? as f32;
+        let k = (STRIDE / FINE_STRIDE) as f32;
+        let mirror = |b: &RoiBox, s: f32| [(wf - b[2]) * s, b[1] * s, (wf - b[0]) * s, b[3] * s];
+        let rois: Vec<(usize, RoiBox)> = boxes.iter().map(|b| (n, mirror(b, 1.0))).collect();
+        let fr: Vec<(usize, RoiBox)> = boxes.iter().map(|b| (n, mirror(b, k))).collect();
+        mirror_w(&self.mask_logits(out, &rois, &fr)?)
+    }
+
+    fn mask_logits(
+        &self,
+        out: &SegOutputs,
+        rois: &[(usize, RoiBox)],
+        fine_rois: &[(usize, RoiBox)],
+    ) -> Result<Tensor> {
         let mut r = roi_align_batch(&out.features, rois, self.cfg.roi_size)?;
         if self.cfg.mask_fine {
             let Some(fine) = &out.fine else {
                 candle_core::bail!("mask_fine: the dense outputs lack the stride-4 features");
             };
-            // Feature cells → stride-4 cells (the same convention: a cell's value at its
-            // top-left corner's coordinate).
-            let k = (STRIDE / FINE_STRIDE) as f32;
-            let fr: Vec<(usize, RoiBox)> =
-                rois.iter().map(|&(i, b)| (i, b.map(|v| v * k))).collect();
-            let rf = roi_align_batch(fine, &fr, self.cfg.roi_size)?;
+            let rf = roi_align_batch(fine, fine_rois, self.cfg.roi_size)?;
             r = Tensor::cat(&[&r, &rf], 1)?;
         }
         let m = self.conv(&r, "mask1", 1, true)?;
@@ -1079,6 +1131,23 @@ pub fn detect(
     full_h: u32,
     p: &DetectParams,
 ) -> Result<Vec<Instance>> {
+    detect_flipped(net, out, None, n, full_w, full_h, p)
+}
+
+/// [`detect`] with test-time flipping when `mirrored` (the dense outputs of the same image
+/// mirrored left-right) is given: peaks of the mean heatmap and box sizes
+/// ([`SegOutputs::with_mirror`]), masks from the mean of both views' mask logits.
+pub fn detect_flipped(
+    net: &SegNet,
+    out: &SegOutputs,
+    mirrored: Option<&SegOutputs>,
+    n: usize,
+    full_w: u32,
+    full_h: u32,
+    p: &DetectParams,
+) -> Result<Vec<Instance>> {
+    let merged = mirrored.map(|m| out.with_mirror(m)).transpose()?;
+    let out = merged.as_ref().unwrap_or(out);
     let (_, c, hf, wf) = out.heat.dims4()?;
     let found = image_peaks(out, n, p.score_threshold)?;
     let mut boxes: Vec<RoiBox> = found.iter().map(|q| q.bbox).collect();
@@ -1112,7 +1181,10 @@ pub fn detect(
         }
     }
     let kb: Vec<RoiBox> = keep.iter().map(|&i| boxes[i]).collect();
-    let logits = net.masks(out, n, &kb)?;
+    let mut logits = net.masks(out, n, &kb)?;
+    if let Some(m) = mirrored {
+        logits = ((logits + net.masks_mirrored(m, n, &kb)?)? * 0.5)?;
+    }
     let ms = net.cfg.mask_size;
     let probs = candle_nn::ops::sigmoid(&logits)?
         .flatten_all()?

@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamParams};
 pub use super::segnet::SegSample;
 use super::segnet::{
-    build, detect, init_varmap, losses, DetectParams, Instance, SegNet, SegNetConfig, SegTarget,
-    DEEP_STRIDE,
+    build, detect_flipped, init_varmap, losses, DetectParams, Instance, SegNet, SegNetConfig,
+    SegTarget, DEEP_STRIDE,
 };
 use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 use super::train_coord::{scheduled_lr, LrSchedule};
@@ -81,6 +81,10 @@ pub struct SegTrainConfig {
     /// Inference scales: the image is run at the training input size times each, and the
     /// detections are merged by NMS. Scales above 1 give small objects more pixels.
     pub infer_scales: Vec<f32>,
+    /// Test-time flipping: each scale also runs on the image mirrored left-right, and the
+    /// two views' heatmaps, box sizes and mask logits are averaged (twice the inference
+    /// time).
+    pub infer_flip: bool,
     pub mask_weight: f64,
     pub reg_weight: f64,
     /// Weight of the RoI classifier's loss (`net.roi_classifier`).
@@ -183,6 +187,7 @@ impl Default for SegTrainConfig {
             nms_iou: 0.5,
             max_detections: 20,
             infer_scales: vec![1.0],
+            infer_flip: true,
             mask_weight: 1.0,
             reg_weight: 1.0,
             cls_weight: 1.0,
@@ -970,9 +975,16 @@ pub fn predict(
             &Device::Cpu,
         )?;
         let out = net.dense(&x)?;
-        all.extend(detect(
+        let mirrored = if t.infer_flip {
+            let m = super::segnet::mirror_w(&x)?;
+            Some(net.dense(&m)?)
+        } else {
+            None
+        };
+        all.extend(detect_flipped(
             net,
             &out,
+            mirrored.as_ref(),
             0,
             rgb.width(),
             rgb.height(),
@@ -1046,6 +1058,11 @@ impl SegPredictor {
     /// `roi_rescore` otherwise); off gives the heatmap's own classes and scores.
     pub fn set_roi_rescore(&mut self, on: bool) {
         self.meta.config.train.roi_rescore = on;
+    }
+
+    /// Turns test-time flipping on or off (the checkpoint's `infer_flip` otherwise).
+    pub fn set_flip(&mut self, on: bool) {
+        self.meta.config.train.infer_flip = on;
     }
 }
 

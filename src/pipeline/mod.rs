@@ -173,6 +173,9 @@ pub struct Pipeline<'a> {
     /// Whether the segmentation network's RoI classifier re-labels its detections, instead
     /// of its checkpoint's setting.
     pub seg_rescore: Option<bool>,
+    /// Whether the segmentation network flips at test time, instead of its checkpoint's
+    /// setting.
+    pub seg_flip: Option<bool>,
     renderer: Renderer,
     pub rgb_params: RgbPoseParams,
     pub rgbd_params: RgbdPoseParams,
@@ -190,6 +193,7 @@ impl<'a> Pipeline<'a> {
             checkpoints: checkpoints.to_path_buf(),
             seg_scales: None,
             seg_rescore: None,
+            seg_flip: None,
             renderer: Renderer::new(),
             rgb_params: RgbPoseParams::default(),
             rgbd_params: RgbdPoseParams::default(),
@@ -231,6 +235,9 @@ impl<'a> Pipeline<'a> {
             }
             if let Some(on) = self.seg_rescore {
                 p.set_roi_rescore(on);
+            }
+            if let Some(on) = self.seg_flip {
+                p.set_flip(on);
             }
             self.segnet = Some(p);
         }
