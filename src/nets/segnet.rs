@@ -1135,8 +1135,9 @@ pub fn detect(
 }
 
 /// [`detect`] with test-time flipping when `mirrored` (the dense outputs of the same image
-/// mirrored left-right) is given: peaks of the mean heatmap and box sizes
-/// ([`SegOutputs::with_mirror`]), masks from the mean of both views' mask logits.
+/// mirrored left-right) is given: peaks of the mean heatmap, box sizes and centre offsets
+/// ([`SegOutputs::with_mirror`]), masks from the mean of both views' mask logits
+/// ([`SegNet::masks_mirrored`]).
 pub fn detect_flipped(
     net: &SegNet,
     out: &SegOutputs,

@@ -82,8 +82,8 @@ pub struct SegTrainConfig {
     /// detections are merged by NMS. Scales above 1 give small objects more pixels.
     pub infer_scales: Vec<f32>,
     /// Test-time flipping: each scale also runs on the image mirrored left-right, and the
-    /// two views' heatmaps, box sizes and mask logits are averaged (twice the inference
-    /// time).
+    /// two views' heatmaps, box sizes, centre offsets and mask logits are averaged (twice
+    /// the inference time). A sidecar without the key (an older checkpoint) flips too.
     pub infer_flip: bool,
     pub mask_weight: f64,
     pub reg_weight: f64,
