@@ -9,7 +9,8 @@ use candle_core::{Device, Tensor};
 use common::{median, time_ms};
 use ipose::nets::adam::{Adam, AdamParams};
 use ipose::nets::segnet::{
-    build, detect, detect_flipped, init_varmap, losses, DetectParams, SegNetConfig, SegTarget,
+    build, detect, detect_flipped, init_varmap, losses, mirror_w, DetectParams, SegNetConfig,
+    SegTarget,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -113,9 +114,7 @@ fn network(cfg: &SegNetConfig) {
     // the mirrored input and the mirrored mask head.
     let t = time_ms(2, 20, || {
         let out = net.dense(&x15).unwrap();
-        let m = net
-            .dense(&ipose::nets::segnet::mirror_w(&x15).unwrap())
-            .unwrap();
+        let m = net.dense(&mirror_w(&x15).unwrap()).unwrap();
         let _ = detect_flipped(&net, &out, Some(&m), 0, 640, 480, &bench_params).unwrap();
     });
     println!(

@@ -834,11 +834,6 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
     }
 }
 
-/// `img` mirrored left-right.
-fn mirror_image(img: &image::RgbImage) -> image::RgbImage {
-    image::imageops::flip_horizontal(img)
-}
-
 /// Test-time flipping averages each view with the other mirrored back, so it is exactly
 /// mirror-equivariant: the flipped prediction on the mirror image is the mirror of the
 /// flipped prediction on the image (same classes and scores, boxes mirrored, masks
@@ -866,7 +861,7 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
     let depth_m: Vec<f32> = (0..w * h)
         .map(|i| depth[i / w * w + (w - 1 - i % w)])
         .collect();
-    let mirrored = mirror_image(&img);
+    let mirrored = image::imageops::flip_horizontal(&img);
     let t = &mut tr.meta.config.train;
     (t.score_threshold, t.infer_scales) = (0.0, vec![1.0]);
     // Sorted by score, as detections come.

@@ -457,11 +457,24 @@ impl SegNet {
     /// Mask logits `[R, classes, M, M]` for `(image, box)` RoIs (feature coordinates) of a
     /// batch.
     pub fn masks_of(&self, out: &SegOutputs, rois: &[(usize, RoiBox)]) -> Result<Tensor> {
-        // Feature cells → stride-4 cells (the same convention: a cell's value at its
-        // top-left corner's coordinate).
-        let k = (STRIDE / FINE_STRIDE) as f32;
-        let fr: Vec<(usize, RoiBox)> = rois.iter().map(|&(i, b)| (i, b.map(|v| v * k))).collect();
-        self.mask_logits(out, rois, &fr)
+        let mut r = roi_align_batch(&out.features, rois, self.cfg.roi_size)?;
+        if self.cfg.mask_fine {
+            let Some(fine) = &out.fine else {
+                candle_core::bail!("mask_fine: the dense outputs lack the stride-4 features");
+            };
+            // Feature cells → stride-4 cells (the same convention: a cell's value at its
+            // top-left corner's coordinate).
+            let k = (STRIDE / FINE_STRIDE) as f32;
+            let fr: Vec<(usize, RoiBox)> =
+                rois.iter().map(|&(i, b)| (i, b.map(|v| v * k))).collect();
+            let rf = roi_align_batch(fine, &fr, self.cfg.roi_size)?;
+            r = Tensor::cat(&[&r, &rf], 1)?;
+        }
+        let m = self.conv(&r, "mask1", 1, true)?;
+        let m = self.conv(&m, "mask1b", 1, true)?;
+        let ly = &self.l["mask2"];
+        let m = ops::bias_act(&ops::conv_transpose2d(&m, &ly.w, 2, 1)?, &ly.b, true)?;
+        self.conv(&m, "mask3", 1, false)
     }
 
     /// Mask logits of `out`, the dense outputs of the *mirrored* image, for boxes (feature
@@ -472,32 +485,11 @@ impl SegNet {
         // a grid of `w` cells the mirror of edge u is w − u; the box's edges swap, and its M
         // bins come out reversed.
         let wf = out.heat.dim(3)? as f32;
-        let k = (STRIDE / FINE_STRIDE) as f32;
-        let mirror = |b: &RoiBox, s: f32| [(wf - b[2]) * s, b[1] * s, (wf - b[0]) * s, b[3] * s];
-        let rois: Vec<(usize, RoiBox)> = boxes.iter().map(|b| (n, mirror(b, 1.0))).collect();
-        let fr: Vec<(usize, RoiBox)> = boxes.iter().map(|b| (n, mirror(b, k))).collect();
-        mirror_w(&self.mask_logits(out, &rois, &fr)?)
-    }
-
-    fn mask_logits(
-        &self,
-        out: &SegOutputs,
-        rois: &[(usize, RoiBox)],
-        fine_rois: &[(usize, RoiBox)],
-    ) -> Result<Tensor> {
-        let mut r = roi_align_batch(&out.features, rois, self.cfg.roi_size)?;
-        if self.cfg.mask_fine {
-            let Some(fine) = &out.fine else {
-                candle_core::bail!("mask_fine: the dense outputs lack the stride-4 features");
-            };
-            let rf = roi_align_batch(fine, fine_rois, self.cfg.roi_size)?;
-            r = Tensor::cat(&[&r, &rf], 1)?;
-        }
-        let m = self.conv(&r, "mask1", 1, true)?;
-        let m = self.conv(&m, "mask1b", 1, true)?;
-        let ly = &self.l["mask2"];
-        let m = ops::bias_act(&ops::conv_transpose2d(&m, &ly.w, 2, 1)?, &ly.b, true)?;
-        self.conv(&m, "mask3", 1, false)
+        let rois: Vec<(usize, RoiBox)> = boxes
+            .iter()
+            .map(|b| (n, [wf - b[2], b[1], wf - b[0], b[3]]))
+            .collect();
+        mirror_w(&self.masks_of(out, &rois)?)
     }
 
     /// RoI classifier logits `[R, classes + 1]` (the last column is background) for

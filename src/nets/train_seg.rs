@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamParams};
 pub use super::segnet::SegSample;
 use super::segnet::{
-    build, detect_flipped, init_varmap, losses, DetectParams, Instance, SegNet, SegNetConfig,
-    SegTarget, DEEP_STRIDE,
+    build, detect_flipped, init_varmap, losses, mirror_w, DetectParams, Instance, SegNet,
+    SegNetConfig, SegTarget, DEEP_STRIDE,
 };
 use super::stream::{worker_count, SegGenerator, SegStreamConfig, Stream};
 use super::train_coord::{scheduled_lr, LrSchedule};
@@ -976,8 +976,7 @@ pub fn predict(
         )?;
         let out = net.dense(&x)?;
         let mirrored = if t.infer_flip {
-            let m = super::segnet::mirror_w(&x)?;
-            Some(net.dense(&m)?)
+            Some(net.dense(&mirror_w(&x)?)?)
         } else {
             None
         };
