@@ -21,12 +21,14 @@ enum Command {
     Render(ipose::commands::render::RenderArgs),
     /// Generate a synthetic BOP dataset of cluttered tabletop scenes.
     Synth(ipose::commands::synth::SynthArgs),
-    /// Train the object-coordinate network of one object (stage 2).
+    /// Train the object-coordinate network of one object (stage 2), or a whole model set.
     Train(ipose::commands::train::TrainArgs),
     /// Train the instance segmentation network (stage 1).
     TrainSeg(ipose::commands::seg::TrainSegArgs),
     /// Segment one image: a mask PNG per instance, an overlay PNG, instances as JSON.
     Segment(ipose::commands::seg::SegmentArgs),
+    /// Poses for your own images (one, a folder, or a list of frames) with a trained model folder.
+    Predict(ipose::commands::predict::PredictArgs),
     /// Evaluate one pipeline variant on a BOP split (results CSV, metrics, overlays, plot).
     Eval(ipose::commands::eval::EvalArgs),
     /// Run the ablation grid (segmentation × coordinates × pose stages) and print the table.
@@ -41,15 +43,14 @@ fn main() {
         Command::Demo(args) => ipose::commands::demo::run(&args).map(|t| println!("{t}")),
         Command::Render(args) => ipose::commands::render::run(&args).map(print_json),
         Command::Synth(args) => ipose::commands::synth::run(&args).map(print_json),
-        Command::Train(args) => ipose::commands::train::run(&args).and_then(|r| {
-            print_json(serde_json::to_value(r)?);
-            Ok(())
-        }),
+        Command::Train(args) => ipose::commands::train::run_cli(&args).map(print_json),
         Command::TrainSeg(args) => ipose::commands::seg::train(&args).and_then(|r| {
             print_json(serde_json::to_value(r)?);
             Ok(())
         }),
         Command::Segment(args) => ipose::commands::seg::segment(&args).map(print_json),
+        Command::Predict(args) => ipose::commands::predict::run(&args)
+            .map(|f| print_json(ipose::commands::predict::summary(&f, &args.out))),
         Command::Eval(args) => ipose::commands::eval::run(&args).and_then(|r| {
             print_json(serde_json::to_value(r)?);
             Ok(())

@@ -199,10 +199,16 @@ fn eval_with_a_detections_file_gives_the_results_of_its_masks() {
     };
     let gt = eval("gt", "gt", &[]);
     let det = eval("detections", "det", &["--detections", p.to_str().unwrap()]);
-    assert_eq!(
-        gt["summary"]["average"], det["summary"]["average"],
-        "seg=detections ≠ seg=gt with GT masks"
-    );
+    // A detection's pose is seeded by the detection (as `ipose predict` seeds it), a GT mask's
+    // by the GT instance: the RANSAC draws differ, the poses agree to rounding.
+    let (a, b) = (&gt["summary"]["average"], &det["summary"]["average"]);
+    for k in ["instances", "add", "proj5", "proj10"] {
+        assert_eq!(a[k], b[k], "seg=detections ≠ seg=gt with GT masks: {k}: {a} vs {b}");
+    }
+    for k in ["ar_mssd", "ar_mspd"] {
+        let (x, y) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());
+        assert!((x - y).abs() < 0.05, "{k}: {x} vs {y}");
+    }
     assert!(gt["summary"]["average"]["instances"].as_u64().unwrap() > 2);
     let ap = &det["detection_ap50"];
     assert!(ap["mean_mask_ap50"].as_f64().unwrap() > 0.999, "{ap}");

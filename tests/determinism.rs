@@ -156,8 +156,8 @@ fn one_and_three_threads_give_identical_results() {
         "pebble_rgb.optim.safetensors",
         "pebble_rgbd.safetensors",
         "pebble_rgbd.optim.safetensors",
-        "segnet.safetensors",
-        "segnet.optim.safetensors",
+        "segnet_rgb.safetensors",
+        "segnet_rgb.optim.safetensors",
     ] {
         assert!(
             read(dir.join("ck1").join(f)) == read(dir.join("ck3").join(f)),

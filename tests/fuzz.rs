@@ -436,9 +436,9 @@ fn run_harness(n: u64) -> Tally {
         "pebble_rgb.optim.safetensors",
         "pebble_rgb.json",
         "pebble_rgb.manifest.json",
-        "segnet.safetensors",
-        "segnet.json",
-        "segnet.manifest.json",
+        "segnet_rgb.safetensors",
+        "segnet_rgb.json",
+        "segnet_rgb.manifest.json",
     ];
     let wck = dir.join("wck");
     for legacy in [false, true] {
@@ -452,7 +452,7 @@ fn run_harness(n: u64) -> Tally {
                 let _ = std::fs::remove_dir_all(&wck);
                 copy_dir(&ck, &wck);
                 if legacy {
-                    for m in ["pebble_rgb.manifest.json", "segnet.manifest.json"] {
+                    for m in ["pebble_rgb.manifest.json", "segnet_rgb.manifest.json"] {
                         std::fs::remove_file(wck.join(m)).unwrap();
                     }
                 }
@@ -462,7 +462,7 @@ fn run_harness(n: u64) -> Tally {
                 let mut accepted = false;
                 t.case(&what, i, || {
                     let r = if f.starts_with("segnet") {
-                        SegPredictor::load(&wck).map(|_| ())
+                        SegPredictor::load(&wck, Modality::Rgb).map(|_| ())
                     } else {
                         CoordPredictor::load(&wck, "pebble", Modality::Rgb).map(|_| ())
                     };

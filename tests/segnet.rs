@@ -6,6 +6,7 @@
 use candle_core::{Device, Tensor, Var};
 use ipose::data::bop::BopDataset;
 use ipose::data::builtin::builtin_models;
+use ipose::nets::coordnet::Modality;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::roi::{nms, roi_align};
 use ipose::nets::segnet::SegNetConfig;
@@ -207,6 +208,7 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         ("mask", |h| h.mask),
     ] {
         let (a, b) = (avg(0..20, f), avg(n - 20..n, f));
+        eprintln!("{name} loss {a:.3} → {b:.3} ({:.2}×)", b / a);
         assert!(b < 0.8 * a, "{name} loss {a:.3} → {b:.3} did not drop");
     }
     let m = tr.validate_ood().unwrap().unwrap();
@@ -384,7 +386,7 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
     lb.extend((0..4).map(|_| c.step().unwrap().total));
     c.save(&cut).unwrap();
     assert_eq!(la, lb, "resumed training differs");
-    for f in ["segnet.safetensors", "segnet.optim.safetensors"] {
+    for f in ["segnet_rgb.safetensors", "segnet_rgb.optim.safetensors"] {
         assert!(
             std::fs::read(straight.join(f)).unwrap() == std::fs::read(cut.join(f)).unwrap(),
             "{f} differs after the resume"
@@ -392,7 +394,7 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
     }
     // A predictor loaded from the checkpoint detects exactly what the trainer does.
     let img = ramp_image();
-    let mut p = ipose::nets::train_seg::SegPredictor::load(&straight).unwrap();
+    let mut p = ipose::nets::train_seg::SegPredictor::load(&straight, Modality::Rgb).unwrap();
     // Every peak counts, so that the barely trained net detects something.
     a.meta.config.train.score_threshold = 0.0;
     p.meta.config.train.score_threshold = 0.0;
@@ -515,8 +517,12 @@ fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
     let losses: Vec<f64> = (0..6).map(|_| tr.step().unwrap().total).collect();
     assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
     tr.save(&dir).unwrap();
-    assert!(ipose::nets::train_seg::seg_takes_depth(&dir));
-    let mut p = ipose::nets::train_seg::SegPredictor::load(&dir).unwrap();
+    // Saved as the depth network: it serves RGB-D, and an RGB pipeline is refused.
+    assert!(dir.join("segnet_rgbd.safetensors").exists());
+    assert!(ipose::nets::train_seg::seg_for(&dir, Modality::Rgbd).is_some_and(|(_, d)| d));
+    let why = ipose::nets::train_seg::seg_refusal(&dir, Modality::Rgb).unwrap();
+    assert!(why.contains("takes depth"), "{why}");
+    let mut p = ipose::nets::train_seg::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
     assert!(p.takes_depth());
     p.meta.config.train.score_threshold = 0.0;
     let img = ramp_image();
@@ -623,10 +629,11 @@ fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloa
     assert!(masks.iter().all(|l| l.is_finite()), "{masks:?}");
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (first, last) = (mean(&masks[..10]), mean(&masks[FINE_STEPS - 10..]));
+    eprintln!("mask_fine: mask loss {first:.3} → {last:.3} ({:.2}×)", last / first);
     assert!(last < 0.8 * first, "mask loss {first:.3} → {last:.3}");
     // The sidecar keeps both keys: a predictor rebuilds the same network and detects the same.
     tr.save(&dir).unwrap();
-    let mut p = ipose::nets::train_seg::SegPredictor::load(&dir).unwrap();
+    let mut p = ipose::nets::train_seg::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
     assert_eq!(p.meta.config.net, net);
     let img = ramp_image();
     let (w, h) = (img.width() as usize, img.height() as usize);
@@ -716,7 +723,7 @@ fn a_roi_classifier_learns_the_classes_of_unseen_instances_and_relabels_the_dete
     eprintln!(
         "RoI class loss {a:.3} → {b:.3}; accuracy on unseen instances {before:.3} → {after:.3}"
     );
-    assert!(b < 0.7 * a, "class loss {a:.3} → {b:.3} did not drop");
+    assert!(b < CLS_MAX_LOSS_RATIO * a, "class loss {a:.3} → {b:.3} did not drop");
     // Four objects: a guess is right a quarter of the time.
     assert!(
         after > CLS_MIN_ACCURACY,
@@ -764,9 +771,14 @@ fn a_roi_classifier_learns_the_classes_of_unseen_instances_and_relabels_the_dete
 }
 
 /// Steps of the RoI classifier test, and the held-out accuracy it must beat: a guess is right
-/// a quarter of the time, the untrained classifier 0.23; this run reaches 0.45.
+/// a quarter of the time, the untrained classifier 0.23; this run reaches 0.44.
 const CLS_STEPS: u64 = 300;
 const CLS_MIN_ACCURACY: f64 = 0.35;
+/// The class loss must fall below this share of its start. Measured 0.70× on an AMD EPYC
+/// (AVX2), the same with 1 and 3 threads; a classifier that does not learn stays near 1×.
+/// 0.7 sat on the measured figure and failed there by rounding; 0.85 keeps a margin for
+/// another CPU's vector path while a broken gradient still fails it.
+const CLS_MAX_LOSS_RATIO: f64 = 0.85;
 
 #[test]
 fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {

@@ -247,6 +247,10 @@ fn training_on_the_stream_learns_and_resumes_exactly() {
     let v1 = tr.validate().unwrap().unwrap();
     let first = losses[..10].iter().sum::<f64>() / 10.0;
     let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    eprintln!(
+        "stream training: loss {first:.4} → {last:.4} ({:.2}×), inlier rate {v0:.3} → {v1:.3}",
+        last / first
+    );
     assert!(last < 0.6 * first, "loss {first:.4} → {last:.4}");
     assert!(v1 > v0 + 0.1, "held-out inlier rate {v0:.3} → {v1:.3}");
 

@@ -86,6 +86,10 @@ fn tiny_training_run_learns() {
         let v1 = tr.validate().unwrap().unwrap();
         let first = losses[..10].iter().sum::<f64>() / 10.0;
         let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+        eprintln!(
+            "{modality:?}: loss {first:.4} → {last:.4} ({:.2}×), inlier rate {v0:.3} → {v1:.3}",
+            last / first
+        );
         assert!(
             last < 0.5 * first,
             "{modality:?}: loss {first:.4} → {last:.4} did not halve"

@@ -99,12 +99,21 @@ pub fn random_pose<R: Rng>(rng: &mut R, dist: (f64, f64), spread: f64) -> Pose {
 }
 
 /// Largest deviation from orthonormality (|RᵀR − I| per entry, |det R − 1|) accepted in a
-/// rotation read from a file; BOP files store 6–8 significant digits, far inside it.
-pub const ROTATION_TOLERANCE: f64 = 1e-3;
+/// rotation read from a file. BOP's published annotations are stored with few digits: LM-O's
+/// BOP19 test frames reach 1.37e-2 (359 of 1517 rotations above 1e-3), and T-LESS, YCB-V, HB
+/// and ITODD were written the same way. A reflection (det −1), a scaled or a sheared matrix
+/// is far beyond it.
+pub const ROTATION_TOLERANCE: f64 = 2e-2;
+
+/// Deviations up to this are a float's rounding in a file written with full precision; a
+/// rotation beyond it (and within [`ROTATION_TOLERANCE`]) is counted as re-orthonormalised.
+pub const ROTATION_ROUNDING: f64 = 1e-6;
 
 /// Checks that a row-major 3×3 matrix read from a file is a rotation: finite, orthonormal
-/// within [`ROTATION_TOLERANCE`] and with determinant +1 (not a reflection).
-pub fn check_rotation(r: &[f64]) -> Result<(), String> {
+/// within [`ROTATION_TOLERANCE`] and with determinant +1 (not a reflection). Returns its
+/// deviation from orthonormality (the larger of max |RᵀR − I| and |det R − 1|); users of the
+/// matrix take the nearest rotation ([`rotation_from_matrix`]).
+pub fn check_rotation(r: &[f64]) -> Result<f64, String> {
     if r.len() != 9 {
         return Err(format!("a rotation needs 9 values, got {}", r.len()));
     }
@@ -114,10 +123,51 @@ pub fn check_rotation(r: &[f64]) -> Result<(), String> {
     let m = Matrix3::from_row_slice(r);
     let e = (m.transpose() * m - Matrix3::identity()).abs().max();
     let det = m.determinant();
-    if e > ROTATION_TOLERANCE || (det - 1.0).abs() > ROTATION_TOLERANCE {
+    let dev = e.max((det - 1.0).abs());
+    if dev > ROTATION_TOLERANCE {
+        let what = if det < 0.0 {
+            "a reflection, not a rotation"
+        } else {
+            "not a rotation"
+        };
         return Err(format!(
-            "the matrix is not a rotation (|RᵀR − I| = {e:.2e}, det = {det:.4})"
+            "the matrix is {what} (|RᵀR − I| = {e:.2e}, det = {det:.4}; rounding up to {ROTATION_TOLERANCE:.0e} is accepted)"
         ));
     }
-    Ok(())
+    Ok(dev)
+}
+
+/// The rotations of one file that were stored with few digits and re-orthonormalised.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RotationRepairs {
+    /// Rotations whose deviation exceeded [`ROTATION_ROUNDING`].
+    pub count: usize,
+    /// Rotations read.
+    pub of: usize,
+    /// The largest deviation seen.
+    pub worst: f64,
+}
+
+impl RotationRepairs {
+    /// Records one rotation's deviation (from [`check_rotation`]).
+    pub fn record(&mut self, deviation: f64) {
+        self.of += 1;
+        if deviation > ROTATION_ROUNDING {
+            self.count += 1;
+        }
+        self.worst = self.worst.max(deviation);
+    }
+
+    /// One line for a user, or `None` when nothing was repaired.
+    pub fn note(&self, file: &std::path::Path) -> Option<String> {
+        (self.count > 0).then(|| {
+            format!(
+                "{}: {} of {} rotations stored with few digits were re-orthonormalised (worst |RᵀR − I| or |det − 1| = {:.2e})",
+                file.display(),
+                self.count,
+                self.of,
+                self.worst
+            )
+        })
+    }
 }

@@ -5,7 +5,6 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 
-use crate::data::bop::BopDataset;
 pub use crate::eval::ablation::{AblateConfig, AblationRow, AblationTable};
 
 /// The arguments of `ipose ablate`.
@@ -48,7 +47,7 @@ pub fn run(args: &AblateArgs) -> Result<AblationTable> {
             cfg.seg.push(crate::pipeline::SegSource::Detections);
         }
     }
-    let ds = BopDataset::open(&args.dataset, &cfg.split)?;
+    let ds = super::open_dataset(&args.dataset, &cfg.split, args.quiet)?;
     let models = ds.models()?;
     let (objects, selection) = super::eval::scored_objects(&ds, &models, &args.objects)?;
     let pb = super::synth::progress_bar(0, "ablate", args.quiet);

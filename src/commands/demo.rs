@@ -161,13 +161,14 @@ pub fn run(args: &DemoArgs) -> Result<String> {
         pct(sr.validation.as_ref().map(|m| m.mean_box_ap50)),
         pct(sr.validation.as_ref().map(|m| m.mean_mask_ap50)),
     ));
-    let test = crate::data::bop::BopDataset::open(&data, "test")?;
+    let test = super::open_dataset(&data, "test", args.quiet)?;
     let test_models = test.models()?;
     let mut pipe = crate::pipeline::Pipeline::new(&test_models, &ck);
     let det = crate::eval::runner::detection_ap(
         &test,
         &mut pipe,
         crate::pipeline::SegSource::Net,
+        crate::nets::coordnet::Modality::Rgb,
         &Default::default(),
     )?;
     say(format!(

@@ -210,7 +210,7 @@ pub struct EvalReport {
 }
 
 pub fn run(args: &EvalArgs) -> Result<EvalReport> {
-    let ds = BopDataset::open(&args.dataset, &args.split)?;
+    let ds = super::open_dataset(&args.dataset, &args.split, args.quiet)?;
     let models = ds.models()?;
     let (objects, selection) = scored_objects(&ds, &models, &args.objects)?;
     let mut pipe = Pipeline::new(&models, &args.checkpoints);
@@ -325,7 +325,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         let p = args.out.join("detections.json");
         write_detections(&p, &log)?;
         // The same pipeline: its network (with its scales) or its detections file.
-        let ap = crate::eval::runner::detection_ap(&ds, &mut pipe, args.seg, &opts)?;
+        let ap = crate::eval::runner::detection_ap(&ds, &mut pipe, args.seg, args.modality, &opts)?;
         (Some(p.display().to_string()), Some(ap))
     } else {
         (None, None)

@@ -13,7 +13,6 @@ use crate::base::camera::Intrinsics;
 use crate::base::mesh::Mesh;
 use crate::base::pose::look_at;
 use crate::data::augment::{index_instances, load_instance, occlude, OcclusionParams};
-use crate::data::bop::BopDataset;
 use crate::data::model_info::find_model;
 use crate::data::ply::write_ply;
 use crate::eval::occlusion_map::OcclusionHistogram;
@@ -87,7 +86,7 @@ pub fn two_views(mesh: &Mesh, diameter: f64) -> RgbImage {
 }
 
 pub fn run(args: &OcclusionMapArgs) -> Result<serde_json::Value> {
-    let ds = BopDataset::open(&args.dataset, &args.split)?;
+    let ds = super::open_dataset(&args.dataset, &args.split, args.quiet)?;
     let models = ds.models()?;
     let target = find_model(&models, &args.object).ok_or_else(|| {
         anyhow!(

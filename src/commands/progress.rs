@@ -13,6 +13,10 @@ struct Plain {
     what: String,
     len: u64,
     pos: u64,
+    /// The position of the first update (a resumed run starts past 0).
+    first: Option<u64>,
+    /// Seconds left, when the caller knows them (a time budget).
+    eta: Option<f64>,
     msg: String,
     start: Instant,
     last: Option<Instant>,
@@ -28,11 +32,14 @@ impl Plain {
         }
         self.last = Some(now);
         let secs = (now - self.start).as_secs_f64();
-        let rate = self.pos as f64 / secs.max(1e-9);
-        let eta = if rate > 0.0 && self.len > self.pos {
-            format!(", eta {:.0} s", (self.len - self.pos) as f64 / rate)
-        } else {
-            String::new()
+        let done = self.pos - self.first.unwrap_or(0).min(self.pos);
+        let rate = done as f64 / secs.max(1e-9);
+        let eta = match self.eta {
+            Some(e) => format!(", eta {e:.0} s"),
+            None if rate > 0.0 && self.len > self.pos => {
+                format!(", eta {:.0} s", (self.len - self.pos) as f64 / rate)
+            }
+            None => String::new(),
         };
         let len = if self.len > 0 {
             format!("/{}", self.len)
@@ -94,6 +101,8 @@ impl Progress {
                 what: what.to_string(),
                 len: total as u64,
                 pos: 0,
+                first: None,
+                eta: None,
                 msg: String::new(),
                 start: Instant::now(),
                 last: None,
@@ -114,6 +123,7 @@ impl Progress {
     pub fn set_position(&self, pos: u64) {
         self.bar.set_position(pos);
         self.with(|p| {
+            p.first.get_or_insert(pos);
             p.pos = pos;
             p.line(false)
         });
@@ -130,6 +140,12 @@ impl Progress {
     pub fn set_length(&self, len: u64) {
         self.bar.set_length(len);
         self.with(|p| p.len = len);
+    }
+
+    /// Seconds left as the caller knows them (a time budget), instead of the estimate from
+    /// the rate and the length.
+    pub fn set_eta(&self, secs: Option<f64>) {
+        self.with(|p| p.eta = secs);
     }
 
     pub fn set_message(&self, msg: String) {
@@ -178,6 +194,15 @@ mod tests {
             "{text}"
         );
         assert!(lines[1].contains("eta"), "{text}");
+        // A resumed run's rate counts its own steps; a known time left is the eta.
+        let sink3 = Sink::default();
+        let r = Progress::plain(1000, "t", Duration::ZERO, Box::new(sink3.clone()));
+        r.set_position(900);
+        r.set_eta(Some(42.0));
+        r.set_position(901);
+        let t3 = String::from_utf8(sink3.0.lock().unwrap().clone()).unwrap();
+        assert!(t3.lines().last().unwrap().contains("eta 42 s"), "{t3}");
+        assert!(t3.lines().next().unwrap().contains("(0.00/s"), "{t3}");
         // Throttled: with a long interval only the first update and the end print.
         let sink2 = Sink::default();
         let q = Progress::plain(10, "x", Duration::from_secs(3600), Box::new(sink2.clone()));

@@ -5,10 +5,11 @@ use std::path::PathBuf;
 use anyhow::{anyhow, bail, Context, Result};
 use image::{Rgb, RgbImage};
 
-use crate::data::bop::{load_image, BopDataset, Mask};
+use crate::data::bop::{load_image, Mask};
 use crate::data::model_info::find_model;
 use crate::nets::seg_run::SegTrainReport;
-use crate::nets::train_seg::{prepare, seg_paths, SegConfig, SegPredictor, SegTrainer};
+use crate::nets::coordnet::Modality;
+use crate::nets::train_seg::{prepare, SegConfig, SegPredictor, SegTrainer};
 use crate::util::save_png_atomic;
 
 /// The arguments of `ipose train-seg`.
@@ -17,7 +18,8 @@ pub struct TrainSegArgs {
     /// Objects (names or ids, comma-separated); default: all models of the dataset.
     #[arg(long, value_delimiter = ',')]
     pub objects: Vec<String>,
-    /// BOP dataset; default: one synthesised from --models into out/data/train.
+    /// BOP dataset; default: one synthesised from --models into `--checkpoints`/synth/<key>
+    /// (the key names the models and settings; reused only by a run with the same).
     #[arg(long)]
     pub dataset: Option<PathBuf>,
     #[arg(long)]
@@ -27,9 +29,11 @@ pub struct TrainSegArgs {
     /// Config (TOML); default: the built-in defaults (configs/segnet.toml shows them).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Total steps (overrides the config's `steps`); beside --minutes, a cap on the steps.
     #[arg(long)]
     pub steps: Option<u64>,
-    /// Stop after this many minutes (the step count then follows the machine's speed).
+    /// Train for this many minutes (the config's `steps` does not cap it; --steps does). The
+    /// learning-rate schedule spans the steps the time is estimated to allow.
     #[arg(long)]
     pub minutes: Option<f64>,
     /// Folder of background photos for the training stream; default: procedural textures.
@@ -54,6 +58,9 @@ pub struct TrainSegArgs {
     pub resume: bool,
     #[arg(long, default_value = "checkpoints")]
     pub checkpoints: PathBuf,
+    /// Overrides the config's `[net] depth` (the set trainer's RGB-D network).
+    #[arg(skip)]
+    pub depth: Option<bool>,
     #[arg(skip)]
     pub quiet: bool,
 }
@@ -108,6 +115,7 @@ impl Default for TrainSegArgs {
             seed: 0,
             resume: false,
             checkpoints: PathBuf::from("checkpoints"),
+            depth: None,
             quiet: false,
         }
     }
@@ -122,6 +130,9 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     if args.no_stream {
         cfg.stream.enabled = false;
     }
+    if let Some(d) = args.depth {
+        cfg.net.depth = d;
+    }
     cfg.net.validate().map_err(|e| anyhow!("config: {e}"))?;
     cfg.train.validate().map_err(|e| anyhow!("config: {e}"))?;
     cfg.stream.validate().map_err(|e| anyhow!("config: {e}"))?;
@@ -131,10 +142,11 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
         split: args.split.clone(),
         seed: args.seed,
         quiet: args.quiet,
+        checkpoints: args.checkpoints.clone(),
         ..Default::default()
     };
     let (root, split) = super::train::ensure_dataset(&targs)?;
-    let ds = BopDataset::open(&root, &split)?;
+    let ds = super::open_dataset(&root, &split, args.quiet)?;
     let models = ds.models()?;
     let chosen: Vec<&crate::base::object::ObjectModel> = if args.objects.is_empty() {
         models.iter().collect()
@@ -177,24 +189,26 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
         tr = tr.with_stream(gen);
     }
     if let Some(vd) = &args.val_dataset {
-        let vds = BopDataset::open(vd, &args.val_split)?;
+        let vds = super::open_dataset(vd, &args.val_split, args.quiet)?;
         tr.ood = crate::nets::train_seg::val_images(&vds, &chosen, args.val_images)?;
     }
     if args.resume {
-        if !seg_paths(&args.checkpoints).0.exists() {
+        if !tr.can_resume(&args.checkpoints) {
             bail!(
-                "--resume: no segmentation checkpoint in {}",
-                args.checkpoints.display()
+                "--resume: no segmentation checkpoint in {} ({})",
+                args.checkpoints.display(),
+                tr.paths(&args.checkpoints).0.display()
             );
         }
         tr.resume(&args.checkpoints)?;
     }
-    let total = cfg.train.steps;
-    let pb = super::synth::progress_bar(total as usize, "train-seg", args.quiet);
+    let budget = crate::nets::budget::Budget::from_args(args.steps, args.minutes, cfg.train.steps)
+        .map_err(|e| anyhow!(e))?;
+    let pb = super::synth::progress_bar(budget.cap().unwrap_or(0) as usize, "train-seg", args.quiet);
     pb.set_position(tr.meta.step);
     let has_cls = tr.meta.config.net.roi_classifier;
     let report =
-        crate::nets::seg_run::run(&mut tr, total, args.minutes, &args.checkpoints, &mut |p| {
+        crate::nets::seg_run::run(&mut tr, budget, &args.checkpoints, &mut |p| {
             let fmt = |m: &crate::nets::train_seg::SegMetrics| {
                 format!(
                     "box AP50 {:.2} mask AP50 {:.2} recall {:.2}",
@@ -206,13 +220,18 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             } else {
                 String::new()
             };
+            pb.set_length(p.total);
+            pb.set_eta(p.seconds_left);
             pb.set_message(format!(
-                "loss {:.3} (heat {:.3} box {:.3} mask {:.3}{cls}) {:.0} ms/step{}{}",
+                "loss {:.3} (heat {:.3} box {:.3} mask {:.3}{cls}) {:.0} ms/step{}{}{}",
                 p.loss.total,
                 p.loss.heat,
                 p.loss.reg,
                 p.loss.mask,
                 p.ms_per_step,
+                p.seconds_left
+                    .map(|s| format!(" {s:.0} s left"))
+                    .unwrap_or_default(),
                 p.validation
                     .as_ref()
                     .map(|m| format!(" | {}", fmt(m)))
@@ -225,6 +244,9 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             pb.set_position(p.step);
         })?;
     pb.finish_and_clear();
+    if let (Some(n), false) = (&report.note, args.quiet) {
+        eprintln!("note: {n}");
+    }
     if std::env::var("IPOSE_PROFILE").is_ok() {
         eprint!(
             "where the time went:\n{}",
@@ -248,7 +270,21 @@ const PALETTE: [[u8; 3]; 8] = [
 pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     let (image, checkpoints, out) = (&args.image, &args.checkpoints, &args.out);
     let rgb: RgbImage = load_image(image)?.to_rgb8();
-    let mut p = SegPredictor::load(checkpoints)?;
+    let modality = if args.depth.is_some() {
+        Modality::Rgbd
+    } else {
+        Modality::Rgb
+    };
+    if modality == Modality::Rgb
+        && crate::nets::train_seg::seg_for(checkpoints, Modality::Rgb).is_none()
+        && crate::nets::train_seg::seg_for(checkpoints, Modality::Rgbd).is_some()
+    {
+        bail!(
+            "the segmentation network in {} takes depth ([net] depth = true): give --depth FILE --depth-scale S",
+            checkpoints.display()
+        );
+    }
+    let mut p = SegPredictor::load(checkpoints, modality)?;
     if !args.scales.is_empty() {
         p.set_scales(&args.scales)?;
     }
@@ -264,12 +300,6 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
         }
         _ => None,
     };
-    if p.takes_depth() && depth.is_none() {
-        bail!(
-            "the segmentation network in {} takes depth ([net] depth = true): give --depth FILE --depth-scale S",
-            checkpoints.display()
-        );
-    }
     let t0 = std::time::Instant::now();
     let dets = p
         .predict(&rgb, depth.as_deref())

@@ -7,7 +7,6 @@ use std::sync::Arc;
 use anyhow::{anyhow, bail, Context, Result};
 
 use crate::base::object::ObjectModel;
-use crate::data::bop::BopDataset;
 use crate::data::model_info::{find_model, load_models, models_for};
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
 use crate::nets::coord_run::{self, Budget, TrainReport};
@@ -21,11 +20,31 @@ use crate::nets::train_coord::{
 /// The arguments of `ipose train` (also what `ipose demo` passes).
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
-    /// Object name or id.
-    #[arg(long)]
+    /// Object name or id (one network); or see --objects.
+    #[arg(long, default_value = "", conflicts_with = "objects")]
     pub object: String,
-    #[arg(long, value_enum, default_value = "rgb")]
+    /// A whole model set into one folder: `all` (every model) or names/ids, comma-separated;
+    /// trains a network per object and modality in sequence (and with --seg the
+    /// segmentation networks), skips complete ones, resumes an interrupted one, and keeps
+    /// `model.json` in the folder.
+    #[arg(long, value_delimiter = ',')]
+    pub objects: Vec<String>,
+    /// Modality (`rgb` or `rgbd`); with --objects a list (`rgb,rgbd`).
+    #[arg(long = "modality", value_enum, value_delimiter = ',', default_value = "rgb")]
+    pub modalities: Vec<Modality>,
+    /// The modality of this network (set from --modality).
+    #[arg(skip = Modality::Rgb)]
     pub modality: Modality,
+    /// With --objects: the time budget of each network (--steps beside it caps each).
+    #[arg(long, requires = "objects")]
+    pub minutes_per_net: Option<f64>,
+    /// With --objects: also the segmentation network of each modality (RGB-D: `[net] depth
+    /// = true` on top of --seg-config).
+    #[arg(long, requires = "objects")]
+    pub seg: bool,
+    /// With --seg: the segmentation networks' config (default: the built-in defaults).
+    #[arg(long, requires = "seg")]
+    pub seg_config: Option<PathBuf>,
     /// Config (TOML); default: the built-in defaults (configs/coordnet.toml shows them).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -47,10 +66,11 @@ pub struct TrainArgs {
     pub val_dataset: Option<PathBuf>,
     #[arg(long, default_value = "test")]
     pub val_split: String,
-    /// Total steps (overrides the config).
-    #[arg(long, conflicts_with = "minutes")]
+    /// Total steps (overrides the config's `steps`); beside --minutes, a cap on the steps.
+    #[arg(long)]
     pub steps: Option<u64>,
-    /// Train for about this many minutes instead (the step count is fixed after 20 timed steps).
+    /// Train for this many minutes (the config's `steps` does not cap it; --steps does). The
+    /// learning-rate schedule spans the steps the time is estimated to allow.
     #[arg(long)]
     pub minutes: Option<f64>,
     #[arg(long, default_value_t = 0)]
@@ -63,9 +83,10 @@ pub struct TrainArgs {
     pub no_augment: bool,
     #[arg(long, default_value = "checkpoints")]
     pub checkpoints: PathBuf,
-    /// Where to synthesise a dataset when `stream.enabled = false` and no dataset is given.
-    #[arg(skip = PathBuf::from("out/data/train"))]
-    pub synth_dir: PathBuf,
+    /// Where to synthesise a dataset when one is needed and none is given; default: a folder
+    /// under `--checkpoints` keyed by the models and settings ([`synth_cache_dir`]).
+    #[arg(skip)]
+    pub synth_dir: Option<PathBuf>,
     #[arg(skip = 60usize)]
     pub synth_images: usize,
     #[arg(skip)]
@@ -76,7 +97,12 @@ impl Default for TrainArgs {
     fn default() -> Self {
         Self {
             object: String::new(),
+            objects: Vec::new(),
+            modalities: vec![Modality::Rgb],
             modality: Modality::Rgb,
+            minutes_per_net: None,
+            seg: false,
+            seg_config: None,
             config: None,
             dataset: None,
             split: "train".into(),
@@ -90,23 +116,71 @@ impl Default for TrainArgs {
             resume: false,
             no_augment: false,
             checkpoints: PathBuf::from("checkpoints"),
-            synth_dir: PathBuf::from("out/data/train"),
+            synth_dir: None,
             synth_images: 60,
             quiet: false,
         }
     }
 }
 
-/// The dataset to train on: the given one, or one synthesised (once) from the models.
+/// The folder a synthesised training set of `models` goes to: `checkpoints/synth/<key>`,
+/// the key a hash of the models (ids, names, geometry and colours), the image count and the
+/// seed, so that a run never reuses a set made for other models or settings.
+pub fn synth_cache_dir(
+    checkpoints: &std::path::Path,
+    models: &[ObjectModel],
+    images: usize,
+    seed: u64,
+) -> PathBuf {
+    let mut bytes: Vec<u8> = b"ipose-synth-v1".to_vec();
+    for m in models {
+        bytes.extend(m.id.to_le_bytes());
+        bytes.extend(m.name.as_bytes());
+        bytes.push(0);
+        bytes.extend((m.mesh.vertices.len() as u64).to_le_bytes());
+        bytes.extend((m.mesh.faces.len() as u64).to_le_bytes());
+        for v in &m.mesh.vertices {
+            for c in v.coords.iter() {
+                bytes.extend(c.to_le_bytes());
+            }
+        }
+        for f in &m.mesh.faces {
+            for i in f {
+                bytes.extend(i.to_le_bytes());
+            }
+        }
+        for c in &m.mesh.colors {
+            for x in c {
+                bytes.extend(x.to_le_bytes());
+            }
+        }
+    }
+    bytes.extend((images as u64).to_le_bytes());
+    bytes.extend(seed.to_le_bytes());
+    let key = crate::nets::checkpoint::fnv1a64(&bytes);
+    checkpoints.join("synth").join(format!("{key:016x}"))
+}
+
+/// The dataset to train on: the given one, or one synthesised from the models into
+/// `synth_dir` (default [`synth_cache_dir`]), said on stderr, and reused only by a run with
+/// the same models and settings.
 pub fn ensure_dataset(args: &TrainArgs) -> Result<(PathBuf, String)> {
     if let Some(d) = &args.dataset {
         return Ok((d.clone(), args.split.clone()));
     }
-    let root = &args.synth_dir;
-    if root.join("train").exists() && root.join("models").exists() {
-        return Ok((root.clone(), "train".into()));
-    }
     let models = load_models(args.models.as_deref())?;
+    let root = args.synth_dir.clone().unwrap_or_else(|| {
+        synth_cache_dir(&args.checkpoints, &models, args.synth_images, args.seed)
+    });
+    if root.join("train").exists() && root.join("models").exists() {
+        if !args.quiet {
+            eprintln!(
+                "no --dataset: using the synthetic set of these models in {}",
+                root.display()
+            );
+        }
+        return Ok((root, "train".into()));
+    }
     let cfg = SynthConfig {
         scenes: 3,
         images_per_scene: args.synth_images.div_ceil(3).max(2),
@@ -115,14 +189,18 @@ pub fn ensure_dataset(args: &TrainArgs) -> Result<(PathBuf, String)> {
     };
     if !args.quiet {
         eprintln!(
-            "no --dataset: synthesising {} images into {}",
+            "no --dataset: synthesising {} images of the models into {}",
             cfg.scenes * cfg.images_per_scene,
             root.display()
         );
     }
+    // Written beside the final folder and renamed into place, so an interrupted run leaves
+    // no half-written set to be reused.
+    let tmp = root.with_extension("partial");
+    let _ = std::fs::remove_dir_all(&tmp);
     let pb = super::synth::progress_bar(cfg.scenes * cfg.images_per_scene, "synth", args.quiet);
     generate(
-        root,
+        &tmp,
         "train",
         &models,
         &Backgrounds::load(None)?,
@@ -130,7 +208,10 @@ pub fn ensure_dataset(args: &TrainArgs) -> Result<(PathBuf, String)> {
         &|d, _| pb.set_position(d as u64),
     )?;
     pb.finish_and_clear();
-    Ok((root.clone(), "train".into()))
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::rename(&tmp, &root)
+        .with_context(|| format!("moving {} to {}", tmp.display(), root.display()))?;
+    Ok((root, "train".into()))
 }
 
 fn pick<'a>(models: &'a [ObjectModel], key: &str, from: &str) -> Result<&'a ObjectModel> {
@@ -169,7 +250,7 @@ pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer
         let ds = args
             .dataset
             .as_ref()
-            .map(|d| BopDataset::open(d, &args.split))
+            .map(|d| super::open_dataset(d, &args.split, args.quiet))
             .transpose()?;
         let models = match &ds {
             Some(d) => d.models()?,
@@ -211,7 +292,7 @@ pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer
         pools = stream_pools(Arc::new(gen), cfg.train.val_size)?;
     } else {
         let (root, split) = ensure_dataset(args)?;
-        let ds = BopDataset::open(&root, &split)?;
+        let ds = super::open_dataset(&root, &split, args.quiet)?;
         let models = ds.models()?;
         model = pick(
             &models,
@@ -222,7 +303,7 @@ pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer
         pools = prepare_pools(&ds, &models, &model, args.modality, cfg, args.seed)?;
     }
     if let Some(v) = &args.val_dataset {
-        let vds = BopDataset::open(v, &args.val_split)
+        let vds = super::open_dataset(v, &args.val_split, args.quiet)
             .with_context(|| format!("--val-dataset {}", v.display()))?;
         let (ood, occ) = ood_crops(&vds, &model, args.modality, cfg)?;
         pools.ood = ood;
@@ -231,6 +312,25 @@ pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer
     CoordTrainer::new(cfg.clone(), &model, args.modality, pools, args.seed)
 }
 
+/// `ipose train`: one network (`--object`), or a whole set (`--objects`, see
+/// [`super::train_set`]); returns the report or the set's manifest as JSON.
+pub fn run_cli(args: &TrainArgs) -> Result<serde_json::Value> {
+    if !args.objects.is_empty() {
+        return Ok(serde_json::to_value(super::train_set::run(args)?)?);
+    }
+    if args.object.is_empty() {
+        bail!("give --object NAME (one network) or --objects all|a,b,… (a model set)");
+    }
+    let [modality] = args.modalities[..] else {
+        bail!("--modality takes one modality for one network (a list with --objects)");
+    };
+    Ok(serde_json::to_value(run(&TrainArgs {
+        modality,
+        ..args.clone()
+    })?)?)
+}
+
+/// Trains the network of `args.object` and `args.modality`.
 pub fn run(args: &TrainArgs) -> Result<TrainReport> {
     crate::util::tune_allocator();
     let cfg = resolve_config(args)?;
@@ -243,16 +343,8 @@ pub fn run(args: &TrainArgs) -> Result<TrainReport> {
         tr.resume(&args.checkpoints)
             .with_context(|| format!("resuming from {}", args.checkpoints.display()))?;
     }
-    let budget = match args.minutes {
-        Some(m) if m > 0.0 && m.is_finite() => Budget::Minutes(m),
-        Some(m) => bail!("--minutes {m}: needs a positive number"),
-        None => Budget::Steps(cfg.train.steps),
-    };
-    let total = match budget {
-        Budget::Steps(s) => s,
-        Budget::Minutes(_) => 0,
-    };
-    let pb = super::synth::progress_bar(total as usize, "train", args.quiet);
+    let budget = Budget::from_args(args.steps, args.minutes, cfg.train.steps).map_err(|e| anyhow!(e))?;
+    let pb = super::synth::progress_bar(budget.cap().unwrap_or(0) as usize, "train", args.quiet);
     pb.set_position(tr.meta.step);
     let pct = |v: Option<f64>, what: &str| {
         v.map(|v| format!(" {what} {:.1}%", v * 100.0))
@@ -260,10 +352,14 @@ pub fn run(args: &TrainArgs) -> Result<TrainReport> {
     };
     let report = coord_run::run(&mut tr, budget, &args.checkpoints, &mut |p| {
         pb.set_length(p.total);
+        pb.set_eta(p.seconds_left);
         pb.set_message(format!(
-            "loss {:.4} {:.0} ms/step{}{}{}{}",
+            "loss {:.4} {:.0} ms/step{}{}{}{}{}",
             p.loss,
             p.ms_per_step,
+            p.seconds_left
+                .map(|s| format!(" {s:.0} s left"))
+                .unwrap_or_default(),
             pct(p.val, "val"),
             pct(p.val_occluded, "occluded"),
             pct(p.ood, "ood"),
@@ -272,6 +368,9 @@ pub fn run(args: &TrainArgs) -> Result<TrainReport> {
         pb.set_position(p.step);
     })?;
     pb.finish_and_clear();
+    if let (Some(n), false) = (&report.note, args.quiet) {
+        eprintln!("note: {n}");
+    }
     if std::env::var("IPOSE_PROFILE").is_ok() {
         eprint!(
             "where the time went:\n{}",

@@ -17,7 +17,7 @@ use thiserror::Error;
 use super::model_info::{load_models_dir, ObjectModel};
 use crate::base::camera::Intrinsics;
 pub use crate::base::mask::Mask;
-use crate::base::pose::{pose_from_rt, pose_to_rt, Pose};
+use crate::base::pose::{pose_from_rt, pose_to_rt, Pose, RotationRepairs};
 use crate::util::{save_png_atomic, write_atomic};
 
 #[derive(Debug, Error)]
@@ -186,6 +186,9 @@ pub struct BopScene {
     pub camera: BTreeMap<u32, SceneCamera>,
     pub gt: BTreeMap<u32, Vec<GtInstance>>,
     pub gt_info: Option<BTreeMap<u32, Vec<GtInfo>>>,
+    /// The `scene_gt.json` rotations stored with few digits (BOP's published annotations),
+    /// re-orthonormalised when a pose is built from them.
+    pub rotation_repairs: RotationRepairs,
 }
 
 impl BopScene {
@@ -230,14 +233,16 @@ impl BopScene {
         } else {
             BTreeMap::new()
         };
+        let mut rotation_repairs = RotationRepairs::default();
         for (id, insts) in &gt {
             for (k, g) in insts.iter().enumerate() {
-                crate::base::pose::check_rotation(&g.cam_r_m2c).map_err(|e| {
+                let dev = crate::base::pose::check_rotation(&g.cam_r_m2c).map_err(|e| {
                     BopError::invalid(
                         &gt_path,
                         format!("image {id}, instance {k}: cam_R_m2c: {e}"),
                     )
                 })?;
+                rotation_repairs.record(dev);
                 if g.cam_t_m2c.iter().any(|v| !v.is_finite()) || !(g.cam_t_m2c[2] > 0.0) {
                     return Err(BopError::invalid(
                         &gt_path,
@@ -290,6 +295,7 @@ impl BopScene {
             camera,
             gt,
             gt_info,
+            rotation_repairs,
         })
     }
 
@@ -406,6 +412,15 @@ impl BopDataset {
             split: split.to_string(),
             scenes,
         })
+    }
+
+    /// One line per `scene_gt.json` whose rotations were re-orthonormalised (how many, the
+    /// worst deviation), for a command to print once.
+    pub fn notes(&self) -> Vec<String> {
+        self.scenes
+            .iter()
+            .filter_map(|s| s.rotation_repairs.note(&s.dir.join("scene_gt.json")))
+            .collect()
     }
 
     /// The models under `root/models`.

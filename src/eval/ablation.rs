@@ -103,13 +103,7 @@ pub fn missing_sources(
             _ => {}
         }
     }
-    if v.seg == SegSource::Net && !crate::nets::train_seg::seg_paths(checkpoints).0.exists() {
-        why.push(format!(
-            "no segmentation network in {} (ipose train-seg)",
-            checkpoints.display()
-        ));
-    }
-    why.extend(super::runner::depth_net_refusal(v, checkpoints));
+    why.extend(super::runner::seg_net_refusal(v, checkpoints));
     if v.coords == CoordSource::Net {
         let missing: Vec<&str> = objects
             .iter()

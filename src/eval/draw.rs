@@ -49,6 +49,21 @@ pub fn box3d(img: &mut RgbImage, m: &ObjectModel, pose: &Pose, k: &Intrinsics, c
     }
 }
 
+/// The model's axes under `pose` (x red, y green, z blue), from the model origin, each
+/// `length` mm long.
+pub fn axes(img: &mut RgbImage, pose: &Pose, k: &Intrinsics, length: f64) {
+    let o = k.project(&(pose * Point3::origin()));
+    for (i, c) in [[230u8, 40, 40], [40, 200, 40], [50, 90, 255]].into_iter().enumerate() {
+        let mut e = Point3::origin();
+        e[i] = length;
+        if let (Some(a), Some(b)) = (o, k.project(&(pose * e))) {
+            for d in [-1.0, 0.0, 1.0] {
+                line(img, (a.x + d * 0.5, a.y), (b.x + d * 0.5, b.y), Rgb(c));
+            }
+        }
+    }
+}
+
 /// The silhouette outline of the model rendered under `pose`.
 pub fn outline(
     img: &mut RgbImage,

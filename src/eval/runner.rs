@@ -12,7 +12,7 @@ use super::metrics::{
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::{BopDataset, Frame};
-use crate::pipeline::{instance_mask, Pipeline, Variant};
+use crate::pipeline::{detection_seed, instance_mask, Pipeline, Variant};
 
 pub use crate::pipeline::MATCH_IOU;
 
@@ -38,6 +38,11 @@ impl Default for EvalOptions {
             objects: None,
         }
     }
+}
+
+/// The seed of image `im_id` of the split's scene `scene_index` under the run's `seed`.
+pub fn image_seed(seed: u64, scene_index: usize, im_id: u32) -> u64 {
+    seed ^ ((scene_index as u64) << 40) ^ ((im_id as u64) << 16)
 }
 
 /// One scored instance.
@@ -97,7 +102,7 @@ pub fn evaluate_variant(
             },
         );
     }
-    if let Some(why) = depth_net_refusal(variant, &pipe.checkpoints) {
+    if let Some(why) = seg_net_refusal(variant, &pipe.checkpoints) {
         anyhow::bail!(why);
     }
     let mut out = Vec::new();
@@ -105,7 +110,7 @@ pub fn evaluate_variant(
     for (done, &(si, im_id)) in images.iter().enumerate() {
         let scene = &ds.scenes[si];
         let frame = scene.load_frame(im_id)?;
-        let dets = pipe.detections(scene.scene_id, im_id, &frame, variant.seg)?;
+        let dets = pipe.detections(scene.scene_id, im_id, &frame, variant.seg, variant.modality)?;
         let mut recs = Vec::new();
         for (gi, g) in scene
             .gt
@@ -123,7 +128,6 @@ pub fn evaluate_variant(
             }
             let visib = scene.load_mask(im_id, gi, true)?;
             let gt = g.pose();
-            let seed = opts.seed ^ ((si as u64) << 40) ^ ((im_id as u64) << 16) ^ gi as u64;
             let e = match instance_mask(
                 variant.seg,
                 dets.as_deref(),
@@ -131,7 +135,13 @@ pub fn evaluate_variant(
                 &visib,
                 info.bbox_visib,
             )? {
-                Some(mask) => {
+                Some((mask, det)) => {
+                    // A detection's pose is seeded by the detection, as `ipose predict`
+                    // seeds it; a GT-derived mask by the GT instance.
+                    let seed = match det {
+                        Some(i) => detection_seed(image_seed(opts.seed, si, im_id), i),
+                        None => image_seed(opts.seed, si, im_id) ^ gi as u64,
+                    };
                     pipe.estimate(&frame, g.obj_id, &mask, &gt, Some(&visib), variant, seed)
                 }
                 None => crate::pipeline::Estimate {
@@ -245,11 +255,13 @@ pub fn summarize(variant: &Variant, records: &[Record], models: &[ObjectModel]) 
 }
 
 /// Box and mask AP@0.5 of a detector source (`net` or `detections`) on a split, over the
-/// pipeline's objects (GT instances below `min_visib` are not targets).
+/// pipeline's objects (GT instances below `min_visib` are not targets); `net` is the
+/// segmentation network of `modality`'s pipeline.
 pub fn detection_ap(
     ds: &BopDataset,
     pipe: &mut Pipeline,
     seg: crate::pipeline::SegSource,
+    modality: crate::nets::coordnet::Modality,
     opts: &EvalOptions,
 ) -> Result<crate::nets::train_seg::SegMetrics> {
     let mut images = ds.images();
@@ -263,7 +275,7 @@ pub fn detection_ap(
         let scene = &ds.scenes[si];
         let frame = scene.load_frame(im)?;
         let dets = pipe
-            .detections(scene.scene_id, im, &frame, seg)?
+            .detections(scene.scene_id, im, &frame, seg, modality)?
             .ok_or_else(|| anyhow::anyhow!("'{}' is not a detector source", seg.name()))?;
         let mut gts = Vec::new();
         let mut visib = Vec::new();
@@ -304,16 +316,12 @@ pub fn detection_ap(
     Ok(crate::nets::train_seg::ap50(&preds, &vals, ids.len()))
 }
 
-/// Why `v` cannot run with the segmentation network in `checkpoints`: an RGB variant with
-/// `seg = net` when that network takes depth (it serves RGB-D only). `None` otherwise.
-pub fn depth_net_refusal(v: &Variant, checkpoints: &std::path::Path) -> Option<String> {
-    (v.seg == crate::pipeline::SegSource::Net
-        && v.modality == crate::nets::coordnet::Modality::Rgb
-        && crate::nets::train_seg::seg_takes_depth(checkpoints))
-    .then(|| {
-        format!(
-            "the segmentation network in {} takes depth ([net] depth = true): it serves RGB-D only; RGB needs one trained without depth (another --checkpoints folder)",
-            checkpoints.display()
-        )
-    })
+/// Why `v` cannot run with the segmentation networks in `checkpoints`: `seg = net` and no
+/// network for its modality there (none, or for RGB only one that takes depth). `None`
+/// otherwise.
+pub fn seg_net_refusal(v: &Variant, checkpoints: &std::path::Path) -> Option<String> {
+    if v.seg != crate::pipeline::SegSource::Net {
+        return None;
+    }
+    crate::nets::train_seg::seg_refusal(checkpoints, v.modality)
 }

@@ -6,6 +6,7 @@
 //! * [`kdtree`] and [`icp`]: nearest neighbours and point-to-plane ICP.
 //! * [`rgb_pose`]: iPose's RGB pose (PnP hypotheses + pre-emptive RANSAC).
 //! * [`rgbd_pose`]: iPose's RGB-D pose (Kabsch hypotheses, render scoring, ICP, refinement).
+//! * [`verify`]: the confidence of a pose (silhouette, reprojection or depth agreement).
 
 pub mod icp;
 pub mod kabsch;
@@ -13,5 +14,6 @@ pub mod kdtree;
 pub mod pnp;
 pub mod rgb_pose;
 pub mod rgbd_pose;
+pub mod verify;
 
 pub use crate::base::{camera, pose};

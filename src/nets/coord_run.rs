@@ -9,29 +9,8 @@ use serde::Serialize;
 
 use super::train_coord::CoordTrainer;
 
-/// Steps timed before a time budget is first turned into a step count, and between updates
-/// of that count.
-pub const BUDGET_PROBE_STEPS: u64 = 20;
-
-/// The step a run that began at step `start` and is at step `step` after `spent_s` seconds
-/// reaches when `minutes` are spent at the speed so far.
-pub fn budget_end_step(start: u64, step: u64, spent_s: f64, minutes: f64) -> u64 {
-    let left = (minutes * 60.0 - spent_s).max(0.0);
-    step + (left * (step - start) as f64 / spent_s.max(1e-6)) as u64
-}
-
-/// How long to train.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Budget {
-    /// Until this step (total, counting steps of a resumed run).
-    Steps(u64),
-    /// About this many minutes from now: every [`BUDGET_PROBE_STEPS`] steps the run's step
-    /// count is re-estimated from the speed so far (and recorded in the sidecar), so that the
-    /// learning-rate schedule spans the whole budget even when the machine's speed changes.
-    /// The step count, and so the result, then depends on the machine: use `Steps` for a
-    /// reproducible run.
-    Minutes(f64),
-}
+pub use super::budget::{budget_end_step, Budget, StopReason, BUDGET_PROBE_STEPS};
+use super::budget::BudgetClock;
 
 /// What a progress callback sees.
 #[derive(Debug, Clone, Serialize)]
@@ -46,6 +25,8 @@ pub struct Progress {
     pub ood: Option<f64>,
     pub ood_occluded: Option<f64>,
     pub elapsed_s: f64,
+    /// Seconds left of a time budget.
+    pub seconds_left: Option<f64>,
 }
 
 /// The result of a run.
@@ -65,6 +46,10 @@ pub struct TrainReport {
     pub images_per_second: f64,
     /// Seconds the trainer waited for the sample stream.
     pub stream_wait_seconds: f64,
+    /// Why the run stopped.
+    pub stopped_by: StopReason,
+    /// Said when a time budget ended before its time (at the `--steps` cap).
+    pub note: Option<String>,
 }
 
 /// Trains `tr` until the budget is spent, validating every `val_every` steps and at the end,
@@ -81,16 +66,11 @@ pub fn run(
         let t = &tr.meta.config.train;
         (t.val_every.max(1), t.save_every.max(1), t.batch_size)
     };
-    let mut total = match budget {
-        Budget::Steps(s) => s,
-        Budget::Minutes(_) => start + BUDGET_PROBE_STEPS,
-    };
-    if let Budget::Steps(s) = budget {
-        tr.meta.total_steps = s;
-    }
+    let mut clock = BudgetClock::new(budget, start);
+    tr.meta.total_steps = clock.end_step();
     let mut last = Progress {
         step: start,
-        total,
+        total: clock.end_step(),
         loss: f64::NAN,
         ms_per_step: 0.0,
         lr: 0.0,
@@ -99,29 +79,22 @@ pub fn run(
         ood: None,
         ood_occluded: None,
         elapsed_s: 0.0,
+        seconds_left: clock.seconds_left(0.0),
     };
-    let minutes = match budget {
-        Budget::Minutes(m) => Some(m),
-        Budget::Steps(_) => None,
-    };
-    while tr.meta.step < total {
+    let mut stopped_by = clock.stop(start, 0.0);
+    while stopped_by.is_none() {
         let ts = Instant::now();
-        if minutes.is_some() {
-            tr.meta.total_steps = total;
-        }
-
+        tr.meta.total_steps = clock.end_step();
         last.loss = tr.step()?;
         last.lr = tr.engine.adam.lr;
         last.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
-        if let Some(m) = minutes {
-            if (s - start) % BUDGET_PROBE_STEPS == 0 {
-                total = budget_end_step(start, s, t0.elapsed().as_secs_f64(), m);
-            }
-        }
+        clock.after_step(s, t0.elapsed().as_secs_f64());
+        stopped_by = clock.stop(s, t0.elapsed().as_secs_f64());
+        let end = stopped_by.is_some();
         last.step = s;
-        last.total = total;
-        let end = s >= total;
+        // The last step is the run's end, whatever the estimate said.
+        last.total = if end { s } else { clock.end_step().max(s) };
         let mut val = None;
         if s % val_every == 0 || end {
             val = tr.validate()?;
@@ -139,7 +112,12 @@ pub fn run(
         }
         tr.meta.history.push((s, last.loss, val));
         last.elapsed_s = t0.elapsed().as_secs_f64();
+        last.seconds_left = clock.seconds_left(last.elapsed_s);
         on_progress(&last);
+        if end {
+            // The schedule's span is the run's real length.
+            tr.meta.total_steps = s;
+        }
         if s % save_every == 0 || end {
             tr.save(checkpoints)?;
         }
@@ -161,5 +139,11 @@ pub fn run(
         train_seconds: secs,
         images_per_second: run as f64 * bs as f64 / secs.max(1e-9),
         stream_wait_seconds: tr.stream_wait_s,
+        stopped_by: stopped_by.unwrap_or(StopReason::Steps),
+        note: clock.early_end_note(
+            stopped_by.unwrap_or(StopReason::Steps),
+            tr.meta.step,
+            secs,
+        ),
     })
 }

@@ -7,8 +7,8 @@ use std::time::Instant;
 use anyhow::Result;
 use serde::Serialize;
 
-use super::coord_run::{budget_end_step, BUDGET_PROBE_STEPS};
-use super::train_seg::{seg_paths, SegLosses, SegMetrics, SegTrainer};
+use super::budget::{Budget, BudgetClock, StopReason};
+use super::train_seg::{SegLosses, SegMetrics, SegTrainer};
 
 /// What a progress callback sees.
 #[derive(Debug, Clone, Serialize)]
@@ -24,6 +24,8 @@ pub struct SegProgress {
     pub validation: Option<SegMetrics>,
     /// The same on another dataset's images (`--val-dataset`).
     pub validation_ood: Option<SegMetrics>,
+    /// Seconds left of a time budget.
+    pub seconds_left: Option<f64>,
 }
 
 /// The result of a run.
@@ -37,17 +39,20 @@ pub struct SegTrainReport {
     pub train_seconds: f64,
     pub images_per_second: f64,
     pub checkpoint: String,
+    /// Why the run stopped.
+    pub stopped_by: StopReason,
+    /// Said when a time budget ended before its time (at the `--steps` cap).
+    pub note: Option<String>,
 }
 
-/// Trains `tr` up to step `total` (or until `minutes` have passed), validating every
-/// `val_every` steps and at the end, saving every `save_every` steps and at the end (into
-/// `checkpoints`). Under a time budget the learning-rate schedule spans the steps the budget
-/// is estimated to allow (re-estimated every [`BUDGET_PROBE_STEPS`] steps, at most `total`),
-/// so that a cosine decay ends when the time does.
+/// Trains `tr` until the budget is spent, validating every `val_every` steps and at the end,
+/// saving every `save_every` steps and at the end (into `checkpoints`). Under a time budget
+/// the learning-rate schedule spans the steps the budget is estimated to allow (re-estimated
+/// every [`BUDGET_PROBE_STEPS`](super::budget::BUDGET_PROBE_STEPS) steps, at most the `--steps` cap), so that a cosine decay ends
+/// when the time does.
 pub fn run(
     tr: &mut SegTrainer,
-    total: u64,
-    minutes: Option<f64>,
+    budget: Budget,
     checkpoints: &Path,
     on_progress: &mut dyn FnMut(&SegProgress),
 ) -> Result<SegTrainReport> {
@@ -57,35 +62,30 @@ pub fn run(
         let t = &tr.meta.config.train;
         (t.val_every.max(1), t.save_every.max(1), t.batch_size)
     };
+    let mut clock = BudgetClock::new(budget, start);
     let mut p = SegProgress {
         step: start,
-        total,
+        total: clock.end_step(),
         loss: SegLosses::NONE,
         ms_per_step: 0.0,
         lr: 0.0,
         validation: None,
         validation_ood: None,
+        seconds_left: clock.seconds_left(0.0),
     };
-    let out_of_time =
-        |t0: &Instant| minutes.is_some_and(|m| t0.elapsed().as_secs_f64() >= m * 60.0);
-    let mut span = match minutes {
-        Some(_) => (start + BUDGET_PROBE_STEPS).min(total),
-        None => total,
-    };
-    while tr.meta.step < total {
+    let mut stopped_by = clock.stop(start, 0.0);
+    while stopped_by.is_none() {
         let ts = Instant::now();
-        tr.meta.total_steps = span;
+        tr.meta.total_steps = clock.end_step();
         p.loss = tr.step()?;
         p.lr = tr.adam.params.lr;
         p.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
-        if let Some(m) = minutes {
-            if (s - start) % BUDGET_PROBE_STEPS == 0 {
-                span = budget_end_step(start, s, t0.elapsed().as_secs_f64(), m).min(total);
-            }
-        }
+        clock.after_step(s, t0.elapsed().as_secs_f64());
+        stopped_by = clock.stop(s, t0.elapsed().as_secs_f64());
+        let last = stopped_by.is_some();
         p.step = s;
-        let last = s == total || out_of_time(&t0);
+        p.total = if last { s } else { clock.end_step().max(s) };
         let m = if s % val_every == 0 || last {
             let o = tr.validate_ood()?;
             if let Some(o) = &o {
@@ -110,18 +110,20 @@ pub fn run(
             m.as_ref().map(|m| m.mean_box_ap50),
             m.as_ref().map(|m| m.mean_mask_ap50),
         ));
+        p.seconds_left = clock.seconds_left(t0.elapsed().as_secs_f64());
         on_progress(&p);
+        if last {
+            tr.meta.total_steps = s;
+        }
         if s % save_every == 0 || last {
             tr.save(checkpoints)?;
-        }
-        if last {
-            break;
         }
     }
     if tr.meta.step == start {
         tr.save(checkpoints)?;
     }
     let secs = t0.elapsed().as_secs_f64();
+    let stopped_by = stopped_by.unwrap_or(StopReason::Steps);
     Ok(SegTrainReport {
         objects: tr.meta.names.clone(),
         steps: tr.meta.step,
@@ -130,6 +132,8 @@ pub fn run(
         validation_ood: p.validation_ood,
         train_seconds: secs,
         images_per_second: (tr.meta.step - start) as f64 * bs as f64 / secs.max(1e-9),
-        checkpoint: seg_paths(checkpoints).0.display().to_string(),
+        checkpoint: tr.paths(checkpoints).0.display().to_string(),
+        stopped_by,
+        note: clock.early_end_note(stopped_by, tr.meta.step, secs),
     })
 }

@@ -13,6 +13,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamParams};
+use super::coordnet::Modality;
 pub use super::segnet::SegSample;
 use super::segnet::{
     build, detect_flipped, init_varmap, losses, mirror_w, DetectParams, Instance, SegNet,
@@ -463,7 +464,20 @@ fn instances(
     Ok(out)
 }
 
-pub fn seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+/// The checkpoint set of the segmentation network trained without depth (`segnet_rgb.*`) or
+/// with it (`segnet_rgbd.*`): both live in one checkpoints folder.
+pub fn seg_paths(dir: &Path, depth: bool) -> (PathBuf, PathBuf, PathBuf) {
+    let stem = if depth { "segnet_rgbd" } else { "segnet_rgb" };
+    (
+        dir.join(format!("{stem}.safetensors")),
+        dir.join(format!("{stem}.json")),
+        dir.join(format!("{stem}.optim.safetensors")),
+    )
+}
+
+/// The set an earlier ipose wrote (`segnet.*`, one per folder), still read where the named
+/// set is absent.
+pub fn legacy_seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     (
         dir.join("segnet.safetensors"),
         dir.join("segnet.json"),
@@ -471,13 +485,60 @@ pub fn seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     )
 }
 
-/// Whether the segmentation network in `dir` takes depth (`[net] depth = true` in its
-/// sidecar); `false` when there is none or it cannot be read (loading it says why).
-pub fn seg_takes_depth(dir: &Path) -> bool {
-    std::fs::read_to_string(seg_paths(dir).1)
+/// Whether the sidecar at `json` is of a network that takes depth (`false` when it cannot be
+/// read: loading it says why).
+fn sidecar_takes_depth(json: &Path) -> bool {
+    std::fs::read_to_string(json)
         .ok()
         .and_then(|t| serde_json::from_str::<SegCheckpointMeta>(&t).ok())
         .is_some_and(|m| m.config.net.depth)
+}
+
+/// The segmentation network a pipeline of `modality` uses in `dir`, with whether it takes
+/// depth: for RGB the RGB network; for RGB-D the depth network, else the RGB one (a colour
+/// detector serves the RGB-D pipeline too). An earlier ipose's `segnet.*` is taken where it
+/// fits and the named set is absent.
+pub fn seg_for(dir: &Path, modality: Modality) -> Option<((PathBuf, PathBuf, PathBuf), bool)> {
+    let named = |depth: bool| {
+        let p = seg_paths(dir, depth);
+        p.0.exists().then_some((p, depth))
+    };
+    let legacy = || {
+        let p = legacy_seg_paths(dir);
+        if !p.0.exists() {
+            return None;
+        }
+        let d = sidecar_takes_depth(&p.1);
+        Some((p, d))
+    };
+    match modality {
+        Modality::Rgb => named(false).or_else(|| legacy().filter(|(_, d)| !d)),
+        Modality::Rgbd => named(true).or_else(legacy).or_else(|| named(false)),
+    }
+}
+
+/// Why a pipeline of `modality` has no segmentation network in `dir` (`None` when it has
+/// one): none at all, or only one that takes depth for an RGB pipeline.
+pub fn seg_refusal(dir: &Path, modality: Modality) -> Option<String> {
+    if seg_for(dir, modality).is_some() {
+        return None;
+    }
+    if modality == Modality::Rgb && seg_for(dir, Modality::Rgbd).is_some() {
+        return Some(format!(
+            "the segmentation network in {} takes depth ([net] depth = true): it serves RGB-D only; RGB needs one trained without depth (`ipose train-seg`)",
+            dir.display()
+        ));
+    }
+    Some(format!(
+        "no {} segmentation network in {} (train it with `ipose train-seg`{})",
+        modality.name(),
+        dir.display(),
+        if modality == Modality::Rgbd {
+            ", with `[net] depth = true` for depth input"
+        } else {
+            ""
+        }
+    ))
 }
 
 /// Box and mask AP@0.5 per class, and their means over classes present.
@@ -919,9 +980,30 @@ impl SegTrainer {
         Ok(Some(ap50(&preds, set, self.meta.obj_ids.len())))
     }
 
+    /// The set this trainer writes in `dir`.
+    pub fn paths(&self, dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+        seg_paths(dir, self.meta.config.net.depth)
+    }
+
+    /// Whether `dir` holds a set this trainer can resume (its own, or an earlier ipose's
+    /// `segnet.*` of the same kind).
+    pub fn can_resume(&self, dir: &Path) -> bool {
+        self.resume_paths(dir).is_some()
+    }
+
+    fn resume_paths(&self, dir: &Path) -> Option<(PathBuf, PathBuf, PathBuf)> {
+        let own = self.paths(dir);
+        if own.0.exists() {
+            return Some(own);
+        }
+        let old = legacy_seg_paths(dir);
+        (old.0.exists() && sidecar_takes_depth(&old.1) == self.meta.config.net.depth)
+            .then_some(old)
+    }
+
     pub fn save(&self, dir: &Path) -> Result<()> {
         super::checkpoint::save(
-            &seg_paths(dir),
+            &self.paths(dir),
             &self.varmap,
             &self.adam,
             &self.meta,
@@ -930,7 +1012,13 @@ impl SegTrainer {
     }
 
     pub fn resume(&mut self, dir: &Path) -> Result<()> {
-        let paths = seg_paths(dir);
+        let paths = self.resume_paths(dir).ok_or_else(|| {
+            anyhow::anyhow!(
+                "no segmentation checkpoint to resume in {} ({})",
+                dir.display(),
+                self.paths(dir).0.display()
+            )
+        })?;
         let meta: SegCheckpointMeta =
             super::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
         let (w, j, o) = paths;
@@ -1017,8 +1105,17 @@ pub struct SegPredictor {
 }
 
 impl SegPredictor {
-    pub fn load(dir: &Path) -> Result<Self> {
-        let paths = seg_paths(dir);
+    /// Loads the segmentation network a pipeline of `modality` uses in `dir` ([`seg_for`]);
+    /// an error says what is missing.
+    pub fn load(dir: &Path, modality: Modality) -> Result<Self> {
+        let (paths, _) = seg_for(dir, modality).ok_or_else(|| {
+            anyhow::anyhow!(seg_refusal(dir, modality).unwrap_or_default())
+        })?;
+        Self::load_set(paths)
+    }
+
+    /// Loads one checkpoint set (weights, sidecar, optimiser state).
+    pub fn load_set(paths: (PathBuf, PathBuf, PathBuf)) -> Result<Self> {
         let meta: SegCheckpointMeta =
             super::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
         let w = paths.0;

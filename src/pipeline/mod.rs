@@ -6,6 +6,10 @@
 //!   another tool, see [`crate::data::detections`]).
 //! * Coordinates: `gt` (rendered from the GT pose), `net` (the coordinate network).
 //! * Pose: RGB (PnP + pre-emptive RANSAC) or RGB-D (Kabsch + scoring, `+icp`, `+refine`).
+//!
+//! [`estimator`] is the GT-free inference API on top (`ipose predict`).
+
+pub mod estimator;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -28,6 +32,7 @@ use crate::nets::coordnet::Modality;
 use crate::nets::crops::{make_input, CropWindow};
 use crate::nets::segnet::Instance;
 use crate::nets::train_coord::{loss_symmetries, CoordPredictor, INLIER_MM};
+use crate::geometry::verify::{verify_pose, Verification, VerifyInput, VerifyParams};
 use crate::nets::train_seg::SegPredictor;
 use crate::render::Renderer;
 
@@ -151,6 +156,7 @@ impl Variant {
 #[derive(Debug, Clone)]
 pub struct Estimate {
     pub pose: Option<Pose>,
+    /// The verified confidence of the pose ([`Verification::score`]), 0 without a pose.
     pub score: f64,
     pub seconds: f64,
     /// (inliers within 20 mm, pixels with a true coordinate), for the coordinate metric.
@@ -158,12 +164,39 @@ pub struct Estimate {
     pub failure: Option<String>,
 }
 
+/// 2D–3D correspondences of one instance: pixels and their object coordinates (mm).
+#[derive(Debug, Clone, Default)]
+pub struct Correspondences {
+    pub pixels: Vec<(u32, u32)>,
+    pub coords: Vec<Point3<f64>>,
+}
+
+/// Seconds spent on one instance, per stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct InstanceTimes {
+    /// Stage 2: the crop and the coordinate network.
+    pub coordinates: f64,
+    /// Stage 3: the pose from the correspondences.
+    pub pose: f64,
+    /// The verification that scores the pose.
+    pub verify: f64,
+}
+
+/// The pose of one detected instance, found without ground truth.
+#[derive(Debug, Clone)]
+pub struct PosedInstance {
+    pub pose: Pose,
+    pub verification: Verification,
+    pub correspondences: Correspondences,
+    pub times: InstanceTimes,
+}
+
 /// Shared state: models, loaded networks, renderer.
 pub struct Pipeline<'a> {
     pub models: &'a [ObjectModel],
     rgbd_models: HashMap<u32, RgbdModel<'a>>,
     predictors: HashMap<(u32, Modality), CoordPredictor>,
-    segnet: Option<SegPredictor>,
+    segnets: HashMap<Modality, SegPredictor>,
     external: Option<DetectionSet>,
     /// When set, every frame's detections (net or file) are recorded here in the BOP format.
     pub detection_log: Option<Vec<DetectionRecord>>,
@@ -179,7 +212,16 @@ pub struct Pipeline<'a> {
     renderer: Renderer,
     pub rgb_params: RgbPoseParams,
     pub rgbd_params: RgbdPoseParams,
+    pub verify_params: VerifyParams,
+    /// Replaces the coordinate network in [`Self::pose_instance`] (for tests of the exact
+    /// geometric path, e.g. with coordinates rendered from a known pose): the object
+    /// coordinates of the mask pixels of `model` in `frame`, `None` where it has none.
+    pub coordinate_override: Option<CoordinateOverride<'a>>,
 }
+
+/// See [`Pipeline::coordinate_override`].
+pub type CoordinateOverride<'a> =
+    Box<dyn Fn(&ObjectModel, &Frame, &[(u32, u32)]) -> Vec<Option<Point3<f64>>> + 'a>;
 
 impl<'a> Pipeline<'a> {
     pub fn new(models: &'a [ObjectModel], checkpoints: &Path) -> Self {
@@ -187,7 +229,7 @@ impl<'a> Pipeline<'a> {
             models,
             rgbd_models: HashMap::new(),
             predictors: HashMap::new(),
-            segnet: None,
+            segnets: HashMap::new(),
             external: None,
             detection_log: None,
             checkpoints: checkpoints.to_path_buf(),
@@ -197,6 +239,8 @@ impl<'a> Pipeline<'a> {
             renderer: Renderer::new(),
             rgb_params: RgbPoseParams::default(),
             rgbd_params: RgbdPoseParams::default(),
+            verify_params: VerifyParams::default(),
+            coordinate_override: None,
         }
     }
 
@@ -207,7 +251,9 @@ impl<'a> Pipeline<'a> {
             .ok_or_else(|| anyhow!("object {obj_id} has no model"))
     }
 
-    fn predictor(&mut self, model: &ObjectModel, modality: Modality) -> Result<&CoordPredictor> {
+    /// The coordinate network of `model` for `modality`, loaded on first use; an error names
+    /// the object, the modality and the command that trains it.
+    pub fn predictor(&mut self, model: &ObjectModel, modality: Modality) -> Result<&CoordPredictor> {
         let key = (model.id, modality);
         if !self.predictors.contains_key(&key) {
             let p = CoordPredictor::load(&self.checkpoints, &model.name, modality).map_err(|e| {
@@ -223,13 +269,11 @@ impl<'a> Pipeline<'a> {
         self.external = Some(set);
     }
 
-    /// Runs the segmentation network (loaded from the checkpoints folder on first use) on a
-    /// frame: instances with their object ids.
-    pub fn segment(&mut self, frame: &Frame) -> Result<Vec<(u32, Instance)>> {
-        if self.segnet.is_none() {
-            let mut p = SegPredictor::load(&self.checkpoints).map_err(|e| {
-                anyhow!("segmentation network not available in {}: {e:#}; train it with `ipose train-seg`", self.checkpoints.display())
-            })?;
+    /// The segmentation network of `modality`'s pipeline ([`seg_for`]), loaded on first use
+    /// with the pipeline's inference overrides.
+    pub fn segnet(&mut self, modality: Modality) -> Result<&SegPredictor> {
+        if !self.segnets.contains_key(&modality) {
+            let mut p = SegPredictor::load(&self.checkpoints, modality)?;
             if let Some(s) = &self.seg_scales {
                 p.set_scales(s)?;
             }
@@ -239,10 +283,21 @@ impl<'a> Pipeline<'a> {
             if let Some(on) = self.seg_flip {
                 p.set_flip(on);
             }
-            self.segnet = Some(p);
+            self.segnets.insert(modality, p);
         }
-        let p = self.segnet.as_ref().expect("loaded");
-        let dets = p.predict(&frame.rgb, frame.depth.as_deref())?;
+        Ok(&self.segnets[&modality])
+    }
+
+    /// Runs the segmentation network of `modality`'s pipeline on a frame: instances with
+    /// their object ids.
+    pub fn segment(&mut self, frame: &Frame, modality: Modality) -> Result<Vec<(u32, Instance)>> {
+        let p = self.segnet(modality)?;
+        let depth = if p.takes_depth() {
+            frame.depth.as_deref()
+        } else {
+            None
+        };
+        let dets = p.predict(&frame.rgb, depth)?;
         Ok(dets
             .into_iter()
             .map(|d| (p.meta.obj_ids[d.class], d))
@@ -302,9 +357,148 @@ impl<'a> Pipeline<'a> {
         Ok(res)
     }
 
-    /// Estimates the pose of one instance. `mask` is the segmentation source's mask (for
-    /// `box`, the filled box); `gt` is used only by the `gt` coordinate source and the
-    /// coordinate metric.
+    /// Stage 3: the pose of `model` from 2D–3D correspondences — PnP with pre-emptive RANSAC
+    /// (RGB), or Kabsch hypotheses, render scoring and the RGB-D `stages` (needs depth).
+    pub fn pose_from(
+        &mut self,
+        frame: &Frame,
+        model: &'a ObjectModel,
+        corr: &Correspondences,
+        modality: Modality,
+        stages: Stages,
+        seed: u64,
+    ) -> Result<Pose> {
+        match modality {
+            Modality::Rgb => {
+                let img: Vec<Point2<f64>> = corr
+                    .pixels
+                    .iter()
+                    .map(|&(x, y)| Point2::new(x as f64, y as f64))
+                    .collect();
+                let params = RgbPoseParams {
+                    seed,
+                    ..self.rgb_params
+                };
+                Ok(estimate_rgb_pose(&frame.k, &corr.coords, &img, &params)?.pose)
+            }
+            Modality::Rgbd => {
+                let depth = frame
+                    .depth
+                    .as_deref()
+                    .ok_or_else(|| anyhow!("RGB-D pose needs a depth image"))?;
+                let rm = self
+                    .rgbd_models
+                    .entry(model.id)
+                    .or_insert_with(|| RgbdModel::new(model));
+                let obs = RgbdObservation {
+                    k: &frame.k,
+                    depth,
+                    pixels: &corr.pixels,
+                    coords: &corr.coords,
+                };
+                let params = RgbdPoseParams {
+                    seed,
+                    stages: stages.rgbd(),
+                    ..self.rgbd_params
+                };
+                Ok(estimate_rgbd_pose(&obs, rm, &params, &mut self.renderer)?.pose)
+            }
+        }
+    }
+
+    /// The confidence of `pose` for the instance with `mask` ([`verify_pose`]): against the
+    /// correspondences' reprojection (RGB) or the depth (RGB-D).
+    pub fn verify(
+        &mut self,
+        frame: &Frame,
+        model: &ObjectModel,
+        pose: &Pose,
+        mask: &[(u32, u32)],
+        corr: &Correspondences,
+        modality: Modality,
+    ) -> Verification {
+        let obs = VerifyInput {
+            k: &frame.k,
+            mask,
+            correspondences: (modality == Modality::Rgb)
+                .then_some((corr.pixels.as_slice(), corr.coords.as_slice())),
+            depth: match modality {
+                Modality::Rgbd => frame.depth.as_deref(),
+                Modality::Rgb => None,
+            },
+        };
+        verify_pose(&mut self.renderer, model, pose, &obs, &self.verify_params)
+    }
+
+    /// Stages 2 and 3 for one detected instance, without ground truth: the coordinate
+    /// network on the crop of `mask` (the mask applied to the crop when `use_mask`), the pose
+    /// from its correspondences, and the verification that scores it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn pose_instance(
+        &mut self,
+        frame: &Frame,
+        obj_id: u32,
+        mask: &Mask,
+        modality: Modality,
+        stages: Stages,
+        use_mask: bool,
+        seed: u64,
+    ) -> Result<PosedInstance> {
+        let model = self.model(obj_id)?;
+        let pixels = mask.pixels();
+        if pixels.len() < MIN_MASK_PIXELS {
+            bail!(
+                "the mask has {} pixels (at least {MIN_MASK_PIXELS} are needed)",
+                pixels.len()
+            );
+        }
+        let t = std::time::Instant::now();
+        let corr = match &self.coordinate_override {
+            Some(f) => {
+                let (p, c): (Vec<_>, Vec<_>) = pixels
+                    .iter()
+                    .zip(f(model, frame, &pixels))
+                    .filter_map(|(p, c)| c.map(|c| (*p, c)))
+                    .unzip();
+                Correspondences {
+                    pixels: p,
+                    coords: c,
+                }
+            }
+            None => {
+                let pred = self.net_coords(model, modality, frame, mask, use_mask)?;
+                Correspondences {
+                    pixels: pred.iter().map(|&(x, y, _)| (x, y)).collect(),
+                    coords: pred.into_iter().map(|(_, _, p)| p).collect(),
+                }
+            }
+        };
+        if corr.pixels.len() < MIN_MASK_PIXELS {
+            bail!("{} pixels with object coordinates", corr.pixels.len());
+        }
+        let coordinates = t.elapsed().as_secs_f64();
+        let t = std::time::Instant::now();
+        let pose = self.pose_from(frame, model, &corr, modality, stages, seed)?;
+        let pose_s = t.elapsed().as_secs_f64();
+        let t = std::time::Instant::now();
+        let verification = self.verify(frame, model, &pose, &pixels, &corr, modality);
+        Ok(PosedInstance {
+            pose,
+            verification,
+            correspondences: corr,
+            times: InstanceTimes {
+                coordinates,
+                pose: pose_s,
+                verify: t.elapsed().as_secs_f64(),
+            },
+        })
+    }
+
+    /// Estimates the pose of one GT instance for the evaluation. `mask` is the segmentation
+    /// source's mask (for `box`, the filled box); `gt` is used only by the `gt` coordinate
+    /// source and the coordinate metric: with `coords = net` the pose is exactly
+    /// [`Self::pose_instance`]'s, the one `ipose predict` gives.
+    #[allow(clippy::too_many_arguments)]
     pub fn estimate(
         &mut self,
         frame: &Frame,
@@ -336,7 +530,7 @@ impl<'a> Pipeline<'a> {
         }
     }
 
-    #[allow(clippy::type_complexity)]
+    #[allow(clippy::type_complexity, clippy::too_many_arguments)]
     fn estimate_inner(
         &mut self,
         frame: &Frame,
@@ -348,91 +542,62 @@ impl<'a> Pipeline<'a> {
         seed: u64,
     ) -> Result<(Pose, f64, Option<(usize, usize)>)> {
         let model = self.model(obj_id)?;
-        let pixels = mask.pixels();
-        if pixels.len() < 4 {
-            bail!("mask has {} pixels", pixels.len());
-        }
-        let (px, coords, ci): (Vec<(u32, u32)>, Vec<Point3<f64>>, Option<(usize, usize)>) =
-            match v.coords {
-                CoordSource::Gt => {
-                    let c = self.gt_coords(model, gt, frame, &pixels);
-                    let (p, c): (Vec<_>, Vec<_>) = pixels
-                        .iter()
-                        .zip(c)
-                        .filter_map(|(p, c)| c.map(|c| (*p, c)))
-                        .unzip();
-                    (p, c, None)
+        match v.coords {
+            CoordSource::Gt => {
+                let pixels = mask.pixels();
+                if pixels.len() < MIN_MASK_PIXELS {
+                    bail!("mask has {} pixels", pixels.len());
                 }
-                CoordSource::Net => {
-                    let pred =
-                        self.net_coords(model, v.modality, frame, mask, v.seg != SegSource::Box)?;
-                    // Coordinate metric against the truth on the visible pixels; for a
-                    // symmetric object, against the symmetric variant of the truth that fits
-                    // best (as the training loss and its validation do).
-                    let truth_px: Vec<(u32, u32)> = pred.iter().map(|&(x, y, _)| (x, y)).collect();
-                    let truth = self.gt_coords(model, gt, frame, &truth_px);
-                    let syms = loss_symmetries(model)?;
-                    let mut tot = 0;
-                    let mut per_sym = vec![0usize; syms.len()];
-                    for ((x, y, p), t) in pred.iter().zip(&truth) {
-                        if let (Some(t), true) = (t, visib.map(|m| m.get(*x, *y)).unwrap_or(true)) {
-                            tot += 1;
-                            for (n, s) in per_sym.iter_mut().zip(&syms) {
-                                let ts = s.inverse() * t;
-                                *n += ((p - ts).norm() < INLIER_MM as f64) as usize;
-                            }
+                let c = self.gt_coords(model, gt, frame, &pixels);
+                let (p, c): (Vec<_>, Vec<_>) = pixels
+                    .iter()
+                    .zip(c)
+                    .filter_map(|(p, c)| c.map(|c| (*p, c)))
+                    .unzip();
+                let corr = Correspondences {
+                    pixels: p,
+                    coords: c,
+                };
+                let pose = self.pose_from(frame, model, &corr, v.modality, v.stages, seed)?;
+                let ver = self.verify(frame, model, &pose, &pixels, &corr, v.modality);
+                Ok((pose, ver.score, None))
+            }
+            CoordSource::Net => {
+                let posed = self.pose_instance(
+                    frame,
+                    obj_id,
+                    mask,
+                    v.modality,
+                    v.stages,
+                    v.seg != SegSource::Box,
+                    seed,
+                )?;
+                // Coordinate metric against the truth on the visible pixels; for a
+                // symmetric object, against the symmetric variant of the truth that fits
+                // best (as the training loss and its validation do).
+                let corr = &posed.correspondences;
+                let truth = self.gt_coords(model, gt, frame, &corr.pixels);
+                let syms = loss_symmetries(model)?;
+                let mut tot = 0;
+                let mut per_sym = vec![0usize; syms.len()];
+                for (((x, y), p), t) in corr.pixels.iter().zip(&corr.coords).zip(&truth) {
+                    if let (Some(t), true) = (t, visib.map(|m| m.get(*x, *y)).unwrap_or(true)) {
+                        tot += 1;
+                        for (n, s) in per_sym.iter_mut().zip(&syms) {
+                            let ts = s.inverse() * t;
+                            *n += ((p - ts).norm() < INLIER_MM as f64) as usize;
                         }
                     }
-                    let inl = per_sym.into_iter().max().unwrap_or(0);
-                    let (p, c) = pred.into_iter().map(|(x, y, p)| ((x, y), p)).unzip();
-                    (p, c, Some((inl, tot)))
                 }
-            };
-        match v.modality {
-            Modality::Rgb => {
-                let img: Vec<Point2<f64>> = px
-                    .iter()
-                    .map(|&(x, y)| Point2::new(x as f64, y as f64))
-                    .collect();
-                let params = RgbPoseParams {
-                    seed,
-                    ..self.rgb_params
-                };
-                let r = estimate_rgb_pose(&frame.k, &coords, &img, &params)?;
-                let score = r.inliers.len() as f64 / coords.len().max(1) as f64;
-                Ok((r.pose, score, ci))
-            }
-            Modality::Rgbd => {
-                let depth = frame
-                    .depth
-                    .as_deref()
-                    .ok_or_else(|| anyhow!("RGB-D pose needs a depth image"))?;
-                let models = self.models;
-                let rm = self.rgbd_models.entry(obj_id).or_insert_with(|| {
-                    RgbdModel::new(
-                        models
-                            .iter()
-                            .find(|m| m.id == obj_id)
-                            .expect("model exists"),
-                    )
-                });
-                let obs = RgbdObservation {
-                    k: &frame.k,
-                    depth,
-                    pixels: &px,
-                    coords: &coords,
-                };
-                let params = RgbdPoseParams {
-                    seed,
-                    stages: v.stages.rgbd(),
-                    ..self.rgbd_params
-                };
-                let r = estimate_rgbd_pose(&obs, rm, &params, &mut self.renderer)?;
-                Ok((r.pose, r.score, ci))
+                let inl = per_sym.into_iter().max().unwrap_or(0);
+                Ok((posed.pose, posed.verification.score, Some((inl, tot))))
             }
         }
     }
 }
+
+/// Fewest mask pixels a pose is estimated from.
+pub const MIN_MASK_PIXELS: usize = 4;
 
 /// A `net` detection is assigned to a GT instance when their masks overlap at least this much.
 pub const MATCH_IOU: f64 = 0.5;
@@ -448,10 +613,11 @@ impl Pipeline<'_> {
         im_id: u32,
         frame: &Frame,
         seg: SegSource,
+        modality: Modality,
     ) -> Result<Option<Vec<(u32, Instance)>>> {
         let t0 = std::time::Instant::now();
         let dets = match seg {
-            SegSource::Net => self.segment(frame)?,
+            SegSource::Net => self.segment(frame, modality)?,
             SegSource::Detections => {
                 let set = self.external.as_ref().ok_or_else(|| {
                     anyhow!("segmentation source 'detections' needs a detections file (--detections FILE)")
@@ -499,24 +665,29 @@ impl Pipeline<'_> {
 
 /// Stage 1 for one GT instance: its mask under `seg` — the visible mask (`gt`), its box
 /// (`box`), or the best-overlapping detection of its object (`net`, `None` when no detection
-/// overlaps by [`MATCH_IOU`]).
+/// overlaps by [`MATCH_IOU`]), with that detection's index in `detections`.
 pub fn instance_mask(
     seg: SegSource,
     detections: Option<&[(u32, Instance)]>,
     obj_id: u32,
     visib: &Mask,
     bbox_visib: [i64; 4],
-) -> Result<Option<Mask>> {
+) -> Result<Option<(Mask, Option<usize>)>> {
     match (seg, detections) {
-        (s, Some(d)) if s.is_detector() => {
-            Ok(match_detection(d, obj_id, visib, MATCH_IOU).map(|m| m.0))
-        }
+        (s, Some(d)) if s.is_detector() => Ok(match_detection(d, obj_id, visib, MATCH_IOU)
+            .map(|(m, _, i)| (m, Some(i)))),
         (s, None) if s.is_detector() => bail!(
             "segmentation source '{}' needs the frame's detections",
             s.name()
         ),
-        _ => source_mask(seg, visib, bbox_visib).map(Some),
+        _ => source_mask(seg, visib, bbox_visib).map(|m| Some((m, None))),
     }
+}
+
+/// The seed of the pose of detection `index` of an image whose seed is `image_seed`: the
+/// evaluation and `ipose predict` draw the same hypotheses for the same detection.
+pub fn detection_seed(image_seed: u64, index: usize) -> u64 {
+    image_seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
 /// The mask of a segmentation source for one GT instance.
@@ -539,31 +710,33 @@ pub fn source_mask(seg: SegSource, visib: &Mask, bbox_visib: [i64; 4]) -> Result
 }
 
 /// The detection of `obj_id` that best overlaps the GT visible mask (mask IoU ≥ `min_iou`), as
-/// a mask: how a `net` segmentation is assigned to a GT instance for scoring.
+/// a mask with its IoU and its index: how a `net` segmentation is assigned to a GT instance
+/// for scoring.
 pub fn match_detection(
     dets: &[(u32, Instance)],
     obj_id: u32,
     visib: &Mask,
     min_iou: f64,
-) -> Option<(Mask, f64)> {
-    let mut best: Option<(f64, &Instance)> = None;
-    for (id, d) in dets {
+) -> Option<(Mask, f64, usize)> {
+    let mut best: Option<(f64, usize)> = None;
+    for (i, (id, d)) in dets.iter().enumerate() {
         if *id != obj_id || d.mask.len() != visib.data.len() {
             continue;
         }
         let iou = crate::base::mask::iou(&d.mask, &visib.data);
         if iou >= min_iou && best.map(|b| iou > b.0).unwrap_or(true) {
-            best = Some((iou, d));
+            best = Some((iou, i));
         }
     }
-    best.map(|(iou, d)| {
+    best.map(|(iou, i)| {
         (
             Mask {
                 width: visib.width,
                 height: visib.height,
-                data: d.mask.clone(),
+                data: dets[i].1.mask.clone(),
             },
             iou,
+            i,
         )
     })
 }

@@ -1,0 +1,305 @@
+//! `ipose train --objects all|a,b,… --modality rgb,rgbd [--seg]`: trains a whole model set into
+//! one folder, in sequence — a coordinate network per object and modality, then (with `--seg`)
+//! a segmentation network per modality — and keeps its manifest (`model.json`) current after
+//! every network. A network the manifest marks complete is skipped; one that was interrupted
+//! (a checkpoint on disk, not complete) is resumed to the step count its run had planned.
+
+use std::path::Path;
+
+use anyhow::{anyhow, bail, Result};
+
+use super::train::{build_trainer, resolve_config, TrainArgs};
+use crate::data::model_info::{find_model, load_models};
+use crate::nets::budget::Budget;
+use crate::nets::coordnet::Modality;
+use crate::nets::model_set::{ModelSet, NetEntry, NetKind};
+use crate::nets::train_coord::{checkpoint_paths, CoordCheckpointMeta};
+use crate::nets::train_seg::{seg_paths, SegCheckpointMeta};
+
+/// Reads a checkpoint sidecar's step and planned total (`None` without a readable one).
+fn planned<T: serde::de::DeserializeOwned>(json: &Path, f: impl Fn(&T) -> (u64, u64)) -> Option<(u64, u64)> {
+    let text = std::fs::read_to_string(json).ok()?;
+    serde_json::from_str::<T>(&text).ok().map(|m| f(&m))
+}
+
+/// What to do with one network.
+enum Plan {
+    Skip,
+    Fresh(Budget),
+    /// Resume to this total step.
+    Resume(u64),
+    /// Trained to its end, but the manifest was not updated (a kill in between).
+    Record(u64),
+}
+
+fn plan(
+    set: &ModelSet,
+    kind: NetKind,
+    object: Option<&str>,
+    m: Modality,
+    fresh: Budget,
+    sidecar: Option<(u64, u64)>,
+) -> Plan {
+    if set.entry(kind, object, m).is_some_and(|e| e.complete) {
+        return Plan::Skip;
+    }
+    match sidecar {
+        Some((step, total)) if step >= total && total > 0 => Plan::Record(step),
+        Some((step, total)) if step > 0 && total > step => Plan::Resume(total),
+        _ => Plan::Fresh(fresh),
+    }
+}
+
+/// The names of `--objects`: `all` (every model) or a list of names or ids.
+fn chosen_objects(args: &TrainArgs, models: &[crate::base::object::ObjectModel]) -> Result<Vec<(u32, String)>> {
+    if args.objects.len() == 1 && args.objects[0] == "all" {
+        return Ok(models.iter().map(|m| (m.id, m.name.clone())).collect());
+    }
+    args.objects
+        .iter()
+        .map(|o| {
+            find_model(models, o)
+                .map(|m| (m.id, m.name.clone()))
+                .ok_or_else(|| {
+                    anyhow!(
+                        "unknown object '{o}' (known: {})",
+                        models.iter().map(|m| m.name.as_str()).collect::<Vec<_>>().join(", ")
+                    )
+                })
+        })
+        .collect()
+}
+
+/// Trains the set; returns the manifest written.
+pub fn run(args: &TrainArgs) -> Result<ModelSet> {
+    crate::util::tune_allocator();
+    if args.dataset.is_some() {
+        bail!("--objects trains on the stream of the models; give --models (not --dataset)");
+    }
+    if args.resume {
+        bail!("--objects resumes by itself: an interrupted network is continued, a complete one skipped (no --resume)");
+    }
+    // Without --models: the built-in objects, or the bundled LM-O models for LM-O names.
+    let models_arg = match &args.models {
+        Some(m) => Some(m.clone()),
+        None => {
+            let builtin = load_models(None)?;
+            let all = args.objects.len() == 1 && args.objects[0] == "all";
+            if all || args.objects.iter().all(|o| find_model(&builtin, o).is_some()) {
+                None
+            } else {
+                Some(std::path::PathBuf::from(crate::data::model_info::BUNDLED_LMO))
+            }
+        }
+    };
+    let args = &TrainArgs {
+        models: models_arg,
+        ..args.clone()
+    };
+    let models = load_models(args.models.as_deref())?;
+    let objects = chosen_objects(args, &models)?;
+    let modalities = args.modalities.clone();
+    let per_net = match (args.minutes_per_net, args.steps) {
+        (Some(m), _) => Budget::from_args(args.steps, Some(m), 0).map_err(|e| anyhow!(e.replace("--minutes", "--minutes-per-net")))?,
+        (None, Some(s)) => Budget::Steps(s),
+        (None, None) => bail!("--objects needs a budget per network: --minutes-per-net M or --steps N"),
+    };
+    let models_name = match &args.models {
+        None => "builtin".to_string(),
+        Some(p) => p.display().to_string(),
+    };
+    std::fs::create_dir_all(&args.checkpoints)?;
+    let mut set = match ModelSet::load(&args.checkpoints)? {
+        Some(s) if s.models == models_name => s,
+        Some(s) => bail!(
+            "{}: the folder holds networks of the models '{}', not '{models_name}' (use another --checkpoints)",
+            ModelSet::path(&args.checkpoints).display(),
+            s.models
+        ),
+        None => ModelSet::new(&models_name, Vec::new(), Vec::new()),
+    };
+    for o in &objects {
+        if !set.objects.contains(o) {
+            set.objects.push(o.clone());
+        }
+    }
+    for m in &modalities {
+        if !set.modalities.contains(m) {
+            set.modalities.push(*m);
+        }
+    }
+    set.save(&args.checkpoints)?;
+    let say = |s: String| {
+        if !args.quiet {
+            eprintln!("{s}");
+        }
+    };
+    let cfg = resolve_config(args)?;
+    for &modality in &modalities {
+        for (_, name) in &objects {
+            let (w, json, _) = checkpoint_paths(&args.checkpoints, name, modality);
+            let sidecar = planned(&json, |m: &CoordCheckpointMeta| (m.step, m.total_steps));
+            let p = plan(&set, NetKind::Coordinates, Some(name), modality, per_net, sidecar);
+            let budget = match p {
+                Plan::Skip => {
+                    say(format!("{name} {}: complete, skipped", modality.name()));
+                    continue;
+                }
+                Plan::Record(step) => {
+                    say(format!("{name} {}: trained to step {step}, recorded", modality.name()));
+                    let prev = set.entry(NetKind::Coordinates, Some(name), modality).cloned();
+                    set.upsert(NetEntry {
+                        kind: NetKind::Coordinates,
+                        object: Some(name.clone()),
+                        modality,
+                        file: file_name(&w),
+                        steps: step,
+                        complete: true,
+                        train_seconds: prev.map(|e| e.train_seconds).unwrap_or(0.0),
+                        validation: serde_json::Value::Null,
+                    });
+                    set.save(&args.checkpoints)?;
+                    continue;
+                }
+                Plan::Resume(total) => {
+                    say(format!("{name} {}: interrupted, resuming to step {total}", modality.name()));
+                    Budget::Steps(total)
+                }
+                Plan::Fresh(b) => {
+                    say(format!("{name} {}: training", modality.name()));
+                    b
+                }
+            };
+            let one = TrainArgs {
+                object: name.clone(),
+                modality,
+                objects: Vec::new(),
+                resume: matches!(p, Plan::Resume(_)),
+                quiet: true,
+                ..args.clone()
+            };
+            let mut tr = build_trainer(&one, &cfg)?;
+            if one.resume {
+                tr.resume(&args.checkpoints)?;
+            }
+            let before = set.entry(NetKind::Coordinates, Some(name), modality).map(|e| e.train_seconds).unwrap_or(0.0);
+            let r = crate::nets::coord_run::run(&mut tr, budget, &args.checkpoints, &mut |_| {})?;
+            say(format!(
+                "  {} steps in {:.0} s, held-out inlier rate {}{}",
+                r.steps,
+                r.train_seconds,
+                pct(r.val_inlier_rate),
+                r.ood_inlier_rate.map(|v| format!(", out of domain {:.1}%", 100.0 * v)).unwrap_or_default()
+            ));
+            set.upsert(NetEntry {
+                kind: NetKind::Coordinates,
+                object: Some(name.clone()),
+                modality,
+                file: file_name(&w),
+                steps: r.steps,
+                complete: true,
+                train_seconds: before + r.train_seconds,
+                validation: serde_json::json!({
+                    "inlier_rate": r.val_inlier_rate,
+                    "occluded_inlier_rate": r.val_occluded_inlier_rate,
+                    "ood_inlier_rate": r.ood_inlier_rate,
+                    "ood_occluded_inlier_rate": r.ood_occluded_inlier_rate,
+                }),
+            });
+            set.save(&args.checkpoints)?;
+        }
+    }
+    if args.seg {
+        for &modality in &modalities {
+            let depth = modality == Modality::Rgbd;
+            let (w, json, _) = seg_paths(&args.checkpoints, depth);
+            let sidecar = planned(&json, |m: &SegCheckpointMeta| (m.step, m.total_steps));
+            let p = plan(&set, NetKind::Segmentation, None, modality, per_net, sidecar);
+            let (steps, minutes, resume) = match p {
+                Plan::Skip => {
+                    say(format!("segmentation {}: complete, skipped", modality.name()));
+                    continue;
+                }
+                Plan::Record(step) => {
+                    say(format!("segmentation {}: trained to step {step}, recorded", modality.name()));
+                    let prev = set.entry(NetKind::Segmentation, None, modality).cloned();
+                    set.upsert(NetEntry {
+                        kind: NetKind::Segmentation,
+                        object: None,
+                        modality,
+                        file: file_name(&w),
+                        steps: step,
+                        complete: true,
+                        train_seconds: prev.map(|e| e.train_seconds).unwrap_or(0.0),
+                        validation: serde_json::Value::Null,
+                    });
+                    set.save(&args.checkpoints)?;
+                    continue;
+                }
+                Plan::Resume(total) => {
+                    say(format!("segmentation {}: interrupted, resuming to step {total}", modality.name()));
+                    (Some(total), None, true)
+                }
+                Plan::Fresh(b) => {
+                    say(format!("segmentation {}: training", modality.name()));
+                    (b.cap(), b.minutes(), false)
+                }
+            };
+            let before = set.entry(NetKind::Segmentation, None, modality).map(|e| e.train_seconds).unwrap_or(0.0);
+            let r = super::seg::train(&super::seg::TrainSegArgs {
+                objects: objects.iter().map(|(_, n)| n.clone()).collect(),
+                models: args.models.clone(),
+                config: args.seg_config.clone(),
+                steps,
+                minutes,
+                backgrounds: args.backgrounds.clone(),
+                val_dataset: args.val_dataset.clone(),
+                val_split: args.val_split.clone(),
+                seed: args.seed,
+                resume,
+                checkpoints: args.checkpoints.clone(),
+                depth: Some(depth),
+                quiet: true,
+                ..Default::default()
+            })?;
+            let fmt = |m: &Option<crate::nets::train_seg::SegMetrics>| {
+                m.as_ref().map(|m| {
+                    serde_json::json!({
+                        "box_ap50": m.mean_box_ap50,
+                        "mask_ap50": m.mean_mask_ap50,
+                        "recall50_visible": m.recall50_visible,
+                    })
+                })
+            };
+            say(format!(
+                "  {} steps in {:.0} s, held-out box AP50 {}",
+                r.steps,
+                r.train_seconds,
+                pct(r.validation.as_ref().map(|m| m.mean_box_ap50))
+            ));
+            set.upsert(NetEntry {
+                kind: NetKind::Segmentation,
+                object: None,
+                modality,
+                file: file_name(&w),
+                steps: r.steps,
+                complete: true,
+                train_seconds: before + r.train_seconds,
+                validation: serde_json::json!({
+                    "held_out": fmt(&r.validation),
+                    "ood": fmt(&r.validation_ood),
+                }),
+            });
+            set.save(&args.checkpoints)?;
+        }
+    }
+    Ok(set)
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map(|v| format!("{:.1}%", 100.0 * v)).unwrap_or("-".into())
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}

@@ -1,0 +1,307 @@
+//! The GT-free inference API: load once, then poses for any image.
+//!
+//! ```no_run
+//! # fn main() -> anyhow::Result<()> {
+//! use ipose::pipeline::estimator::{Estimator, EstimatorOptions};
+//! let models = ipose::data::model_info::load_models(Some("lmo".as_ref()))?;
+//! let mut est = Estimator::load(
+//!     &models,
+//!     "checkpoints".as_ref(),
+//!     ipose::nets::coordnet::Modality::Rgb,
+//!     EstimatorOptions::default(),
+//! )?;
+//! let rgb = image::open("photo.png")?.to_rgb8();
+//! let k = ipose::base::camera::Intrinsics::linemod();
+//! for p in est.estimate(&rgb, None, &k)?.objects {
+//!     println!("{} score {:.2} t = {:?} mm", p.name, p.score, p.pose.translation.vector);
+//! }
+//! # Ok(()) }
+//! ```
+//!
+//! Per image: stage 1 (the segmentation network of the modality, or a BOP detections file)
+//! → for each detection of a requested object, stage 2 (its coordinate network) and stage 3
+//! (PnP + RANSAC, or Kabsch + ICP + refinement with depth) → the verification that scores
+//! the pose ([`crate::geometry::verify`]). Nothing on this path sees ground truth; `ipose
+//! eval` adds the ground-truth sources and the scoring around the same calls
+//! ([`Pipeline::pose_instance`]).
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{anyhow, bail, Result};
+use image::RgbImage;
+
+use super::{
+    detection_seed, InstanceTimes, Pipeline, SegSource, Stages, MIN_MASK_PIXELS,
+};
+use crate::base::camera::Intrinsics;
+use crate::base::mask::Mask;
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
+use crate::data::bop::Frame;
+use crate::data::detections::DetectionSet;
+use crate::geometry::verify::Verification;
+use crate::nets::coordnet::Modality;
+
+/// Poses whose verified score is below this are not returned by default: measured on our
+/// own out-of-domain split (README, *Poses for your own images*).
+pub const DEFAULT_MIN_SCORE: f64 = 0.3;
+
+/// Inference settings; `Default` is what `ipose predict` uses.
+#[derive(Debug, Clone)]
+pub struct EstimatorOptions {
+    /// Objects to pose (ids); `None`: every object the segmentation network knows (or, with
+    /// a detections file, every model).
+    pub objects: Option<Vec<u32>>,
+    /// Poses below this verified score are left out ([`ImagePoses::rejected`] counts them).
+    pub min_score: f64,
+    /// RGB-D pose stages.
+    pub stages: Stages,
+    /// Seed of the RANSAC hypotheses (per image: [`Estimator::estimate_seeded`]).
+    pub seed: u64,
+}
+
+impl Default for EstimatorOptions {
+    fn default() -> Self {
+        Self {
+            objects: None,
+            min_score: DEFAULT_MIN_SCORE,
+            stages: Stages::Refine,
+            seed: 0,
+        }
+    }
+}
+
+/// One posed object.
+#[derive(Debug, Clone)]
+pub struct ObjectPose {
+    pub obj_id: u32,
+    pub name: String,
+    /// The verified confidence in [0, 1] ([`Verification::score`]).
+    pub score: f64,
+    /// The detector's own score.
+    pub detection_score: f64,
+    /// Model to camera, translation in mm.
+    pub pose: Pose,
+    /// The detection's mask (full image) and box `[x0, y0, x1, y1]` (px).
+    pub mask: Mask,
+    pub bbox: [f32; 4],
+    pub verification: Verification,
+    pub times: InstanceTimes,
+}
+
+/// The poses of one image.
+#[derive(Debug, Clone, Default)]
+pub struct ImagePoses {
+    /// Best score first.
+    pub objects: Vec<ObjectPose>,
+    /// Detections of requested objects whose pose scored below `min_score`.
+    pub rejected: usize,
+    /// Detections whose pose could not be estimated, with why (object id, reason).
+    pub failed: Vec<(u32, String)>,
+    /// Stage 1 (seconds).
+    pub segmentation_seconds: f64,
+    /// The whole image (seconds).
+    pub seconds: f64,
+}
+
+/// Where stage 1's masks come from.
+pub enum Stage1 {
+    /// The segmentation network of the modality (in the checkpoints folder).
+    Network,
+    /// A BOP detections file (e.g. the BOP default detections); images are looked up by
+    /// scene and image id ([`Estimator::estimate_seeded`]).
+    Detections(DetectionSet),
+}
+
+/// Loaded models and networks: poses for any image of a calibrated camera.
+pub struct Estimator<'a> {
+    pipe: Pipeline<'a>,
+    pub modality: Modality,
+    pub opts: EstimatorOptions,
+    objects: Vec<u32>,
+    seg: SegSource,
+}
+
+impl<'a> Estimator<'a> {
+    /// Loads the segmentation network of `modality` and the coordinate networks of the
+    /// objects from `checkpoints`. A missing network, or a requested object without a model,
+    /// is an error naming it.
+    pub fn load(
+        models: &'a [ObjectModel],
+        checkpoints: &Path,
+        modality: Modality,
+        opts: EstimatorOptions,
+    ) -> Result<Self> {
+        Self::with_stage1(models, checkpoints, modality, opts, Stage1::Network)
+    }
+
+    /// As [`Self::load`], with masks from `stage1`.
+    pub fn with_stage1(
+        models: &'a [ObjectModel],
+        checkpoints: &Path,
+        modality: Modality,
+        opts: EstimatorOptions,
+        stage1: Stage1,
+    ) -> Result<Self> {
+        let mut pipe = Pipeline::new(models, checkpoints);
+        let seg = match stage1 {
+            Stage1::Network => SegSource::Net,
+            Stage1::Detections(set) => {
+                pipe.use_detections(set);
+                SegSource::Detections
+            }
+        };
+        let known: Vec<u32> = match seg {
+            SegSource::Net => pipe.segnet(modality)?.meta.obj_ids.clone(),
+            _ => models.iter().map(|m| m.id).collect(),
+        };
+        let objects: Vec<u32> = match &opts.objects {
+            Some(req) => {
+                for id in req {
+                    if !models.iter().any(|m| m.id == *id) {
+                        bail!("object {id} has no model");
+                    }
+                    if !known.contains(id) {
+                        bail!(
+                            "object '{}' is not among the objects the segmentation network in {} detects",
+                            models.iter().find(|m| m.id == *id).map(|m| m.name.as_str()).unwrap_or("?"),
+                            checkpoints.display()
+                        );
+                    }
+                }
+                req.clone()
+            }
+            None => known
+                .into_iter()
+                .filter(|id| models.iter().any(|m| m.id == *id))
+                .collect(),
+        };
+        if objects.is_empty() {
+            bail!("no object to pose (no model matches the segmentation network's objects)");
+        }
+        for &id in &objects {
+            let m = pipe.model(id)?;
+            pipe.predictor(m, modality)?;
+        }
+        Ok(Self {
+            pipe,
+            modality,
+            opts,
+            objects,
+            seg,
+        })
+    }
+
+    /// The objects posed (ids).
+    pub fn objects(&self) -> &[u32] {
+        &self.objects
+    }
+
+    /// The pipeline underneath (pose parameters, segmentation overrides).
+    pub fn pipeline(&mut self) -> &mut Pipeline<'a> {
+        &mut self.pipe
+    }
+
+    /// The poses of the requested objects in one image (`depth` in mm, row-major at the
+    /// image's size, 0 = missing; needed for RGB-D), seeded by the options' seed.
+    pub fn estimate(
+        &mut self,
+        rgb: &RgbImage,
+        depth: Option<&[f32]>,
+        k: &Intrinsics,
+    ) -> Result<ImagePoses> {
+        self.estimate_seeded(rgb, depth, k, (0, 0), self.opts.seed)
+    }
+
+    /// As [`Self::estimate`] for image `ids = (scene_id, image_id)` (the keys of a detections
+    /// file) with the RANSAC seed `image_seed` (detection `i` draws with
+    /// [`detection_seed`]`(image_seed, i)`, as the evaluation does).
+    pub fn estimate_seeded(
+        &mut self,
+        rgb: &RgbImage,
+        depth: Option<&[f32]>,
+        k: &Intrinsics,
+        ids: (u32, u32),
+        image_seed: u64,
+    ) -> Result<ImagePoses> {
+        let t0 = Instant::now();
+        let (w, h) = rgb.dimensions();
+        if (w, h) != (k.width, k.height) {
+            bail!(
+                "the image is {w}×{h}, the camera {}×{}",
+                k.width,
+                k.height
+            );
+        }
+        if let Some(d) = depth {
+            if d.len() != (w * h) as usize {
+                bail!("the depth has {} values for a {w}×{h} image", d.len());
+            }
+        }
+        if self.modality == Modality::Rgbd && depth.is_none() {
+            bail!("RGB-D pose needs a depth image");
+        }
+        let frame = Frame {
+            k: *k,
+            rgb: rgb.clone(),
+            depth: depth.map(|d| d.to_vec()),
+        };
+        let dets = self
+            .pipe
+            .detections(ids.0, ids.1, &frame, self.seg, self.modality)?
+            .ok_or_else(|| anyhow!("no detector source"))?;
+        let segmentation_seconds = t0.elapsed().as_secs_f64();
+        let mut out = ImagePoses {
+            segmentation_seconds,
+            ..Default::default()
+        };
+        for (i, (obj_id, d)) in dets.iter().enumerate() {
+            if !self.objects.contains(obj_id) {
+                continue;
+            }
+            let mask = Mask {
+                width: w,
+                height: h,
+                data: d.mask.clone(),
+            };
+            if d.mask_pixels < MIN_MASK_PIXELS {
+                out.failed.push((
+                    *obj_id,
+                    format!("the mask has {} pixels", d.mask_pixels),
+                ));
+                continue;
+            }
+            let seed = detection_seed(image_seed, i);
+            match self.pipe.pose_instance(
+                &frame,
+                *obj_id,
+                &mask,
+                self.modality,
+                self.opts.stages,
+                true,
+                seed,
+            ) {
+                Ok(p) if p.verification.score >= self.opts.min_score => {
+                    out.objects.push(ObjectPose {
+                        obj_id: *obj_id,
+                        name: self.pipe.model(*obj_id)?.name.clone(),
+                        score: p.verification.score,
+                        detection_score: d.score as f64,
+                        pose: p.pose,
+                        mask,
+                        bbox: d.bbox,
+                        verification: p.verification,
+                        times: p.times,
+                    })
+                }
+                Ok(_) => out.rejected += 1,
+                Err(e) => out.failed.push((*obj_id, format!("{e:#}"))),
+            }
+        }
+        out.objects
+            .sort_by(|a, b| b.score.total_cmp(&a.score).then(a.obj_id.cmp(&b.obj_id)));
+        out.seconds = t0.elapsed().as_secs_f64();
+        Ok(out)
+    }
+}

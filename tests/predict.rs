@@ -1,0 +1,458 @@
+//! Poses for images without ground truth: the model set one command trains (and resumes),
+//! the GT-free inference API on the exact geometric path (coordinates forced to the truth
+//! through the test hook), the verified score that keeps out what is not there, and
+//! `ipose predict` giving the poses the evaluation gives, its files and its errors.
+
+use std::cell::RefCell;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use ipose::base::object::ObjectModel;
+use ipose::base::pose::Pose;
+use ipose::data::bop::{BopDataset, Frame};
+use ipose::data::builtin::builtin_models;
+use ipose::data::detections::{write_detections, DetectionRecord, DetectionSet};
+use ipose::data::synth::{generate, Backgrounds, SynthConfig};
+use ipose::eval::bop_results::{parse_csv, BopResult};
+use ipose::nets::coordnet::Modality;
+use ipose::nets::model_set::{ModelSet, NetKind};
+use ipose::pipeline::estimator::{Estimator, EstimatorOptions, Stage1};
+use ipose::render::Renderer;
+use nalgebra::Point3;
+
+fn ipose() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ipose"))
+}
+
+const TINY: &str = r#"
+[net]
+input_size = 32
+channels = [4, 8, 8, 16, 16]
+fc = 16
+[train]
+batch_size = 4
+val_size = 4
+warmup_steps = 1
+val_every = 2
+save_every = 1
+[stream]
+workers = 1
+"#;
+
+const TINY_SEG: &str = r#"
+[net]
+input_width = 64
+input_height = 48
+channels = [8, 8, 16, 16]
+[train]
+batch_size = 2
+pool_size = 4
+val_images = 2
+val_every = 1000
+save_every = 1
+warmup_steps = 1
+[stream]
+workers = 1
+"#;
+
+/// The test folder: a synthesised test split of the built-in objects and a model set of
+/// tiny networks trained by `ipose train --objects all … --seg`, killed once and resumed.
+struct Setup {
+    dir: PathBuf,
+    data: PathBuf,
+    ck: PathBuf,
+}
+
+fn setup() -> &'static Setup {
+    static S: OnceLock<Setup> = OnceLock::new();
+    S.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("ipose-predict-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("tiny.toml"), TINY).unwrap();
+        std::fs::write(dir.join("tiny_seg.toml"), TINY_SEG).unwrap();
+        let data = dir.join("data");
+        let cfg = SynthConfig {
+            scenes: 1,
+            images_per_scene: 2,
+            objects_per_scene: [3, 3],
+            seed: 7,
+            ..Default::default()
+        };
+        generate(
+            &data,
+            "test",
+            &builtin_models(),
+            &Backgrounds::load(None).unwrap(),
+            &cfg,
+            &|_, _| {},
+        )
+        .unwrap();
+        let ck = dir.join("ck");
+        train_set(&dir, &ck);
+        Setup { dir, data, ck }
+    })
+}
+
+fn train_cmd(dir: &Path, ck: &Path) -> Command {
+    let mut c = ipose();
+    c.current_dir(dir)
+        .args(["train", "--objects", "all", "--modality", "rgb,rgbd"])
+        .args(["--steps", "3", "--seg", "--config", "tiny.toml"])
+        .args(["--seg-config", "tiny_seg.toml", "--checkpoints"])
+        .arg(ck);
+    c
+}
+
+/// Trains the set, killing the first run once a network is complete, then resuming.
+fn train_set(dir: &Path, ck: &Path) {
+    let mut child = train_cmd(dir, ck)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    let mut first: Option<(String, u64)> = None;
+    while t0.elapsed().as_secs() < 120 {
+        if let Ok(Some(s)) = ModelSet::load(ck) {
+            if let Some(e) = s.networks.iter().find(|e| e.complete) {
+                first = Some((e.file.clone(), e.steps));
+                break;
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    let _ = child.wait();
+    let (first_file, first_steps) = first.expect("no network completed within 2 minutes");
+    let out = train_cmd(dir, ck).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the resumed set training failed: {err}");
+    assert!(err.contains("complete, skipped"), "nothing was skipped: {err}");
+    let set = ModelSet::load(ck).unwrap().unwrap();
+    // 4 objects × 2 modalities, and a segmentation network per modality, all complete.
+    assert_eq!(set.networks.len(), 10, "{set:?}");
+    assert!(set.networks.iter().all(|e| e.complete && e.steps == 3), "{set:?}");
+    assert_eq!(set.models, "builtin");
+    assert_eq!(set.objects.len(), 4);
+    let again = set.networks.iter().find(|e| e.file == first_file).unwrap();
+    assert_eq!(again.steps, first_steps);
+    for m in [Modality::Rgb, Modality::Rgbd] {
+        let e = set.entry(NetKind::Segmentation, None, m).unwrap();
+        assert!(ck.join(&e.file).exists(), "{}", e.file);
+    }
+    assert!(ck.join("segnet_rgb.safetensors").exists() && ck.join("segnet_rgbd.safetensors").exists());
+    // A third run has nothing to do.
+    let out = train_cmd(dir, ck).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success());
+    assert_eq!(err.matches("complete, skipped").count(), 10, "{err}");
+}
+
+/// The BOP detections of image `im`: each well-visible GT instance's visible mask, and two
+/// that are wrong — a background patch and a real object's pixels, both labelled as the
+/// object that is not in the image.
+fn detections(ds: &BopDataset, im: u32, absent: u32) -> Vec<DetectionRecord> {
+    let s = &ds.scenes[0];
+    let mut recs = Vec::new();
+    let mut first_mask = None;
+    for (gi, g) in s.gt[&im].iter().enumerate() {
+        let m = s.load_mask(im, gi, true).unwrap();
+        if s.info(im, gi).unwrap().visib_fract < 0.3 || m.count() < 200 {
+            continue;
+        }
+        recs.push(DetectionRecord::new(s.scene_id, im, g.obj_id, 0.9, &m, 0.1));
+        first_mask.get_or_insert(m);
+    }
+    let first = first_mask.expect("a well-visible instance");
+    recs.push(DetectionRecord::new(s.scene_id, im, absent, 0.8, &first, 0.1));
+    // A 40×40 patch where no object is.
+    let mut all = ipose::base::mask::Mask::new(first.width, first.height);
+    for gi in 0..s.gt[&im].len() {
+        let m = s.load_mask(im, gi, false).unwrap();
+        for (a, b) in all.data.iter_mut().zip(&m.data) {
+            *a |= *b;
+        }
+    }
+    let mut patch = None;
+    'find: for y0 in (0..first.height - 40).step_by(20) {
+        for x0 in (0..first.width - 40).step_by(20) {
+            if (y0..y0 + 40).all(|y| (x0..x0 + 40).all(|x| !all.get(x, y))) {
+                let mut m = ipose::base::mask::Mask::new(first.width, first.height);
+                m.fill_rect(x0 as i64, y0 as i64, x0 as i64 + 40, y0 as i64 + 40);
+                patch = Some(m);
+                break 'find;
+            }
+        }
+    }
+    recs.push(DetectionRecord::new(s.scene_id, im, absent, 0.7, &patch.unwrap(), 0.1));
+    recs
+}
+
+fn add(m: &ObjectModel, a: &Pose, b: &Pose) -> f64 {
+    m.mesh.vertices.iter().map(|v| (a * v - b * v).norm()).sum::<f64>() / m.mesh.vertices.len() as f64
+}
+
+#[test]
+fn the_api_poses_what_is_there_and_its_score_keeps_out_what_is_not() {
+    let s = setup();
+    let ds = BopDataset::open(&s.data, "test").unwrap();
+    let models = ds.models().unwrap();
+    let scene = &ds.scenes[0];
+    let im = scene.image_ids()[0];
+    let frame = scene.load_frame(im).unwrap();
+    let present: Vec<u32> = scene.gt[&im].iter().map(|g| g.obj_id).collect();
+    let absent = models.iter().map(|m| m.id).find(|id| !present.contains(id)).unwrap();
+    let recs = detections(&ds, im, absent);
+    let det_path = s.dir.join("api_detections.json");
+    write_detections(&det_path, &recs).unwrap();
+    let truth: Vec<(u32, Pose)> = scene.gt[&im].iter().map(|g| (g.obj_id, g.pose())).collect();
+    for modality in [Modality::Rgb, Modality::Rgbd] {
+        let mut est = Estimator::with_stage1(
+            &models,
+            &s.ck,
+            modality,
+            EstimatorOptions::default(),
+            Stage1::Detections(DetectionSet::load(&det_path).unwrap()),
+        )
+        .unwrap();
+        // The exact geometric path: coordinates rendered from the true pose of the object the
+        // detection names; an object that is not there gets the scattered coordinates a
+        // network gives on pixels it does not know (points of its model in pixel order).
+        let renderer = RefCell::new(Renderer::new());
+        let truth2 = truth.clone();
+        est.pipeline().coordinate_override = Some(Box::new(
+            move |m: &ObjectModel, f: &Frame, px: &[(u32, u32)]| -> Vec<Option<Point3<f64>>> {
+                match truth2.iter().find(|(id, _)| *id == m.id) {
+                    Some((_, gt)) => {
+                        let mut r = renderer.borrow_mut();
+                        let item = r.render_model(m, gt, &f.k);
+                        px.iter().map(|&(x, y)| r.xyz(&item, x, y)).collect()
+                    }
+                    None => (0..px.len())
+                        .map(|i| Some(m.mesh.vertices[(i * 7919) % m.mesh.vertices.len()]))
+                        .collect(),
+                }
+            },
+        ));
+        let out = est
+            .estimate_seeded(&frame.rgb, frame.depth.as_deref(), &frame.k, (scene.scene_id, im), 5)
+            .unwrap();
+        for o in &out.objects {
+            eprintln!(
+                "{modality:?}: {} score {:.3} (silhouette {:.3}, reprojection {:?}, depth {:?})",
+                o.name, o.score, o.verification.silhouette, o.verification.reprojection, o.verification.depth
+            );
+        }
+        eprintln!("{modality:?}: {} rejected, failed {:?}", out.rejected, out.failed);
+        let wanted: Vec<u32> = recs.iter().filter(|r| r.category_id != absent).map(|r| r.category_id).collect();
+        assert!(!wanted.is_empty());
+        for id in &wanted {
+            let o = out
+                .objects
+                .iter()
+                .find(|o| o.obj_id == *id)
+                .unwrap_or_else(|| panic!("{modality:?}: object {id} is there but not returned"));
+            let m = models.iter().find(|m| m.id == *id).unwrap();
+            let gt = truth.iter().find(|(i, _)| i == id).unwrap().1;
+            let e = add(m, &o.pose, &gt);
+            assert!(e < 0.1 * m.diameter(), "{modality:?}: object {id} ADD {e:.1} mm");
+            assert!(o.score > 0.6, "{modality:?}: a true pose scored {:.3}", o.score);
+        }
+        assert!(
+            out.objects.iter().all(|o| o.obj_id != absent),
+            "{modality:?}: the absent object {absent} was returned"
+        );
+        assert_eq!(out.rejected + out.failed.len(), 2, "{modality:?}: {out:?}");
+        assert_eq!(out.objects.len(), wanted.len());
+        // Best first.
+        for w in out.objects.windows(2) {
+            assert!(w[0].score >= w[1].score);
+        }
+    }
+}
+
+fn csv_rows(path: &Path) -> Vec<BopResult> {
+    parse_csv(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn predict_gives_the_poses_of_the_eval_path_and_files_that_read_back() {
+    let s = setup();
+    let ds = BopDataset::open(&s.data, "test").unwrap();
+    let scene = &ds.scenes[0];
+    let im = scene.image_ids()[0];
+    let present: Vec<u32> = scene.gt[&im].iter().map(|g| g.obj_id).collect();
+    let models = ds.models().unwrap();
+    let absent = models.iter().map(|m| m.id).find(|id| !present.contains(id)).unwrap();
+    let det = s.dir.join("cli_detections.json");
+    write_detections(&det, &detections(&ds, im, absent)).unwrap();
+    let img = scene.dir.join(format!("rgb/{im:06}.png"));
+    let depth = scene.dir.join(format!("depth/{im:06}.png"));
+    let camera = s.data.join("camera.json");
+    for (modality, extra) in [("rgb", vec![]), ("rgbd", vec!["--depth".to_string(), depth.display().to_string()])] {
+        let ev = s.dir.join(format!("eval-{modality}"));
+        let o = ipose()
+            .args(["eval", "--dataset"])
+            .arg(&s.data)
+            .args(["--modality", modality, "--seg", "detections", "--detections"])
+            .arg(&det)
+            .args(["--coords", "net", "--stages", "icp", "--max-images", "1"])
+            .args(["--overlays", "0", "--checkpoints"])
+            .arg(&s.ck)
+            .arg("--out")
+            .arg(&ev)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
+        let csv = std::fs::read_dir(&ev)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.extension().is_some_and(|e| e == "csv"))
+            .expect("eval wrote a CSV");
+        let eval_rows = csv_rows(&csv);
+        let out = s.dir.join(format!("predict-{modality}"));
+        let o = ipose()
+            .arg("predict")
+            .arg("--image")
+            .arg(&img)
+            .args(&extra)
+            .arg("--camera")
+            .arg(&camera)
+            .arg("--models")
+            .arg(s.data.join("models"))
+            .arg("--checkpoints")
+            .arg(&s.ck)
+            .arg("--detections")
+            .arg(&det)
+            .args(["--min-score", "0", "--stages", "icp", "--bop-csv", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "predict: {err}");
+        let pred_rows = csv_rows(&out.join("poses_bop19.csv"));
+        eprintln!("{modality}: eval {} poses, predict {}", eval_rows.len(), pred_rows.len());
+        assert!(!eval_rows.is_empty());
+        // Every pose eval gave for a detection is the pose predict gives for it.
+        for e in &eval_rows {
+            let p = pred_rows
+                .iter()
+                .find(|p| p.obj_id == e.obj_id && p.im_id == e.im_id)
+                .unwrap_or_else(|| panic!("{modality}: predict has no pose of object {}", e.obj_id));
+            let dr = ipose::base::pose::rotation_error_deg(&e.pose, &p.pose);
+            let dt = ipose::base::pose::translation_error(&e.pose, &p.pose);
+            assert!(dr < 1e-5 && dt < 1e-4, "{modality}: object {}: {dr}° {dt} mm apart", e.obj_id);
+            assert!((e.score - p.score).abs() < 1e-5, "{modality}: score {} vs {}", e.score, p.score);
+        }
+        // poses.json reads back as written, with masks that decode to the detections'.
+        let text = std::fs::read_to_string(out.join("poses.json")).unwrap();
+        let file: ipose::commands::predict::PosesFile = serde_json::from_str(&text).unwrap();
+        let again = serde_json::to_string_pretty(&file).unwrap();
+        assert_eq!(text, again, "poses.json does not round-trip");
+        assert_eq!(file.images.len(), 1);
+        let rec = &file.images[0];
+        assert_eq!(rec.objects.len(), pred_rows.len());
+        for (p, r) in rec.objects.iter().zip(&pred_rows) {
+            let m = p.mask.to_mask().unwrap();
+            assert_eq!((m.width, m.height), (640, 480));
+            assert!(m.count() > 0);
+            assert_eq!(r.obj_id, p.obj_id);
+            assert!((r.pose.translation.vector - nalgebra::Vector3::from(p.t)).norm() < 1e-3);
+        }
+        assert!(std::fs::read_dir(&out)
+            .unwrap()
+            .any(|e| e.unwrap().file_name().to_string_lossy().starts_with("overlay_")));
+    }
+}
+
+#[test]
+fn predict_names_what_is_wrong() {
+    let s = setup();
+    let scene = s.data.join("test/000000");
+    let img = scene.join("rgb/000000.png");
+    let run = |args: &[&str]| {
+        let o = ipose()
+            .arg("predict")
+            .arg("--image")
+            .arg(&img)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "predict {args:?} succeeded");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let ck = s.ck.display().to_string();
+    let cam = s.dir.join("small_camera.json");
+    std::fs::write(
+        &cam,
+        r#"{"fx": 572.4, "fy": 573.6, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240}"#,
+    )
+    .unwrap();
+    let e = run(&["--camera", &cam.display().to_string(), "--checkpoints", &ck]);
+    assert!(e.contains("000000.png") && e.contains("640×480") && e.contains("320×240"), "{e}");
+    let cam4 = "572.4,573.6,325.3,242.0";
+    let e = run(&["--camera", cam4, "--checkpoints", &ck, "--objects", "nosuch"]);
+    assert!(e.contains("unknown object 'nosuch'"), "{e}");
+    // A folder with the segmentation network but no coordinate network for the block.
+    let partial = s.dir.join("partial");
+    let _ = std::fs::remove_dir_all(&partial);
+    std::fs::create_dir_all(&partial).unwrap();
+    for e in std::fs::read_dir(&s.ck).unwrap() {
+        let p = e.unwrap().path();
+        let n = p.file_name().unwrap().to_string_lossy().into_owned();
+        if p.is_file() && !n.starts_with("block_") {
+            std::fs::copy(&p, partial.join(&n)).unwrap();
+        }
+    }
+    let e = run(&["--camera", cam4, "--checkpoints", &partial.display().to_string()]);
+    assert!(e.contains("'block'") && e.contains("rgb") && e.contains("ipose train"), "{e}");
+    // Depth with no scale to read it by.
+    let depth = scene.join("depth/000000.png");
+    let e = run(&["--camera", cam4, "--checkpoints", &ck, "--depth", &depth.display().to_string()]);
+    assert!(e.contains("depth scale"), "{e}");
+    // No segmentation network at all.
+    let empty = s.dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = run(&["--camera", cam4, "--checkpoints", &empty.display().to_string()]);
+    assert!(e.contains("segmentation network") && e.contains("ipose train-seg"), "{e}");
+}
+
+#[test]
+fn predict_runs_the_segmentation_network_over_a_folder_of_frames() {
+    let s = setup();
+    let scene = s.data.join("test/000000");
+    let out = s.dir.join("predict-folder");
+    let o = ipose()
+        .arg("predict")
+        .arg("--image")
+        .arg(scene.join("rgb"))
+        .arg("--depth")
+        .arg(scene.join("depth"))
+        .arg("--camera")
+        .arg(s.data.join("camera.json"))
+        .arg("--checkpoints")
+        .arg(&s.ck)
+        .args(["--min-score", "0", "--stages", "ransac", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let file: ipose::commands::predict::PosesFile =
+        serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
+    assert_eq!(file.modality, Modality::Rgbd);
+    assert_eq!(file.images.len(), 2);
+    assert_eq!(
+        file.images.iter().map(|i| i.im_id).collect::<Vec<_>>(),
+        vec![0, 1]
+    );
+    for i in &file.images {
+        assert!(i.segmentation_seconds > 0.0 && i.seconds >= i.segmentation_seconds);
+        for o in &i.objects {
+            assert!((0.0..=1.0).contains(&o.score));
+        }
+    }
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary["images"].as_array().unwrap().len(), 2);
+}
