@@ -25,8 +25,8 @@ use ipose::data::model_info::parse_models_info;
 use ipose::data::ply::parse_ply;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::coordnet::Modality;
-use ipose::nets::train_coord::CoordPredictor;
-use ipose::nets::train_seg::SegPredictor;
+use ipose::nets::coord_predict::CoordPredictor;
+use ipose::nets::seg_predict::SegPredictor;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 

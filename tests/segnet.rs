@@ -11,9 +11,8 @@ use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::roi::{nms, roi_align};
 use ipose::nets::segnet::SegNetConfig;
 use ipose::nets::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
-use ipose::nets::train_seg::{
-    prepare, val_images, SegConfig, SegLosses, SegTrainConfig, SegTrainer,
-};
+use ipose::nets::seg_config::{SegConfig, SegTrainConfig};
+use ipose::nets::train_seg::{prepare, val_images, SegLosses, SegTrainer};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -394,7 +393,7 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
     }
     // A predictor loaded from the checkpoint detects exactly what the trainer does.
     let img = ramp_image();
-    let mut p = ipose::nets::train_seg::SegPredictor::load(&straight, Modality::Rgb).unwrap();
+    let mut p = ipose::nets::seg_predict::SegPredictor::load(&straight, Modality::Rgb).unwrap();
     // Every peak counts, so that the barely trained net detects something.
     a.meta.config.train.score_threshold = 0.0;
     p.meta.config.train.score_threshold = 0.0;
@@ -519,10 +518,10 @@ fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
     tr.save(&dir).unwrap();
     // Saved as the depth network: it serves RGB-D, and an RGB pipeline is refused.
     assert!(dir.join("segnet_rgbd.safetensors").exists());
-    assert!(ipose::nets::train_seg::seg_for(&dir, Modality::Rgbd).is_some_and(|(_, d)| d));
-    let why = ipose::nets::train_seg::seg_refusal(&dir, Modality::Rgb).unwrap();
+    assert!(ipose::nets::seg_config::seg_for(&dir, Modality::Rgbd).is_some_and(|(_, d)| d));
+    let why = ipose::nets::seg_config::seg_refusal(&dir, Modality::Rgb).unwrap();
     assert!(why.contains("takes depth"), "{why}");
-    let mut p = ipose::nets::train_seg::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
+    let mut p = ipose::nets::seg_predict::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
     assert!(p.takes_depth());
     p.meta.config.train.score_threshold = 0.0;
     let img = ramp_image();
@@ -633,7 +632,7 @@ fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloa
     assert!(last < 0.8 * first, "mask loss {first:.3} → {last:.3}");
     // The sidecar keeps both keys: a predictor rebuilds the same network and detects the same.
     tr.save(&dir).unwrap();
-    let mut p = ipose::nets::train_seg::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
+    let mut p = ipose::nets::seg_predict::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
     assert_eq!(p.meta.config.net, net);
     let img = ramp_image();
     let (w, h) = (img.width() as usize, img.height() as usize);
@@ -796,7 +795,7 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
                 "config": {{"net": {net}, "train": {{}}, "stream": {{}}}}}}"#
         )
     };
-    let old: ipose::nets::train_seg::SegCheckpointMeta =
+    let old: ipose::nets::seg_config::SegCheckpointMeta =
         serde_json::from_str(&sidecar(r#"{"depth": true}"#)).unwrap();
     assert!(!old.config.net.depth_relief);
     assert_eq!(old.config.net.in_channels(), 5);
@@ -804,13 +803,13 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
     // Nor the stride-4 mask features: its mask head takes the fused features alone.
     assert!(!old.config.net.mask_fine);
     assert_eq!(old.config.net.mask_fine_channels(), 0);
-    let fine: ipose::nets::train_seg::SegCheckpointMeta =
+    let fine: ipose::nets::seg_config::SegCheckpointMeta =
         serde_json::from_str(&sidecar(r#"{"depth": true, "mask_fine": true}"#)).unwrap();
     assert_eq!(fine.config.net.mask_fine_channels(), 32);
-    let new: ipose::nets::train_seg::SegCheckpointMeta =
+    let new: ipose::nets::seg_config::SegCheckpointMeta =
         serde_json::from_str(&sidecar(r#"{"depth": true, "depth_relief": true}"#)).unwrap();
     assert_eq!(new.config.net.in_channels(), 6);
-    let wide: ipose::nets::train_seg::SegCheckpointMeta = serde_json::from_str(&sidecar(
+    let wide: ipose::nets::seg_config::SegCheckpointMeta = serde_json::from_str(&sidecar(
         r#"{"depth": true, "depth_relief": true, "depth_relief_wide": true}"#,
     ))
     .unwrap();
@@ -884,8 +883,8 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
             train: tr_flip,
             ..tr.meta.config.clone()
         };
-        let a = ipose::nets::train_seg::predict(&tr.net, &cfg, &img, Some(&depth)).unwrap();
-        let b = ipose::nets::train_seg::predict(&tr.net, &cfg, &mirrored, Some(&depth_m)).unwrap();
+        let a = ipose::nets::seg_predict::predict(&tr.net, &cfg, &img, Some(&depth)).unwrap();
+        let b = ipose::nets::seg_predict::predict(&tr.net, &cfg, &mirrored, Some(&depth_m)).unwrap();
         (a, b)
     };
     let (a, b) = run(&tr, true);
@@ -929,7 +928,7 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
     // The mask logits themselves, for boxes anywhere: the mean of a box's logits in both
     // views is the mirror of the mirrored box's mean on the mirror image.
     let input = |im: &image::RgbImage, d: &[f32]| {
-        let v = ipose::nets::train_seg::net_input(&tr.meta.config.net, im, Some(d), w, h).unwrap();
+        let v = ipose::nets::seg_config::net_input(&tr.meta.config.net, im, Some(d), w, h).unwrap();
         let c = tr.meta.config.net.in_channels();
         tr.net
             .dense(&Tensor::from_vec(v, (1, c, h, w), &Device::Cpu).unwrap())

@@ -10,8 +10,9 @@ use ipose::data::model_info::find_model;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::coordnet::{CoordNetConfig, Modality};
 use ipose::nets::stream::StreamConfig;
+use ipose::nets::coord_predict::CoordPredictor;
 use ipose::nets::train_coord::{
-    batch_tensors, prepare_pools, CoordConfig, CoordPredictor, CoordTrainer, TrainConfig,
+    batch_tensors, prepare_pools, CoordConfig, CoordTrainer, TrainConfig,
 };
 
 fn dataset(name: &str) -> PathBuf {

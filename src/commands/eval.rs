@@ -10,7 +10,7 @@ use crate::data::bop::BopDataset;
 use crate::data::detections::{write_detections, DetectionSet};
 use crate::eval::bop_results::{write_csv, BopResult};
 use crate::eval::draw::{bar_chart, box3d, outline};
-use crate::eval::runner::{evaluate_variant, summarize, EvalOptions, Record, Summary};
+use crate::eval::runner::{summarize, EvalOptions, Record, Summary};
 use crate::nets::coordnet::Modality;
 use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
 use crate::render::Renderer;
@@ -242,6 +242,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         max_images: args.max_images,
         seed: args.seed,
         objects: selection,
+        pose_unmatched: args.seg.is_detector() && args.coords == crate::pipeline::CoordSource::Net,
         ..Default::default()
     };
     std::fs::create_dir_all(args.out.join("overlays"))?;
@@ -250,7 +251,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     let mut r = Renderer::new();
     let mut drawn = 0usize;
     let mut overlay_err: Option<anyhow::Error> = None;
-    let records = evaluate_variant(
+    let (records, unmatched) = crate::eval::runner::evaluate_variant_all(
         &ds,
         &mut pipe,
         &v,
@@ -330,13 +331,39 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     } else {
         (None, None)
     };
-    let json =
-        serde_json::json!({ "summary": s, "detection_ap50": detection_ap, "instances": records });
+    // How well the verified score separates correct poses from wrong ones (all detections).
+    let score = opts.pose_unmatched.then(|| {
+        crate::eval::runner::score_curve_of(
+            &records,
+            &unmatched,
+            crate::pipeline::estimator::DEFAULT_MIN_SCORE,
+        )
+    });
+    let json = serde_json::json!({
+        "summary": s,
+        "detection_ap50": detection_ap,
+        "pose_score": score,
+        "instances": records,
+        "unmatched_detections": unmatched,
+    });
     crate::util::write_atomic(
         &args.out.join("metrics.json"),
         serde_json::to_string_pretty(&json)?.as_bytes(),
     )?;
     let mut md = summary_markdown(&s);
+    if let Some(c) = &score {
+        md.push_str(&format!(
+            "\nPose score: AP of correct poses (ADD(-S) 10%) ranked by score {:.1}% over {} GT instances ({} poses, {} correct); at the default threshold {:.2}: {} kept, {:.1}% of them wrong, recall {:.1}%\n",
+            100.0 * c.ap,
+            c.gt_instances,
+            c.poses,
+            c.correct,
+            c.threshold,
+            c.kept,
+            100.0 * c.false_share_kept,
+            100.0 * c.recall_kept
+        ));
+    }
     if let Some(ap) = &detection_ap {
         let names: Vec<String> = pipe.models.iter().map(|m| m.name.clone()).collect();
         md.push_str(&detection_markdown(ap, &names));

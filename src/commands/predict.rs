@@ -251,6 +251,8 @@ pub struct PoseRecord {
     pub reprojection: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth_agreement: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coordinate_agreement: Option<f64>,
     /// Seconds: stage 2 (coordinates), stage 3 (pose), verification.
     pub time: crate::pipeline::InstanceTimes,
 }
@@ -309,6 +311,7 @@ fn image_record(input: &Input, ids: (u32, u32), k: &Intrinsics, p: &ImagePoses) 
                     silhouette: o.verification.silhouette,
                     reprojection: o.verification.reprojection,
                     depth_agreement: o.verification.depth,
+                    coordinate_agreement: o.verification.coordinates,
                     time: o.times,
                 }
             })

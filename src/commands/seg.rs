@@ -9,7 +9,9 @@ use crate::data::bop::{load_image, Mask};
 use crate::data::model_info::find_model;
 use crate::nets::seg_run::SegTrainReport;
 use crate::nets::coordnet::Modality;
-use crate::nets::train_seg::{prepare, SegConfig, SegPredictor, SegTrainer};
+use crate::nets::seg_config::SegConfig;
+use crate::nets::seg_predict::SegPredictor;
+use crate::nets::train_seg::{prepare, SegTrainer};
 use crate::util::save_png_atomic;
 
 /// The arguments of `ipose train-seg`.
@@ -276,8 +278,8 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
         Modality::Rgb
     };
     if modality == Modality::Rgb
-        && crate::nets::train_seg::seg_for(checkpoints, Modality::Rgb).is_none()
-        && crate::nets::train_seg::seg_for(checkpoints, Modality::Rgbd).is_some()
+        && crate::nets::seg_config::seg_for(checkpoints, Modality::Rgb).is_none()
+        && crate::nets::seg_config::seg_for(checkpoints, Modality::Rgbd).is_some()
     {
         bail!(
             "the segmentation network in {} takes depth ([net] depth = true): give --depth FILE --depth-scale S",

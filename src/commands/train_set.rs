@@ -14,7 +14,7 @@ use crate::nets::budget::Budget;
 use crate::nets::coordnet::Modality;
 use crate::nets::model_set::{ModelSet, NetEntry, NetKind};
 use crate::nets::train_coord::{checkpoint_paths, CoordCheckpointMeta};
-use crate::nets::train_seg::{seg_paths, SegCheckpointMeta};
+use crate::nets::seg_config::{seg_paths, SegCheckpointMeta};
 
 /// Reads a checkpoint sidecar's step and planned total (`None` without a readable one).
 fn planned<T: serde::de::DeserializeOwned>(json: &Path, f: impl Fn(&T) -> (u64, u64)) -> Option<(u64, u64)> {

@@ -127,3 +127,92 @@ pub fn visib_bin(v: f64) -> usize {
         .find(|&i| v >= VISIB_BINS[i] && v < VISIB_BINS[i + 1])
         .unwrap_or(VISIB_BINS.len() - 2)
 }
+
+/// How well a pose score separates correct poses from wrong ones (BOP-style: every returned
+/// pose, ranked by its score, against the GT instances).
+#[derive(Debug, Clone, Serialize)]
+pub struct ScoreCurve {
+    /// Average precision of correct poses (all-point interpolated) over the GT instances.
+    pub ap: f64,
+    pub gt_instances: usize,
+    /// Poses returned (for detections of GT instances and for the other detections).
+    pub poses: usize,
+    pub correct: usize,
+    /// At the threshold: poses kept, the share of them that are wrong, and the recall.
+    pub threshold: f64,
+    pub kept: usize,
+    pub false_share_kept: f64,
+    pub recall_kept: f64,
+}
+
+/// The [`ScoreCurve`] of poses `(score, correct)` against `gt_instances`, with the figures
+/// at `threshold` (a pose is kept when its score ≥ the threshold). Ties in score are ranked
+/// wrong-first, so that a constant score earns no precision.
+pub fn score_curve(poses: &[(f64, bool)], gt_instances: usize, threshold: f64) -> ScoreCurve {
+    let mut order: Vec<&(f64, bool)> = poses.iter().collect();
+    order.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    let n = gt_instances.max(1) as f64;
+    let (mut tp, mut fp) = (0usize, 0usize);
+    let mut pr: Vec<(f64, f64)> = Vec::with_capacity(order.len());
+    for (_, c) in &order {
+        if *c {
+            tp += 1;
+        } else {
+            fp += 1;
+        }
+        pr.push((tp as f64 / n, tp as f64 / (tp + fp) as f64));
+    }
+    // All-point interpolation: precision made monotone from the right.
+    let mut ap = 0.0;
+    let mut best = 0.0f64;
+    let mut interp = vec![0.0; pr.len()];
+    for i in (0..pr.len()).rev() {
+        best = best.max(pr[i].1);
+        interp[i] = best;
+    }
+    let mut last_r = 0.0;
+    for (i, &(r, _)) in pr.iter().enumerate() {
+        ap += (r - last_r) * interp[i];
+        last_r = r;
+    }
+    let kept: Vec<&(f64, bool)> = poses.iter().filter(|p| p.0 >= threshold).collect();
+    let kept_ok = kept.iter().filter(|p| p.1).count();
+    ScoreCurve {
+        ap: if gt_instances == 0 { 0.0 } else { ap },
+        gt_instances,
+        poses: poses.len(),
+        correct: poses.iter().filter(|p| p.1).count(),
+        threshold,
+        kept: kept.len(),
+        false_share_kept: if kept.is_empty() {
+            0.0
+        } else {
+            (kept.len() - kept_ok) as f64 / kept.len() as f64
+        },
+        recall_kept: kept_ok as f64 / n,
+    }
+}
+
+#[cfg(test)]
+mod score_tests {
+    use super::*;
+
+    #[test]
+    fn a_score_that_ranks_correct_poses_first_earns_their_recall_as_ap() {
+        // 4 GT instances, 3 correct poses scored above 2 wrong ones: AP = 3/4.
+        let p = [(0.9, true), (0.8, true), (0.7, true), (0.2, false), (0.1, false)];
+        let c = score_curve(&p, 4, 0.5);
+        assert!((c.ap - 0.75).abs() < 1e-12, "{c:?}");
+        assert_eq!((c.kept, c.false_share_kept), (3, 0.0));
+        assert!((c.recall_kept - 0.75).abs() < 1e-12);
+        // The same poses with the wrong ones ranked first: precision 1/3, 2/4, 3/5 at the
+        // correct ones, interpolated to 3/5 (the best at any higher recall).
+        let q = [(0.1, true), (0.2, true), (0.3, true), (0.8, false), (0.9, false)];
+        let d = score_curve(&q, 4, 0.5);
+        assert!((d.ap - 0.75 * 0.6).abs() < 1e-12, "{d:?}");
+        assert_eq!((d.kept, d.false_share_kept), (2, 1.0));
+        // A constant score is no better than the worst order.
+        let flat = [(0.5, true), (0.5, false)];
+        assert!((score_curve(&flat, 1, 0.5).ap - 0.5).abs() < 1e-12);
+    }
+}

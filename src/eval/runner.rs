@@ -13,6 +13,7 @@ use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::{BopDataset, Frame};
 use crate::pipeline::{detection_seed, instance_mask, Pipeline, Variant};
+use super::metrics::{score_curve, ScoreCurve};
 
 pub use crate::pipeline::MATCH_IOU;
 
@@ -27,6 +28,10 @@ pub struct EvalOptions {
     pub seed: u64,
     /// Only these objects are scored (`None`: all).
     pub objects: Option<std::collections::BTreeSet<u32>>,
+    /// With a detector source and `coords = net`: also pose the detections no GT instance
+    /// is matched to (false positives and duplicates), for the score's precision–recall
+    /// ([`evaluate_variant_all`]).
+    pub pose_unmatched: bool,
 }
 
 impl Default for EvalOptions {
@@ -36,8 +41,19 @@ impl Default for EvalOptions {
             max_images: None,
             seed: 0,
             objects: None,
+            pose_unmatched: false,
         }
     }
+}
+
+/// The pose of a detection that no GT instance is matched to: a wrong pose whatever its
+/// error, since nothing of its object is there to be found (or it was found by another).
+#[derive(Debug, Clone, Serialize)]
+pub struct UnmatchedPose {
+    pub scene_id: u32,
+    pub im_id: u32,
+    pub obj_id: u32,
+    pub score: f64,
 }
 
 /// The seed of image `im_id` of the split's scene `scene_index` under the run's `seed`.
@@ -80,6 +96,19 @@ pub fn evaluate_variant(
     on_image: &mut dyn FnMut(usize, usize),
     on_frame: &mut dyn FnMut(&Frame, &[Record]),
 ) -> Result<Vec<Record>> {
+    Ok(evaluate_variant_all(ds, pipe, variant, opts, on_image, on_frame)?.0)
+}
+
+/// As [`evaluate_variant`], with the poses of the detections no GT instance is matched to
+/// (when `opts.pose_unmatched`, a detector source and `coords = net`; empty otherwise).
+pub fn evaluate_variant_all(
+    ds: &BopDataset,
+    pipe: &mut Pipeline,
+    variant: &Variant,
+    opts: &EvalOptions,
+    on_image: &mut dyn FnMut(usize, usize),
+    on_frame: &mut dyn FnMut(&Frame, &[Record]),
+) -> Result<(Vec<Record>, Vec<UnmatchedPose>)> {
     let mut images = ds.images();
     if let Some(m) = opts.max_images {
         images.truncate(m);
@@ -106,11 +135,13 @@ pub fn evaluate_variant(
         anyhow::bail!(why);
     }
     let mut out = Vec::new();
+    let mut unmatched = Vec::new();
     let total = images.len();
     for (done, &(si, im_id)) in images.iter().enumerate() {
         let scene = &ds.scenes[si];
         let frame = scene.load_frame(im_id)?;
         let dets = pipe.detections(scene.scene_id, im_id, &frame, variant.seg, variant.modality)?;
+        let mut matched = Vec::new();
         let mut recs = Vec::new();
         for (gi, g) in scene
             .gt
@@ -136,6 +167,7 @@ pub fn evaluate_variant(
                 info.bbox_visib,
             )? {
                 Some((mask, det)) => {
+                    matched.extend(det);
                     // A detection's pose is seeded by the detection, as `ipose predict`
                     // seeds it; a GT-derived mask by the GT instance.
                     let seed = match det {
@@ -184,11 +216,53 @@ pub fn evaluate_variant(
                 failure: e.failure,
             });
         }
+        if opts.pose_unmatched && variant.coords == crate::pipeline::CoordSource::Net {
+            for (j, (obj_id, d)) in dets.iter().flatten().enumerate() {
+                if matched.contains(&j) || !scoring.contains_key(obj_id) {
+                    continue;
+                }
+                let mask = crate::base::mask::Mask {
+                    width: frame.k.width,
+                    height: frame.k.height,
+                    data: d.mask.clone(),
+                };
+                let seed = detection_seed(image_seed(opts.seed, si, im_id), j);
+                if let Ok(p) = pipe.pose_instance(
+                    &frame,
+                    *obj_id,
+                    &mask,
+                    variant.modality,
+                    variant.stages,
+                    true,
+                    seed,
+                ) {
+                    unmatched.push(UnmatchedPose {
+                        scene_id: scene.scene_id,
+                        im_id,
+                        obj_id: *obj_id,
+                        score: p.verification.score,
+                    });
+                }
+            }
+        }
         on_frame(&frame, &recs);
         out.extend(recs);
         on_image(done + 1, total);
     }
-    Ok(out)
+    Ok((out, unmatched))
+}
+
+/// The pose score's precision–recall ([`ScoreCurve`]): every returned pose — of the matched
+/// detections (correct when within ADD(-S) 10%) and of the unmatched ones (wrong) — ranked
+/// by its score, against the GT instances; with the figures at `threshold`.
+pub fn score_curve_of(records: &[Record], unmatched: &[UnmatchedPose], threshold: f64) -> ScoreCurve {
+    let mut poses: Vec<(f64, bool)> = records
+        .iter()
+        .filter(|r| r.est.is_some())
+        .map(|r| (r.score, r.correct.is_some_and(|c| c.add)))
+        .collect();
+    poses.extend(unmatched.iter().map(|u| (u.score, false)));
+    score_curve(&poses, records.len(), threshold)
 }
 
 /// Accuracies per object, averaged over objects, and by visibility.
@@ -323,5 +397,5 @@ pub fn seg_net_refusal(v: &Variant, checkpoints: &std::path::Path) -> Option<Str
     if v.seg != crate::pipeline::SegSource::Net {
         return None;
     }
-    crate::nets::train_seg::seg_refusal(checkpoints, v.modality)
+    crate::nets::seg_config::seg_refusal(checkpoints, v.modality)
 }

@@ -7,10 +7,14 @@
 //! * for RGB, the **reprojection**: the share of the mask pixels whose predicted object
 //!   coordinates project within `reprojection_px` of their pixel under the pose;
 //! * for RGB-D, the **depth agreement**: the share of the mask pixels with a measured depth
-//!   where the rendered depth agrees within `depth_fraction · diameter`.
+//!   where the rendered depth agrees within `depth_fraction · diameter`, and the
+//!   **coordinate agreement**: the share of the pixels with a measured depth whose predicted
+//!   object coordinates, moved by the pose, lie within `depth_fraction · diameter` of the
+//!   back-projected measurement (the 3D form of the reprojection; a pose that merely lies on
+//!   a surface, such as a table under a false detection, agrees in depth but not here).
 //!
-//! The score is reprojection × silhouette (RGB) or depth agreement × silhouette (RGB-D), in
-//! [0, 1]. A wrong detection — another object's pixels, clutter — gets coordinates that no
+//! The score is reprojection × silhouette (RGB) or depth agreement × coordinate agreement ×
+//! silhouette (RGB-D), in [0, 1]. A wrong detection — another object's pixels, clutter — gets coordinates that no
 //! single pose explains, and so a low score whatever the detector said.
 
 use nalgebra::{Point2, Point3};
@@ -53,7 +57,11 @@ pub struct Verification {
     pub reprojection: Option<f64>,
     /// RGB-D: share of the mask pixels with depth whose rendered depth agrees.
     pub depth: Option<f64>,
-    /// The confidence: (reprojection or depth agreement) × silhouette.
+    /// RGB-D: share of the correspondences with depth whose coordinates, moved by the pose,
+    /// agree with the back-projected depth.
+    pub coordinates: Option<f64>,
+    /// The confidence: reprojection × silhouette (RGB), depth × coordinates × silhouette
+    /// (RGB-D).
     pub score: f64,
 }
 
@@ -62,7 +70,8 @@ pub struct VerifyInput<'a> {
     pub k: &'a Intrinsics,
     /// The instance's mask pixels `(x, y)`.
     pub mask: &'a [(u32, u32)],
-    /// Predicted object coordinates (mm, model frame) of pixels, for the RGB reprojection.
+    /// Predicted object coordinates (mm, model frame) of pixels: the RGB reprojection, and
+    /// with depth the coordinate agreement.
     pub correspondences: Option<(&'a [(u32, u32)], &'a [Point3<f64>])>,
     /// Depth (mm, row-major, 0 = missing) for the RGB-D agreement.
     pub depth: Option<&'a [f32]>,
@@ -83,6 +92,7 @@ pub fn verify_pose(
             silhouette: 0.0,
             reprojection: obs.correspondences.map(|_| 0.0),
             depth: obs.depth.map(|_| 0.0),
+            coordinates: obs.depth.and(obs.correspondences).map(|_| 0.0),
             score: 0.0,
         };
     }
@@ -114,7 +124,7 @@ pub fn verify_pose(
         .filter(|&&(x, y)| renderer.depth(x, y) > 0.0)
         .count();
     let silhouette = covered as f64 / n as f64;
-    let reprojection = obs.correspondences.map(|(px, coords)| {
+    let reprojection = obs.correspondences.filter(|_| obs.depth.is_none()).map(|(px, coords)| {
         let inl = px
             .iter()
             .zip(coords)
@@ -141,11 +151,31 @@ pub fn verify_pose(
         }
         agree as f64 / valid.max(1) as f64
     });
-    let evidence = depth.or(reprojection).unwrap_or(1.0);
+    let coordinates = obs.depth.zip(obs.correspondences).map(|(d, (px, coords))| {
+        let tol = params.depth_fraction * model.diameter();
+        let w = obs.k.width as usize;
+        let (mut valid, mut agree) = (0usize, 0usize);
+        for (&(x, y), p) in px.iter().zip(coords) {
+            let z = d.get(y as usize * w + x as usize).copied().unwrap_or(0.0) as f64;
+            if !(z > 0.0) {
+                continue;
+            }
+            valid += 1;
+            let seen = obs.k.backproject(x as f64, y as f64, z);
+            agree += (((pose * p) - seen).norm() < tol) as usize;
+        }
+        agree as f64 / valid.max(1) as f64
+    });
+    let evidence = match (depth, coordinates, reprojection) {
+        (Some(d), c, _) => d * c.unwrap_or(1.0),
+        (None, _, Some(r)) => r,
+        _ => 1.0,
+    };
     Verification {
         silhouette,
         reprojection,
         depth,
+        coordinates,
         score: (evidence * silhouette).clamp(0.0, 1.0),
     }
 }

@@ -54,7 +54,7 @@ pub struct SegNetConfig {
     /// [`RELIEF_UNIT_MM`], so that an object's own shape (a handle, a rim, a curved side)
     /// shows at full contrast rather than as a small ripple on the scene's depth range. On by
     /// default; a checkpoint of an earlier ipose, whose sidecar lacks the key, has none (see
-    /// `train_seg::SegCheckpointMeta`).
+    /// `seg_config::SegCheckpointMeta`).
     pub depth_relief: bool,
     /// With `depth` (ignored without): one more plane, the relief at an object's scale
     /// ([`RELIEF_WIDE`]: against the 25×25 neighbourhood, in 50 mm units), which says which
@@ -66,7 +66,7 @@ pub struct SegNetConfig {
     /// twice as many feature cells. Off by default: it lifts mask mAP and recall of the
     /// 30-minute RGB-D recipe out of domain (`configs/recipes/segnet_rgbd_30min.toml`), but
     /// the 900-step RGB network of `ipose demo` ended lower with it (README). A sidecar that
-    /// lacks the key has none (see `train_seg::SegCheckpointMeta`).
+    /// lacks the key has none (see `seg_config::SegCheckpointMeta`).
     pub mask_fine: bool,
     /// A second-stage RoI classifier (the box head of Faster/Mask R-CNN): RoIAlign on the
     /// fused features → two 3×3 convolutions (the first of stride 2) → a fully connected layer

@@ -31,9 +31,10 @@ use crate::geometry::rgbd_pose::{
 use crate::nets::coordnet::Modality;
 use crate::nets::crops::{make_input, CropWindow};
 use crate::nets::segnet::Instance;
-use crate::nets::train_coord::{loss_symmetries, CoordPredictor, INLIER_MM};
+use crate::nets::coord_predict::CoordPredictor;
+use crate::nets::train_coord::{loss_symmetries, INLIER_MM};
 use crate::geometry::verify::{verify_pose, Verification, VerifyInput, VerifyParams};
-use crate::nets::train_seg::SegPredictor;
+use crate::nets::seg_predict::SegPredictor;
 use crate::render::Renderer;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
@@ -420,8 +421,7 @@ impl<'a> Pipeline<'a> {
         let obs = VerifyInput {
             k: &frame.k,
             mask,
-            correspondences: (modality == Modality::Rgb)
-                .then_some((corr.pixels.as_slice(), corr.coords.as_slice())),
+            correspondences: Some((corr.pixels.as_slice(), corr.coords.as_slice())),
             depth: match modality {
                 Modality::Rgbd => frame.depth.as_deref(),
                 Modality::Rgb => None,

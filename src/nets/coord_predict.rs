@@ -1,0 +1,48 @@
+//! A trained object-coordinate network for inference: loaded from its checkpoint set,
+//! predicting normalised coordinates (NaNs are an error).
+
+use std::path::Path;
+
+use anyhow::{bail, Result};
+use candle_core::Tensor;
+use candle_core::Module;
+
+use super::coordnet::{build, init_varmap, CoordNet, Modality};
+use super::train_coord::{checkpoint_paths, CoordCheckpointMeta};
+
+/// A trained network for inference.
+pub struct CoordPredictor {
+    pub meta: CoordCheckpointMeta,
+    pub net: CoordNet,
+    _varmap: candle_nn::VarMap,
+}
+
+impl CoordPredictor {
+    /// Loads `dir/<object>_<modality>.safetensors` and its sidecar.
+    pub fn load(dir: &Path, object: &str, modality: Modality) -> Result<Self> {
+        let paths = checkpoint_paths(dir, object, modality);
+        let meta: CoordCheckpointMeta =
+            super::checkpoint::open_set(&paths, |m: &CoordCheckpointMeta| m.step)?;
+        let w = paths.0;
+        let mut vm = init_varmap(&meta.config.net, modality.channels(), 0)?;
+        super::checkpoint::load_weights(&mut vm, &w)?;
+        let net = build(&meta.config.net, modality.channels(), &vm)?;
+        Ok(Self {
+            meta,
+            net,
+            _varmap: vm,
+        })
+    }
+
+    /// Predicts normalised coordinates `[B,3,S,S]` for inputs `[B,C,S,S]`; NaNs are an error.
+    pub fn predict(&self, x: &Tensor) -> Result<Vec<f32>> {
+        let v = self.net.forward(x)?.flatten_all()?.to_vec1::<f32>()?;
+        if v.iter().any(|f| !f.is_finite()) {
+            bail!(
+                "coordinate network '{}' produced non-finite values",
+                self.meta.object
+            );
+        }
+        Ok(v)
+    }
+}

@@ -1,0 +1,334 @@
+//! The segmentation network's configuration, its input, its checkpoint sidecar and where its
+//! checkpoint sets live: what training and inference share.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use super::coordnet::Modality;
+use super::segnet::{DetectParams, SegNetConfig};
+use super::stream::SegStreamConfig;
+use super::train_coord::{scheduled_lr, LrSchedule};
+
+/// Most inference scales a config may list.
+pub const MAX_INFER_SCALES: usize = 4;
+/// Smallest and largest inference scale.
+pub const MIN_INFER_SCALE: f32 = 0.25;
+pub const MAX_INFER_SCALE: f32 = 4.0;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegTrainConfig {
+    pub batch_size: usize,
+    pub steps: u64,
+    pub lr: f64,
+    /// Scene images used (the rest of the pool is paste-on-background composites).
+    pub pool_size: usize,
+    pub paste_fraction: f64,
+    pub paste_objects: usize,
+    pub val_images: usize,
+    pub val_fraction: f64,
+    pub val_every: u64,
+    pub save_every: u64,
+    pub score_threshold: f32,
+    pub nms_iou: f32,
+    pub max_detections: usize,
+    /// Inference scales: the image is run at the training input size times each, and the
+    /// detections are merged by NMS. Scales above 1 give small objects more pixels.
+    pub infer_scales: Vec<f32>,
+    /// Test-time flipping: each scale also runs on the image mirrored left-right, and the
+    /// two views' heatmaps, box sizes, centre offsets and mask logits are averaged (twice
+    /// the inference time). A sidecar without the key (an older checkpoint) flips too.
+    pub infer_flip: bool,
+    pub mask_weight: f64,
+    pub reg_weight: f64,
+    /// Weight of the RoI classifier's loss (`net.roi_classifier`).
+    pub cls_weight: f64,
+    /// Re-label and re-score the detections with the RoI classifier at inference (when the
+    /// network has one).
+    pub roi_rescore: bool,
+    /// Learning-rate schedule after the warm-up.
+    pub lr_schedule: LrSchedule,
+    /// Steps of linear warm-up from 0 to `lr`.
+    pub warmup_steps: u64,
+    /// The cosine schedule ends at `lr × min_lr_factor`.
+    pub min_lr_factor: f64,
+}
+
+impl SegTrainConfig {
+    /// Learning rate of step `t` (0-based) of a run of `total` steps.
+    pub fn lr_at(&self, t: u64, total: u64) -> f64 {
+        scheduled_lr(
+            self.lr,
+            self.lr_schedule,
+            self.warmup_steps,
+            self.min_lr_factor,
+            t,
+            total,
+        )
+    }
+
+    /// The inference settings.
+    pub fn detect_params(&self) -> DetectParams {
+        DetectParams {
+            score_threshold: self.score_threshold,
+            nms_iou: self.nms_iou,
+            max_detections: self.max_detections,
+            roi_rescore: self.roi_rescore,
+        }
+    }
+
+    /// Checks the values a run depends on; the error names the key and the allowed range.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        for (k, v) in [
+            ("batch_size", self.batch_size as u64),
+            ("pool_size", self.pool_size as u64),
+            ("val_every", self.val_every),
+            ("save_every", self.save_every),
+            ("max_detections", self.max_detections as u64),
+        ] {
+            if v == 0 {
+                return Err(format!("train.{k} = 0: needs at least 1"));
+            }
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!("train.lr = {}: needs a positive number", self.lr));
+        }
+        for (k, v) in [
+            ("paste_fraction", self.paste_fraction),
+            ("val_fraction", self.val_fraction),
+            ("min_lr_factor", self.min_lr_factor),
+            ("score_threshold", self.score_threshold as f64),
+            ("nms_iou", self.nms_iou as f64),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("train.{k} = {v}: needs 0 ≤ value ≤ 1"));
+            }
+        }
+        if self.infer_scales.is_empty()
+            || self.infer_scales.len() > MAX_INFER_SCALES
+            || self
+                .infer_scales
+                .iter()
+                .any(|s| !(MIN_INFER_SCALE..=MAX_INFER_SCALE).contains(s))
+        {
+            return Err(format!(
+                "train.infer_scales = {:?}: needs 1 to {MAX_INFER_SCALES} scales, each in \
+                 {MIN_INFER_SCALE}..={MAX_INFER_SCALE}",
+                self.infer_scales
+            ));
+        }
+        if !(self.mask_weight >= 0.0 && self.reg_weight >= 0.0 && self.cls_weight >= 0.0) {
+            return Err("train.mask_weight, reg_weight and cls_weight must be ≥ 0".into());
+        }
+        Ok(())
+    }
+}
+
+impl Default for SegTrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 4,
+            steps: 600,
+            lr: 2e-3,
+            pool_size: 192,
+            paste_fraction: 0.4,
+            paste_objects: 5,
+            val_images: 24,
+            val_fraction: 0.2,
+            val_every: 100,
+            save_every: 200,
+            score_threshold: 0.1,
+            nms_iou: 0.5,
+            max_detections: 20,
+            infer_scales: vec![1.0],
+            infer_flip: true,
+            mask_weight: 1.0,
+            reg_weight: 1.0,
+            cls_weight: 1.0,
+            roi_rescore: true,
+            lr_schedule: LrSchedule::Cosine,
+            warmup_steps: 100,
+            min_lr_factor: 0.05,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegConfig {
+    pub net: SegNetConfig,
+    pub train: SegTrainConfig,
+    pub stream: SegStreamConfig,
+}
+
+/// Resizes an image to the network input, normalised `[3, H, W]`.
+pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
+    let (iw, ih) = rgb.dimensions();
+    let plane = w * h;
+    let mut out = vec![0f32; 3 * plane];
+    for y in 0..h {
+        for x in 0..w {
+            let sx = (((x as f64 + 0.5) * iw as f64 / w as f64) as u32).min(iw - 1);
+            let sy = (((y as f64 + 0.5) * ih as f64 / h as f64) as u32).min(ih - 1);
+            let p = rgb.get_pixel(sx, sy).0;
+            for c in 0..3 {
+                out[c * plane + y * w + x] =
+                    (p[c] as f32 / 255.0 - super::segnet::INPUT_MEAN) / super::segnet::INPUT_STD;
+            }
+        }
+    }
+    out
+}
+
+/// The network input `[C, H, W]` of a full-resolution image (and its depth in mm, needed
+/// when the network takes depth), resized to `w × h`.
+pub fn net_input(
+    net: &SegNetConfig,
+    rgb: &RgbImage,
+    depth: Option<&[f32]>,
+    w: usize,
+    h: usize,
+) -> Result<Vec<f32>> {
+    let mut x = image_input(rgb, w, h);
+    if net.depth {
+        let d = depth.ok_or_else(|| {
+            anyhow::anyhow!(
+                "this segmentation network takes depth ([net] depth = true) and the image has none"
+            )
+        })?;
+        let (iw, ih) = rgb.dimensions();
+        x.extend(super::segnet::depth_input(
+            d,
+            iw as usize,
+            ih as usize,
+            w,
+            h,
+            &net.reliefs(),
+        )?);
+    }
+    Ok(x)
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SegCheckpointMeta {
+    pub obj_ids: Vec<u32>,
+    pub names: Vec<String>,
+    /// The run's config. A sidecar written before `[net] depth_relief` (or `mask_fine`)
+    /// existed lacks the key: its network has no relief plane (no stride-4 mask features),
+    /// whatever the default for new configs.
+    #[serde(deserialize_with = "sidecar_config")]
+    pub config: SegConfig,
+    pub step: u64,
+    pub seed: u64,
+    /// (step, loss, box AP50, mask AP50)
+    pub history: Vec<(u64, f64, Option<f64>, Option<f64>)>,
+    /// (step, box AP50, mask AP50, recall of ≥50%-visible instances) on `--val-dataset`.
+    #[serde(default)]
+    pub history_ood: Vec<(u64, f64, f64, f64)>,
+    /// Steps the learning-rate schedule spans (the run's total; under a time budget the
+    /// latest estimate). 0 in sidecars of earlier ipose: then `train.steps`.
+    #[serde(default)]
+    pub total_steps: u64,
+}
+
+/// Reads a sidecar's config, where a missing `net.depth_relief` (`depth_relief_wide`,
+/// `mask_fine`) means off (see
+/// [`SegCheckpointMeta::config`]).
+fn sidecar_config<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<SegConfig, D::Error> {
+    let mut v = serde_json::Value::deserialize(d)?;
+    let Some(obj) = v.as_object_mut() else {
+        return Err(serde::de::Error::custom("the config is not a JSON object"));
+    };
+    let net = obj
+        .entry("net")
+        .or_insert_with(|| serde_json::Value::Object(Default::default()));
+    if let Some(net) = net.as_object_mut() {
+        for key in ["depth_relief", "depth_relief_wide", "mask_fine"] {
+            net.entry(key).or_insert(serde_json::Value::Bool(false));
+        }
+    }
+    serde_json::from_value(v).map_err(serde::de::Error::custom)
+}
+
+/// The checkpoint set of the segmentation network trained without depth (`segnet_rgb.*`) or
+/// with it (`segnet_rgbd.*`): both live in one checkpoints folder.
+pub fn seg_paths(dir: &Path, depth: bool) -> (PathBuf, PathBuf, PathBuf) {
+    let stem = if depth { "segnet_rgbd" } else { "segnet_rgb" };
+    (
+        dir.join(format!("{stem}.safetensors")),
+        dir.join(format!("{stem}.json")),
+        dir.join(format!("{stem}.optim.safetensors")),
+    )
+}
+
+/// The set an earlier ipose wrote (`segnet.*`, one per folder), still read where the named
+/// set is absent.
+pub fn legacy_seg_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    (
+        dir.join("segnet.safetensors"),
+        dir.join("segnet.json"),
+        dir.join("segnet.optim.safetensors"),
+    )
+}
+
+/// Whether the sidecar at `json` is of a network that takes depth (`false` when it cannot be
+/// read: loading it says why).
+pub(crate) fn sidecar_takes_depth(json: &Path) -> bool {
+    std::fs::read_to_string(json)
+        .ok()
+        .and_then(|t| serde_json::from_str::<SegCheckpointMeta>(&t).ok())
+        .is_some_and(|m| m.config.net.depth)
+}
+
+/// The segmentation network a pipeline of `modality` uses in `dir`, with whether it takes
+/// depth: for RGB the RGB network; for RGB-D the depth network, else the RGB one (a colour
+/// detector serves the RGB-D pipeline too). An earlier ipose's `segnet.*` is taken where it
+/// fits and the named set is absent.
+pub fn seg_for(dir: &Path, modality: Modality) -> Option<((PathBuf, PathBuf, PathBuf), bool)> {
+    let named = |depth: bool| {
+        let p = seg_paths(dir, depth);
+        p.0.exists().then_some((p, depth))
+    };
+    let legacy = || {
+        let p = legacy_seg_paths(dir);
+        if !p.0.exists() {
+            return None;
+        }
+        let d = sidecar_takes_depth(&p.1);
+        Some((p, d))
+    };
+    match modality {
+        Modality::Rgb => named(false).or_else(|| legacy().filter(|(_, d)| !d)),
+        Modality::Rgbd => named(true).or_else(legacy).or_else(|| named(false)),
+    }
+}
+
+/// Why a pipeline of `modality` has no segmentation network in `dir` (`None` when it has
+/// one): none at all, or only one that takes depth for an RGB pipeline.
+pub fn seg_refusal(dir: &Path, modality: Modality) -> Option<String> {
+    if seg_for(dir, modality).is_some() {
+        return None;
+    }
+    if modality == Modality::Rgb && seg_for(dir, Modality::Rgbd).is_some() {
+        return Some(format!(
+            "the segmentation network in {} takes depth ([net] depth = true): it serves RGB-D only; RGB needs one trained without depth (`ipose train-seg`)",
+            dir.display()
+        ));
+    }
+    Some(format!(
+        "no {} segmentation network in {} (train it with `ipose train-seg`{})",
+        modality.name(),
+        dir.display(),
+        if modality == Modality::Rgbd {
+            ", with `[net] depth = true` for depth input"
+        } else {
+            ""
+        }
+    ))
+}
+

@@ -1,0 +1,135 @@
+//! A trained segmentation network for inference: loaded from its checkpoint set (the one a
+//! pipeline of a modality uses, [`seg_for`]), run at the config's inference scales with
+//! test-time flipping, detections merged by NMS.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+
+use super::coordnet::Modality;
+use super::segnet::{build, detect_flipped, init_varmap, mirror_w, Instance, SegNet, SegNetConfig, DEEP_STRIDE};
+use super::seg_config::{net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig};
+
+/// Runs the network on one full-resolution image at each of the config's inference scales
+/// and merges the detections (per-class NMS on the full-resolution boxes). `depth` (mm,
+/// row-major at the image's size, 0 = missing) is needed by a network with depth input and
+/// ignored by the others.
+pub fn predict(
+    net: &SegNet,
+    cfg: &SegConfig,
+    rgb: &RgbImage,
+    depth: Option<&[f32]>,
+) -> Result<Vec<Instance>> {
+    let t = &cfg.train;
+    let scales = &t.infer_scales;
+    let mut all = Vec::new();
+    for &s in scales {
+        let (w, h) = scaled_input_size(&cfg.net, s);
+        let c = cfg.net.in_channels();
+        let x = Tensor::from_vec(
+            net_input(&cfg.net, rgb, depth, w, h)?,
+            (1, c, h, w),
+            &Device::Cpu,
+        )?;
+        let out = net.dense(&x)?;
+        let mirrored = if t.infer_flip {
+            Some(net.dense(&mirror_w(&x)?)?)
+        } else {
+            None
+        };
+        all.extend(detect_flipped(
+            net,
+            &out,
+            mirrored.as_ref(),
+            0,
+            rgb.width(),
+            rgb.height(),
+            &t.detect_params(),
+        )?);
+    }
+    if scales.len() == 1 {
+        return Ok(all);
+    }
+    let boxes: Vec<[f32; 4]> = all.iter().map(|d| d.bbox).collect();
+    let scores: Vec<f32> = all.iter().map(|d| d.score).collect();
+    let classes: Vec<usize> = all.iter().map(|d| d.class).collect();
+    let keep = t.detect_params().select(&boxes, &scores, &classes);
+    let mut slots: Vec<Option<Instance>> = all.into_iter().map(Some).collect();
+    Ok(keep.into_iter().filter_map(|i| slots[i].take()).collect())
+}
+
+/// The network input size at inference scale `s`: the training size times `s`, rounded to a
+/// multiple of the deep stride (the network is fully convolutional).
+pub fn scaled_input_size(net: &SegNetConfig, s: f32) -> (usize, usize) {
+    let r =
+        |v: usize| (((v as f32 * s) / DEEP_STRIDE as f32).round() as usize).max(1) * DEEP_STRIDE;
+    (r(net.input_width), r(net.input_height))
+}
+
+/// A trained segmentation network for inference.
+pub struct SegPredictor {
+    pub meta: SegCheckpointMeta,
+    pub net: SegNet,
+    _vm: candle_nn::VarMap,
+}
+
+impl SegPredictor {
+    /// Loads the segmentation network a pipeline of `modality` uses in `dir` ([`seg_for`]);
+    /// an error says what is missing.
+    pub fn load(dir: &Path, modality: Modality) -> Result<Self> {
+        let (paths, _) = seg_for(dir, modality).ok_or_else(|| {
+            anyhow::anyhow!(seg_refusal(dir, modality).unwrap_or_default())
+        })?;
+        Self::load_set(paths)
+    }
+
+    /// Loads one checkpoint set (weights, sidecar, optimiser state).
+    pub fn load_set(paths: (PathBuf, PathBuf, PathBuf)) -> Result<Self> {
+        let meta: SegCheckpointMeta =
+            super::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
+        let w = paths.0;
+        let mut vm = init_varmap(&meta.config.net, meta.obj_ids.len(), 0)?;
+        super::checkpoint::load_weights(&mut vm, &w).with_context(|| {
+            format!(
+                "{} does not fit the current network layout (a checkpoint of an earlier \
+                 ipose?): train it again with `ipose train-seg`",
+                w.display()
+            )
+        })?;
+        let net = build(&meta.config.net, meta.obj_ids.len(), &vm)?;
+        Ok(Self { meta, net, _vm: vm })
+    }
+    /// Detections in a full-resolution image; `depth` as for [`predict`].
+    pub fn predict(&self, rgb: &RgbImage, depth: Option<&[f32]>) -> Result<Vec<Instance>> {
+        predict(&self.net, &self.meta.config, rgb, depth)
+    }
+
+    /// Whether the network takes depth (then it serves RGB-D only).
+    pub fn takes_depth(&self) -> bool {
+        self.meta.config.net.depth
+    }
+
+    /// Runs inference at these scales instead of the checkpoint's `infer_scales`.
+    pub fn set_scales(&mut self, scales: &[f32]) -> Result<()> {
+        let mut t = self.meta.config.train.clone();
+        t.infer_scales = scales.to_vec();
+        t.validate()
+            .map_err(|e| anyhow::anyhow!("segmentation scales: {e}"))?;
+        self.meta.config.train = t;
+        Ok(())
+    }
+
+    /// Turns the RoI classifier's re-labelling at inference on or off (the checkpoint's
+    /// `roi_rescore` otherwise); off gives the heatmap's own classes and scores.
+    pub fn set_roi_rescore(&mut self, on: bool) {
+        self.meta.config.train.roi_rescore = on;
+    }
+
+    /// Turns test-time flipping on or off (the checkpoint's `infer_flip` otherwise).
+    pub fn set_flip(&mut self, on: bool) {
+        self.meta.config.train.infer_flip = on;
+    }
+}
+
