@@ -8,9 +8,9 @@ mod common;
 
 use candle_core::{Device, Module, Tensor};
 use common::{median, time_ms};
-use ipose::nets::adam::{Adam, AdamParams};
-use ipose::nets::coordnet::{build, init_varmap, masked_huber, CoordNetConfig};
-use ipose::nets::engine::{Batch, CoordEngine};
+use ipose::nets::common::adam::{Adam, AdamParams};
+use ipose::nets::common::engine::{Batch, CoordEngine};
+use ipose::nets::coord::net::{build, init_varmap, masked_huber, CoordNetConfig};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -34,7 +34,7 @@ fn train_speed(size: usize, batch: usize, fast: bool, reps: usize) -> f64 {
     let vm = init_varmap(&cfg, 3, 0).unwrap();
     let mut net = build(&cfg, 3, &vm).unwrap();
     net.fast = fast;
-    let vars = ipose::nets::adam::named_vars(&vm);
+    let vars = ipose::nets::common::adam::named_vars(&vm);
     let mut adam = Adam::new(vars, AdamParams::default());
     let mut rng = StdRng::seed_from_u64(1);
     let x = rand_t(&mut rng, &[batch, 3, size, size], -1.0, 1.0);
@@ -44,15 +44,18 @@ fn train_speed(size: usize, batch: usize, fast: bool, reps: usize) -> f64 {
         .unwrap()
         .to_dtype(candle_core::DType::F32)
         .unwrap();
-    ipose::nets::ops::PROFILE.lock().unwrap().clear();
+    ipose::nets::common::ops::PROFILE.lock().unwrap().clear();
     let times = time_ms(1, reps, || {
-        let y = ipose::nets::ops::timed("forward", || net.forward(&x).unwrap());
-        let l = ipose::nets::ops::timed("loss", || masked_huber(&y, &t, &m, 0.05).unwrap());
-        let g = ipose::nets::ops::timed("backward", || l.backward().unwrap());
+        let y = ipose::nets::common::ops::timed("forward", || net.forward(&x).unwrap());
+        let l = ipose::nets::common::ops::timed("loss", || masked_huber(&y, &t, &m, 0.05).unwrap());
+        let g = ipose::nets::common::ops::timed("backward", || l.backward().unwrap());
         adam.step(&g).unwrap();
     });
     if fast && std::env::var("IPOSE_PROFILE_GRAPH").is_ok() {
-        print!("{}", ipose::nets::ops::profile_report(reps as u64 + 1));
+        print!(
+            "{}",
+            ipose::nets::common::ops::profile_report(reps as u64 + 1)
+        );
     }
     batch as f64 * 1e3 / median(&times)
 }
@@ -83,7 +86,7 @@ fn engine_speed(size: usize, batch: usize, reps: usize) -> f64 {
         n: batch,
         k: 1,
     };
-    ipose::nets::ops::PROFILE.lock().unwrap().clear();
+    ipose::nets::common::ops::PROFILE.lock().unwrap().clear();
     let times = time_ms(1, reps, || {
         engine.step(&b, 0.05).unwrap();
     });
@@ -92,7 +95,10 @@ fn engine_speed(size: usize, batch: usize, reps: usize) -> f64 {
         engine.memory_bytes() as f64 / (1 << 20) as f64
     );
     if std::env::var("IPOSE_PROFILE").is_ok() {
-        print!("{}", ipose::nets::ops::profile_report(reps as u64 + 1));
+        print!(
+            "{}",
+            ipose::nets::common::ops::profile_report(reps as u64 + 1)
+        );
     }
     batch as f64 * 1e3 / median(&times)
 }

@@ -16,7 +16,7 @@ use ipose::base::mask::Mask;
 use ipose::data::bop::BopDataset;
 use ipose::data::detections::{write_detections, DetectionRecord, DetectionSet};
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
-use ipose::nets::coordnet::Modality;
+use ipose::nets::coord::net::Modality;
 use ipose::pipeline::estimator::{Estimator, EstimatorOptions, Stage1};
 use ipose::pipeline::Stages;
 use ipose::render::Renderer;
@@ -26,12 +26,15 @@ fn main() {
     ipose::util::tune_allocator();
     let root = PathBuf::from("target/bench-predict");
     let ck = root.join("ck");
-    let complete = ipose::nets::model_set::ModelSet::load(&ck)
+    let complete = ipose::nets::common::model_set::ModelSet::load(&ck)
         .ok()
         .flatten()
         .is_some_and(|s| s.networks.len() == 18 && s.networks.iter().all(|e| e.complete));
     if !complete {
-        eprintln!("building the default networks (one step each) in {}", ck.display());
+        eprintln!(
+            "building the default networks (one step each) in {}",
+            ck.display()
+        );
         let args = ipose::commands::train::TrainArgs {
             objects: vec!["all".into()],
             models: Some(PathBuf::from("lmo")),
@@ -46,7 +49,7 @@ fn main() {
     }
     let data = root.join("scene");
     if !data.join("test").exists() {
-        let models = ipose::data::model_info::load_models(Some("lmo".as_ref())).unwrap();
+        let models = ipose::data::models::load_models(Some("lmo".as_ref())).unwrap();
         let cfg = SynthConfig {
             scenes: 1,
             images_per_scene: 1,
@@ -54,7 +57,15 @@ fn main() {
             seed: 3,
             ..Default::default()
         };
-        generate(&data, "test", &models, &Backgrounds::load(None).unwrap(), &cfg, &|_, _| {}).unwrap();
+        generate(
+            &data,
+            "test",
+            &models,
+            &Backgrounds::load(None).unwrap(),
+            &cfg,
+            &|_, _| {},
+        )
+        .unwrap();
     }
     let ds = BopDataset::open(&data, "test").unwrap();
     let models = ds.models().unwrap();
@@ -67,7 +78,14 @@ fn main() {
     for (gi, g) in scene.gt[&im].iter().enumerate() {
         let m = scene.load_mask(im, gi, true).unwrap();
         if m.count() >= 50 {
-            recs.push(DetectionRecord::new(scene.scene_id, im, g.obj_id, 0.9, &m, 0.0));
+            recs.push(DetectionRecord::new(
+                scene.scene_id,
+                im,
+                g.obj_id,
+                0.9,
+                &m,
+                0.0,
+            ));
             masks.push((g.obj_id, m));
         }
     }
@@ -116,7 +134,9 @@ fn main() {
         let renderer = std::cell::RefCell::new(Renderer::new());
         let t2 = truth.clone();
         est.pipeline().coordinate_override = Some(Box::new(
-            move |m: &ipose::base::object::ObjectModel, f: &ipose::data::bop::Frame, px: &[(u32, u32)]| {
+            move |m: &ipose::base::object::ObjectModel,
+                  f: &ipose::data::bop::Frame,
+                  px: &[(u32, u32)]| {
                 let gt = t2.iter().find(|(i, _)| *i == m.id).unwrap().1;
                 let mut r = renderer.borrow_mut();
                 let item = r.render_model(m, &gt, &f.k);
@@ -136,7 +156,9 @@ fn main() {
         let mut stage3 = Vec::new();
         let mut verify = Vec::new();
         let mut posed = 0;
-        let _ = est.estimate_seeded(&frame.rgb, depth, &frame.k, (0, im), 1).unwrap();
+        let _ = est
+            .estimate_seeded(&frame.rgb, depth, &frame.k, (0, im), 1)
+            .unwrap();
         for rep in 0..5 {
             let p = est
                 .estimate_seeded(&frame.rgb, depth, &frame.k, (0, im), rep)
@@ -145,7 +167,12 @@ fn main() {
             stage3.push(p.objects.iter().map(|o| o.times.pose * 1e3).sum::<f64>());
             verify.push(p.objects.iter().map(|o| o.times.verify * 1e3).sum::<f64>());
         }
-        let (s, c, p, v) = (median(&seg), median(&coords), median(&stage3), median(&verify));
+        let (s, c, p, v) = (
+            median(&seg),
+            median(&coords),
+            median(&stage3),
+            median(&verify),
+        );
         let goal = match modality {
             Modality::Rgb => "≤ 150 ms",
             Modality::Rgbd => "≤ 250 ms",

@@ -7,8 +7,8 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use common::{median, time_ms};
-use ipose::nets::adam::{Adam, AdamParams};
-use ipose::nets::segnet::{
+use ipose::nets::common::adam::{Adam, AdamParams};
+use ipose::nets::seg::net::{
     build, detect, detect_flipped, init_varmap, losses, mirror_w, DetectParams, SegNetConfig,
     SegTarget,
 };
@@ -76,9 +76,9 @@ fn network(cfg: &SegNetConfig) {
     let bench_params = DetectParams {
         score_threshold: 0.0,
         max_detections: 10,
-        ..ipose::nets::seg_config::SegTrainConfig::default().detect_params()
+        ..ipose::nets::seg::config::SegTrainConfig::default().detect_params()
     };
-    let vars = ipose::nets::adam::named_vars(&vm);
+    let vars = ipose::nets::common::adam::named_vars(&vm);
     let mut adam = Adam::new(vars, AdamParams::default());
     let t = time_ms(1, 8, || {
         let lt = losses(&net, &x, &targets, &mut rng).unwrap();
@@ -100,7 +100,7 @@ fn network(cfg: &SegNetConfig) {
         median(&t)
     );
     // Inference at scale 1.5 (`infer_scales = [1.5]`: small, distant objects).
-    let (w15, h15) = ipose::nets::seg_predict::scaled_input_size(cfg, 1.5);
+    let (w15, h15) = ipose::nets::seg::predict::scaled_input_size(cfg, 1.5);
     let x15 = Tensor::zeros((1, 3, h15, w15), candle_core::DType::F32, &Device::Cpu).unwrap();
     let t = time_ms(2, 20, || {
         let out = net.dense(&x15).unwrap();

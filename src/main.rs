@@ -43,6 +43,11 @@ fn main() {
         Command::Demo(args) => ipose::commands::demo::run(&args).map(|t| println!("{t}")),
         Command::Render(args) => ipose::commands::render::run(&args).map(print_json),
         Command::Synth(args) => ipose::commands::synth::run(&args).map(print_json),
+        Command::Train(args) if !args.objects.is_empty() => ipose::commands::train_set::run(&args)
+            .and_then(|m| {
+                print_json(serde_json::to_value(m)?);
+                Ok(())
+            }),
         Command::Train(args) => ipose::commands::train::run_cli(&args).map(print_json),
         Command::TrainSeg(args) => ipose::commands::seg::train(&args).and_then(|r| {
             print_json(serde_json::to_value(r)?);

@@ -283,7 +283,10 @@ fn rotations_rounded_as_bop_stores_them_score_as_the_exact_ones() {
             g["cam_R_m2c"] = serde_json::json!(r);
         }
     }
-    assert!(worst > 1e-4, "rounding should move the rotations: {worst:.2e}");
+    assert!(
+        worst > 1e-4,
+        "rounding should move the rotations: {worst:.2e}"
+    );
     // A rotation off by ~1e-2 (BOP's LM-O reaches 1.4e-2) is read too.
     let first = &mut v.as_object_mut().unwrap().values_mut().next().unwrap()[0]["cam_R_m2c"];
     let mut r: Vec<f64> = first
@@ -351,7 +354,9 @@ fn rotations_rounded_as_bop_stores_them_score_as_the_exact_ones() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(
-        err.contains("scene_gt.json") && err.contains("instance 0") && err.contains("not a rotation"),
+        err.contains("scene_gt.json")
+            && err.contains("instance 0")
+            && err.contains("not a rotation"),
         "{err}"
     );
     let _ = std::fs::remove_dir_all(&dir);
@@ -407,8 +412,14 @@ fn minutes_is_the_budget_in_train_seg_and_the_synthetic_set_is_named_and_keyed()
     let (r, err) = run(&["--minutes", "5", "--steps", "3"]);
     assert_eq!(r["steps"], 3);
     assert_eq!(r["stopped_by"], "steps");
-    assert!(err.contains("the --steps cap") && err.contains("of 5 minutes"), "{err}");
-    assert!(err.contains("using the synthetic set"), "the set was not reused: {err}");
+    assert!(
+        err.contains("the --steps cap") && err.contains("of 5 minutes"),
+        "{err}"
+    );
+    assert!(
+        err.contains("using the synthetic set"),
+        "the set was not reused: {err}"
+    );
     // Other models get their own set.
     run(&["--steps", "1", "--models", "lmo", "--objects", "ape"]);
     assert_eq!(std::fs::read_dir(dir.join("ck/synth")).unwrap().count(), 2);

@@ -19,9 +19,9 @@ fn same_as_default<T: DeserializeOwned + Serialize + Default>(file: &str) {
 
 #[test]
 fn shipped_configs_equal_the_defaults() {
-    same_as_default::<ipose::nets::train_coord::CoordConfig>("coordnet.toml");
+    same_as_default::<ipose::nets::coord::train::CoordConfig>("coordnet.toml");
     same_as_default::<ipose::data::synth::SynthConfig>("synth.toml");
-    same_as_default::<ipose::nets::seg_config::SegConfig>("segnet.toml");
+    same_as_default::<ipose::nets::seg::config::SegConfig>("segnet.toml");
     same_as_default::<ipose::commands::ablate::AblateConfig>("ablate.toml");
 }
 
@@ -30,7 +30,7 @@ fn shipped_configs_equal_the_defaults() {
 fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks_run_at_1_5() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/recipes/segnet_rgbd_30min.toml");
     let text = std::fs::read_to_string(&path).unwrap();
-    let cfg: ipose::nets::seg_config::SegConfig =
+    let cfg: ipose::nets::seg::config::SegConfig =
         toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     assert!(cfg.net.depth && cfg.net.depth_relief && cfg.net.mask_fine);
     assert!(cfg.net.validate().is_ok());
@@ -43,8 +43,8 @@ fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks_run_at
 #[test]
 fn zero_and_reversed_config_values_are_errors_naming_the_key() {
     use ipose::data::synth::SynthConfig;
-    use ipose::nets::train_coord::{CoordConfig, TrainConfig};
-    use ipose::nets::seg_config::SegTrainConfig;
+    use ipose::nets::coord::train::{CoordConfig, TrainConfig};
+    use ipose::nets::seg::config::SegTrainConfig;
     for (cfg, key) in [
         (
             TrainConfig {

@@ -203,7 +203,10 @@ fn eval_with_a_detections_file_gives_the_results_of_its_masks() {
     // by the GT instance: the RANSAC draws differ, the poses agree to rounding.
     let (a, b) = (&gt["summary"]["average"], &det["summary"]["average"]);
     for k in ["instances", "add", "proj5", "proj10"] {
-        assert_eq!(a[k], b[k], "seg=detections ≠ seg=gt with GT masks: {k}: {a} vs {b}");
+        assert_eq!(
+            a[k], b[k],
+            "seg=detections ≠ seg=gt with GT masks: {k}: {a} vs {b}"
+        );
     }
     for k in ["ar_mssd", "ar_mspd"] {
         let (x, y) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());

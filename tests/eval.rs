@@ -9,7 +9,7 @@ use ipose::eval::metrics::{average_precision, box_iou, Detection};
 use ipose::eval::pose_error::{add, adi, mspd, mssd, proj};
 use ipose::eval::runner::{evaluate_variant, summarize, EvalOptions};
 use ipose::geometry::camera::Intrinsics;
-use ipose::nets::coordnet::Modality;
+use ipose::nets::coord::net::Modality;
 use ipose::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
 use ipose::Pose;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};

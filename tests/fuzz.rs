@@ -24,9 +24,9 @@ use ipose::data::mesh::load_obj;
 use ipose::data::model_info::parse_models_info;
 use ipose::data::ply::parse_ply;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
-use ipose::nets::coordnet::Modality;
-use ipose::nets::coord_predict::CoordPredictor;
-use ipose::nets::seg_predict::SegPredictor;
+use ipose::nets::coord::net::Modality;
+use ipose::nets::coord::predict::CoordPredictor;
+use ipose::nets::seg::predict::SegPredictor;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 

@@ -2,8 +2,8 @@
 //! coordinate network's fast path against its reference path.
 
 use candle_core::{DType, Device, Module, Tensor, Var};
-use ipose::nets::coordnet::{build, init_varmap, masked_huber, CoordNetConfig};
-use ipose::nets::ops::{bias_act, conv2d, conv_transpose2d, group_norm};
+use ipose::nets::common::ops::{bias_act, conv2d, conv_transpose2d, group_norm};
+use ipose::nets::coord::net::{build, init_varmap, masked_huber, CoordNetConfig};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -208,7 +208,7 @@ fn network_fast_path_matches_reference_path() {
         .unwrap()
         .to_dtype(DType::F32)
         .unwrap();
-    let run = |net: &ipose::nets::coordnet::CoordNet| {
+    let run = |net: &ipose::nets::coord::net::CoordNet| {
         let y = net.forward(&x).unwrap();
         let l = masked_huber(&y, &tg, &mask, 0.05).unwrap();
         (y, l.backward().unwrap())
@@ -280,8 +280,8 @@ fn masked_huber_gradient_matches_finite_differences() {
 /// after Adam steps as candle-graph Adam on the reference gradients.
 #[test]
 fn training_engine_matches_candle_autograd() {
-    use ipose::nets::adam::{Adam, AdamParams};
-    use ipose::nets::engine::{Batch, CoordEngine};
+    use ipose::nets::common::adam::{Adam, AdamParams};
+    use ipose::nets::common::engine::{Batch, CoordEngine};
     for (cfg, in_ch, n, k) in [
         (
             CoordNetConfig {
@@ -310,7 +310,7 @@ fn training_engine_matches_candle_autograd() {
         net.fast = false;
         let params = AdamParams::default();
         let mut engine = CoordEngine::new(&cfg, in_ch, &vm, params).unwrap();
-        let vars: Vec<(String, Var)> = ipose::nets::adam::named_vars(&vm);
+        let vars: Vec<(String, Var)> = ipose::nets::common::adam::named_vars(&vm);
         let mut adam = Adam::new(vars.clone(), params);
         let mut rng = StdRng::seed_from_u64(8);
         for step in 0..3 {

@@ -15,8 +15,8 @@ use ipose::data::builtin::builtin_models;
 use ipose::data::detections::{write_detections, DetectionRecord, DetectionSet};
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::eval::bop_results::{parse_csv, BopResult};
-use ipose::nets::coordnet::Modality;
-use ipose::nets::model_set::{ModelSet, NetKind};
+use ipose::nets::common::model_set::{ModelSet, NetKind};
+use ipose::nets::coord::net::Modality;
 use ipose::pipeline::estimator::{Estimator, EstimatorOptions, Stage1};
 use ipose::render::Renderer;
 use nalgebra::Point3;
@@ -128,12 +128,21 @@ fn train_set(dir: &Path, ck: &Path) {
     let (first_file, first_steps) = first.expect("no network completed within 2 minutes");
     let out = train_cmd(dir, ck).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "the resumed set training failed: {err}");
-    assert!(err.contains("complete, skipped"), "nothing was skipped: {err}");
+    assert!(
+        out.status.success(),
+        "the resumed set training failed: {err}"
+    );
+    assert!(
+        err.contains("complete, skipped"),
+        "nothing was skipped: {err}"
+    );
     let set = ModelSet::load(ck).unwrap().unwrap();
     // 4 objects × 2 modalities, and a segmentation network per modality, all complete.
     assert_eq!(set.networks.len(), 10, "{set:?}");
-    assert!(set.networks.iter().all(|e| e.complete && e.steps == 3), "{set:?}");
+    assert!(
+        set.networks.iter().all(|e| e.complete && e.steps == 3),
+        "{set:?}"
+    );
     assert_eq!(set.models, "builtin");
     assert_eq!(set.objects.len(), 4);
     let again = set.networks.iter().find(|e| e.file == first_file).unwrap();
@@ -142,7 +151,9 @@ fn train_set(dir: &Path, ck: &Path) {
         let e = set.entry(NetKind::Segmentation, None, m).unwrap();
         assert!(ck.join(&e.file).exists(), "{}", e.file);
     }
-    assert!(ck.join("segnet_rgb.safetensors").exists() && ck.join("segnet_rgbd.safetensors").exists());
+    assert!(
+        ck.join("segnet_rgb.safetensors").exists() && ck.join("segnet_rgbd.safetensors").exists()
+    );
     // A third run has nothing to do.
     let out = train_cmd(dir, ck).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -166,7 +177,9 @@ fn detections(ds: &BopDataset, im: u32, absent: u32) -> Vec<DetectionRecord> {
         first_mask.get_or_insert(m);
     }
     let first = first_mask.expect("a well-visible instance");
-    recs.push(DetectionRecord::new(s.scene_id, im, absent, 0.8, &first, 0.1));
+    recs.push(DetectionRecord::new(
+        s.scene_id, im, absent, 0.8, &first, 0.1,
+    ));
     // A 40×40 patch where no object is.
     let mut all = ipose::base::mask::Mask::new(first.width, first.height);
     for gi in 0..s.gt[&im].len() {
@@ -186,12 +199,24 @@ fn detections(ds: &BopDataset, im: u32, absent: u32) -> Vec<DetectionRecord> {
             }
         }
     }
-    recs.push(DetectionRecord::new(s.scene_id, im, absent, 0.7, &patch.unwrap(), 0.1));
+    recs.push(DetectionRecord::new(
+        s.scene_id,
+        im,
+        absent,
+        0.7,
+        &patch.unwrap(),
+        0.1,
+    ));
     recs
 }
 
 fn add(m: &ObjectModel, a: &Pose, b: &Pose) -> f64 {
-    m.mesh.vertices.iter().map(|v| (a * v - b * v).norm()).sum::<f64>() / m.mesh.vertices.len() as f64
+    m.mesh
+        .vertices
+        .iter()
+        .map(|v| (a * v - b * v).norm())
+        .sum::<f64>()
+        / m.mesh.vertices.len() as f64
 }
 
 #[test]
@@ -203,7 +228,11 @@ fn the_api_poses_what_is_there_and_its_score_keeps_out_what_is_not() {
     let im = scene.image_ids()[0];
     let frame = scene.load_frame(im).unwrap();
     let present: Vec<u32> = scene.gt[&im].iter().map(|g| g.obj_id).collect();
-    let absent = models.iter().map(|m| m.id).find(|id| !present.contains(id)).unwrap();
+    let absent = models
+        .iter()
+        .map(|m| m.id)
+        .find(|id| !present.contains(id))
+        .unwrap();
     let recs = detections(&ds, im, absent);
     let det_path = s.dir.join("api_detections.json");
     write_detections(&det_path, &recs).unwrap();
@@ -237,16 +266,33 @@ fn the_api_poses_what_is_there_and_its_score_keeps_out_what_is_not() {
             },
         ));
         let out = est
-            .estimate_seeded(&frame.rgb, frame.depth.as_deref(), &frame.k, (scene.scene_id, im), 5)
+            .estimate_seeded(
+                &frame.rgb,
+                frame.depth.as_deref(),
+                &frame.k,
+                (scene.scene_id, im),
+                5,
+            )
             .unwrap();
         for o in &out.objects {
             eprintln!(
                 "{modality:?}: {} score {:.3} (silhouette {:.3}, reprojection {:?}, depth {:?})",
-                o.name, o.score, o.verification.silhouette, o.verification.reprojection, o.verification.depth
+                o.name,
+                o.score,
+                o.verification.silhouette,
+                o.verification.reprojection,
+                o.verification.depth
             );
         }
-        eprintln!("{modality:?}: {} rejected, failed {:?}", out.rejected, out.failed);
-        let wanted: Vec<u32> = recs.iter().filter(|r| r.category_id != absent).map(|r| r.category_id).collect();
+        eprintln!(
+            "{modality:?}: {} rejected, failed {:?}",
+            out.rejected, out.failed
+        );
+        let wanted: Vec<u32> = recs
+            .iter()
+            .filter(|r| r.category_id != absent)
+            .map(|r| r.category_id)
+            .collect();
         assert!(!wanted.is_empty());
         for id in &wanted {
             let o = out
@@ -257,8 +303,15 @@ fn the_api_poses_what_is_there_and_its_score_keeps_out_what_is_not() {
             let m = models.iter().find(|m| m.id == *id).unwrap();
             let gt = truth.iter().find(|(i, _)| i == id).unwrap().1;
             let e = add(m, &o.pose, &gt);
-            assert!(e < 0.1 * m.diameter(), "{modality:?}: object {id} ADD {e:.1} mm");
-            assert!(o.score > 0.6, "{modality:?}: a true pose scored {:.3}", o.score);
+            assert!(
+                e < 0.1 * m.diameter(),
+                "{modality:?}: object {id} ADD {e:.1} mm"
+            );
+            assert!(
+                o.score > 0.6,
+                "{modality:?}: a true pose scored {:.3}",
+                o.score
+            );
         }
         assert!(
             out.objects.iter().all(|o| o.obj_id != absent),
@@ -285,18 +338,34 @@ fn predict_gives_the_poses_of_the_eval_path_and_files_that_read_back() {
     let im = scene.image_ids()[0];
     let present: Vec<u32> = scene.gt[&im].iter().map(|g| g.obj_id).collect();
     let models = ds.models().unwrap();
-    let absent = models.iter().map(|m| m.id).find(|id| !present.contains(id)).unwrap();
+    let absent = models
+        .iter()
+        .map(|m| m.id)
+        .find(|id| !present.contains(id))
+        .unwrap();
     let det = s.dir.join("cli_detections.json");
     write_detections(&det, &detections(&ds, im, absent)).unwrap();
     let img = scene.dir.join(format!("rgb/{im:06}.png"));
     let depth = scene.dir.join(format!("depth/{im:06}.png"));
     let camera = s.data.join("camera.json");
-    for (modality, extra) in [("rgb", vec![]), ("rgbd", vec!["--depth".to_string(), depth.display().to_string()])] {
+    for (modality, extra) in [
+        ("rgb", vec![]),
+        (
+            "rgbd",
+            vec!["--depth".to_string(), depth.display().to_string()],
+        ),
+    ] {
         let ev = s.dir.join(format!("eval-{modality}"));
         let o = ipose()
             .args(["eval", "--dataset"])
             .arg(&s.data)
-            .args(["--modality", modality, "--seg", "detections", "--detections"])
+            .args([
+                "--modality",
+                modality,
+                "--seg",
+                "detections",
+                "--detections",
+            ])
             .arg(&det)
             .args(["--coords", "net", "--stages", "icp", "--max-images", "1"])
             .args(["--overlays", "0", "--checkpoints"])
@@ -305,7 +374,11 @@ fn predict_gives_the_poses_of_the_eval_path_and_files_that_read_back() {
             .arg(&ev)
             .output()
             .unwrap();
-        assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "eval: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
         let csv = std::fs::read_dir(&ev)
             .unwrap()
             .map(|e| e.unwrap().path())
@@ -333,18 +406,33 @@ fn predict_gives_the_poses_of_the_eval_path_and_files_that_read_back() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(o.status.success(), "predict: {err}");
         let pred_rows = csv_rows(&out.join("poses_bop19.csv"));
-        eprintln!("{modality}: eval {} poses, predict {}", eval_rows.len(), pred_rows.len());
+        eprintln!(
+            "{modality}: eval {} poses, predict {}",
+            eval_rows.len(),
+            pred_rows.len()
+        );
         assert!(!eval_rows.is_empty());
         // Every pose eval gave for a detection is the pose predict gives for it.
         for e in &eval_rows {
             let p = pred_rows
                 .iter()
                 .find(|p| p.obj_id == e.obj_id && p.im_id == e.im_id)
-                .unwrap_or_else(|| panic!("{modality}: predict has no pose of object {}", e.obj_id));
+                .unwrap_or_else(|| {
+                    panic!("{modality}: predict has no pose of object {}", e.obj_id)
+                });
             let dr = ipose::base::pose::rotation_error_deg(&e.pose, &p.pose);
             let dt = ipose::base::pose::translation_error(&e.pose, &p.pose);
-            assert!(dr < 1e-5 && dt < 1e-4, "{modality}: object {}: {dr}° {dt} mm apart", e.obj_id);
-            assert!((e.score - p.score).abs() < 1e-5, "{modality}: score {} vs {}", e.score, p.score);
+            assert!(
+                dr < 1e-5 && dt < 1e-4,
+                "{modality}: object {}: {dr}° {dt} mm apart",
+                e.obj_id
+            );
+            assert!(
+                (e.score - p.score).abs() < 1e-5,
+                "{modality}: score {} vs {}",
+                e.score,
+                p.score
+            );
         }
         // poses.json reads back as written, with masks that decode to the detections'.
         let text = std::fs::read_to_string(out.join("poses.json")).unwrap();
@@ -361,9 +449,11 @@ fn predict_gives_the_poses_of_the_eval_path_and_files_that_read_back() {
             assert_eq!(r.obj_id, p.obj_id);
             assert!((r.pose.translation.vector - nalgebra::Vector3::from(p.t)).norm() < 1e-3);
         }
-        assert!(std::fs::read_dir(&out)
+        assert!(std::fs::read_dir(&out).unwrap().any(|e| e
             .unwrap()
-            .any(|e| e.unwrap().file_name().to_string_lossy().starts_with("overlay_")));
+            .file_name()
+            .to_string_lossy()
+            .starts_with("overlay_")));
     }
 }
 
@@ -391,9 +481,19 @@ fn predict_names_what_is_wrong() {
     )
     .unwrap();
     let e = run(&["--camera", &cam.display().to_string(), "--checkpoints", &ck]);
-    assert!(e.contains("000000.png") && e.contains("640×480") && e.contains("320×240"), "{e}");
+    assert!(
+        e.contains("000000.png") && e.contains("640×480") && e.contains("320×240"),
+        "{e}"
+    );
     let cam4 = "572.4,573.6,325.3,242.0";
-    let e = run(&["--camera", cam4, "--checkpoints", &ck, "--objects", "nosuch"]);
+    let e = run(&[
+        "--camera",
+        cam4,
+        "--checkpoints",
+        &ck,
+        "--objects",
+        "nosuch",
+    ]);
     assert!(e.contains("unknown object 'nosuch'"), "{e}");
     // A folder with the segmentation network but no coordinate network for the block.
     let partial = s.dir.join("partial");
@@ -406,17 +506,40 @@ fn predict_names_what_is_wrong() {
             std::fs::copy(&p, partial.join(&n)).unwrap();
         }
     }
-    let e = run(&["--camera", cam4, "--checkpoints", &partial.display().to_string()]);
-    assert!(e.contains("'block'") && e.contains("rgb") && e.contains("ipose train"), "{e}");
+    let e = run(&[
+        "--camera",
+        cam4,
+        "--checkpoints",
+        &partial.display().to_string(),
+    ]);
+    assert!(
+        e.contains("'block'") && e.contains("rgb") && e.contains("ipose train"),
+        "{e}"
+    );
     // Depth with no scale to read it by.
     let depth = scene.join("depth/000000.png");
-    let e = run(&["--camera", cam4, "--checkpoints", &ck, "--depth", &depth.display().to_string()]);
+    let e = run(&[
+        "--camera",
+        cam4,
+        "--checkpoints",
+        &ck,
+        "--depth",
+        &depth.display().to_string(),
+    ]);
     assert!(e.contains("depth scale"), "{e}");
     // No segmentation network at all.
     let empty = s.dir.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let e = run(&["--camera", cam4, "--checkpoints", &empty.display().to_string()]);
-    assert!(e.contains("segmentation network") && e.contains("ipose train-seg"), "{e}");
+    let e = run(&[
+        "--camera",
+        cam4,
+        "--checkpoints",
+        &empty.display().to_string(),
+    ]);
+    assert!(
+        e.contains("segmentation network") && e.contains("ipose train-seg"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -6,13 +6,13 @@
 use candle_core::{Device, Tensor, Var};
 use ipose::data::bop::BopDataset;
 use ipose::data::builtin::builtin_models;
-use ipose::nets::coordnet::Modality;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
-use ipose::nets::roi::{nms, roi_align};
-use ipose::nets::segnet::SegNetConfig;
+use ipose::nets::common::roi::{nms, roi_align};
+use ipose::nets::coord::net::Modality;
+use ipose::nets::seg::config::{SegConfig, SegTrainConfig};
+use ipose::nets::seg::net::SegNetConfig;
+use ipose::nets::seg::train::{prepare, val_images, SegLosses, SegTrainer};
 use ipose::nets::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
-use ipose::nets::seg_config::{SegConfig, SegTrainConfig};
-use ipose::nets::train_seg::{prepare, val_images, SegLosses, SegTrainer};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -354,8 +354,8 @@ fn table_with_box(w: usize, h: usize) -> Vec<f32> {
 
 /// Two detection lists are the same, field for field and mask for mask, and not empty.
 fn assert_same_detections(
-    a: &[ipose::nets::segnet::Instance],
-    b: &[ipose::nets::segnet::Instance],
+    a: &[ipose::nets::seg::net::Instance],
+    b: &[ipose::nets::seg::net::Instance],
 ) {
     assert!(!a.is_empty());
     assert_eq!(a.len(), b.len());
@@ -393,7 +393,7 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
     }
     // A predictor loaded from the checkpoint detects exactly what the trainer does.
     let img = ramp_image();
-    let mut p = ipose::nets::seg_predict::SegPredictor::load(&straight, Modality::Rgb).unwrap();
+    let mut p = ipose::nets::seg::predict::SegPredictor::load(&straight, Modality::Rgb).unwrap();
     // Every peak counts, so that the barely trained net detects something.
     a.meta.config.train.score_threshold = 0.0;
     p.meta.config.train.score_threshold = 0.0;
@@ -406,7 +406,7 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
 
 #[test]
 fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
-    use ipose::nets::segnet::{
+    use ipose::nets::seg::net::{
         depth_input, depth_planes, RELIEF, RELIEF_CLAMP, RELIEF_UNIT_MM, RELIEF_WIDE,
     };
     // A table 1000 mm away with a 3×3 bump 50 mm nearer at (9..12, 9..12), one missing pixel.
@@ -463,7 +463,7 @@ fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
 
 #[test]
 fn depth_planes_are_relative_to_the_median_and_mark_missing_pixels() {
-    use ipose::nets::segnet::{depth_planes, DepthInputError, DEPTH_CLAMP, DEPTH_UNIT_MM};
+    use ipose::nets::seg::net::{depth_planes, DepthInputError, DEPTH_CLAMP, DEPTH_UNIT_MM};
     // 4×2 depth (mm), one missing pixel; sampled to 2×1 the nearest pixels are columns 1
     // and 3 of row 1 (centres at 1.0 and 3.0 source pixels).
     let d = [800.0, 900.0, 1000.0, 0.0, 1100.0, 1200.0, 0.0, 5000.0];
@@ -518,10 +518,10 @@ fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
     tr.save(&dir).unwrap();
     // Saved as the depth network: it serves RGB-D, and an RGB pipeline is refused.
     assert!(dir.join("segnet_rgbd.safetensors").exists());
-    assert!(ipose::nets::seg_config::seg_for(&dir, Modality::Rgbd).is_some_and(|(_, d)| d));
-    let why = ipose::nets::seg_config::seg_refusal(&dir, Modality::Rgb).unwrap();
+    assert!(ipose::nets::seg::config::seg_for(&dir, Modality::Rgbd).is_some_and(|(_, d)| d));
+    let why = ipose::nets::seg::config::seg_refusal(&dir, Modality::Rgb).unwrap();
     assert!(why.contains("takes depth"), "{why}");
-    let mut p = ipose::nets::seg_predict::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
+    let mut p = ipose::nets::seg::predict::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
     assert!(p.takes_depth());
     p.meta.config.train.score_threshold = 0.0;
     let img = ramp_image();
@@ -542,7 +542,7 @@ fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
     let flat = p.predict(&img, Some(&vec![900.0; w * h])).unwrap();
     assert!(!with_bump.is_empty());
     let scores =
-        |d: &[ipose::nets::segnet::Instance]| d.iter().map(|x| x.score).collect::<Vec<_>>();
+        |d: &[ipose::nets::seg::net::Instance]| d.iter().map(|x| x.score).collect::<Vec<_>>();
     assert_ne!(
         scores(&with_bump),
         scores(&flat),
@@ -601,7 +601,7 @@ const FINE_STEPS: usize = 150;
 
 #[test]
 fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloads() {
-    use ipose::nets::segnet::{DEPTH_PLANES, RELIEF, RELIEF_WIDE};
+    use ipose::nets::seg::net::{DEPTH_PLANES, RELIEF, RELIEF_WIDE};
     let models = builtin_models();
     let dir = std::env::temp_dir().join(format!("ipose-seg-fine-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -628,11 +628,14 @@ fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloa
     assert!(masks.iter().all(|l| l.is_finite()), "{masks:?}");
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (first, last) = (mean(&masks[..10]), mean(&masks[FINE_STEPS - 10..]));
-    eprintln!("mask_fine: mask loss {first:.3} → {last:.3} ({:.2}×)", last / first);
+    eprintln!(
+        "mask_fine: mask loss {first:.3} → {last:.3} ({:.2}×)",
+        last / first
+    );
     assert!(last < 0.8 * first, "mask loss {first:.3} → {last:.3}");
     // The sidecar keeps both keys: a predictor rebuilds the same network and detects the same.
     tr.save(&dir).unwrap();
-    let mut p = ipose::nets::seg_predict::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
+    let mut p = ipose::nets::seg::predict::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
     assert_eq!(p.meta.config.net, net);
     let img = ramp_image();
     let (w, h) = (img.width() as usize, img.height() as usize);
@@ -677,7 +680,7 @@ fn roi_class_accuracy(tr: &SegTrainer, models: &[ipose::base::object::ObjectMode
         let rois: Vec<(usize, [f32; 4])> = s
             .targets
             .iter()
-            .map(|t| (0, t.bbox.map(|v| v / ipose::nets::segnet::STRIDE as f32)))
+            .map(|t| (0, t.bbox.map(|v| v / ipose::nets::seg::net::STRIDE as f32)))
             .collect();
         let logits = tr.net.roi_class_logits(&out.features, &rois).unwrap();
         // As at inference: the most likely of the object classes (background is the last).
@@ -722,7 +725,10 @@ fn a_roi_classifier_learns_the_classes_of_unseen_instances_and_relabels_the_dete
     eprintln!(
         "RoI class loss {a:.3} → {b:.3}; accuracy on unseen instances {before:.3} → {after:.3}"
     );
-    assert!(b < CLS_MAX_LOSS_RATIO * a, "class loss {a:.3} → {b:.3} did not drop");
+    assert!(
+        b < CLS_MAX_LOSS_RATIO * a,
+        "class loss {a:.3} → {b:.3} did not drop"
+    );
     // Four objects: a guess is right a quarter of the time.
     assert!(
         after > CLS_MIN_ACCURACY,
@@ -758,7 +764,7 @@ fn a_roi_classifier_learns_the_classes_of_unseen_instances_and_relabels_the_dete
     tr.meta.config.train.roi_rescore = false;
     let heat_only = tr.predict(&img, None).unwrap();
     assert!(!relabelled.is_empty() && !heat_only.is_empty());
-    let key = |d: &[ipose::nets::segnet::Instance]| {
+    let key = |d: &[ipose::nets::seg::net::Instance]| {
         d.iter()
             .map(|x| (x.class, x.score.to_bits()))
             .collect::<Vec<_>>()
@@ -795,7 +801,7 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
                 "config": {{"net": {net}, "train": {{}}, "stream": {{}}}}}}"#
         )
     };
-    let old: ipose::nets::seg_config::SegCheckpointMeta =
+    let old: ipose::nets::seg::config::SegCheckpointMeta =
         serde_json::from_str(&sidecar(r#"{"depth": true}"#)).unwrap();
     assert!(!old.config.net.depth_relief);
     assert_eq!(old.config.net.in_channels(), 5);
@@ -803,13 +809,13 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
     // Nor the stride-4 mask features: its mask head takes the fused features alone.
     assert!(!old.config.net.mask_fine);
     assert_eq!(old.config.net.mask_fine_channels(), 0);
-    let fine: ipose::nets::seg_config::SegCheckpointMeta =
+    let fine: ipose::nets::seg::config::SegCheckpointMeta =
         serde_json::from_str(&sidecar(r#"{"depth": true, "mask_fine": true}"#)).unwrap();
     assert_eq!(fine.config.net.mask_fine_channels(), 32);
-    let new: ipose::nets::seg_config::SegCheckpointMeta =
+    let new: ipose::nets::seg::config::SegCheckpointMeta =
         serde_json::from_str(&sidecar(r#"{"depth": true, "depth_relief": true}"#)).unwrap();
     assert_eq!(new.config.net.in_channels(), 6);
-    let wide: ipose::nets::seg_config::SegCheckpointMeta = serde_json::from_str(&sidecar(
+    let wide: ipose::nets::seg::config::SegCheckpointMeta = serde_json::from_str(&sidecar(
         r#"{"depth": true, "depth_relief": true, "depth_relief_wide": true}"#,
     ))
     .unwrap();
@@ -821,7 +827,7 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
     };
     assert_eq!(rgb.in_channels(), 3);
     assert!(rgb.validate().is_ok());
-    let p = ipose::nets::segnet::init_varmap(&cfg, 3, 0).unwrap();
+    let p = ipose::nets::seg::net::init_varmap(&cfg, 3, 0).unwrap();
     assert!(!p
         .data()
         .lock()
@@ -832,7 +838,7 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
         roi_classifier: true,
         ..cfg
     };
-    let p = ipose::nets::segnet::init_varmap(&with, 3, 0).unwrap();
+    let p = ipose::nets::seg::net::init_varmap(&with, 3, 0).unwrap();
     let names: Vec<String> = p.data().lock().unwrap().keys().cloned().collect();
     for k in [
         "cls1.weight",
@@ -883,8 +889,9 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
             train: tr_flip,
             ..tr.meta.config.clone()
         };
-        let a = ipose::nets::seg_predict::predict(&tr.net, &cfg, &img, Some(&depth)).unwrap();
-        let b = ipose::nets::seg_predict::predict(&tr.net, &cfg, &mirrored, Some(&depth_m)).unwrap();
+        let a = ipose::nets::seg::predict::predict(&tr.net, &cfg, &img, Some(&depth)).unwrap();
+        let b =
+            ipose::nets::seg::predict::predict(&tr.net, &cfg, &mirrored, Some(&depth_m)).unwrap();
         (a, b)
     };
     let (a, b) = run(&tr, true);
@@ -928,14 +935,15 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
     // The mask logits themselves, for boxes anywhere: the mean of a box's logits in both
     // views is the mirror of the mirrored box's mean on the mirror image.
     let input = |im: &image::RgbImage, d: &[f32]| {
-        let v = ipose::nets::seg_config::net_input(&tr.meta.config.net, im, Some(d), w, h).unwrap();
+        let v =
+            ipose::nets::seg::config::net_input(&tr.meta.config.net, im, Some(d), w, h).unwrap();
         let c = tr.meta.config.net.in_channels();
         tr.net
             .dense(&Tensor::from_vec(v, (1, c, h, w), &Device::Cpu).unwrap())
             .unwrap()
     };
     let (o, om) = (input(&img, &depth), input(&mirrored, &depth_m));
-    let wf = (w / ipose::nets::segnet::STRIDE) as f32;
+    let wf = (w / ipose::nets::seg::net::STRIDE) as f32;
     let boxes = [
         [0.5f32, 0.5, 3.0, 4.0],
         [2.25, 1.0, 7.5, 5.5],
@@ -954,7 +962,7 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
         &tr.net.masks(&om, 0, &mboxes).unwrap(),
         &tr.net.masks_mirrored(&o, 0, &mboxes).unwrap(),
     );
-    let diff = (l - ipose::nets::segnet::mirror_w(&lm).unwrap())
+    let diff = (l - ipose::nets::seg::net::mirror_w(&lm).unwrap())
         .unwrap()
         .abs()
         .unwrap()

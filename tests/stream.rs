@@ -11,12 +11,13 @@ use ipose::data::builtin::builtin_models;
 use ipose::data::model_info::find_model;
 use ipose::data::synth::Backgrounds;
 use ipose::data::ObjectModel;
-use ipose::nets::coordnet::{CoordNetConfig, Modality};
-use ipose::nets::crops::CoordNorm;
-use ipose::nets::stream::{CoordStream, Generator, GeneratorSpec, SampleKind, StreamConfig};
-use ipose::nets::train_coord::{
-    loss_symmetries, stream_pools, CoordConfig, CoordTrainer, LrSchedule, TrainConfig,
+use ipose::nets::common::schedule::LrSchedule;
+use ipose::nets::coord::crops::CoordNorm;
+use ipose::nets::coord::net::{CoordNetConfig, Modality};
+use ipose::nets::coord::train::{
+    loss_symmetries, stream_pools, CoordConfig, CoordTrainer, TrainConfig,
 };
+use ipose::nets::stream::{CoordStream, Generator, GeneratorSpec, SampleKind, StreamConfig};
 use ipose::render::{RenderItem, RenderOptions, Renderer};
 
 const SIZE: usize = 32;

@@ -8,12 +8,12 @@ use ipose::data::bop::BopDataset;
 use ipose::data::builtin::builtin_models;
 use ipose::data::model_info::find_model;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
-use ipose::nets::coordnet::{CoordNetConfig, Modality};
-use ipose::nets::stream::StreamConfig;
-use ipose::nets::coord_predict::CoordPredictor;
-use ipose::nets::train_coord::{
+use ipose::nets::coord::net::{CoordNetConfig, Modality};
+use ipose::nets::coord::predict::CoordPredictor;
+use ipose::nets::coord::train::{
     batch_tensors, prepare_pools, CoordConfig, CoordTrainer, TrainConfig,
 };
+use ipose::nets::stream::StreamConfig;
 
 fn dataset(name: &str) -> PathBuf {
     let root = std::env::temp_dir().join(format!("ipose-train-{}-{name}", std::process::id()));
@@ -165,8 +165,8 @@ fn leftovers(ck: &std::path::Path) -> Vec<String> {
 
 #[test]
 fn a_checkpoint_set_survives_an_interrupted_save_and_a_mixed_set_is_refused() {
-    use ipose::nets::checkpoint::{write_set, CheckpointSet, StopAfter};
-    use ipose::nets::train_coord::checkpoint_paths;
+    use ipose::nets::common::checkpoint::{write_set, CheckpointSet, StopAfter};
+    use ipose::nets::coord::train::checkpoint_paths;
     ipose::util::tune_allocator();
     let root = dataset("sets");
     let mut cfg = tiny_config();

@@ -7,10 +7,10 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 
-use crate::data::model_info::load_models;
+use crate::data::models::load_models;
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
-use crate::nets::coordnet::Modality;
-use crate::nets::train_coord::CoordConfig;
+use crate::nets::coord::net::Modality;
+use crate::nets::coord::train::CoordConfig;
 
 /// The arguments of `ipose demo`.
 #[derive(Debug, Clone, clap::Args)]
@@ -119,9 +119,9 @@ pub fn run(args: &DemoArgs) -> Result<String> {
                 ..Default::default()
             };
             let mut tr = super::train::build_trainer(&targs, &coord_cfg)?;
-            let r = crate::nets::coord_run::run(
+            let r = crate::nets::coord::run::run(
                 &mut tr,
-                crate::nets::coord_run::Budget::Steps(args.steps),
+                crate::nets::coord::run::Budget::Steps(args.steps),
                 &ck,
                 &mut |_| {},
             )?;
@@ -168,7 +168,7 @@ pub fn run(args: &DemoArgs) -> Result<String> {
         &test,
         &mut pipe,
         crate::pipeline::SegSource::Net,
-        crate::nets::coordnet::Modality::Rgb,
+        crate::nets::coord::net::Modality::Rgb,
         &Default::default(),
     )?;
     say(format!(

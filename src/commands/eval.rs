@@ -11,7 +11,7 @@ use crate::data::detections::{write_detections, DetectionSet};
 use crate::eval::bop_results::{write_csv, BopResult};
 use crate::eval::draw::{bar_chart, box3d, outline};
 use crate::eval::runner::{summarize, EvalOptions, Record, Summary};
-use crate::nets::coordnet::Modality;
+use crate::nets::coord::net::Modality;
 use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
 use crate::render::Renderer;
 use crate::util::save_png_atomic;
@@ -101,14 +101,14 @@ pub fn scored_objects<'m>(
 /// Stage 1's detection figures as markdown: AP, recall and where it is lost, recall by size,
 /// what the detections are, and which objects are taken for which (`names`: the detector's
 /// class names, in class order).
-pub fn detection_markdown(m: &crate::nets::train_seg::SegMetrics, names: &[String]) -> String {
+pub fn detection_markdown(m: &crate::nets::seg::train::SegMetrics, names: &[String]) -> String {
     let pc = |v: f64| 100.0 * v;
     let mut md = format!(
         "\n## detection (stage 1)\n\nbox mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%; of {} instances ≥ {:.0}% visible: {:.1}% found (mask IoU ≥ 0.5), {:.1}% with a box of the right class, {:.1}% of any class\n\n| visible box side (px) | instances | box recall |\n|---|---|---|\n",
         pc(m.mean_box_ap50),
         pc(m.mean_mask_ap50),
         m.instances_visible,
-        pc(crate::nets::train_seg::RECALL_MIN_VISIB),
+        pc(crate::nets::seg::train::RECALL_MIN_VISIB),
         pc(m.recall50_visible),
         pc(m.box_recall),
         pc(m.box_recall_any_class),
@@ -204,7 +204,7 @@ pub struct EvalReport {
     /// The detections used (`net` or `detections` source), BOP detections format.
     pub detections: Option<String>,
     /// Box and mask AP@0.5 of the detector source.
-    pub detection_ap50: Option<crate::nets::train_seg::SegMetrics>,
+    pub detection_ap50: Option<crate::nets::seg::train::SegMetrics>,
     pub metrics: String,
     pub plot: String,
 }

@@ -12,10 +12,11 @@ use crate::base::camera::Intrinsics;
 use crate::base::pose::pose_to_rt;
 use crate::base::rle::RleJson;
 use crate::data::bop::{load_depth, load_image};
-use crate::data::model_info::{find_model, load_models};
+use crate::data::model_info::find_model;
+use crate::data::models::load_models;
 use crate::eval::bop_results::BopResult;
-use crate::nets::coordnet::Modality;
-use crate::nets::model_set::ModelSet;
+use crate::nets::common::model_set::ModelSet;
+use crate::nets::coord::net::Modality;
 use crate::pipeline::estimator::{
     Estimator, EstimatorOptions, ImagePoses, Stage1, DEFAULT_MIN_SCORE,
 };
@@ -105,7 +106,9 @@ fn parse_camera(s: &str) -> Result<Camera> {
             .iter()
             .map(|p| p.trim().parse::<f64>())
             .collect::<Result<_, _>>()
-            .map_err(|_| anyhow!("--camera {s}: expected fx,fy,cx,cy (numbers) or a camera.json"))?;
+            .map_err(|_| {
+                anyhow!("--camera {s}: expected fx,fy,cx,cy (numbers) or a camera.json")
+            })?;
         if !(v.iter().all(|x| x.is_finite()) && v[0] > 0.0 && v[1] > 0.0) {
             bail!("--camera {s}: focal lengths must be positive and all values finite");
         }
@@ -124,13 +127,16 @@ fn parse_camera(s: &str) -> Result<Camera> {
     }
     let p = Path::new(s);
     let text = std::fs::read_to_string(p).with_context(|| format!("--camera {s}: reading it"))?;
-    let c: CameraFile =
-        serde_json::from_str(&text).map_err(|e| anyhow!("{}: not a BOP camera.json: {e}", p.display()))?;
+    let c: CameraFile = serde_json::from_str(&text)
+        .map_err(|e| anyhow!("{}: not a BOP camera.json: {e}", p.display()))?;
     if !([c.fx, c.fy, c.cx, c.cy].iter().all(|x| x.is_finite()) && c.fx > 0.0 && c.fy > 0.0)
         || c.width == 0
         || c.height == 0
     {
-        bail!("{}: focal lengths and the image size must be positive", p.display());
+        bail!(
+            "{}: focal lengths and the image size must be positive",
+            p.display()
+        );
     }
     if let Some(d) = c.depth_scale {
         if !(d.is_finite() && d > 0.0) {
@@ -160,7 +166,10 @@ struct Input {
 
 fn is_image(p: &Path) -> bool {
     matches!(
-        p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+        p.extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref(),
         Some("png" | "jpg" | "jpeg")
     )
 }
@@ -194,7 +203,11 @@ fn inputs(args: &PredictArgs) -> Result<Vec<Input>> {
             let rgb = base.join(parts.next().expect("non-empty"));
             let depth = parts.next().map(|d| base.join(d));
             if parts.next().is_some() {
-                bail!("{} line {}: expected `RGB` or `RGB DEPTH`", img.display(), i + 1);
+                bail!(
+                    "{} line {}: expected `RGB` or `RGB DEPTH`",
+                    img.display(),
+                    i + 1
+                );
             }
             v.push(Input { rgb, depth });
         }
@@ -218,7 +231,12 @@ fn inputs(args: &PredictArgs) -> Result<Vec<Input>> {
         .into_iter()
         .map(|i| {
             let depth = if d.is_dir() {
-                let stem = i.rgb.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+                let stem = i
+                    .rgb
+                    .file_stem()
+                    .unwrap_or_default()
+                    .to_string_lossy()
+                    .into_owned();
                 d.join(format!("{stem}.png"))
             } else {
                 d.clone()
@@ -361,7 +379,11 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
                     find_model(&models, o).map(|m| m.id).ok_or_else(|| {
                         anyhow!(
                             "unknown object '{o}' (known: {})",
-                            models.iter().map(|m| m.name.as_str()).collect::<Vec<_>>().join(", ")
+                            models
+                                .iter()
+                                .map(|m| m.name.as_str())
+                                .collect::<Vec<_>>()
+                                .join(", ")
                         )
                     })
                 })
@@ -380,7 +402,8 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
     };
     let mut est = Estimator::with_stage1(&models, &args.checkpoints, modality, opts, stage1)
         .with_context(|| format!("loading the networks from {}", args.checkpoints.display()))?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let pb = super::synth::progress_bar(list.len(), "predict", args.quiet || list.len() < 2);
     let mut renderer = crate::render::Renderer::new();
     let mut images = Vec::new();
@@ -434,10 +457,20 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         if !args.no_overlays {
             let mut img = rgb.clone();
             for o in &poses.objects {
-                let m = models.iter().find(|m| m.id == o.obj_id).expect("posed models exist");
+                let m = models
+                    .iter()
+                    .find(|m| m.id == o.obj_id)
+                    .expect("posed models exist");
                 let c = Rgb([40, 230, 60]);
                 crate::eval::draw::box3d(&mut img, m, &o.pose, &k, c);
-                crate::eval::draw::outline(&mut img, m, &o.pose, &k, Rgb([255, 220, 40]), &mut renderer);
+                crate::eval::draw::outline(
+                    &mut img,
+                    m,
+                    &o.pose,
+                    &k,
+                    Rgb([255, 220, 40]),
+                    &mut renderer,
+                );
                 crate::eval::draw::axes(&mut img, &o.pose, &k, 0.5 * m.diameter());
                 let b = o.bbox;
                 crate::eval::draw::text(
@@ -449,7 +482,12 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
                     c,
                 );
             }
-            let stem = input.rgb.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+            let stem = input
+                .rgb
+                .file_stem()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .into_owned();
             save_png_atomic(&args.out.join(format!("overlay_{n:04}_{stem}.png")), &img)?;
         }
         images.push(image_record(input, ids, &k, &poses));

@@ -7,11 +7,11 @@ use image::{Rgb, RgbImage};
 
 use crate::data::bop::{load_image, Mask};
 use crate::data::model_info::find_model;
-use crate::nets::seg_run::SegTrainReport;
-use crate::nets::coordnet::Modality;
-use crate::nets::seg_config::SegConfig;
-use crate::nets::seg_predict::SegPredictor;
-use crate::nets::train_seg::{prepare, SegTrainer};
+use crate::nets::coord::net::Modality;
+use crate::nets::seg::config::SegConfig;
+use crate::nets::seg::predict::SegPredictor;
+use crate::nets::seg::run::SegTrainReport;
+use crate::nets::seg::train::{prepare, SegTrainer};
 use crate::util::save_png_atomic;
 
 /// The arguments of `ipose train-seg`.
@@ -192,7 +192,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     }
     if let Some(vd) = &args.val_dataset {
         let vds = super::open_dataset(vd, &args.val_split, args.quiet)?;
-        tr.ood = crate::nets::train_seg::val_images(&vds, &chosen, args.val_images)?;
+        tr.ood = crate::nets::seg::train::val_images(&vds, &chosen, args.val_images)?;
     }
     if args.resume {
         if !tr.can_resume(&args.checkpoints) {
@@ -204,47 +204,48 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
         }
         tr.resume(&args.checkpoints)?;
     }
-    let budget = crate::nets::budget::Budget::from_args(args.steps, args.minutes, cfg.train.steps)
-        .map_err(|e| anyhow!(e))?;
-    let pb = super::synth::progress_bar(budget.cap().unwrap_or(0) as usize, "train-seg", args.quiet);
+    let budget =
+        crate::nets::common::budget::Budget::from_args(args.steps, args.minutes, cfg.train.steps)
+            .map_err(|e| anyhow!(e))?;
+    let pb =
+        super::synth::progress_bar(budget.cap().unwrap_or(0) as usize, "train-seg", args.quiet);
     pb.set_position(tr.meta.step);
     let has_cls = tr.meta.config.net.roi_classifier;
-    let report =
-        crate::nets::seg_run::run(&mut tr, budget, &args.checkpoints, &mut |p| {
-            let fmt = |m: &crate::nets::train_seg::SegMetrics| {
-                format!(
-                    "box AP50 {:.2} mask AP50 {:.2} recall {:.2}",
-                    m.mean_box_ap50, m.mean_mask_ap50, m.recall50_visible
-                )
-            };
-            let cls = if has_cls {
-                format!(" class {:.3}", p.loss.cls)
-            } else {
-                String::new()
-            };
-            pb.set_length(p.total);
-            pb.set_eta(p.seconds_left);
-            pb.set_message(format!(
-                "loss {:.3} (heat {:.3} box {:.3} mask {:.3}{cls}) {:.0} ms/step{}{}{}",
-                p.loss.total,
-                p.loss.heat,
-                p.loss.reg,
-                p.loss.mask,
-                p.ms_per_step,
-                p.seconds_left
-                    .map(|s| format!(" {s:.0} s left"))
-                    .unwrap_or_default(),
-                p.validation
-                    .as_ref()
-                    .map(|m| format!(" | {}", fmt(m)))
-                    .unwrap_or_default(),
-                p.validation_ood
-                    .as_ref()
-                    .map(|m| format!(" | ood {}", fmt(m)))
-                    .unwrap_or_default()
-            ));
-            pb.set_position(p.step);
-        })?;
+    let report = crate::nets::seg::run::run(&mut tr, budget, &args.checkpoints, &mut |p| {
+        let fmt = |m: &crate::nets::seg::train::SegMetrics| {
+            format!(
+                "box AP50 {:.2} mask AP50 {:.2} recall {:.2}",
+                m.mean_box_ap50, m.mean_mask_ap50, m.recall50_visible
+            )
+        };
+        let cls = if has_cls {
+            format!(" class {:.3}", p.loss.cls)
+        } else {
+            String::new()
+        };
+        pb.set_length(p.total);
+        pb.set_eta(p.seconds_left);
+        pb.set_message(format!(
+            "loss {:.3} (heat {:.3} box {:.3} mask {:.3}{cls}) {:.0} ms/step{}{}{}",
+            p.loss.total,
+            p.loss.heat,
+            p.loss.reg,
+            p.loss.mask,
+            p.ms_per_step,
+            p.seconds_left
+                .map(|s| format!(" {s:.0} s left"))
+                .unwrap_or_default(),
+            p.validation
+                .as_ref()
+                .map(|m| format!(" | {}", fmt(m)))
+                .unwrap_or_default(),
+            p.validation_ood
+                .as_ref()
+                .map(|m| format!(" | ood {}", fmt(m)))
+                .unwrap_or_default()
+        ));
+        pb.set_position(p.step);
+    })?;
     pb.finish_and_clear();
     if let (Some(n), false) = (&report.note, args.quiet) {
         eprintln!("note: {n}");
@@ -252,7 +253,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     if std::env::var("IPOSE_PROFILE").is_ok() {
         eprint!(
             "where the time went:\n{}",
-            crate::nets::ops::profile_report(report.steps)
+            crate::nets::common::ops::profile_report(report.steps)
         );
     }
     Ok(report)
@@ -278,8 +279,8 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
         Modality::Rgb
     };
     if modality == Modality::Rgb
-        && crate::nets::seg_config::seg_for(checkpoints, Modality::Rgb).is_none()
-        && crate::nets::seg_config::seg_for(checkpoints, Modality::Rgbd).is_some()
+        && crate::nets::seg::config::seg_for(checkpoints, Modality::Rgb).is_none()
+        && crate::nets::seg::config::seg_for(checkpoints, Modality::Rgbd).is_some()
     {
         bail!(
             "the segmentation network in {} takes depth ([net] depth = true): give --depth FILE --depth-scale S",

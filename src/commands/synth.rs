@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use crate::data::model_info::load_models;
+use crate::data::models::load_models;
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
 
 /// The arguments of `ipose synth`.

@@ -1,5 +1,5 @@
 //! `ipose train`: trains the object-coordinate network of one object and modality. Parsing
-//! and printing only; the run itself is [`crate::nets::coord_run::run`].
+//! and printing only; the run itself is [`crate::nets::coord::run::run`].
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -7,15 +7,16 @@ use std::sync::Arc;
 use anyhow::{anyhow, bail, Context, Result};
 
 use crate::base::object::ObjectModel;
-use crate::data::model_info::{find_model, load_models, models_for};
+use crate::data::model_info::find_model;
+use crate::data::models::{load_models, models_for};
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
-use crate::nets::coord_run::{self, Budget, TrainReport};
-use crate::nets::coordnet::Modality;
-use crate::nets::stream::{Generator, GeneratorSpec};
-use crate::nets::train_coord::{
+use crate::nets::coord::net::Modality;
+use crate::nets::coord::run::{self as coord_run, Budget, TrainReport};
+use crate::nets::coord::train::{
     checkpoint_paths, loss_symmetries, ood_crops, prepare_pools, stream_pools, CoordConfig,
     CoordTrainer,
 };
+use crate::nets::stream::{Generator, GeneratorSpec};
 
 /// The arguments of `ipose train` (also what `ipose demo` passes).
 #[derive(Debug, Clone, clap::Args)]
@@ -30,7 +31,12 @@ pub struct TrainArgs {
     #[arg(long, value_delimiter = ',')]
     pub objects: Vec<String>,
     /// Modality (`rgb` or `rgbd`); with --objects a list (`rgb,rgbd`).
-    #[arg(long = "modality", value_enum, value_delimiter = ',', default_value = "rgb")]
+    #[arg(
+        long = "modality",
+        value_enum,
+        value_delimiter = ',',
+        default_value = "rgb"
+    )]
     pub modalities: Vec<Modality>,
     /// The modality of this network (set from --modality).
     #[arg(skip = Modality::Rgb)]
@@ -157,7 +163,7 @@ pub fn synth_cache_dir(
     }
     bytes.extend((images as u64).to_le_bytes());
     bytes.extend(seed.to_le_bytes());
-    let key = crate::nets::checkpoint::fnv1a64(&bytes);
+    let key = crate::nets::common::checkpoint::fnv1a64(&bytes);
     checkpoints.join("synth").join(format!("{key:016x}"))
 }
 
@@ -312,12 +318,9 @@ pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer
     CoordTrainer::new(cfg.clone(), &model, args.modality, pools, args.seed)
 }
 
-/// `ipose train`: one network (`--object`), or a whole set (`--objects`, see
-/// [`super::train_set`]); returns the report or the set's manifest as JSON.
+/// `ipose train --object NAME`: one network, its report as JSON (`--objects` is
+/// [`super::train_set::run`], dispatched by the CLI).
 pub fn run_cli(args: &TrainArgs) -> Result<serde_json::Value> {
-    if !args.objects.is_empty() {
-        return Ok(serde_json::to_value(super::train_set::run(args)?)?);
-    }
     if args.object.is_empty() {
         bail!("give --object NAME (one network) or --objects all|a,b,… (a model set)");
     }
@@ -343,7 +346,8 @@ pub fn run(args: &TrainArgs) -> Result<TrainReport> {
         tr.resume(&args.checkpoints)
             .with_context(|| format!("resuming from {}", args.checkpoints.display()))?;
     }
-    let budget = Budget::from_args(args.steps, args.minutes, cfg.train.steps).map_err(|e| anyhow!(e))?;
+    let budget =
+        Budget::from_args(args.steps, args.minutes, cfg.train.steps).map_err(|e| anyhow!(e))?;
     let pb = super::synth::progress_bar(budget.cap().unwrap_or(0) as usize, "train", args.quiet);
     pb.set_position(tr.meta.step);
     let pct = |v: Option<f64>, what: &str| {
@@ -374,7 +378,7 @@ pub fn run(args: &TrainArgs) -> Result<TrainReport> {
     if std::env::var("IPOSE_PROFILE").is_ok() {
         eprint!(
             "where the time went:\n{}",
-            crate::nets::ops::profile_report(report.steps)
+            crate::nets::common::ops::profile_report(report.steps)
         );
     }
     Ok(report)

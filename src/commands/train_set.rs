@@ -9,15 +9,19 @@ use std::path::Path;
 use anyhow::{anyhow, bail, Result};
 
 use super::train::{build_trainer, resolve_config, TrainArgs};
-use crate::data::model_info::{find_model, load_models};
-use crate::nets::budget::Budget;
-use crate::nets::coordnet::Modality;
-use crate::nets::model_set::{ModelSet, NetEntry, NetKind};
-use crate::nets::train_coord::{checkpoint_paths, CoordCheckpointMeta};
-use crate::nets::seg_config::{seg_paths, SegCheckpointMeta};
+use crate::data::model_info::find_model;
+use crate::data::models::load_models;
+use crate::nets::common::budget::Budget;
+use crate::nets::common::model_set::{ModelSet, NetEntry, NetKind};
+use crate::nets::coord::net::Modality;
+use crate::nets::coord::train::{checkpoint_paths, CoordCheckpointMeta};
+use crate::nets::seg::config::{seg_paths, SegCheckpointMeta};
 
 /// Reads a checkpoint sidecar's step and planned total (`None` without a readable one).
-fn planned<T: serde::de::DeserializeOwned>(json: &Path, f: impl Fn(&T) -> (u64, u64)) -> Option<(u64, u64)> {
+fn planned<T: serde::de::DeserializeOwned>(
+    json: &Path,
+    f: impl Fn(&T) -> (u64, u64),
+) -> Option<(u64, u64)> {
     let text = std::fs::read_to_string(json).ok()?;
     serde_json::from_str::<T>(&text).ok().map(|m| f(&m))
 }
@@ -51,7 +55,10 @@ fn plan(
 }
 
 /// The names of `--objects`: `all` (every model) or a list of names or ids.
-fn chosen_objects(args: &TrainArgs, models: &[crate::base::object::ObjectModel]) -> Result<Vec<(u32, String)>> {
+fn chosen_objects(
+    args: &TrainArgs,
+    models: &[crate::base::object::ObjectModel],
+) -> Result<Vec<(u32, String)>> {
     if args.objects.len() == 1 && args.objects[0] == "all" {
         return Ok(models.iter().map(|m| (m.id, m.name.clone())).collect());
     }
@@ -63,7 +70,11 @@ fn chosen_objects(args: &TrainArgs, models: &[crate::base::object::ObjectModel])
                 .ok_or_else(|| {
                     anyhow!(
                         "unknown object '{o}' (known: {})",
-                        models.iter().map(|m| m.name.as_str()).collect::<Vec<_>>().join(", ")
+                        models
+                            .iter()
+                            .map(|m| m.name.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
                     )
                 })
         })
@@ -85,10 +96,15 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
         None => {
             let builtin = load_models(None)?;
             let all = args.objects.len() == 1 && args.objects[0] == "all";
-            if all || args.objects.iter().all(|o| find_model(&builtin, o).is_some()) {
+            if all
+                || args
+                    .objects
+                    .iter()
+                    .all(|o| find_model(&builtin, o).is_some())
+            {
                 None
             } else {
-                Some(std::path::PathBuf::from(crate::data::model_info::BUNDLED_LMO))
+                Some(std::path::PathBuf::from(crate::data::models::BUNDLED_LMO))
             }
         }
     };
@@ -100,9 +116,12 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
     let objects = chosen_objects(args, &models)?;
     let modalities = args.modalities.clone();
     let per_net = match (args.minutes_per_net, args.steps) {
-        (Some(m), _) => Budget::from_args(args.steps, Some(m), 0).map_err(|e| anyhow!(e.replace("--minutes", "--minutes-per-net")))?,
+        (Some(m), _) => Budget::from_args(args.steps, Some(m), 0)
+            .map_err(|e| anyhow!(e.replace("--minutes", "--minutes-per-net")))?,
         (None, Some(s)) => Budget::Steps(s),
-        (None, None) => bail!("--objects needs a budget per network: --minutes-per-net M or --steps N"),
+        (None, None) => {
+            bail!("--objects needs a budget per network: --minutes-per-net M or --steps N")
+        }
     };
     let models_name = match &args.models {
         None => "builtin".to_string(),
@@ -139,15 +158,27 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
         for (_, name) in &objects {
             let (w, json, _) = checkpoint_paths(&args.checkpoints, name, modality);
             let sidecar = planned(&json, |m: &CoordCheckpointMeta| (m.step, m.total_steps));
-            let p = plan(&set, NetKind::Coordinates, Some(name), modality, per_net, sidecar);
+            let p = plan(
+                &set,
+                NetKind::Coordinates,
+                Some(name),
+                modality,
+                per_net,
+                sidecar,
+            );
             let budget = match p {
                 Plan::Skip => {
                     say(format!("{name} {}: complete, skipped", modality.name()));
                     continue;
                 }
                 Plan::Record(step) => {
-                    say(format!("{name} {}: trained to step {step}, recorded", modality.name()));
-                    let prev = set.entry(NetKind::Coordinates, Some(name), modality).cloned();
+                    say(format!(
+                        "{name} {}: trained to step {step}, recorded",
+                        modality.name()
+                    ));
+                    let prev = set
+                        .entry(NetKind::Coordinates, Some(name), modality)
+                        .cloned();
                     set.upsert(NetEntry {
                         kind: NetKind::Coordinates,
                         object: Some(name.clone()),
@@ -162,7 +193,10 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                     continue;
                 }
                 Plan::Resume(total) => {
-                    say(format!("{name} {}: interrupted, resuming to step {total}", modality.name()));
+                    say(format!(
+                        "{name} {}: interrupted, resuming to step {total}",
+                        modality.name()
+                    ));
                     Budget::Steps(total)
                 }
                 Plan::Fresh(b) => {
@@ -182,14 +216,19 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
             if one.resume {
                 tr.resume(&args.checkpoints)?;
             }
-            let before = set.entry(NetKind::Coordinates, Some(name), modality).map(|e| e.train_seconds).unwrap_or(0.0);
-            let r = crate::nets::coord_run::run(&mut tr, budget, &args.checkpoints, &mut |_| {})?;
+            let before = set
+                .entry(NetKind::Coordinates, Some(name), modality)
+                .map(|e| e.train_seconds)
+                .unwrap_or(0.0);
+            let r = crate::nets::coord::run::run(&mut tr, budget, &args.checkpoints, &mut |_| {})?;
             say(format!(
                 "  {} steps in {:.0} s, held-out inlier rate {}{}",
                 r.steps,
                 r.train_seconds,
                 pct(r.val_inlier_rate),
-                r.ood_inlier_rate.map(|v| format!(", out of domain {:.1}%", 100.0 * v)).unwrap_or_default()
+                r.ood_inlier_rate
+                    .map(|v| format!(", out of domain {:.1}%", 100.0 * v))
+                    .unwrap_or_default()
             ));
             set.upsert(NetEntry {
                 kind: NetKind::Coordinates,
@@ -214,14 +253,27 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
             let depth = modality == Modality::Rgbd;
             let (w, json, _) = seg_paths(&args.checkpoints, depth);
             let sidecar = planned(&json, |m: &SegCheckpointMeta| (m.step, m.total_steps));
-            let p = plan(&set, NetKind::Segmentation, None, modality, per_net, sidecar);
+            let p = plan(
+                &set,
+                NetKind::Segmentation,
+                None,
+                modality,
+                per_net,
+                sidecar,
+            );
             let (steps, minutes, resume) = match p {
                 Plan::Skip => {
-                    say(format!("segmentation {}: complete, skipped", modality.name()));
+                    say(format!(
+                        "segmentation {}: complete, skipped",
+                        modality.name()
+                    ));
                     continue;
                 }
                 Plan::Record(step) => {
-                    say(format!("segmentation {}: trained to step {step}, recorded", modality.name()));
+                    say(format!(
+                        "segmentation {}: trained to step {step}, recorded",
+                        modality.name()
+                    ));
                     let prev = set.entry(NetKind::Segmentation, None, modality).cloned();
                     set.upsert(NetEntry {
                         kind: NetKind::Segmentation,
@@ -237,7 +289,10 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                     continue;
                 }
                 Plan::Resume(total) => {
-                    say(format!("segmentation {}: interrupted, resuming to step {total}", modality.name()));
+                    say(format!(
+                        "segmentation {}: interrupted, resuming to step {total}",
+                        modality.name()
+                    ));
                     (Some(total), None, true)
                 }
                 Plan::Fresh(b) => {
@@ -245,7 +300,10 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                     (b.cap(), b.minutes(), false)
                 }
             };
-            let before = set.entry(NetKind::Segmentation, None, modality).map(|e| e.train_seconds).unwrap_or(0.0);
+            let before = set
+                .entry(NetKind::Segmentation, None, modality)
+                .map(|e| e.train_seconds)
+                .unwrap_or(0.0);
             let r = super::seg::train(&super::seg::TrainSegArgs {
                 objects: objects.iter().map(|(_, n)| n.clone()).collect(),
                 models: args.models.clone(),
@@ -262,7 +320,7 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                 quiet: true,
                 ..Default::default()
             })?;
-            let fmt = |m: &Option<crate::nets::train_seg::SegMetrics>| {
+            let fmt = |m: &Option<crate::nets::seg::train::SegMetrics>| {
                 m.as_ref().map(|m| {
                     serde_json::json!({
                         "box_ap50": m.mean_box_ap50,
@@ -297,9 +355,12 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
 }
 
 fn pct(v: Option<f64>) -> String {
-    v.map(|v| format!("{:.1}%", 100.0 * v)).unwrap_or("-".into())
+    v.map(|v| format!("{:.1}%", 100.0 * v))
+        .unwrap_or("-".into())
 }
 
 fn file_name(p: &Path) -> String {
-    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }

@@ -1,33 +1,13 @@
 //! Reading meshes: PLY (see [`super::ply`]) or Wavefront OBJ, by extension. The mesh type
 //! itself is [`crate::base::mesh`].
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
-use thiserror::Error;
 
 pub use crate::base::mesh::{Aabb, Mesh};
 
-#[derive(Debug, Error)]
-pub enum MeshError {
-    #[error("{path}: {err}")]
-    Io {
-        path: PathBuf,
-        /// In the message, not a `source`, so that a printed error chain says it once.
-        err: std::io::Error,
-    },
-    #[error("{path}: {msg}")]
-    Invalid { path: PathBuf, msg: String },
-}
-
-impl MeshError {
-    pub fn invalid(path: &Path, msg: impl Into<String>) -> Self {
-        MeshError::Invalid {
-            path: path.to_path_buf(),
-            msg: msg.into(),
-        }
-    }
-}
+pub use super::mesh_error::MeshError;
 
 impl Mesh {
     /// Loads a PLY or OBJ file (by extension).

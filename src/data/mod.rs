@@ -7,7 +7,9 @@ pub mod builtin;
 pub mod detections;
 pub mod lmo;
 pub mod mesh;
+pub mod mesh_error;
 pub mod model_info;
+pub mod models;
 pub mod ply;
 pub mod synth;
 

@@ -10,7 +10,8 @@ use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
 
-use super::mesh::{Mesh, MeshError};
+use super::mesh_error::MeshError;
+use crate::base::mesh::Mesh;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Scalar {

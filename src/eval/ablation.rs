@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::runner::{evaluate_variant, summarize, EvalOptions, Summary};
 use crate::base::object::ObjectModel;
 use crate::data::bop::BopDataset;
-use crate::nets::coordnet::Modality;
+use crate::nets::coord::net::Modality;
 use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -108,7 +108,7 @@ pub fn missing_sources(
         let missing: Vec<&str> = objects
             .iter()
             .filter(|m| {
-                !crate::nets::train_coord::checkpoint_paths(checkpoints, &m.name, v.modality)
+                !crate::nets::coord::train::checkpoint_paths(checkpoints, &m.name, v.modality)
                     .0
                     .exists()
             })

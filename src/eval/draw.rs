@@ -53,7 +53,10 @@ pub fn box3d(img: &mut RgbImage, m: &ObjectModel, pose: &Pose, k: &Intrinsics, c
 /// `length` mm long.
 pub fn axes(img: &mut RgbImage, pose: &Pose, k: &Intrinsics, length: f64) {
     let o = k.project(&(pose * Point3::origin()));
-    for (i, c) in [[230u8, 40, 40], [40, 200, 40], [50, 90, 255]].into_iter().enumerate() {
+    for (i, c) in [[230u8, 40, 40], [40, 200, 40], [50, 90, 255]]
+        .into_iter()
+        .enumerate()
+    {
         let mut e = Point3::origin();
         e[i] = length;
         if let (Some(a), Some(b)) = (o, k.project(&(pose * e))) {

@@ -200,14 +200,26 @@ mod score_tests {
     #[test]
     fn a_score_that_ranks_correct_poses_first_earns_their_recall_as_ap() {
         // 4 GT instances, 3 correct poses scored above 2 wrong ones: AP = 3/4.
-        let p = [(0.9, true), (0.8, true), (0.7, true), (0.2, false), (0.1, false)];
+        let p = [
+            (0.9, true),
+            (0.8, true),
+            (0.7, true),
+            (0.2, false),
+            (0.1, false),
+        ];
         let c = score_curve(&p, 4, 0.5);
         assert!((c.ap - 0.75).abs() < 1e-12, "{c:?}");
         assert_eq!((c.kept, c.false_share_kept), (3, 0.0));
         assert!((c.recall_kept - 0.75).abs() < 1e-12);
         // The same poses with the wrong ones ranked first: precision 1/3, 2/4, 3/5 at the
         // correct ones, interpolated to 3/5 (the best at any higher recall).
-        let q = [(0.1, true), (0.2, true), (0.3, true), (0.8, false), (0.9, false)];
+        let q = [
+            (0.1, true),
+            (0.2, true),
+            (0.3, true),
+            (0.8, false),
+            (0.9, false),
+        ];
         let d = score_curve(&q, 4, 0.5);
         assert!((d.ap - 0.75 * 0.6).abs() < 1e-12, "{d:?}");
         assert_eq!((d.kept, d.false_share_kept), (2, 1.0));

@@ -9,11 +9,11 @@ use serde::Serialize;
 use super::metrics::{
     correctness, visib_bin, Accuracy, Correct, ObjectScorer, PoseErrors, VISIB_BINS,
 };
+use super::metrics::{score_curve, ScoreCurve};
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::{BopDataset, Frame};
 use crate::pipeline::{detection_seed, instance_mask, Pipeline, Variant};
-use super::metrics::{score_curve, ScoreCurve};
 
 pub use crate::pipeline::MATCH_IOU;
 
@@ -255,7 +255,11 @@ pub fn evaluate_variant_all(
 /// The pose score's precision–recall ([`ScoreCurve`]): every returned pose — of the matched
 /// detections (correct when within ADD(-S) 10%) and of the unmatched ones (wrong) — ranked
 /// by its score, against the GT instances; with the figures at `threshold`.
-pub fn score_curve_of(records: &[Record], unmatched: &[UnmatchedPose], threshold: f64) -> ScoreCurve {
+pub fn score_curve_of(
+    records: &[Record],
+    unmatched: &[UnmatchedPose],
+    threshold: f64,
+) -> ScoreCurve {
     let mut poses: Vec<(f64, bool)> = records
         .iter()
         .filter(|r| r.est.is_some())
@@ -335,9 +339,9 @@ pub fn detection_ap(
     ds: &BopDataset,
     pipe: &mut Pipeline,
     seg: crate::pipeline::SegSource,
-    modality: crate::nets::coordnet::Modality,
+    modality: crate::nets::coord::net::Modality,
     opts: &EvalOptions,
-) -> Result<crate::nets::train_seg::SegMetrics> {
+) -> Result<crate::nets::seg::train::SegMetrics> {
     let mut images = ds.images();
     if let Some(m) = opts.max_images {
         images.truncate(m);
@@ -380,14 +384,14 @@ pub fn detection_ap(
                 })
                 .collect::<Vec<_>>(),
         );
-        vals.push(crate::nets::train_seg::SegVal {
+        vals.push(crate::nets::seg::train::SegVal {
             rgb: image::RgbImage::new(0, 0),
             depth: None,
             gts,
             visib,
         });
     }
-    Ok(crate::nets::train_seg::ap50(&preds, &vals, ids.len()))
+    Ok(crate::nets::seg::train::ap50(&preds, &vals, ids.len()))
 }
 
 /// Why `v` cannot run with the segmentation networks in `checkpoints`: `seg = net` and no
@@ -397,5 +401,5 @@ pub fn seg_net_refusal(v: &Variant, checkpoints: &std::path::Path) -> Option<Str
     if v.seg != crate::pipeline::SegSource::Net {
         return None;
     }
-    crate::nets::seg_config::seg_refusal(checkpoints, v.modality)
+    crate::nets::seg::config::seg_refusal(checkpoints, v.modality)
 }

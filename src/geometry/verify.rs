@@ -124,18 +124,21 @@ pub fn verify_pose(
         .filter(|&&(x, y)| renderer.depth(x, y) > 0.0)
         .count();
     let silhouette = covered as f64 / n as f64;
-    let reprojection = obs.correspondences.filter(|_| obs.depth.is_none()).map(|(px, coords)| {
-        let inl = px
-            .iter()
-            .zip(coords)
-            .filter(|((x, y), p)| {
-                obs.k.project(&(pose * *p)).is_some_and(|uv| {
-                    (uv - Point2::new(*x as f64, *y as f64)).norm() < params.reprojection_px
+    let reprojection = obs
+        .correspondences
+        .filter(|_| obs.depth.is_none())
+        .map(|(px, coords)| {
+            let inl = px
+                .iter()
+                .zip(coords)
+                .filter(|((x, y), p)| {
+                    obs.k.project(&(pose * *p)).is_some_and(|uv| {
+                        (uv - Point2::new(*x as f64, *y as f64)).norm() < params.reprojection_px
+                    })
                 })
-            })
-            .count();
-        inl as f64 / px.len().max(1) as f64
-    });
+                .count();
+            inl as f64 / px.len().max(1) as f64
+        });
     let depth = obs.depth.map(|d| {
         let tol = (params.depth_fraction * model.diameter()) as f32;
         let w = obs.k.width as usize;

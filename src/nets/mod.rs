@@ -1,21 +1,15 @@
-//! Networks (candle): fast conv ops, the object-coordinate network, its optimiser and training.
+//! Networks (candle), one folder per network and one for what they share:
+//!
+//! * [`common`]: custom conv ops, the training engine, Adam, RoIAlign, learning-rate
+//!   schedules, time budgets, checkpoint sets and model-set manifests.
+//! * [`coord`]: the object-coordinate network (stage 2) — the net, crops and samples, the
+//!   trainer and its run, and the predictor (inference).
+//! * [`seg`]: the instance segmentation network (stage 1) — the net, its config and
+//!   checkpoint paths, the trainer and its run, and the predictor (inference).
+//! * [`stream`]: the worker-queue sample streams of both trainers and the randomised scenes
+//!   they render.
 
-pub mod adam;
-pub mod budget;
-pub mod checkpoint;
-pub mod coord_data;
-pub mod coord_predict;
-pub mod coord_run;
-pub mod coordnet;
-pub mod crops;
-pub mod engine;
-pub mod model_set;
-pub mod ops;
-pub mod roi;
-pub mod seg_run;
-pub mod seg_config;
-pub mod seg_predict;
-pub mod segnet;
+pub mod common;
+pub mod coord;
+pub mod seg;
 pub mod stream;
-pub mod train_coord;
-pub mod train_seg;

@@ -3,11 +3,11 @@
 //! ```no_run
 //! # fn main() -> anyhow::Result<()> {
 //! use ipose::pipeline::estimator::{Estimator, EstimatorOptions};
-//! let models = ipose::data::model_info::load_models(Some("lmo".as_ref()))?;
+//! let models = ipose::data::models::load_models(Some("lmo".as_ref()))?;
 //! let mut est = Estimator::load(
 //!     &models,
 //!     "checkpoints".as_ref(),
-//!     ipose::nets::coordnet::Modality::Rgb,
+//!     ipose::nets::coord::net::Modality::Rgb,
 //!     EstimatorOptions::default(),
 //! )?;
 //! let rgb = image::open("photo.png")?.to_rgb8();
@@ -31,9 +31,7 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, Result};
 use image::RgbImage;
 
-use super::{
-    detection_seed, InstanceTimes, Pipeline, SegSource, Stages, MIN_MASK_PIXELS,
-};
+use super::{detection_seed, InstanceTimes, Pipeline, SegSource, Stages, MIN_MASK_PIXELS};
 use crate::base::camera::Intrinsics;
 use crate::base::mask::Mask;
 use crate::base::object::ObjectModel;
@@ -41,7 +39,7 @@ use crate::base::pose::Pose;
 use crate::data::bop::Frame;
 use crate::data::detections::DetectionSet;
 use crate::geometry::verify::Verification;
-use crate::nets::coordnet::Modality;
+use crate::nets::coord::net::Modality;
 
 /// Poses whose verified score is below this are not returned by default: measured on our
 /// own out-of-domain split (README, *Poses for your own images*).
@@ -228,11 +226,7 @@ impl<'a> Estimator<'a> {
         let t0 = Instant::now();
         let (w, h) = rgb.dimensions();
         if (w, h) != (k.width, k.height) {
-            bail!(
-                "the image is {w}×{h}, the camera {}×{}",
-                k.width,
-                k.height
-            );
+            bail!("the image is {w}×{h}, the camera {}×{}", k.width, k.height);
         }
         if let Some(d) = depth {
             if d.len() != (w * h) as usize {
@@ -266,10 +260,8 @@ impl<'a> Estimator<'a> {
                 data: d.mask.clone(),
             };
             if d.mask_pixels < MIN_MASK_PIXELS {
-                out.failed.push((
-                    *obj_id,
-                    format!("the mask has {} pixels", d.mask_pixels),
-                ));
+                out.failed
+                    .push((*obj_id, format!("the mask has {} pixels", d.mask_pixels)));
                 continue;
             }
             let seed = detection_seed(image_seed, i);

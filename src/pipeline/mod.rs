@@ -28,13 +28,13 @@ use crate::geometry::rgb_pose::{estimate_rgb_pose, RgbPoseParams};
 use crate::geometry::rgbd_pose::{
     estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams, RgbdStages,
 };
-use crate::nets::coordnet::Modality;
-use crate::nets::crops::{make_input, CropWindow};
-use crate::nets::segnet::Instance;
-use crate::nets::coord_predict::CoordPredictor;
-use crate::nets::train_coord::{loss_symmetries, INLIER_MM};
 use crate::geometry::verify::{verify_pose, Verification, VerifyInput, VerifyParams};
-use crate::nets::seg_predict::SegPredictor;
+use crate::nets::coord::crops::{make_input, CropWindow};
+use crate::nets::coord::net::Modality;
+use crate::nets::coord::predict::CoordPredictor;
+use crate::nets::coord::train::{loss_symmetries, INLIER_MM};
+use crate::nets::seg::net::Instance;
+use crate::nets::seg::predict::SegPredictor;
 use crate::render::Renderer;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
@@ -254,7 +254,11 @@ impl<'a> Pipeline<'a> {
 
     /// The coordinate network of `model` for `modality`, loaded on first use; an error names
     /// the object, the modality and the command that trains it.
-    pub fn predictor(&mut self, model: &ObjectModel, modality: Modality) -> Result<&CoordPredictor> {
+    pub fn predictor(
+        &mut self,
+        model: &ObjectModel,
+        modality: Modality,
+    ) -> Result<&CoordPredictor> {
         let key = (model.id, modality);
         if !self.predictors.contains_key(&key) {
             let p = CoordPredictor::load(&self.checkpoints, &model.name, modality).map_err(|e| {
@@ -674,8 +678,9 @@ pub fn instance_mask(
     bbox_visib: [i64; 4],
 ) -> Result<Option<(Mask, Option<usize>)>> {
     match (seg, detections) {
-        (s, Some(d)) if s.is_detector() => Ok(match_detection(d, obj_id, visib, MATCH_IOU)
-            .map(|(m, _, i)| (m, Some(i)))),
+        (s, Some(d)) if s.is_detector() => {
+            Ok(match_detection(d, obj_id, visib, MATCH_IOU).map(|(m, _, i)| (m, Some(i))))
+        }
         (s, None) if s.is_detector() => bail!(
             "segmentation source '{}' needs the frame's detections",
             s.name()

@@ -10,7 +10,7 @@ use crate::base::mask::Mask;
 use crate::base::object::ObjectModel;
 use crate::data::augment::{index_instances, load_instance};
 use crate::data::bop::BopDataset;
-use crate::nets::train_coord::MIN_VISIBLE_PIXELS;
+use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 use crate::render::Renderer;
 
 /// A dataset instance kept for the mix: a square patch around it at image resolution.

@@ -46,9 +46,6 @@ use nalgebra::Point3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::coordnet::Modality;
-use super::crops::{make_input, CoordNorm, CropWindow};
-use super::train_coord::{CoordSample, MIN_VISIBLE_PIXELS};
 use crate::base::camera::Intrinsics;
 use crate::base::mask::Mask;
 use crate::base::mesh::Mesh;
@@ -57,6 +54,9 @@ use crate::base::pose::Pose;
 use crate::data::appearance::{augment, depth_sensor};
 use crate::data::bop::BopDataset;
 use crate::data::synth::{footprint_radius, Backgrounds};
+use crate::nets::coord::crops::{make_input, CoordNorm, CropWindow};
+use crate::nets::coord::crops::{CoordSample, MIN_VISIBLE_PIXELS};
+use crate::nets::coord::net::Modality;
 use crate::render::Renderer;
 
 /// Faces of the target mesh the stream renders (a crop of at most 64×64 pixels gains nothing

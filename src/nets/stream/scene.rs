@@ -11,7 +11,7 @@ use super::{Generator, StreamConfig, View, COARSE_SIZE};
 use crate::base::camera::Intrinsics;
 use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, Pose};
-use crate::nets::crops::CropWindow;
+use crate::nets::coord::crops::CropWindow;
 use crate::render::{Light, Lighting, RenderItem, RenderOptions, Renderer};
 
 impl Generator {

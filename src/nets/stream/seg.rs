@@ -41,7 +41,7 @@ use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, random_rotation, Pose};
 use crate::data::appearance::{augment, depth_sensor, AppearanceConfig, DepthSensorConfig};
 use crate::data::synth::{footprint_radius, Backgrounds};
-use crate::nets::segnet::{SegSample, SegTarget};
+use crate::nets::seg::net::{SegSample, SegTarget};
 use crate::render::{RenderItem, RenderOptions, Renderer};
 
 /// Faces of each object's mesh as the stream renders it (a 256×192 image gains nothing from
@@ -256,8 +256,8 @@ pub struct SegGeneratorSpec<'a> {
     pub seed: u64,
     /// Render depth too (the network's depth planes follow the RGB in each input).
     pub depth: bool,
-    /// With `depth`: the relief planes to add ([`crate::nets::segnet::SegNetConfig::reliefs`]).
-    pub reliefs: Vec<crate::nets::segnet::Relief>,
+    /// With `depth`: the relief planes to add ([`crate::nets::seg::net::SegNetConfig::reliefs`]).
+    pub reliefs: Vec<crate::nets::seg::net::Relief>,
 }
 
 /// The segmentation stream's generator.
@@ -274,7 +274,7 @@ pub struct SegGenerator {
     backgrounds: Backgrounds,
     pub seed: u64,
     depth: bool,
-    reliefs: Vec<crate::nets::segnet::Relief>,
+    reliefs: Vec<crate::nets::seg::net::Relief>,
 }
 
 /// An object drawn in an image.
@@ -539,7 +539,7 @@ impl SegGenerator {
         // Blur radii are in image pixels; a network pixel spans several.
         let scale = (self.full_width as f32 / w as f32).max(1.0);
         let rgb = augment(&mut buf, w, h, scale, &cfg.appearance, rng);
-        let mut input = crate::nets::segnet::normalise_image(&rgb);
+        let mut input = crate::nets::seg::net::normalise_image(&rgb);
         let depth = if self.depth {
             if rng.random::<f64>() < cfg.far_depth_prob {
                 self.far_depth(&mut depth, &k, &w2c, pasted, rng);
@@ -561,7 +561,9 @@ impl SegGenerator {
             if rng.random::<f64>() < cfg.rgb_dropout {
                 input.fill(0.0);
             }
-            input.extend(crate::nets::segnet::depth_input(&depth, w, h, w, h, &self.reliefs).ok()?);
+            input.extend(
+                crate::nets::seg::net::depth_input(&depth, w, h, w, h, &self.reliefs).ok()?,
+            );
             Some(depth)
         } else {
             None

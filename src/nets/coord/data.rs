@@ -10,26 +10,18 @@ use nalgebra::Point3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::coordnet::Modality;
-use super::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
-use super::stream::Generator;
-use super::train_coord::{CoordConfig, INLIER_MM, MAX_LOSS_SYMMETRIES, MIN_VISIBLE_PIXELS};
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
 use crate::data::bop::BopDataset;
+use crate::nets::coord::config::{CoordConfig, INLIER_MM, MAX_LOSS_SYMMETRIES};
+use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
+use crate::nets::coord::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
+use crate::nets::coord::net::Modality;
+use crate::nets::stream::Generator;
 use crate::render::Renderer;
 
-/// One prepared crop.
-#[derive(Debug, Clone)]
-pub struct CoordSample {
-    /// `[C, S, S]`.
-    pub input: Vec<f32>,
-    /// `[K, 3, S, S]`: one normalised target per symmetry.
-    pub targets: Vec<f32>,
-    /// `[S, S]`.
-    pub mask: Vec<f32>,
-}
+pub use crate::nets::coord::crops::CoordSample;
 
 /// Symmetry transforms used by the loss (identity first).
 pub fn loss_symmetries(model: &ObjectModel) -> Result<Vec<Pose>> {

@@ -13,8 +13,8 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use super::ops;
-use super::roi::{nms, roi_align_batch, RoiBox};
+use crate::nets::common::ops;
+use crate::nets::common::roi::{nms, roi_align_batch, RoiBox};
 
 /// Output stride of the backbone.
 pub const STRIDE: usize = 8;
@@ -797,7 +797,7 @@ fn classifier_rois(
     for b in cand {
         let best = gts
             .iter()
-            .map(|(g, cl)| (super::roi::iou_xyxy(&b, g), *cl))
+            .map(|(g, cl)| (crate::nets::common::roi::iou_xyxy(&b, g), *cl))
             .fold((0.0f32, classes), |a, v| if v.0 > a.0 { v } else { a });
         let label = if best.0 >= CLS_POS_IOU {
             best.1

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use super::coordnet::Modality;
+use crate::nets::coord::net::Modality;
 
 /// The manifest's file name in a checkpoints folder.
 pub const MODEL_SET_FILE: &str = "model.json";
@@ -105,7 +105,12 @@ impl ModelSet {
     }
 
     /// The entry of a network, if the set has one.
-    pub fn entry(&self, kind: NetKind, object: Option<&str>, modality: Modality) -> Option<&NetEntry> {
+    pub fn entry(
+        &self,
+        kind: NetKind,
+        object: Option<&str>,
+        modality: Modality,
+    ) -> Option<&NetEntry> {
         self.networks
             .iter()
             .find(|e| e.kind == kind && e.object.as_deref() == object && e.modality == modality)

@@ -89,7 +89,7 @@ impl candle_core::CustomOp1 for RoiAlignOp {
         s: &candle_core::CpuStorage,
         l: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let x = super::ops::f32_slice(s, l, "roi_align features")?;
+        let x = crate::nets::common::ops::f32_slice(s, l, "roi_align features")?;
         let (c, hw, bins) = (self.c, self.hw, self.out * self.out);
         let mut y = vec![0f32; self.r * c * bins];
         y.par_chunks_mut(c * bins)
@@ -118,7 +118,7 @@ impl candle_core::CustomOp1 for RoiAlignOp {
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (c, hw, bins) = (self.c, self.hw, self.out * self.out);
-        let gx = super::ops::with_f32(grad, "roi_align gradient", |g| {
+        let gx = crate::nets::common::ops::with_f32(grad, "roi_align gradient", |g| {
             let mut gx = vec![0f32; arg.elem_count()];
             gx.par_chunks_mut(hw).enumerate().for_each(|(p, plane)| {
                 let (im, ch) = (p / c, p % c);

@@ -12,18 +12,19 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-use super::adam::{Adam, AdamParams};
-use super::seg_config::{
-    legacy_seg_paths, net_input, image_input, seg_paths, sidecar_takes_depth, SegCheckpointMeta, SegConfig,
-};
-pub use super::segnet::SegSample;
-use super::segnet::{build, init_varmap, losses, Instance, SegNet, SegTarget};
-use super::stream::{worker_count, SegGenerator, Stream};
 use crate::base::detection::average_precision_by;
 use crate::base::mask::Mask;
 use crate::data::augment::{paste_on_background, Cutout};
 use crate::data::bop::BopDataset;
 use crate::data::synth::procedural_texture;
+use crate::nets::common::adam::{Adam, AdamParams};
+use crate::nets::seg::config::{
+    image_input, legacy_seg_paths, net_input, seg_paths, sidecar_takes_depth, SegCheckpointMeta,
+    SegConfig,
+};
+pub use crate::nets::seg::net::SegSample;
+use crate::nets::seg::net::{build, init_varmap, losses, Instance, SegNet, SegTarget};
+use crate::nets::stream::{worker_count, SegGenerator, Stream};
 
 /// Instances with fewer visible pixels are not GT targets.
 pub const MIN_INSTANCE_PIXELS: usize = 60;
@@ -515,7 +516,7 @@ impl SegTrainer {
         cfg.net.validate().map_err(anyhow::Error::msg)?;
         let varmap = init_varmap(&cfg.net, obj_ids.len(), seed)?;
         let net = build(&cfg.net, obj_ids.len(), &varmap)?;
-        let vars = super::adam::named_vars(&varmap);
+        let vars = crate::nets::common::adam::named_vars(&varmap);
         let adam = Adam::new(
             vars,
             AdamParams {
@@ -590,7 +591,7 @@ impl SegTrainer {
                 self.stream = Some(Stream::start(g, pos, workers));
             }
             let st = self.stream.as_mut().expect("started");
-            super::ops::timed("stream", || -> Result<()> {
+            crate::nets::common::ops::timed("stream", || -> Result<()> {
                 for _ in 0..ns {
                     samples.push(st.take()?);
                 }
@@ -607,7 +608,9 @@ impl SegTrainer {
         let c = self.meta.config.net.in_channels();
         let x = Tensor::from_vec(x, (b, c, h, w), &Device::Cpu)?;
         let targets: Vec<Vec<SegTarget>> = samples.into_iter().map(|s| s.targets).collect();
-        let lt = super::ops::timed("forward", || losses(&self.net, &x, &targets, &mut rng))?;
+        let lt = crate::nets::common::ops::timed("forward", || {
+            losses(&self.net, &x, &targets, &mut rng)
+        })?;
         let tc = &self.meta.config.train;
         let span = if self.meta.total_steps > 0 {
             self.meta.total_steps
@@ -628,14 +631,14 @@ impl SegTrainer {
         if !v.total.is_finite() {
             bail!("segmentation training diverged at step {t}");
         }
-        let g = super::ops::timed("backward", || total.backward())?;
+        let g = crate::nets::common::ops::timed("backward", || total.backward())?;
         self.adam.step(&g)?;
         self.meta.step += 1;
         Ok(v)
     }
 
     pub fn predict(&self, rgb: &RgbImage, depth: Option<&[f32]>) -> Result<Vec<Instance>> {
-        super::seg_predict::predict(&self.net, &self.meta.config, rgb, depth)
+        crate::nets::seg::predict::predict(&self.net, &self.meta.config, rgb, depth)
     }
 
     pub fn validate(&self) -> Result<Option<SegMetrics>> {
@@ -675,12 +678,11 @@ impl SegTrainer {
             return Some(own);
         }
         let old = legacy_seg_paths(dir);
-        (old.0.exists() && sidecar_takes_depth(&old.1) == self.meta.config.net.depth)
-            .then_some(old)
+        (old.0.exists() && sidecar_takes_depth(&old.1) == self.meta.config.net.depth).then_some(old)
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
-        super::checkpoint::save(
+        crate::nets::common::checkpoint::save(
             &self.paths(dir),
             &self.varmap,
             &self.adam,
@@ -698,7 +700,7 @@ impl SegTrainer {
             )
         })?;
         let meta: SegCheckpointMeta =
-            super::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
+            crate::nets::common::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
         let (w, j, o) = paths;
         if meta.config.net != self.meta.config.net || meta.obj_ids != self.meta.obj_ids {
             bail!(
@@ -706,7 +708,7 @@ impl SegTrainer {
                 j.display()
             );
         }
-        super::checkpoint::load_weights(&mut self.varmap, &w)?;
+        crate::nets::common::checkpoint::load_weights(&mut self.varmap, &w)?;
         self.adam.load(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;

@@ -8,9 +8,11 @@ use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use image::RgbImage;
 
-use super::coordnet::Modality;
-use super::segnet::{build, detect_flipped, init_varmap, mirror_w, Instance, SegNet, SegNetConfig, DEEP_STRIDE};
-use super::seg_config::{net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig};
+use crate::nets::coord::net::Modality;
+use crate::nets::seg::config::{net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig};
+use crate::nets::seg::net::{
+    build, detect_flipped, init_varmap, mirror_w, Instance, SegNet, SegNetConfig, DEEP_STRIDE,
+};
 
 /// Runs the network on one full-resolution image at each of the config's inference scales
 /// and merges the detections (per-class NMS on the full-resolution boxes). `depth` (mm,
@@ -79,19 +81,18 @@ impl SegPredictor {
     /// Loads the segmentation network a pipeline of `modality` uses in `dir` ([`seg_for`]);
     /// an error says what is missing.
     pub fn load(dir: &Path, modality: Modality) -> Result<Self> {
-        let (paths, _) = seg_for(dir, modality).ok_or_else(|| {
-            anyhow::anyhow!(seg_refusal(dir, modality).unwrap_or_default())
-        })?;
+        let (paths, _) = seg_for(dir, modality)
+            .ok_or_else(|| anyhow::anyhow!(seg_refusal(dir, modality).unwrap_or_default()))?;
         Self::load_set(paths)
     }
 
     /// Loads one checkpoint set (weights, sidecar, optimiser state).
     pub fn load_set(paths: (PathBuf, PathBuf, PathBuf)) -> Result<Self> {
         let meta: SegCheckpointMeta =
-            super::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
+            crate::nets::common::checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
         let w = paths.0;
         let mut vm = init_varmap(&meta.config.net, meta.obj_ids.len(), 0)?;
-        super::checkpoint::load_weights(&mut vm, &w).with_context(|| {
+        crate::nets::common::checkpoint::load_weights(&mut vm, &w).with_context(|| {
             format!(
                 "{} does not fit the current network layout (a checkpoint of an earlier \
                  ipose?): train it again with `ipose train-seg`",
@@ -132,4 +133,3 @@ impl SegPredictor {
         self.meta.config.train.infer_flip = on;
     }
 }
-

@@ -4,11 +4,11 @@
 use std::path::Path;
 
 use anyhow::{bail, Result};
-use candle_core::Tensor;
 use candle_core::Module;
+use candle_core::Tensor;
 
-use super::coordnet::{build, init_varmap, CoordNet, Modality};
-use super::train_coord::{checkpoint_paths, CoordCheckpointMeta};
+use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality};
+use crate::nets::coord::train::{checkpoint_paths, CoordCheckpointMeta};
 
 /// A trained network for inference.
 pub struct CoordPredictor {
@@ -22,10 +22,10 @@ impl CoordPredictor {
     pub fn load(dir: &Path, object: &str, modality: Modality) -> Result<Self> {
         let paths = checkpoint_paths(dir, object, modality);
         let meta: CoordCheckpointMeta =
-            super::checkpoint::open_set(&paths, |m: &CoordCheckpointMeta| m.step)?;
+            crate::nets::common::checkpoint::open_set(&paths, |m: &CoordCheckpointMeta| m.step)?;
         let w = paths.0;
         let mut vm = init_varmap(&meta.config.net, modality.channels(), 0)?;
-        super::checkpoint::load_weights(&mut vm, &w)?;
+        crate::nets::common::checkpoint::load_weights(&mut vm, &w)?;
         let net = build(&meta.config.net, modality.channels(), &vm)?;
         Ok(Self {
             meta,

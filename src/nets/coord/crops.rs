@@ -5,11 +5,11 @@
 use image::RgbImage;
 use nalgebra::Point3;
 
-use super::coordnet::Modality;
 use crate::base::camera::Intrinsics;
 use crate::base::mask::Mask;
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
+use crate::nets::coord::net::Modality;
 use crate::render::Renderer;
 
 /// RGB normalisation: (v/255 − mean) / std.
@@ -240,3 +240,17 @@ pub fn make_target(
     }
     (t, m)
 }
+
+/// One prepared crop.
+#[derive(Debug, Clone)]
+pub struct CoordSample {
+    /// `[C, S, S]`.
+    pub input: Vec<f32>,
+    /// `[K, 3, S, S]`: one normalised target per symmetry.
+    pub targets: Vec<f32>,
+    /// `[S, S]`.
+    pub mask: Vec<f32>,
+}
+
+/// Instances with fewer visible pixels are not used.
+pub const MIN_VISIBLE_PIXELS: usize = 40;

@@ -19,8 +19,8 @@ use anyhow::{bail, Context, Result};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use super::adam::Adam;
-use super::engine::CoordEngine;
+use crate::nets::common::adam::Adam;
+use crate::nets::common::engine::CoordEngine;
 
 /// Suffix of a file written but not yet committed.
 const PARTIAL: &str = "partial";

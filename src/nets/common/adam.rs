@@ -63,7 +63,7 @@ impl Adam {
 
     /// One update from the gradients of `loss` (as returned by `loss.backward()`).
     pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
-        super::ops::timed("adam", || {
+        crate::nets::common::ops::timed("adam", || {
             crate::util::with_flushed_denormals(|| self.step_inner(grads))
         })
     }
@@ -79,8 +79,10 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let mut w = super::ops::with_f32(var.as_tensor(), "adam weight", |w| Ok(w.to_vec()))?;
-            super::ops::with_f32(g, "adam gradient", |g| {
+            let mut w = crate::nets::common::ops::with_f32(var.as_tensor(), "adam weight", |w| {
+                Ok(w.to_vec())
+            })?;
+            crate::nets::common::ops::with_f32(g, "adam gradient", |g| {
                 update(&self.params, self.t, &mut w, m, v, g);
                 Ok(())
             })?;

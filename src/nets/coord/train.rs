@@ -2,7 +2,7 @@
 //! stream or a fixed pool, Adam on the masked Huber loss with a warm-up and cosine schedule),
 //! validation by the inlier rate (share of mask pixels predicted within 20 mm), atomic
 //! checkpoints, an exact resume, and the predictor used for inference. The data it trains on
-//! is [`super::coord_data`]; a whole run is [`super::coord_run`].
+//! is [`crate::nets::coord::data`]; a whole run is [`crate::nets::coord::run`].
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -13,191 +13,19 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use super::adam::AdamParams;
-pub use super::coord_data::{
+use crate::base::object::ObjectModel;
+use crate::nets::common::adam::AdamParams;
+use crate::nets::common::engine::{Batch, CoordEngine};
+pub use crate::nets::coord::config::{CoordConfig, TrainConfig, INLIER_MM, MAX_LOSS_SYMMETRIES};
+use crate::nets::coord::crops::CoordNorm;
+pub use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
+pub use crate::nets::coord::data::{
     batch_tensors, build_pool, inlier_rate, loss_symmetries, ood_crops, prepare_pools,
     split_instances, stack_samples, stream_pools, CoordPools, CoordSample, PoolSpec,
     OCCLUDED_VISIB,
 };
-use super::coordnet::{build, init_varmap, CoordNet, CoordNetConfig, Modality};
-use super::crops::CoordNorm;
-use super::engine::{Batch, CoordEngine};
-use super::stream::{worker_count, CoordStream, Generator, StreamConfig};
-use crate::base::object::ObjectModel;
-
-/// Inlier distance of the paper's coordinate metric (mm).
-pub const INLIER_MM: f32 = 20.0;
-/// Instances with fewer visible pixels are not used.
-pub const MIN_VISIBLE_PIXELS: usize = 40;
-/// Continuous symmetries are discretised to at most this many targets for the loss.
-pub const MAX_LOSS_SYMMETRIES: usize = 36;
-
-/// Optimisation and data settings (the `[train]` table of `configs/coordnet.toml`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TrainConfig {
-    pub batch_size: usize,
-    pub steps: u64,
-    pub lr: f64,
-    pub beta1: f64,
-    pub beta2: f64,
-    pub eps: f64,
-    /// Huber threshold in normalised coordinate units.
-    pub huber_delta: f64,
-    /// Crop padding (fraction of the box side).
-    pub crop_padding: f64,
-    /// Training crops prepared up front (instances × augmentations).
-    pub pool_size: usize,
-    pub val_size: usize,
-    /// Also validate on the held-out crops with the object-centric occlusion applied.
-    pub val_occluded: bool,
-    /// Object-centric occlusion augmentation (turn off with `--no-augment`).
-    pub augment: bool,
-    /// Share of training crops that get occluders.
-    pub augment_prob: f64,
-    pub val_every: u64,
-    pub save_every: u64,
-    /// Share of images held out for validation (the last ones of each scene).
-    pub val_fraction: f64,
-    /// Learning-rate schedule after the warm-up.
-    pub lr_schedule: LrSchedule,
-    /// Steps of linear warm-up from 0 to `lr`.
-    pub warmup_steps: u64,
-    /// The cosine schedule ends at `lr × min_lr_factor`.
-    pub min_lr_factor: f64,
-}
-
-/// Learning-rate schedules.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LrSchedule {
-    Constant,
-    /// Cosine decay from `lr` to `lr × min_lr_factor` over the run's steps.
-    Cosine,
-}
-
-/// Learning rate of step `t` (0-based) of a run of `total` steps: a linear warm-up from 0 to
-/// `lr` over `warmup` steps, then `schedule` (cosine: down to `lr × min_factor` at `total`).
-pub fn scheduled_lr(
-    lr: f64,
-    schedule: LrSchedule,
-    warmup: u64,
-    min_factor: f64,
-    t: u64,
-    total: u64,
-) -> f64 {
-    if t < warmup {
-        return lr * (t + 1) as f64 / warmup as f64;
-    }
-    match schedule {
-        LrSchedule::Constant => lr,
-        LrSchedule::Cosine => {
-            let span = total.saturating_sub(warmup).max(1) as f64;
-            let f = ((t - warmup) as f64 / span).min(1.0);
-            let lo = lr * min_factor;
-            lo + 0.5 * (lr - lo) * (1.0 + (std::f64::consts::PI * f).cos())
-        }
-    }
-}
-
-impl TrainConfig {
-    /// Learning rate of step `t` (0-based) of a run of `total` steps.
-    pub fn lr_at(&self, t: u64, total: u64) -> f64 {
-        scheduled_lr(
-            self.lr,
-            self.lr_schedule,
-            self.warmup_steps,
-            self.min_lr_factor,
-            t,
-            total,
-        )
-    }
-
-    /// Probability that a training sample gets the object-centric occlusion (0 when off).
-    pub fn occlusion_prob(&self) -> f64 {
-        if self.augment {
-            self.augment_prob
-        } else {
-            0.0
-        }
-    }
-
-    /// Checks the values a run depends on; the error names the key.
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        let pos = [
-            ("batch_size", self.batch_size as u64),
-            ("val_every", self.val_every),
-            ("save_every", self.save_every),
-            ("pool_size", self.pool_size as u64),
-        ];
-        for (k, v) in pos {
-            if v == 0 {
-                return Err(format!("train.{k} = 0: needs at least 1"));
-            }
-        }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(format!("train.lr = {}: needs a positive number", self.lr));
-        }
-        if !(0.0..=1.0).contains(&self.min_lr_factor) {
-            return Err(format!(
-                "train.min_lr_factor = {}: needs 0 ≤ f ≤ 1",
-                self.min_lr_factor
-            ));
-        }
-        if !(0.0..1.0).contains(&self.val_fraction) || !(0.0..=1.0).contains(&self.augment_prob) {
-            return Err(
-                "train.val_fraction needs 0 ≤ f < 1 and train.augment_prob 0 ≤ p ≤ 1".into(),
-            );
-        }
-        if !(self.huber_delta > 0.0) || !(self.crop_padding >= 0.0) {
-            return Err("train.huber_delta must be > 0 and train.crop_padding ≥ 0".into());
-        }
-        Ok(())
-    }
-}
-
-impl Default for TrainConfig {
-    fn default() -> Self {
-        Self {
-            batch_size: 16,
-            steps: 1000,
-            lr: 1e-3,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            huber_delta: 0.05,
-            crop_padding: 0.15,
-            pool_size: 512,
-            val_size: 64,
-            val_occluded: true,
-            augment: true,
-            augment_prob: 0.6,
-            val_every: 100,
-            save_every: 250,
-            val_fraction: 0.2,
-            lr_schedule: LrSchedule::Cosine,
-            warmup_steps: 100,
-            min_lr_factor: 0.05,
-        }
-    }
-}
-
-/// `configs/coordnet.toml`.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct CoordConfig {
-    pub net: CoordNetConfig,
-    pub train: TrainConfig,
-    pub stream: StreamConfig,
-}
-
-impl CoordConfig {
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        self.net.validate()?;
-        self.train.validate()?;
-        self.stream.validate()
-    }
-}
+use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality};
+use crate::nets::stream::{worker_count, CoordStream, Generator};
 
 /// Sidecar of a checkpoint: what is needed to rebuild and resume.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -436,7 +264,7 @@ impl CoordTrainer {
     /// Writes weights, optimiser state and sidecar (each atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
         self.sync()?;
-        super::checkpoint::save(
+        crate::nets::common::checkpoint::save(
             &checkpoint_paths(dir, &self.meta.object, self.meta.modality),
             &self.varmap,
             &self.engine,
@@ -449,7 +277,7 @@ impl CoordTrainer {
     pub fn resume(&mut self, dir: &Path) -> Result<()> {
         let paths = checkpoint_paths(dir, &self.meta.object, self.meta.modality);
         let meta: CoordCheckpointMeta =
-            super::checkpoint::open_set(&paths, |m: &CoordCheckpointMeta| m.step)?;
+            crate::nets::common::checkpoint::open_set(&paths, |m: &CoordCheckpointMeta| m.step)?;
         let (w, j, o) = paths;
         if meta.config.net != self.meta.config.net {
             bail!(
@@ -457,7 +285,7 @@ impl CoordTrainer {
                 j.display()
             );
         }
-        super::checkpoint::load_weights(&mut self.varmap, &w)?;
+        crate::nets::common::checkpoint::load_weights(&mut self.varmap, &w)?;
         self.engine.import(&self.varmap)?;
         self.synced.set(true);
         self.engine.load_optimizer(&o)?;
@@ -473,4 +301,3 @@ impl CoordTrainer {
         Ok(())
     }
 }
-

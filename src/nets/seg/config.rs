@@ -7,10 +7,10 @@ use anyhow::Result;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use super::coordnet::Modality;
-use super::segnet::{DetectParams, SegNetConfig};
-use super::stream::SegStreamConfig;
-use super::train_coord::{scheduled_lr, LrSchedule};
+use crate::nets::common::schedule::{scheduled_lr, LrSchedule};
+use crate::nets::coord::net::Modality;
+use crate::nets::seg::net::{DetectParams, SegNetConfig};
+use crate::nets::stream::SegStreamConfig;
 
 /// Most inference scales a config may list.
 pub const MAX_INFER_SCALES: usize = 4;
@@ -175,8 +175,9 @@ pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
             let sy = (((y as f64 + 0.5) * ih as f64 / h as f64) as u32).min(ih - 1);
             let p = rgb.get_pixel(sx, sy).0;
             for c in 0..3 {
-                out[c * plane + y * w + x] =
-                    (p[c] as f32 / 255.0 - super::segnet::INPUT_MEAN) / super::segnet::INPUT_STD;
+                out[c * plane + y * w + x] = (p[c] as f32 / 255.0
+                    - crate::nets::seg::net::INPUT_MEAN)
+                    / crate::nets::seg::net::INPUT_STD;
             }
         }
     }
@@ -200,7 +201,7 @@ pub fn net_input(
             )
         })?;
         let (iw, ih) = rgb.dimensions();
-        x.extend(super::segnet::depth_input(
+        x.extend(crate::nets::seg::net::depth_input(
             d,
             iw as usize,
             ih as usize,
@@ -331,4 +332,3 @@ pub fn seg_refusal(dir: &Path, modality: Modality) -> Option<String> {
         }
     ))
 }
-

@@ -14,7 +14,7 @@
 //! The engine keeps the master weights in its own layout; [`CoordEngine::import`] and
 //! [`CoordEngine::export`] convert from and to the candle `VarMap` used by the rest of ipose
 //! (inference, checkpoints), so checkpoints stay `VarMap::save` files and the network is the
-//! one of [`super::coordnet`]. The gradients are tested against candle's autograd on the
+//! one of [`crate::nets::coord::net`]. The gradients are tested against candle's autograd on the
 //! reference network (tests/nets_ops.rs).
 
 use std::collections::BTreeMap;
@@ -24,9 +24,11 @@ use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use rayon::prelude::*;
 
-use super::adam::AdamParams;
-use super::coordnet::{CoordNetConfig, LayerKind, LayerSpec, DEPTH, OUT_CHANNELS as OUT_CH};
-use super::ops::{gemm_into, timed, Geom, Mat};
+use crate::nets::common::adam::AdamParams;
+use crate::nets::common::ops::{gemm_into, timed, Geom, Mat};
+use crate::nets::coord::net::{
+    CoordNetConfig, LayerKind, LayerSpec, DEPTH, OUT_CHANNELS as OUT_CH,
+};
 
 /// Rows per block of the deterministic parallel reductions.
 const REDUCE_ROWS: usize = 1024;
@@ -286,7 +288,7 @@ impl Buffers {
 }
 
 /// One batch for [`CoordEngine::step`], as flat slices in the layouts of
-/// [`super::train_coord::batch_tensors`].
+/// [`crate::nets::coord::train::batch_tensors`].
 pub struct Batch<'a> {
     /// `[n, C, S, S]`.
     pub input: &'a [f32],
@@ -316,7 +318,7 @@ pub struct CoordEngine {
 }
 
 impl CoordEngine {
-    /// An engine holding the parameters of `vm` (see [`super::coordnet::init_varmap`]).
+    /// An engine holding the parameters of `vm` (see [`crate::nets::coord::net::init_varmap`]).
     pub fn new(
         cfg: &CoordNetConfig,
         in_ch: usize,
@@ -456,7 +458,7 @@ impl CoordEngine {
     }
 
     /// Forward and backward pass: returns the masked Huber loss (as
-    /// [`super::coordnet::masked_huber`]) and leaves the gradients in the engine.
+    /// [`crate::nets::coord::net::masked_huber`]) and leaves the gradients in the engine.
     pub fn loss_and_grad(&mut self, batch: &Batch, delta: f64) -> candle_core::Result<f64> {
         let s2 = self.plan.size * self.plan.size;
         let (n, k) = (batch.n, batch.k);
@@ -492,12 +494,12 @@ impl CoordEngine {
     }
 
     /// One Adam step with the gradients of the last [`CoordEngine::loss_and_grad`]
-    /// (the update of [`super::adam::Adam`], in place).
+    /// (the update of [`crate::nets::common::adam::Adam`], in place).
     pub fn adam_step(&mut self) {
         timed("adam", || {
             crate::util::with_flushed_denormals(|| {
                 self.t += 1;
-                super::adam::update(
+                crate::nets::common::adam::update(
                     &self.adam,
                     self.t,
                     &mut self.w,
@@ -518,7 +520,7 @@ impl CoordEngine {
         Ok(loss)
     }
 
-    /// The Adam moments (candle layout, keys as [`super::adam::Adam::state_bytes`]) and the
+    /// The Adam moments (candle layout, keys as [`crate::nets::common::adam::Adam::state_bytes`]) and the
     /// step count as safetensors bytes.
     pub fn optimizer_bytes(&self) -> anyhow::Result<Vec<u8>> {
         let mv: Vec<(Vec<f32>, Vec<f32>)> = self
@@ -532,18 +534,18 @@ impl CoordEngine {
             .zip(&mv)
             .map(|(s, (m, v))| (s.name.as_str(), &m[..], &v[..]))
             .collect();
-        super::adam::moments_bytes(&entries, self.t)
+        crate::nets::common::adam::moments_bytes(&entries, self.t)
     }
 
     /// Restores the state written by [`CoordEngine::optimizer_bytes`] (or by
-    /// [`super::adam::Adam::state_bytes`] for the same network).
+    /// [`crate::nets::common::adam::Adam::state_bytes`] for the same network).
     pub fn load_optimizer(&mut self, path: &Path) -> anyhow::Result<()> {
         let params: Vec<(&str, usize)> = self
             .slots
             .iter()
             .map(|s| (s.name.as_str(), s.len))
             .collect();
-        let (moments, t) = super::adam::load_moments(path, &params)?;
+        let (moments, t) = crate::nets::common::adam::load_moments(path, &params)?;
         for (s, (m, v)) in self.slots.iter().zip(moments) {
             scatter(&m, s, &mut self.m);
             scatter(&v, s, &mut self.v);
@@ -952,7 +954,7 @@ fn col2im(cols: &[f32], n: usize, g: &Geom, x: &mut [f32], mode: Col2Im) {
 }
 
 /// Masked Huber loss with the minimum over symmetric targets (as
-/// [`super::coordnet::masked_huber`]) and its gradient with respect to the pixel-major
+/// [`crate::nets::coord::net::masked_huber`]) and its gradient with respect to the pixel-major
 /// prediction `y [n·S², 3]`.
 fn huber_grad(y: &[f32], batch: &Batch, s2: usize, delta: f64, dy: &mut [f32]) -> f64 {
     let (n, k) = (batch.n, batch.k);

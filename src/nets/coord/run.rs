@@ -7,10 +7,10 @@ use std::time::Instant;
 use anyhow::Result;
 use serde::Serialize;
 
-use super::train_coord::CoordTrainer;
+use crate::nets::coord::train::CoordTrainer;
 
-pub use super::budget::{budget_end_step, Budget, StopReason, BUDGET_PROBE_STEPS};
-use super::budget::BudgetClock;
+use crate::nets::common::budget::BudgetClock;
+pub use crate::nets::common::budget::{budget_end_step, Budget, StopReason, BUDGET_PROBE_STEPS};
 
 /// What a progress callback sees.
 #[derive(Debug, Clone, Serialize)]
@@ -140,10 +140,6 @@ pub fn run(
         images_per_second: run as f64 * bs as f64 / secs.max(1e-9),
         stream_wait_seconds: tr.stream_wait_s,
         stopped_by: stopped_by.unwrap_or(StopReason::Steps),
-        note: clock.early_end_note(
-            stopped_by.unwrap_or(StopReason::Steps),
-            tr.meta.step,
-            secs,
-        ),
+        note: clock.early_end_note(stopped_by.unwrap_or(StopReason::Steps), tr.meta.step, secs),
     })
 }

@@ -9,7 +9,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use super::ops;
+use crate::nets::common::ops;
 
 /// Input modality: 3 channels (RGB) or 4 (RGB + depth normalised per crop).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
@@ -152,7 +152,7 @@ impl CoordNetConfig {
     }
 
     /// The network, layer by layer, in forward order: the one description from which both
-    /// the candle module ([`CoordNet`]) and the training engine ([`super::engine`]) are built.
+    /// the candle module ([`CoordNet`]) and the training engine ([`crate::nets::common::engine`]) are built.
     /// Encoder: [`DEPTH`] stride-2 convolutions; 3 fully connected layers on the flattened
     /// bottleneck (the last one's output is reshaped back to it); [`DEPTH`] stride-2
     /// transposed convolutions whose input is the layer below with the symmetric encoder

@@ -207,7 +207,10 @@ mod tests {
         assert_eq!(c.stop(49, 2.0), None);
         assert_eq!(c.stop(50, 2.5), Some(StopReason::Steps));
         let note = c.early_end_note(StopReason::Steps, 50, 2.5).unwrap();
-        assert!(note.contains("--steps") && note.contains("of 10 minutes"), "{note}");
+        assert!(
+            note.contains("--steps") && note.contains("of 10 minutes"),
+            "{note}"
+        );
         // A step budget: the end is the step count, and no time left is reported.
         let s = BudgetClock::new(Budget::Steps(30), 10);
         assert_eq!(s.end_step(), 30);

@@ -7,8 +7,8 @@ use std::time::Instant;
 use anyhow::Result;
 use serde::Serialize;
 
-use super::budget::{Budget, BudgetClock, StopReason};
-use super::train_seg::{SegLosses, SegMetrics, SegTrainer};
+use crate::nets::common::budget::{Budget, BudgetClock, StopReason};
+use crate::nets::seg::train::{SegLosses, SegMetrics, SegTrainer};
 
 /// What a progress callback sees.
 #[derive(Debug, Clone, Serialize)]
@@ -48,7 +48,7 @@ pub struct SegTrainReport {
 /// Trains `tr` until the budget is spent, validating every `val_every` steps and at the end,
 /// saving every `save_every` steps and at the end (into `checkpoints`). Under a time budget
 /// the learning-rate schedule spans the steps the budget is estimated to allow (re-estimated
-/// every [`BUDGET_PROBE_STEPS`](super::budget::BUDGET_PROBE_STEPS) steps, at most the `--steps` cap), so that a cosine decay ends
+/// every [`BUDGET_PROBE_STEPS`](crate::nets::common::budget::BUDGET_PROBE_STEPS) steps, at most the `--steps` cap), so that a cosine decay ends
 /// when the time does.
 pub fn run(
     tr: &mut SegTrainer,

@@ -1,0 +1,147 @@
+//! The coordinate network's configuration (`configs/coordnet.toml`) and the constants of its
+//! samples and metric, shared by the stream, the data, the trainer and the predictor.
+
+use serde::{Deserialize, Serialize};
+
+use crate::nets::common::schedule::{scheduled_lr, LrSchedule};
+use crate::nets::coord::net::CoordNetConfig;
+use crate::nets::stream::StreamConfig;
+
+/// Inlier distance of the paper's coordinate metric (mm).
+pub const INLIER_MM: f32 = 20.0;
+/// Continuous symmetries are discretised to at most this many targets for the loss.
+pub const MAX_LOSS_SYMMETRIES: usize = 36;
+
+/// Optimisation and data settings (the `[train]` table of `configs/coordnet.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub batch_size: usize,
+    pub steps: u64,
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Huber threshold in normalised coordinate units.
+    pub huber_delta: f64,
+    /// Crop padding (fraction of the box side).
+    pub crop_padding: f64,
+    /// Training crops prepared up front (instances × augmentations).
+    pub pool_size: usize,
+    pub val_size: usize,
+    /// Also validate on the held-out crops with the object-centric occlusion applied.
+    pub val_occluded: bool,
+    /// Object-centric occlusion augmentation (turn off with `--no-augment`).
+    pub augment: bool,
+    /// Share of training crops that get occluders.
+    pub augment_prob: f64,
+    pub val_every: u64,
+    pub save_every: u64,
+    /// Share of images held out for validation (the last ones of each scene).
+    pub val_fraction: f64,
+    /// Learning-rate schedule after the warm-up.
+    pub lr_schedule: LrSchedule,
+    /// Steps of linear warm-up from 0 to `lr`.
+    pub warmup_steps: u64,
+    /// The cosine schedule ends at `lr × min_lr_factor`.
+    pub min_lr_factor: f64,
+}
+
+impl TrainConfig {
+    /// Learning rate of step `t` (0-based) of a run of `total` steps.
+    pub fn lr_at(&self, t: u64, total: u64) -> f64 {
+        scheduled_lr(
+            self.lr,
+            self.lr_schedule,
+            self.warmup_steps,
+            self.min_lr_factor,
+            t,
+            total,
+        )
+    }
+
+    /// Probability that a training sample gets the object-centric occlusion (0 when off).
+    pub fn occlusion_prob(&self) -> f64 {
+        if self.augment {
+            self.augment_prob
+        } else {
+            0.0
+        }
+    }
+
+    /// Checks the values a run depends on; the error names the key.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let pos = [
+            ("batch_size", self.batch_size as u64),
+            ("val_every", self.val_every),
+            ("save_every", self.save_every),
+            ("pool_size", self.pool_size as u64),
+        ];
+        for (k, v) in pos {
+            if v == 0 {
+                return Err(format!("train.{k} = 0: needs at least 1"));
+            }
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!("train.lr = {}: needs a positive number", self.lr));
+        }
+        if !(0.0..=1.0).contains(&self.min_lr_factor) {
+            return Err(format!(
+                "train.min_lr_factor = {}: needs 0 ≤ f ≤ 1",
+                self.min_lr_factor
+            ));
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) || !(0.0..=1.0).contains(&self.augment_prob) {
+            return Err(
+                "train.val_fraction needs 0 ≤ f < 1 and train.augment_prob 0 ≤ p ≤ 1".into(),
+            );
+        }
+        if !(self.huber_delta > 0.0) || !(self.crop_padding >= 0.0) {
+            return Err("train.huber_delta must be > 0 and train.crop_padding ≥ 0".into());
+        }
+        Ok(())
+    }
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 16,
+            steps: 1000,
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            huber_delta: 0.05,
+            crop_padding: 0.15,
+            pool_size: 512,
+            val_size: 64,
+            val_occluded: true,
+            augment: true,
+            augment_prob: 0.6,
+            val_every: 100,
+            save_every: 250,
+            val_fraction: 0.2,
+            lr_schedule: LrSchedule::Cosine,
+            warmup_steps: 100,
+            min_lr_factor: 0.05,
+        }
+    }
+}
+
+/// `configs/coordnet.toml`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoordConfig {
+    pub net: CoordNetConfig,
+    pub train: TrainConfig,
+    pub stream: StreamConfig,
+}
+
+impl CoordConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        self.net.validate()?;
+        self.train.validate()?;
+        self.stream.validate()
+    }
+}

@@ -1,0 +1,11 @@
+//! The object-coordinate network (stage 2): [`net`] (the encoder-decoder), [`config`] (its
+//! configuration and constants), [`crops`] (the input crop, normalisation and sample), [`data`] (samples and pools), [`train`] (the trainer),
+//! [`run`] (one training run), [`predict`] (inference).
+
+pub mod config;
+pub mod crops;
+pub mod data;
+pub mod net;
+pub mod predict;
+pub mod run;
+pub mod train;
