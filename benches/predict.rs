@@ -47,25 +47,42 @@ fn main() {
         };
         ipose::commands::train_set::run(&args).unwrap();
     }
+    // A scene where all 8 objects show at least 100 pixels (the first such seed of 3–60, else
+    // the seed that shows most).
     let data = root.join("scene");
     if !data.join("test").exists() {
         let models = ipose::data::models::load_models(Some("lmo".as_ref())).unwrap();
-        let cfg = SynthConfig {
-            scenes: 1,
-            images_per_scene: 1,
-            objects_per_scene: [8, 8],
-            seed: 3,
-            ..Default::default()
-        };
-        generate(
-            &data,
-            "test",
-            &models,
-            &Backgrounds::load(None).unwrap(),
-            &cfg,
-            &|_, _| {},
-        )
-        .unwrap();
+        let mut best = (0, 3);
+        for seed in (3..60).chain(std::iter::once(u64::MAX)) {
+            let seed = if seed == u64::MAX { best.1 } else { seed };
+            let _ = std::fs::remove_dir_all(&data);
+            let cfg = SynthConfig {
+                scenes: 1,
+                images_per_scene: 1,
+                objects_per_scene: [8, 8],
+                seed,
+                ..Default::default()
+            };
+            generate(
+                &data,
+                "test",
+                &models,
+                &Backgrounds::load(None).unwrap(),
+                &cfg,
+                &|_, _| {},
+            )
+            .unwrap();
+            let ds = BopDataset::open(&data, "test").unwrap();
+            let s = &ds.scenes[0];
+            let im = s.image_ids()[0];
+            let shown = (0..s.gt[&im].len())
+                .filter(|&gi| s.load_mask(im, gi, true).unwrap().count() >= 100)
+                .count();
+            if shown == 8 || seed == best.1 && shown == best.0 {
+                break;
+            }
+            best = best.max((shown, seed));
+        }
     }
     let ds = BopDataset::open(&data, "test").unwrap();
     let models = ds.models().unwrap();
@@ -77,7 +94,7 @@ fn main() {
     let mut masks: Vec<(u32, Mask)> = Vec::new();
     for (gi, g) in scene.gt[&im].iter().enumerate() {
         let m = scene.load_mask(im, gi, true).unwrap();
-        if m.count() >= 50 {
+        if m.count() >= 100 {
             recs.push(DetectionRecord::new(
                 scene.scene_id,
                 im,
@@ -155,6 +172,7 @@ fn main() {
         ));
         let mut stage3 = Vec::new();
         let mut verify = Vec::new();
+        let mut wall = Vec::new();
         let mut posed = 0;
         let _ = est
             .estimate_seeded(&frame.rgb, depth, &frame.k, (0, im), 1)
@@ -166,24 +184,30 @@ fn main() {
             posed = p.objects.len();
             stage3.push(p.objects.iter().map(|o| o.times.pose * 1e3).sum::<f64>());
             verify.push(p.objects.iter().map(|o| o.times.verify * 1e3).sum::<f64>());
+            // Stages 3 and verification run in parallel over the objects: their wall time is
+            // the image's time less stage 1 and the (sequential) coordinates.
+            let coords: f64 = p.objects.iter().map(|o| o.times.coordinates).sum();
+            wall.push((p.seconds - p.segmentation_seconds - coords) * 1e3);
         }
-        let (s, c, p, v) = (
+        let (s, c, p, v, pw) = (
             median(&seg),
             median(&coords),
             median(&stage3),
             median(&verify),
+            median(&wall),
         );
         let goal = match modality {
             Modality::Rgb => "≤ 150 ms",
             Modality::Rgbd => "≤ 250 ms",
         };
         println!(
-            "{:<5} total {:>7.1} ms = segmentation {:>6.1} + coordinates ({} crops) {:>6.1} + pose {:>6.1} + verification {:>5.1}   ({posed} posed; goal {goal})",
+            "{:<5} total {:>7.1} ms = segmentation {:>6.1} + coordinates ({} crops) {:>6.1} + pose and verification {:>6.1} (on 2 cores; one core: pose {:.1} + verification {:.1})   ({posed} posed; goal {goal})",
             modality.name(),
-            s + c + p + v,
+            s + c + pw,
             s,
             masks.len(),
             c,
+            pw,
             p,
             v
         );

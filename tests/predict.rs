@@ -164,7 +164,7 @@ fn train_set(dir: &Path, ck: &Path) {
 /// The BOP detections of image `im`: each well-visible GT instance's visible mask, and two
 /// that are wrong — a background patch and a real object's pixels, both labelled as the
 /// object that is not in the image.
-fn detections(ds: &BopDataset, im: u32, absent: u32) -> Vec<DetectionRecord> {
+fn detections(ds: &BopDataset, im: u32, absent: u32, duplicate: bool) -> Vec<DetectionRecord> {
     let s = &ds.scenes[0];
     let mut recs = Vec::new();
     let mut first_mask = None;
@@ -177,6 +177,12 @@ fn detections(ds: &BopDataset, im: u32, absent: u32) -> Vec<DetectionRecord> {
         first_mask.get_or_insert(m);
     }
     let first = first_mask.expect("a well-visible instance");
+    if duplicate {
+        // The first instance found twice.
+        let mut again = recs[0].clone();
+        again.score = 0.85;
+        recs.push(again);
+    }
     recs.push(DetectionRecord::new(
         s.scene_id, im, absent, 0.8, &first, 0.1,
     ));
@@ -233,7 +239,7 @@ fn the_api_poses_what_is_there_and_its_score_keeps_out_what_is_not() {
         .map(|m| m.id)
         .find(|id| !present.contains(id))
         .unwrap();
-    let recs = detections(&ds, im, absent);
+    let recs = detections(&ds, im, absent, true);
     let det_path = s.dir.join("api_detections.json");
     write_detections(&det_path, &recs).unwrap();
     let truth: Vec<(u32, Pose)> = scene.gt[&im].iter().map(|g| (g.obj_id, g.pose())).collect();
@@ -288,11 +294,13 @@ fn the_api_poses_what_is_there_and_its_score_keeps_out_what_is_not() {
             "{modality:?}: {} rejected, failed {:?}",
             out.rejected, out.failed
         );
-        let wanted: Vec<u32> = recs
+        let mut wanted: Vec<u32> = recs
             .iter()
             .filter(|r| r.category_id != absent)
             .map(|r| r.category_id)
             .collect();
+        wanted.sort();
+        wanted.dedup();
         assert!(!wanted.is_empty());
         for id in &wanted {
             let o = out
@@ -318,6 +326,8 @@ fn the_api_poses_what_is_there_and_its_score_keeps_out_what_is_not() {
             "{modality:?}: the absent object {absent} was returned"
         );
         assert_eq!(out.rejected + out.failed.len(), 2, "{modality:?}: {out:?}");
+        // The instance found twice comes back once.
+        assert_eq!(out.duplicates, 1, "{modality:?}: {out:?}");
         assert_eq!(out.objects.len(), wanted.len());
         // Best first.
         for w in out.objects.windows(2) {
@@ -344,7 +354,7 @@ fn predict_gives_the_poses_of_the_eval_path_and_files_that_read_back() {
         .find(|id| !present.contains(id))
         .unwrap();
     let det = s.dir.join("cli_detections.json");
-    write_detections(&det, &detections(&ds, im, absent)).unwrap();
+    write_detections(&det, &detections(&ds, im, absent, false)).unwrap();
     let img = scene.dir.join(format!("rgb/{im:06}.png"));
     let depth = scene.dir.join(format!("depth/{im:06}.png"));
     let camera = s.data.join("camera.json");

@@ -251,7 +251,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     let mut r = Renderer::new();
     let mut drawn = 0usize;
     let mut overlay_err: Option<anyhow::Error> = None;
-    let (records, unmatched) = crate::eval::runner::evaluate_variant_all(
+    let (records, returned) = crate::eval::runner::evaluate_variant_all(
         &ds,
         &mut pipe,
         &v,
@@ -335,7 +335,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     let score = opts.pose_unmatched.then(|| {
         crate::eval::runner::score_curve_of(
             &records,
-            &unmatched,
+            &returned,
             crate::pipeline::estimator::DEFAULT_MIN_SCORE,
         )
     });
@@ -344,7 +344,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         "detection_ap50": detection_ap,
         "pose_score": score,
         "instances": records,
-        "unmatched_detections": unmatched,
+        "returned_poses": returned,
     });
     crate::util::write_atomic(
         &args.out.join("metrics.json"),

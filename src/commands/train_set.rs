@@ -123,8 +123,14 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
             bail!("--objects needs a budget per network: --minutes-per-net M or --steps N")
         }
     };
+    // A models folder is recorded by its absolute path, so that `predict` finds it from
+    // anywhere; `lmo` and the built-in objects by name.
     let models_name = match &args.models {
         None => "builtin".to_string(),
+        Some(p) if p.exists() => std::fs::canonicalize(p)
+            .unwrap_or_else(|_| p.clone())
+            .display()
+            .to_string(),
         Some(p) => p.display().to_string(),
     };
     std::fs::create_dir_all(&args.checkpoints)?;

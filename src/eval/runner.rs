@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::metrics::{
     correctness, visib_bin, Accuracy, Correct, ObjectScorer, PoseErrors, VISIB_BINS,
 };
-use super::metrics::{score_curve, ScoreCurve};
+use super::metrics::{score_curve, ScoreCurve, ADD_FRACTION};
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::{BopDataset, Frame};
@@ -29,8 +29,8 @@ pub struct EvalOptions {
     /// Only these objects are scored (`None`: all).
     pub objects: Option<std::collections::BTreeSet<u32>>,
     /// With a detector source and `coords = net`: also pose the detections no GT instance
-    /// is matched to (false positives and duplicates), for the score's precision–recall
-    /// ([`evaluate_variant_all`]).
+    /// is matched to, and judge every pose of the image as `ipose predict` returns them, for
+    /// the score's precision–recall ([`evaluate_variant_all`]).
     pub pose_unmatched: bool,
 }
 
@@ -46,14 +46,17 @@ impl Default for EvalOptions {
     }
 }
 
-/// The pose of a detection that no GT instance is matched to: a wrong pose whatever its
-/// error, since nothing of its object is there to be found (or it was found by another).
+/// One pose `ipose predict` would return for an image (every detection posed, duplicates
+/// of a better pose of the same object dropped), judged BOP-style: in score order, a pose is
+/// correct when it is within ADD(-S) 10% of a GT instance of its object that no better pose
+/// took.
 #[derive(Debug, Clone, Serialize)]
-pub struct UnmatchedPose {
+pub struct ReturnedPose {
     pub scene_id: u32,
     pub im_id: u32,
     pub obj_id: u32,
     pub score: f64,
+    pub correct: bool,
 }
 
 /// The seed of image `im_id` of the split's scene `scene_index` under the run's `seed`.
@@ -99,8 +102,9 @@ pub fn evaluate_variant(
     Ok(evaluate_variant_all(ds, pipe, variant, opts, on_image, on_frame)?.0)
 }
 
-/// As [`evaluate_variant`], with the poses of the detections no GT instance is matched to
-/// (when `opts.pose_unmatched`, a detector source and `coords = net`; empty otherwise).
+/// As [`evaluate_variant`], with every pose `ipose predict` would return, judged against the
+/// GT ([`ReturnedPose`]; when `opts.pose_unmatched`, a detector source and `coords = net`;
+/// empty otherwise).
 pub fn evaluate_variant_all(
     ds: &BopDataset,
     pipe: &mut Pipeline,
@@ -108,7 +112,7 @@ pub fn evaluate_variant_all(
     opts: &EvalOptions,
     on_image: &mut dyn FnMut(usize, usize),
     on_frame: &mut dyn FnMut(&Frame, &[Record]),
-) -> Result<(Vec<Record>, Vec<UnmatchedPose>)> {
+) -> Result<(Vec<Record>, Vec<ReturnedPose>)> {
     let mut images = ds.images();
     if let Some(m) = opts.max_images {
         images.truncate(m);
@@ -135,7 +139,7 @@ pub fn evaluate_variant_all(
         anyhow::bail!(why);
     }
     let mut out = Vec::new();
-    let mut unmatched = Vec::new();
+    let mut returned = Vec::new();
     let total = images.len();
     for (done, &(si, im_id)) in images.iter().enumerate() {
         let scene = &ds.scenes[si];
@@ -217,6 +221,11 @@ pub fn evaluate_variant_all(
             });
         }
         if opts.pose_unmatched && variant.coords == crate::pipeline::CoordSource::Net {
+            // Every pose of the image: the matched detections' and the others'.
+            let mut poses: Vec<(u32, f64, Pose)> = recs
+                .iter()
+                .filter_map(|r| r.est.map(|p| (r.obj_id, r.score, p)))
+                .collect();
             for (j, (obj_id, d)) in dets.iter().flatten().enumerate() {
                 if matched.contains(&j) || !scoring.contains_key(obj_id) {
                     continue;
@@ -236,36 +245,59 @@ pub fn evaluate_variant_all(
                     true,
                     seed,
                 ) {
-                    unmatched.push(UnmatchedPose {
-                        scene_id: scene.scene_id,
-                        im_id,
-                        obj_id: *obj_id,
-                        score: p.verification.score,
-                    });
+                    poses.push((*obj_id, p.verification.score, p.pose));
                 }
+            }
+            let models = pipe.models;
+            let diameter = |id: u32| {
+                models
+                    .iter()
+                    .find(|m| m.id == id)
+                    .map(|m| m.diameter())
+                    .unwrap_or(0.0)
+            };
+            let dup = crate::pipeline::estimator::duplicates(&poses, diameter);
+            let mut order: Vec<usize> = (0..poses.len()).filter(|&i| !dup[i]).collect();
+            order.sort_by(|&a, &b| poses[b].1.total_cmp(&poses[a].1).then(a.cmp(&b)));
+            let mut taken = vec![false; recs.len()];
+            for i in order {
+                let (obj_id, score, p) = poses[i];
+                let model = pipe.model(obj_id)?;
+                let sc = &scoring[&obj_id];
+                let scorer = ObjectScorer {
+                    points: &sc.points,
+                    diameter: model.diameter(),
+                    symmetric: model.info.is_symmetric(),
+                    syms: &sc.syms,
+                };
+                let hit = recs.iter().enumerate().find(|(g, r)| {
+                    !taken[*g]
+                        && r.obj_id == obj_id
+                        && scorer.errors(&p, &r.gt, &frame.k).add < ADD_FRACTION * model.diameter()
+                });
+                if let Some((g, _)) = hit {
+                    taken[g] = true;
+                }
+                returned.push(ReturnedPose {
+                    scene_id: scene.scene_id,
+                    im_id,
+                    obj_id,
+                    score,
+                    correct: hit.is_some(),
+                });
             }
         }
         on_frame(&frame, &recs);
         out.extend(recs);
         on_image(done + 1, total);
     }
-    Ok((out, unmatched))
+    Ok((out, returned))
 }
 
-/// The pose score's precision–recall ([`ScoreCurve`]): every returned pose — of the matched
-/// detections (correct when within ADD(-S) 10%) and of the unmatched ones (wrong) — ranked
-/// by its score, against the GT instances; with the figures at `threshold`.
-pub fn score_curve_of(
-    records: &[Record],
-    unmatched: &[UnmatchedPose],
-    threshold: f64,
-) -> ScoreCurve {
-    let mut poses: Vec<(f64, bool)> = records
-        .iter()
-        .filter(|r| r.est.is_some())
-        .map(|r| (r.score, r.correct.is_some_and(|c| c.add)))
-        .collect();
-    poses.extend(unmatched.iter().map(|u| (u.score, false)));
+/// The pose score's precision–recall ([`ScoreCurve`]): the returned poses ranked by their
+/// score against the GT instances of the records; with the figures at `threshold`.
+pub fn score_curve_of(records: &[Record], returned: &[ReturnedPose], threshold: f64) -> ScoreCurve {
+    let poses: Vec<(f64, bool)> = returned.iter().map(|r| (r.score, r.correct)).collect();
     score_curve(&poses, records.len(), threshold)
 }
 

@@ -13,8 +13,9 @@
 //!   back-projected measurement (the 3D form of the reprojection; a pose that merely lies on
 //!   a surface, such as a table under a false detection, agrees in depth but not here).
 //!
-//! The score is reprojection × silhouette (RGB) or depth agreement × coordinate agreement ×
-//! silhouette (RGB-D), in [0, 1]. A wrong detection — another object's pixels, clutter — gets coordinates that no
+//! The score is the geometric mean of these shares — of reprojection and silhouette (RGB), of
+//! depth agreement, coordinate agreement and silhouette (RGB-D) — in [0, 1]: a pose scores
+//! 0.6 when its evidence is, on average over the checks, 60% of the mask. A wrong detection — another object's pixels, clutter — gets coordinates that no
 //! single pose explains, and so a low score whatever the detector said.
 
 use nalgebra::{Point2, Point3};
@@ -60,8 +61,8 @@ pub struct Verification {
     /// RGB-D: share of the correspondences with depth whose coordinates, moved by the pose,
     /// agree with the back-projected depth.
     pub coordinates: Option<f64>,
-    /// The confidence: reprojection × silhouette (RGB), depth × coordinates × silhouette
-    /// (RGB-D).
+    /// The confidence: the geometric mean of reprojection and silhouette (RGB), or of depth,
+    /// coordinates and silhouette (RGB-D).
     pub score: f64,
 }
 
@@ -169,16 +170,19 @@ pub fn verify_pose(
         }
         agree as f64 / valid.max(1) as f64
     });
-    let evidence = match (depth, coordinates, reprojection) {
-        (Some(d), c, _) => d * c.unwrap_or(1.0),
-        (None, _, Some(r)) => r,
-        _ => 1.0,
-    };
+    let shares: Vec<f64> = [Some(silhouette), reprojection, depth, coordinates]
+        .into_iter()
+        .flatten()
+        .collect();
+    let product: f64 = shares.iter().product();
     Verification {
         silhouette,
         reprojection,
         depth,
         coordinates,
-        score: (evidence * silhouette).clamp(0.0, 1.0),
+        score: product
+            .max(0.0)
+            .powf(1.0 / shares.len() as f64)
+            .clamp(0.0, 1.0),
     }
 }

@@ -43,7 +43,33 @@ use crate::nets::coord::net::Modality;
 
 /// Poses whose verified score is below this are not returned by default: measured on our
 /// own out-of-domain split (README, *Poses for your own images*).
-pub const DEFAULT_MIN_SCORE: f64 = 0.3;
+pub const DEFAULT_MIN_SCORE: f64 = 0.6;
+
+/// Two poses of one object whose translations are closer than this fraction of its diameter
+/// are one instance found twice (two detections of it): the lower-scored one is dropped.
+pub const DUPLICATE_FRACTION: f64 = 0.2;
+
+/// Which of `poses` (object id, score, pose) duplicate a higher-scored pose of the same object
+/// (translations within [`DUPLICATE_FRACTION`] of its diameter, `diameter(obj_id)` in mm);
+/// ties in score keep the earlier one.
+pub fn duplicates(poses: &[(u32, f64, Pose)], diameter: impl Fn(u32) -> f64) -> Vec<bool> {
+    let mut order: Vec<usize> = (0..poses.len()).collect();
+    order.sort_by(|&a, &b| poses[b].1.total_cmp(&poses[a].1).then(a.cmp(&b)));
+    let mut dup = vec![false; poses.len()];
+    let mut kept: Vec<usize> = Vec::new();
+    for i in order {
+        let (id, _, p) = &poses[i];
+        let d = DUPLICATE_FRACTION * diameter(*id);
+        if kept.iter().any(|&k| {
+            poses[k].0 == *id && (poses[k].2.translation.vector - p.translation.vector).norm() < d
+        }) {
+            dup[i] = true;
+        } else {
+            kept.push(i);
+        }
+    }
+    dup
+}
 
 /// Inference settings; `Default` is what `ipose predict` uses.
 #[derive(Debug, Clone)]
@@ -95,6 +121,9 @@ pub struct ImagePoses {
     pub objects: Vec<ObjectPose>,
     /// Detections of requested objects whose pose scored below `min_score`.
     pub rejected: usize,
+    /// Detections whose pose repeats a better-scored pose of the same object
+    /// ([`duplicates`]).
+    pub duplicates: usize,
     /// Detections whose pose could not be estimated, with why (object id, reason).
     pub failed: Vec<(u32, String)>,
     /// Stage 1 (seconds).
@@ -250,6 +279,11 @@ impl<'a> Estimator<'a> {
             segmentation_seconds,
             ..Default::default()
         };
+        // Stage 2 per detection (the networks use every core already), then stage 3 and the
+        // verification of all detections at once, in parallel: each is seeded by its own
+        // detection, so the poses are the evaluation's whatever the number of threads.
+        let mut items = Vec::new();
+        let mut meta = Vec::new();
         for (i, (obj_id, d)) in dets.iter().enumerate() {
             if !self.objects.contains(obj_id) {
                 continue;
@@ -264,31 +298,58 @@ impl<'a> Estimator<'a> {
                     .push((*obj_id, format!("the mask has {} pixels", d.mask_pixels)));
                 continue;
             }
-            let seed = detection_seed(image_seed, i);
-            match self.pipe.pose_instance(
-                &frame,
-                *obj_id,
-                &mask,
-                self.modality,
-                self.opts.stages,
-                true,
-                seed,
-            ) {
-                Ok(p) if p.verification.score >= self.opts.min_score => {
-                    out.objects.push(ObjectPose {
-                        obj_id: *obj_id,
-                        name: self.pipe.model(*obj_id)?.name.clone(),
-                        score: p.verification.score,
-                        detection_score: d.score as f64,
-                        pose: p.pose,
-                        mask,
-                        bbox: d.bbox,
-                        verification: p.verification,
-                        times: p.times,
-                    })
+            let t = Instant::now();
+            match self
+                .pipe
+                .correspondences(&frame, *obj_id, &mask, self.modality, true)
+            {
+                Ok(corr) => {
+                    items.push((*obj_id, mask.pixels(), corr, detection_seed(image_seed, i)));
+                    meta.push((d, mask, t.elapsed().as_secs_f64()));
                 }
-                Ok(_) => out.rejected += 1,
                 Err(e) => out.failed.push((*obj_id, format!("{e:#}"))),
+            }
+        }
+        let solved = self
+            .pipe
+            .pose_many(&frame, &items, self.modality, self.opts.stages);
+        let mut posed: Vec<ObjectPose> = Vec::new();
+        for ((r, (d, mask, coords_s)), (obj_id, ..)) in solved.into_iter().zip(meta).zip(&items) {
+            match r {
+                Ok((pose, v, times)) => posed.push(ObjectPose {
+                    obj_id: *obj_id,
+                    name: self.pipe.model(*obj_id)?.name.clone(),
+                    score: v.score,
+                    detection_score: d.score as f64,
+                    pose,
+                    mask,
+                    bbox: d.bbox,
+                    verification: v,
+                    times: InstanceTimes {
+                        coordinates: coords_s,
+                        ..times
+                    },
+                }),
+                Err(e) => out.failed.push((*obj_id, format!("{e:#}"))),
+            }
+        }
+        let keys: Vec<(u32, f64, Pose)> =
+            posed.iter().map(|o| (o.obj_id, o.score, o.pose)).collect();
+        let models = self.pipe.models;
+        let dup = duplicates(&keys, |id| {
+            models
+                .iter()
+                .find(|m| m.id == id)
+                .map(|m| m.diameter())
+                .unwrap_or(0.0)
+        });
+        for (o, d) in posed.into_iter().zip(dup) {
+            if d {
+                out.duplicates += 1;
+            } else if o.score >= self.opts.min_score {
+                out.objects.push(o);
+            } else {
+                out.rejected += 1;
             }
         }
         out.objects

@@ -373,46 +373,76 @@ impl<'a> Pipeline<'a> {
         stages: Stages,
         seed: u64,
     ) -> Result<Pose> {
-        match modality {
-            Modality::Rgb => {
-                let img: Vec<Point2<f64>> = corr
-                    .pixels
-                    .iter()
-                    .map(|&(x, y)| Point2::new(x as f64, y as f64))
-                    .collect();
-                let params = RgbPoseParams {
-                    seed,
-                    ..self.rgb_params
-                };
-                Ok(estimate_rgb_pose(&frame.k, &corr.coords, &img, &params)?.pose)
-            }
-            Modality::Rgbd => {
-                let depth = frame
-                    .depth
-                    .as_deref()
-                    .ok_or_else(|| anyhow!("RGB-D pose needs a depth image"))?;
-                let rm = self
-                    .rgbd_models
-                    .entry(model.id)
-                    .or_insert_with(|| RgbdModel::new(model));
-                let obs = RgbdObservation {
-                    k: &frame.k,
-                    depth,
-                    pixels: &corr.pixels,
-                    coords: &corr.coords,
-                };
-                let params = RgbdPoseParams {
-                    seed,
-                    stages: stages.rgbd(),
-                    ..self.rgbd_params
-                };
-                Ok(estimate_rgbd_pose(&obs, rm, &params, &mut self.renderer)?.pose)
+        self.rgbd_models
+            .entry(model.id)
+            .or_insert_with(|| RgbdModel::new(model));
+        let solver = Solver {
+            rgb: self.rgb_params,
+            rgbd: self.rgbd_params,
+            verify: self.verify_params,
+        };
+        solver.pose(
+            frame,
+            &self.rgbd_models[&model.id],
+            corr,
+            modality,
+            stages,
+            seed,
+            &mut self.renderer,
+        )
+    }
+
+    /// Stage 3 and the verification of many instances of one frame, in parallel over the
+    /// cores (one renderer per worker): `items` are (object id, mask pixels, correspondences,
+    /// seed). Each result is the one [`Self::pose_from`] and [`Self::verify`] give, whatever the
+    /// number of threads: an instance's hypotheses are drawn from its own seed.
+    pub fn pose_many(
+        &mut self,
+        frame: &Frame,
+        items: &[(u32, Vec<(u32, u32)>, Correspondences, u64)],
+        modality: Modality,
+        stages: Stages,
+    ) -> Vec<Result<(Pose, Verification, InstanceTimes)>> {
+        use rayon::prelude::*;
+        for (id, ..) in items {
+            if let Ok(m) = self.model(*id) {
+                self.rgbd_models
+                    .entry(*id)
+                    .or_insert_with(|| RgbdModel::new(m));
             }
         }
+        let solver = Solver {
+            rgb: self.rgb_params,
+            rgbd: self.rgbd_params,
+            verify: self.verify_params,
+        };
+        let rgbd = &self.rgbd_models;
+        items
+            .par_iter()
+            .map_init(Renderer::new, |r, (id, mask, corr, seed)| {
+                let rm = rgbd
+                    .get(id)
+                    .ok_or_else(|| anyhow!("object {id} has no model"))?;
+                let t = std::time::Instant::now();
+                let pose = solver.pose(frame, rm, corr, modality, stages, *seed, r)?;
+                let pose_s = t.elapsed().as_secs_f64();
+                let t = std::time::Instant::now();
+                let v = solver.verify(frame, rm.model, &pose, mask, corr, modality, r);
+                Ok((
+                    pose,
+                    v,
+                    InstanceTimes {
+                        coordinates: 0.0,
+                        pose: pose_s,
+                        verify: t.elapsed().as_secs_f64(),
+                    },
+                ))
+            })
+            .collect()
     }
 
     /// The confidence of `pose` for the instance with `mask` ([`verify_pose`]): against the
-    /// correspondences' reprojection (RGB) or the depth (RGB-D).
+    /// correspondences' reprojection (RGB), or the depth and the coordinates (RGB-D).
     pub fn verify(
         &mut self,
         frame: &Frame,
@@ -422,32 +452,24 @@ impl<'a> Pipeline<'a> {
         corr: &Correspondences,
         modality: Modality,
     ) -> Verification {
-        let obs = VerifyInput {
-            k: &frame.k,
-            mask,
-            correspondences: Some((corr.pixels.as_slice(), corr.coords.as_slice())),
-            depth: match modality {
-                Modality::Rgbd => frame.depth.as_deref(),
-                Modality::Rgb => None,
-            },
+        let solver = Solver {
+            rgb: self.rgb_params,
+            rgbd: self.rgbd_params,
+            verify: self.verify_params,
         };
-        verify_pose(&mut self.renderer, model, pose, &obs, &self.verify_params)
+        solver.verify(frame, model, pose, mask, corr, modality, &mut self.renderer)
     }
 
-    /// Stages 2 and 3 for one detected instance, without ground truth: the coordinate
-    /// network on the crop of `mask` (the mask applied to the crop when `use_mask`), the pose
-    /// from its correspondences, and the verification that scores it.
-    #[allow(clippy::too_many_arguments)]
-    pub fn pose_instance(
+    /// Stage 2 alone for one detected instance: the object coordinates of the mask pixels
+    /// (the coordinate network on the crop of `mask`, or [`Self::coordinate_override`]).
+    pub fn correspondences(
         &mut self,
         frame: &Frame,
         obj_id: u32,
         mask: &Mask,
         modality: Modality,
-        stages: Stages,
         use_mask: bool,
-        seed: u64,
-    ) -> Result<PosedInstance> {
+    ) -> Result<Correspondences> {
         let model = self.model(obj_id)?;
         let pixels = mask.pixels();
         if pixels.len() < MIN_MASK_PIXELS {
@@ -456,7 +478,6 @@ impl<'a> Pipeline<'a> {
                 pixels.len()
             );
         }
-        let t = std::time::Instant::now();
         let corr = match &self.coordinate_override {
             Some(f) => {
                 let (p, c): (Vec<_>, Vec<_>) = pixels
@@ -480,6 +501,27 @@ impl<'a> Pipeline<'a> {
         if corr.pixels.len() < MIN_MASK_PIXELS {
             bail!("{} pixels with object coordinates", corr.pixels.len());
         }
+        Ok(corr)
+    }
+
+    /// Stages 2 and 3 for one detected instance, without ground truth: the coordinate
+    /// network on the crop of `mask` (the mask applied to the crop when `use_mask`), the pose
+    /// from its correspondences, and the verification that scores it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn pose_instance(
+        &mut self,
+        frame: &Frame,
+        obj_id: u32,
+        mask: &Mask,
+        modality: Modality,
+        stages: Stages,
+        use_mask: bool,
+        seed: u64,
+    ) -> Result<PosedInstance> {
+        let model = self.model(obj_id)?;
+        let pixels = mask.pixels();
+        let t = std::time::Instant::now();
+        let corr = self.correspondences(frame, obj_id, mask, modality, use_mask)?;
         let coordinates = t.elapsed().as_secs_f64();
         let t = std::time::Instant::now();
         let pose = self.pose_from(frame, model, &corr, modality, stages, seed)?;
@@ -597,6 +639,82 @@ impl<'a> Pipeline<'a> {
                 Ok((posed.pose, posed.verification.score, Some((inl, tot))))
             }
         }
+    }
+}
+
+/// The parameters of stage 3 and the verification, shared by the sequential and the parallel
+/// paths (one code for both, so their poses are the same).
+#[derive(Debug, Clone, Copy)]
+struct Solver {
+    rgb: RgbPoseParams,
+    rgbd: RgbdPoseParams,
+    verify: VerifyParams,
+}
+
+impl Solver {
+    #[allow(clippy::too_many_arguments)]
+    fn pose(
+        &self,
+        frame: &Frame,
+        rm: &RgbdModel,
+        corr: &Correspondences,
+        modality: Modality,
+        stages: Stages,
+        seed: u64,
+        renderer: &mut Renderer,
+    ) -> Result<Pose> {
+        match modality {
+            Modality::Rgb => {
+                let img: Vec<Point2<f64>> = corr
+                    .pixels
+                    .iter()
+                    .map(|&(x, y)| Point2::new(x as f64, y as f64))
+                    .collect();
+                let params = RgbPoseParams { seed, ..self.rgb };
+                Ok(estimate_rgb_pose(&frame.k, &corr.coords, &img, &params)?.pose)
+            }
+            Modality::Rgbd => {
+                let depth = frame
+                    .depth
+                    .as_deref()
+                    .ok_or_else(|| anyhow!("RGB-D pose needs a depth image"))?;
+                let obs = RgbdObservation {
+                    k: &frame.k,
+                    depth,
+                    pixels: &corr.pixels,
+                    coords: &corr.coords,
+                };
+                let params = RgbdPoseParams {
+                    seed,
+                    stages: stages.rgbd(),
+                    ..self.rgbd
+                };
+                Ok(estimate_rgbd_pose(&obs, rm, &params, renderer)?.pose)
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn verify(
+        &self,
+        frame: &Frame,
+        model: &ObjectModel,
+        pose: &Pose,
+        mask: &[(u32, u32)],
+        corr: &Correspondences,
+        modality: Modality,
+        renderer: &mut Renderer,
+    ) -> Verification {
+        let obs = VerifyInput {
+            k: &frame.k,
+            mask,
+            correspondences: Some((corr.pixels.as_slice(), corr.coords.as_slice())),
+            depth: match modality {
+                Modality::Rgbd => frame.depth.as_deref(),
+                Modality::Rgb => None,
+            },
+        };
+        verify_pose(renderer, model, pose, &obs, &self.verify)
     }
 }
 
