@@ -278,15 +278,6 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     } else {
         Modality::Rgb
     };
-    if modality == Modality::Rgb
-        && crate::nets::seg::config::seg_for(checkpoints, Modality::Rgb).is_none()
-        && crate::nets::seg::config::seg_for(checkpoints, Modality::Rgbd).is_some()
-    {
-        bail!(
-            "the segmentation network in {} takes depth ([net] depth = true): give --depth FILE --depth-scale S",
-            checkpoints.display()
-        );
-    }
     let mut p = SegPredictor::load(checkpoints, modality)?;
     if !args.scales.is_empty() {
         p.set_scales(&args.scales)?;

@@ -26,31 +26,81 @@ fn planned<T: serde::de::DeserializeOwned>(
     serde_json::from_str::<T>(&text).ok().map(|m| f(&m))
 }
 
-/// What to do with one network.
-enum Plan {
-    Skip,
-    Fresh(Budget),
-    /// Resume to this total step.
-    Resume(u64),
-    /// Trained to its end, but the manifest was not updated (a kill in between).
-    Record(u64),
+/// One network of the set: its manifest key and weights file.
+struct Net<'a> {
+    kind: NetKind,
+    object: Option<&'a str>,
+    modality: Modality,
+    file: String,
+    /// How the messages name it.
+    label: String,
 }
 
-fn plan(
-    set: &ModelSet,
-    kind: NetKind,
-    object: Option<&str>,
-    m: Modality,
-    fresh: Budget,
-    sidecar: Option<(u64, u64)>,
-) -> Plan {
-    if set.entry(kind, object, m).is_some_and(|e| e.complete) {
-        return Plan::Skip;
+impl Net<'_> {
+    /// What to train: `None` when the manifest marks it complete (skipped) or its checkpoint
+    /// shows a finished run the manifest missed (a kill in between: recorded now); else the
+    /// budget — `fresh`, or the interrupted run's planned total step — and whether to resume.
+    /// `sidecar` is the checkpoint's (step, planned total).
+    fn next_run(
+        &self,
+        set: &mut ModelSet,
+        dir: &Path,
+        fresh: Budget,
+        sidecar: Option<(u64, u64)>,
+        say: &dyn Fn(String),
+    ) -> Result<Option<(Budget, bool)>> {
+        if set
+            .entry(self.kind, self.object, self.modality)
+            .is_some_and(|e| e.complete)
+        {
+            say(format!("{}: complete, skipped", self.label));
+            return Ok(None);
+        }
+        match sidecar {
+            Some((step, total)) if step >= total && total > 0 => {
+                say(format!("{}: trained to step {step}, recorded", self.label));
+                self.record(set, dir, step, 0.0, serde_json::Value::Null)?;
+                Ok(None)
+            }
+            Some((step, total)) if step > 0 && total > step => {
+                say(format!(
+                    "{}: interrupted, resuming to step {total}",
+                    self.label
+                ));
+                Ok(Some((Budget::Steps(total), true)))
+            }
+            _ => {
+                say(format!("{}: training", self.label));
+                Ok(Some((fresh, false)))
+            }
+        }
     }
-    match sidecar {
-        Some((step, total)) if step >= total && total > 0 => Plan::Record(step),
-        Some((step, total)) if step > 0 && total > step => Plan::Resume(total),
-        _ => Plan::Fresh(fresh),
+
+    /// Marks the network complete at `steps` in the manifest, adding `seconds` to the training
+    /// time of its earlier runs, and writes the manifest.
+    fn record(
+        &self,
+        set: &mut ModelSet,
+        dir: &Path,
+        steps: u64,
+        seconds: f64,
+        validation: serde_json::Value,
+    ) -> Result<()> {
+        let before = set
+            .entry(self.kind, self.object, self.modality)
+            .map(|e| e.train_seconds)
+            .unwrap_or(0.0);
+        set.upsert(NetEntry {
+            kind: self.kind,
+            object: self.object.map(str::to_string),
+            modality: self.modality,
+            file: self.file.clone(),
+            steps,
+            complete: true,
+            train_seconds: before + seconds,
+            validation,
+        });
+        set.save(dir)
     }
 }
 
@@ -163,58 +213,24 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
     for &modality in &modalities {
         for (_, name) in &objects {
             let (w, json, _) = checkpoint_paths(&args.checkpoints, name, modality);
-            let sidecar = planned(&json, |m: &CoordCheckpointMeta| (m.step, m.total_steps));
-            let p = plan(
-                &set,
-                NetKind::Coordinates,
-                Some(name),
+            let net = Net {
+                kind: NetKind::Coordinates,
+                object: Some(name),
                 modality,
-                per_net,
-                sidecar,
-            );
-            let budget = match p {
-                Plan::Skip => {
-                    say(format!("{name} {}: complete, skipped", modality.name()));
-                    continue;
-                }
-                Plan::Record(step) => {
-                    say(format!(
-                        "{name} {}: trained to step {step}, recorded",
-                        modality.name()
-                    ));
-                    let prev = set
-                        .entry(NetKind::Coordinates, Some(name), modality)
-                        .cloned();
-                    set.upsert(NetEntry {
-                        kind: NetKind::Coordinates,
-                        object: Some(name.clone()),
-                        modality,
-                        file: file_name(&w),
-                        steps: step,
-                        complete: true,
-                        train_seconds: prev.map(|e| e.train_seconds).unwrap_or(0.0),
-                        validation: serde_json::Value::Null,
-                    });
-                    set.save(&args.checkpoints)?;
-                    continue;
-                }
-                Plan::Resume(total) => {
-                    say(format!(
-                        "{name} {}: interrupted, resuming to step {total}",
-                        modality.name()
-                    ));
-                    Budget::Steps(total)
-                }
-                Plan::Fresh(b) => {
-                    say(format!("{name} {}: training", modality.name()));
-                    b
-                }
+                file: file_name(&w),
+                label: format!("{name} {}", modality.name()),
+            };
+            let sidecar = planned(&json, |m: &CoordCheckpointMeta| (m.step, m.total_steps));
+            let Some((budget, resume)) =
+                net.next_run(&mut set, &args.checkpoints, per_net, sidecar, &say)?
+            else {
+                continue;
             };
             let one = TrainArgs {
                 object: name.clone(),
                 modality,
                 objects: Vec::new(),
-                resume: matches!(p, Plan::Resume(_)),
+                resume,
                 quiet: true,
                 ..args.clone()
             };
@@ -222,10 +238,6 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
             if one.resume {
                 tr.resume(&args.checkpoints)?;
             }
-            let before = set
-                .entry(NetKind::Coordinates, Some(name), modality)
-                .map(|e| e.train_seconds)
-                .unwrap_or(0.0);
             let r = crate::nets::coord::run::run(&mut tr, budget, &args.checkpoints, &mut |_| {})?;
             say(format!(
                 "  {} steps in {:.0} s, held-out inlier rate {}{}",
@@ -236,86 +248,43 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                     .map(|v| format!(", out of domain {:.1}%", 100.0 * v))
                     .unwrap_or_default()
             ));
-            set.upsert(NetEntry {
-                kind: NetKind::Coordinates,
-                object: Some(name.clone()),
-                modality,
-                file: file_name(&w),
-                steps: r.steps,
-                complete: true,
-                train_seconds: before + r.train_seconds,
-                validation: serde_json::json!({
+            net.record(
+                &mut set,
+                &args.checkpoints,
+                r.steps,
+                r.train_seconds,
+                serde_json::json!({
                     "inlier_rate": r.val_inlier_rate,
                     "occluded_inlier_rate": r.val_occluded_inlier_rate,
                     "ood_inlier_rate": r.ood_inlier_rate,
                     "ood_occluded_inlier_rate": r.ood_occluded_inlier_rate,
                 }),
-            });
-            set.save(&args.checkpoints)?;
+            )?;
         }
     }
     if args.seg {
         for &modality in &modalities {
             let depth = modality == Modality::Rgbd;
             let (w, json, _) = seg_paths(&args.checkpoints, depth);
-            let sidecar = planned(&json, |m: &SegCheckpointMeta| (m.step, m.total_steps));
-            let p = plan(
-                &set,
-                NetKind::Segmentation,
-                None,
+            let net = Net {
+                kind: NetKind::Segmentation,
+                object: None,
                 modality,
-                per_net,
-                sidecar,
-            );
-            let (steps, minutes, resume) = match p {
-                Plan::Skip => {
-                    say(format!(
-                        "segmentation {}: complete, skipped",
-                        modality.name()
-                    ));
-                    continue;
-                }
-                Plan::Record(step) => {
-                    say(format!(
-                        "segmentation {}: trained to step {step}, recorded",
-                        modality.name()
-                    ));
-                    let prev = set.entry(NetKind::Segmentation, None, modality).cloned();
-                    set.upsert(NetEntry {
-                        kind: NetKind::Segmentation,
-                        object: None,
-                        modality,
-                        file: file_name(&w),
-                        steps: step,
-                        complete: true,
-                        train_seconds: prev.map(|e| e.train_seconds).unwrap_or(0.0),
-                        validation: serde_json::Value::Null,
-                    });
-                    set.save(&args.checkpoints)?;
-                    continue;
-                }
-                Plan::Resume(total) => {
-                    say(format!(
-                        "segmentation {}: interrupted, resuming to step {total}",
-                        modality.name()
-                    ));
-                    (Some(total), None, true)
-                }
-                Plan::Fresh(b) => {
-                    say(format!("segmentation {}: training", modality.name()));
-                    (b.cap(), b.minutes(), false)
-                }
+                file: file_name(&w),
+                label: format!("segmentation {}", modality.name()),
             };
-            let before = set
-                .entry(NetKind::Segmentation, None, modality)
-                .map(|e| e.train_seconds)
-                .unwrap_or(0.0);
+            let sidecar = planned(&json, |m: &SegCheckpointMeta| (m.step, m.total_steps));
+            let Some((budget, resume)) =
+                net.next_run(&mut set, &args.checkpoints, per_net, sidecar, &say)?
+            else {
+                continue;
+            };
             let r = super::seg::train(&super::seg::TrainSegArgs {
                 objects: objects.iter().map(|(_, n)| n.clone()).collect(),
                 models: args.models.clone(),
                 config: args.seg_config.clone(),
-                steps,
-                minutes,
+                steps: budget.cap(),
+                minutes: budget.minutes(),
                 backgrounds: args.backgrounds.clone(),
                 val_dataset: args.val_dataset.clone(),
                 val_split: args.val_split.clone(),
@@ -341,20 +310,16 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                 r.train_seconds,
                 pct(r.validation.as_ref().map(|m| m.mean_box_ap50))
             ));
-            set.upsert(NetEntry {
-                kind: NetKind::Segmentation,
-                object: None,
-                modality,
-                file: file_name(&w),
-                steps: r.steps,
-                complete: true,
-                train_seconds: before + r.train_seconds,
-                validation: serde_json::json!({
+            net.record(
+                &mut set,
+                &args.checkpoints,
+                r.steps,
+                r.train_seconds,
+                serde_json::json!({
                     "held_out": fmt(&r.validation),
                     "ood": fmt(&r.validation_ood),
                 }),
-            });
-            set.save(&args.checkpoints)?;
+            )?;
         }
     }
     Ok(set)

@@ -124,6 +124,20 @@ impl BudgetClock {
         }
     }
 
+    /// After a step: [`Self::after_step`] and [`Self::stop`] at once. Returns why the run
+    /// stops (if it does) and the progress total: the step itself when the run ends here,
+    /// else the estimated end step.
+    pub fn advance(&mut self, step: u64, spent_s: f64) -> (Option<StopReason>, u64) {
+        self.after_step(step, spent_s);
+        let stop = self.stop(step, spent_s);
+        let total = if stop.is_some() {
+            step
+        } else {
+            self.end.max(step)
+        };
+        (stop, total)
+    }
+
     /// Seconds left of a time budget (`None` for a step budget).
     pub fn seconds_left(&self, spent_s: f64) -> Option<f64> {
         self.budget.minutes().map(|m| (m * 60.0 - spent_s).max(0.0))

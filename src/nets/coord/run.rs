@@ -89,12 +89,9 @@ pub fn run(
         last.lr = tr.engine.adam.lr;
         last.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
-        clock.after_step(s, t0.elapsed().as_secs_f64());
-        stopped_by = clock.stop(s, t0.elapsed().as_secs_f64());
+        (stopped_by, last.total) = clock.advance(s, t0.elapsed().as_secs_f64());
         let end = stopped_by.is_some();
         last.step = s;
-        // The last step is the run's end, whatever the estimate said.
-        last.total = if end { s } else { clock.end_step().max(s) };
         let mut val = None;
         if s % val_every == 0 || end {
             val = tr.validate()?;

@@ -317,7 +317,7 @@ pub fn seg_refusal(dir: &Path, modality: Modality) -> Option<String> {
     }
     if modality == Modality::Rgb && seg_for(dir, Modality::Rgbd).is_some() {
         return Some(format!(
-            "the segmentation network in {} takes depth ([net] depth = true): it serves RGB-D only; RGB needs one trained without depth (`ipose train-seg`)",
+            "the segmentation network in {} takes depth ([net] depth = true): it serves RGB-D only; give depth (--depth FILE --depth-scale S) for an RGB-D run, or train one without depth for RGB (`ipose train-seg`)",
             dir.display()
         ));
     }

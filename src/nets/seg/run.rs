@@ -81,11 +81,9 @@ pub fn run(
         p.lr = tr.adam.params.lr;
         p.ms_per_step = ts.elapsed().as_secs_f64() * 1e3;
         let s = tr.meta.step;
-        clock.after_step(s, t0.elapsed().as_secs_f64());
-        stopped_by = clock.stop(s, t0.elapsed().as_secs_f64());
+        (stopped_by, p.total) = clock.advance(s, t0.elapsed().as_secs_f64());
         let last = stopped_by.is_some();
         p.step = s;
-        p.total = if last { s } else { clock.end_step().max(s) };
         let m = if s % val_every == 0 || last {
             let o = tr.validate_ood()?;
             if let Some(o) = &o {
