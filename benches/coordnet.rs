@@ -9,7 +9,7 @@ mod common;
 use candle_core::{Device, Module, Tensor};
 use common::{median, time_ms};
 use ipose::nets::common::adam::{Adam, AdamParams};
-use ipose::nets::common::engine::{Batch, CoordEngine};
+use ipose::nets::coord::engine::{Batch, CoordEngine};
 use ipose::nets::coord::net::{build, init_varmap, masked_huber, CoordNetConfig};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};

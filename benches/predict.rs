@@ -13,10 +13,10 @@ use std::path::PathBuf;
 
 use common::{median, time_ms};
 use ipose::base::mask::Mask;
+use ipose::base::modality::Modality;
 use ipose::data::bop::BopDataset;
 use ipose::data::detections::{write_detections, DetectionRecord, DetectionSet};
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
-use ipose::nets::coord::net::Modality;
 use ipose::pipeline::estimator::{Estimator, EstimatorOptions, Stage1};
 use ipose::pipeline::Stages;
 use ipose::render::Renderer;
@@ -212,4 +212,45 @@ fn main() {
             v
         );
     }
+    // The verified stage 1 (RGB): every detection posed as its 3 candidate classes by the
+    // networks themselves (stage 2 on each crop, PnP, verification).
+    let mut pipe = ipose::pipeline::Pipeline::new(&models, &ck);
+    let class_ids: Vec<u32> = pipe.segnet(Modality::Rgb).unwrap().meta.obj_ids.clone();
+    let dets: Vec<(u32, ipose::nets::seg::decode::Instance)> = masks
+        .iter()
+        .map(|(id, m)| {
+            let [x, y, w, h] = m.bbox();
+            let c = class_ids.iter().position(|c| c == id).unwrap();
+            let mut d = ipose::nets::seg::decode::Instance::from_mask(
+                c,
+                0.9,
+                [x as f32, y as f32, (x + w) as f32, (y + h) as f32],
+                m.data.clone(),
+            );
+            // The next guesses: the two following classes.
+            d.class_scores = (0..class_ids.len())
+                .map(|k| match (k + class_ids.len() - c) % class_ids.len() {
+                    0 => 0.9,
+                    1 => 0.3,
+                    2 => 0.2,
+                    _ => 0.01,
+                })
+                .collect();
+            (*id, d)
+        })
+        .collect();
+    let cv = ipose::pipeline::verified::ClassVerification::default();
+    let mut candidates = 0;
+    let verified = time_ms(1, 5, || {
+        let (_, c) = pipe
+            .verify_detections(&frame, dets.clone(), &class_ids, Modality::Rgb, &cv, 3)
+            .unwrap();
+        candidates = c.candidates;
+    });
+    let v = median(&verified);
+    println!(
+        "rgb   verified stage 1: {v:>6.1} ms for {} detections ({candidates} candidate poses, {:.1} ms each; on top of the detector)",
+        dets.len(),
+        v / candidates.max(1) as f64
+    );
 }

@@ -8,10 +8,9 @@ mod common;
 use candle_core::{Device, Tensor};
 use common::{median, time_ms};
 use ipose::nets::common::adam::{Adam, AdamParams};
-use ipose::nets::seg::net::{
-    build, detect, detect_flipped, init_varmap, losses, mirror_w, DetectParams, SegNetConfig,
-    SegTarget,
-};
+use ipose::nets::seg::decode::{detect, detect_flipped, DetectParams};
+use ipose::nets::seg::loss::{losses, SegTarget};
+use ipose::nets::seg::net::{build, init_varmap, mirror_w, SegNetConfig};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -130,19 +129,20 @@ fn stream(cfg: &SegNetConfig) {
     let bg_dir = ipose::util::shared_dir().join("backgrounds");
     let photos = bg_dir.exists();
     let bg = ipose::data::synth::Backgrounds::load(photos.then_some(bg_dir.as_path())).unwrap();
-    let gen = ipose::nets::stream::SegGenerator::new(ipose::nets::stream::SegGeneratorSpec {
-        cfg: Default::default(),
-        width: w,
-        height: h,
-        k: ipose::base::camera::Intrinsics::linemod(),
-        models: &models,
-        distractors: ipose::data::builtin::builtin_models(),
-        backgrounds: bg,
-        seed: 0,
-        depth: false,
-        reliefs: Vec::new(),
-    })
-    .unwrap();
+    let gen =
+        ipose::nets::seg::stream::SegGenerator::new(ipose::nets::seg::stream::SegGeneratorSpec {
+            cfg: Default::default(),
+            width: w,
+            height: h,
+            k: ipose::base::camera::Intrinsics::linemod(),
+            models: &models,
+            distractors: ipose::data::builtin::builtin_models(),
+            backgrounds: bg,
+            seed: 0,
+            depth: false,
+            reliefs: Vec::new(),
+        })
+        .unwrap();
     let mut i = 0;
     let t = time_ms(1, 40, || {
         gen.sample(i).unwrap();

@@ -11,12 +11,12 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
+use ipose::base::modality::Modality;
 use ipose::data::model_info::find_model;
 use ipose::data::models::load_models;
 use ipose::data::synth::Backgrounds;
-use ipose::nets::coord::net::Modality;
+use ipose::nets::coord::stream::{worker_count, Generator, GeneratorSpec};
 use ipose::nets::coord::train::{loss_symmetries, CoordConfig, CoordPools, CoordTrainer};
-use ipose::nets::stream::{worker_count, Generator, GeneratorSpec};
 
 fn generator(modality: Modality, cfg: &CoordConfig, name: &str) -> Option<(Generator, String)> {
     let shared = Path::new("../shared");

@@ -1,6 +1,7 @@
 //! Metrics on hand-computed cases, the BOP19 CSV round trip, detection AP, and the geometric
 //! upper bound of the pipeline with ground-truth sources on a synthetic occluded test set.
 
+use ipose::base::modality::Modality;
 use ipose::data::bop::BopDataset;
 use ipose::data::builtin::builtin_models;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
@@ -9,7 +10,6 @@ use ipose::eval::metrics::{average_precision, box_iou, Detection};
 use ipose::eval::pose_error::{add, adi, mspd, mssd, proj};
 use ipose::eval::runner::{evaluate_variant, summarize, EvalOptions};
 use ipose::geometry::camera::Intrinsics;
-use ipose::nets::coord::net::Modality;
 use ipose::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
 use ipose::Pose;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};

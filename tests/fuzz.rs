@@ -17,6 +17,7 @@ use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
+use ipose::base::modality::Modality;
 use ipose::data::bop::BopScene;
 use ipose::data::builtin::builtin_models;
 use ipose::data::detections::{write_detections, DetectionRecord, DetectionSet};
@@ -24,7 +25,6 @@ use ipose::data::mesh::load_obj;
 use ipose::data::model_info::parse_models_info;
 use ipose::data::ply::parse_ply;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
-use ipose::nets::coord::net::Modality;
 use ipose::nets::coord::predict::CoordPredictor;
 use ipose::nets::seg::predict::SegPredictor;
 use rand::rngs::StdRng;

@@ -281,7 +281,7 @@ fn masked_huber_gradient_matches_finite_differences() {
 #[test]
 fn training_engine_matches_candle_autograd() {
     use ipose::nets::common::adam::{Adam, AdamParams};
-    use ipose::nets::common::engine::{Batch, CoordEngine};
+    use ipose::nets::coord::engine::{Batch, CoordEngine};
     for (cfg, in_ch, n, k) in [
         (
             CoordNetConfig {

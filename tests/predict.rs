@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
+use ipose::base::modality::Modality;
 use ipose::base::object::ObjectModel;
 use ipose::base::pose::Pose;
 use ipose::data::bop::{BopDataset, Frame};
@@ -16,7 +17,6 @@ use ipose::data::detections::{write_detections, DetectionRecord, DetectionSet};
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::eval::bop_results::{parse_csv, BopResult};
 use ipose::nets::common::model_set::{ModelSet, NetKind};
-use ipose::nets::coord::net::Modality;
 use ipose::pipeline::estimator::{Estimator, EstimatorOptions, Stage1};
 use ipose::render::Renderer;
 use nalgebra::Point3;
@@ -588,4 +588,136 @@ fn predict_runs_the_segmentation_network_over_a_folder_of_frames() {
     }
     let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(summary["images"].as_array().unwrap().len(), 2);
+}
+
+#[test]
+fn the_verified_stage1_relabels_by_the_pose_and_drops_what_it_cannot_pose() {
+    use ipose::nets::seg::decode::Instance;
+    use ipose::pipeline::verified::ClassVerification;
+    use ipose::pipeline::Pipeline;
+    let s = setup();
+    let ds = BopDataset::open(&s.data, "test").unwrap();
+    let models = ds.models().unwrap();
+    let scene = &ds.scenes[0];
+    let im = scene.image_ids()[0];
+    let frame = scene.load_frame(im).unwrap();
+    let class_ids: Vec<u32> = models.iter().map(|m| m.id).collect();
+    let present: Vec<u32> = scene.gt[&im].iter().map(|g| g.obj_id).collect();
+    let absent = *class_ids.iter().find(|id| !present.contains(id)).unwrap();
+    let class_of = |id: u32| class_ids.iter().position(|&c| c == id).unwrap();
+    // Each well-visible instance detected as the absent object, the detector's second
+    // guess (at its centre) its true class; the first instance found three times, and a
+    // patch of background.
+    let recs = detections(&ds, im, absent, true);
+    let path = s.dir.join("verified_detections.json");
+    write_detections(&path, &recs).unwrap();
+    let ext = DetectionSet::load(&path)
+        .unwrap()
+        .image(scene.scene_id, im, frame.k.width, frame.k.height)
+        .unwrap();
+    assert_eq!(ext.len(), recs.len());
+    let mut dets: Vec<(u32, Instance)> = Vec::new();
+    let mut truth_of: Vec<Option<u32>> = Vec::new();
+    let n_true = recs.len() - 2;
+    for (i, (r, e)) in recs.iter().zip(ext).enumerate() {
+        let m = e.mask;
+        let [x, y, w, h] = m.bbox();
+        let mut d = Instance::from_mask(
+            class_of(absent),
+            0.9 - 0.01 * i as f32,
+            [x as f32, y as f32, (x + w) as f32, (y + h) as f32],
+            m.data,
+        );
+        let mut scores = vec![0.01; class_ids.len()];
+        scores[class_of(absent)] = 0.5;
+        if i < n_true {
+            scores[class_of(r.category_id)] = 0.3;
+        } else if i == n_true {
+            // The first instance's pixels, labelled as the absent object.
+            scores[class_of(recs[0].category_id)] = 0.3;
+        }
+        d.class_scores = scores;
+        dets.push((absent, d));
+        truth_of.push((i < n_true).then_some(r.category_id));
+    }
+    let truth: Vec<(u32, Pose)> = scene.gt[&im].iter().map(|g| (g.obj_id, g.pose())).collect();
+    for modality in [Modality::Rgb, Modality::Rgbd] {
+        let mut pipe = Pipeline::new(&models, &s.ck);
+        let renderer = RefCell::new(Renderer::new());
+        let truth2 = truth.clone();
+        // The exact path as above: true coordinates of a present object where it is drawn
+        // (none elsewhere), scattered model points for the absent one.
+        pipe.coordinate_override = Some(Box::new(
+            move |m: &ObjectModel, f: &Frame, px: &[(u32, u32)]| -> Vec<Option<Point3<f64>>> {
+                match truth2.iter().find(|(id, _)| *id == m.id) {
+                    Some((_, gt)) => {
+                        let mut r = renderer.borrow_mut();
+                        let item = r.render_model(m, gt, &f.k);
+                        px.iter().map(|&(x, y)| r.xyz(&item, x, y)).collect()
+                    }
+                    None => (0..px.len())
+                        .map(|i| Some(m.mesh.vertices[(i * 7919) % m.mesh.vertices.len()]))
+                        .collect(),
+                }
+            },
+        ));
+        let run = |pipe: &mut Pipeline, candidates: usize| {
+            let cv = ClassVerification {
+                candidates,
+                ..Default::default()
+            };
+            pipe.verify_detections(&frame, dets.clone(), &class_ids, modality, &cv, 11)
+                .unwrap()
+        };
+        let (out, counts) = run(&mut pipe, 3);
+        eprintln!("{modality:?}: {counts:?}");
+        for (id, d) in &out {
+            eprintln!("  {id} score {:.3} mask {}", d.score, d.mask_pixels);
+        }
+        // Every instance comes back once, as its own object, with a high score.
+        let mut want: Vec<u32> = truth_of.iter().flatten().copied().collect();
+        want.sort();
+        want.dedup();
+        for id in &want {
+            let found: Vec<&Instance> = out
+                .iter()
+                .filter(|(o, _)| o == id)
+                .map(|(_, d)| d)
+                .collect();
+            assert_eq!(
+                found.len(),
+                1,
+                "{modality:?}: object {id} came back {} times",
+                found.len()
+            );
+            assert!(
+                found[0].score > 0.6,
+                "{modality:?}: object {id} scored {}",
+                found[0].score
+            );
+            assert_eq!(class_ids[found[0].class], *id);
+        }
+        assert_eq!(counts.relabelled, n_true + 1, "{modality:?}: {counts:?}");
+        // The first instance's two repeats are dropped, whatever their labels; the
+        // background patch is kept as it was labelled, with a low score.
+        assert_eq!(counts.dropped, 2, "{modality:?}: {counts:?}");
+        assert_eq!(out.len(), want.len() + 1, "{modality:?}");
+        for (id, d) in &out {
+            if !want.contains(id) {
+                assert!(
+                    d.score < 0.6,
+                    "{modality:?}: a false detection of {id} scored {}",
+                    d.score
+                );
+            }
+        }
+        // With one candidate (the detector's class only) nothing is relabelled and every
+        // detection of the absent object scores low: the pose, not the list, decides.
+        let (out1, counts1) = run(&mut pipe, 1);
+        assert_eq!(counts1.relabelled, 0);
+        assert!(
+            out1.iter().all(|(id, d)| *id == absent && d.score < 0.6),
+            "{modality:?}"
+        );
+    }
 }

@@ -9,7 +9,7 @@ use ipose::base::camera::Intrinsics;
 use ipose::data::builtin::builtin_models;
 use ipose::data::synth::Backgrounds;
 use ipose::nets::seg::net::SegNetConfig;
-use ipose::nets::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
+use ipose::nets::seg::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
 use ipose::render::{RenderItem, RenderOptions, Renderer};
 
 fn generator(workers_seed: u64) -> SegGenerator {
@@ -134,7 +134,7 @@ fn stream_masks_and_boxes_are_what_is_drawn() {
 
 #[test]
 fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
-    use ipose::nets::seg::net::{depth_input, DEPTH_PLANES, RELIEF};
+    use ipose::nets::seg::input::{depth_input, DEPTH_PLANES, RELIEF};
     let g = generator_with(7, true);
     let rgb_only = generator(7);
     let models = ipose::data::lmo::models().unwrap();

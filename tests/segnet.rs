@@ -4,15 +4,15 @@
 //! the depth input of an RGB-D network (its planes on hand-made depth, and errors without).
 
 use candle_core::{Device, Tensor, Var};
+use ipose::base::modality::Modality;
 use ipose::data::bop::BopDataset;
 use ipose::data::builtin::builtin_models;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::common::roi::{nms, roi_align};
-use ipose::nets::coord::net::Modality;
 use ipose::nets::seg::config::{SegConfig, SegTrainConfig};
 use ipose::nets::seg::net::SegNetConfig;
+use ipose::nets::seg::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
 use ipose::nets::seg::train::{prepare, val_images, SegLosses, SegTrainer};
-use ipose::nets::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -354,8 +354,8 @@ fn table_with_box(w: usize, h: usize) -> Vec<f32> {
 
 /// Two detection lists are the same, field for field and mask for mask, and not empty.
 fn assert_same_detections(
-    a: &[ipose::nets::seg::net::Instance],
-    b: &[ipose::nets::seg::net::Instance],
+    a: &[ipose::nets::seg::decode::Instance],
+    b: &[ipose::nets::seg::decode::Instance],
 ) {
     assert!(!a.is_empty());
     assert_eq!(a.len(), b.len());
@@ -406,7 +406,7 @@ fn segmentation_training_resumes_exactly_and_the_saved_net_detects_the_same() {
 
 #[test]
 fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
-    use ipose::nets::seg::net::{
+    use ipose::nets::seg::input::{
         depth_input, depth_planes, RELIEF, RELIEF_CLAMP, RELIEF_UNIT_MM, RELIEF_WIDE,
     };
     // A table 1000 mm away with a 3×3 bump 50 mm nearer at (9..12, 9..12), one missing pixel.
@@ -463,7 +463,7 @@ fn the_relief_plane_shows_a_small_bump_on_a_table_at_full_contrast() {
 
 #[test]
 fn depth_planes_are_relative_to_the_median_and_mark_missing_pixels() {
-    use ipose::nets::seg::net::{depth_planes, DepthInputError, DEPTH_CLAMP, DEPTH_UNIT_MM};
+    use ipose::nets::seg::input::{depth_planes, DepthInputError, DEPTH_CLAMP, DEPTH_UNIT_MM};
     // 4×2 depth (mm), one missing pixel; sampled to 2×1 the nearest pixels are columns 1
     // and 3 of row 1 (centres at 1.0 and 3.0 source pixels).
     let d = [800.0, 900.0, 1000.0, 0.0, 1100.0, 1200.0, 0.0, 5000.0];
@@ -542,7 +542,7 @@ fn a_depth_network_trains_on_the_stream_and_refuses_images_without_depth() {
     let flat = p.predict(&img, Some(&vec![900.0; w * h])).unwrap();
     assert!(!with_bump.is_empty());
     let scores =
-        |d: &[ipose::nets::seg::net::Instance]| d.iter().map(|x| x.score).collect::<Vec<_>>();
+        |d: &[ipose::nets::seg::decode::Instance]| d.iter().map(|x| x.score).collect::<Vec<_>>();
     assert_ne!(
         scores(&with_bump),
         scores(&flat),
@@ -601,7 +601,7 @@ const FINE_STEPS: usize = 150;
 
 #[test]
 fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloads() {
-    use ipose::nets::seg::net::{DEPTH_PLANES, RELIEF, RELIEF_WIDE};
+    use ipose::nets::seg::input::{DEPTH_PLANES, RELIEF, RELIEF_WIDE};
     let models = builtin_models();
     let dir = std::env::temp_dir().join(format!("ipose-seg-fine-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -764,7 +764,7 @@ fn a_roi_classifier_learns_the_classes_of_unseen_instances_and_relabels_the_dete
     tr.meta.config.train.roi_rescore = false;
     let heat_only = tr.predict(&img, None).unwrap();
     assert!(!relabelled.is_empty() && !heat_only.is_empty());
-    let key = |d: &[ipose::nets::seg::net::Instance]| {
+    let key = |d: &[ipose::nets::seg::decode::Instance]| {
         d.iter()
             .map(|x| (x.class, x.score.to_bits()))
             .collect::<Vec<_>>()

@@ -14,10 +14,10 @@ use ipose::data::ObjectModel;
 use ipose::nets::common::schedule::LrSchedule;
 use ipose::nets::coord::crops::CoordNorm;
 use ipose::nets::coord::net::{CoordNetConfig, Modality};
+use ipose::nets::coord::stream::{CoordStream, Generator, GeneratorSpec, SampleKind, StreamConfig};
 use ipose::nets::coord::train::{
     loss_symmetries, stream_pools, CoordConfig, CoordTrainer, TrainConfig,
 };
-use ipose::nets::stream::{CoordStream, Generator, GeneratorSpec, SampleKind, StreamConfig};
 use ipose::render::{RenderItem, RenderOptions, Renderer};
 
 const SIZE: usize = 32;

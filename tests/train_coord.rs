@@ -10,10 +10,10 @@ use ipose::data::model_info::find_model;
 use ipose::data::synth::{generate, Backgrounds, SynthConfig};
 use ipose::nets::coord::net::{CoordNetConfig, Modality};
 use ipose::nets::coord::predict::CoordPredictor;
+use ipose::nets::coord::stream::StreamConfig;
 use ipose::nets::coord::train::{
     batch_tensors, prepare_pools, CoordConfig, CoordTrainer, TrainConfig,
 };
-use ipose::nets::stream::StreamConfig;
 
 fn dataset(name: &str) -> PathBuf {
     let root = std::env::temp_dir().join(format!("ipose-train-{}-{name}", std::process::id()));

@@ -1,5 +1,8 @@
 //! Detections and their average precision (box or mask IoU): shared by stage 1's training
-//! validation and the evaluation.
+//! validation and the evaluation; [`Instance`], a detected instance at full resolution (what
+//! stage 1 gives the later stages).
+
+use serde::Serialize;
 
 /// A detection of one class in one image, matched against ground-truth boxes by IoU.
 #[derive(Debug, Clone)]
@@ -83,4 +86,103 @@ pub fn average_precision_by(
         prev_r = *r;
     }
     ap
+}
+
+/// One detected instance at full image resolution.
+#[derive(Debug, Clone, Serialize)]
+pub struct Instance {
+    pub class: usize,
+    pub score: f32,
+    /// `[x0, y0, x1, y1]` in image pixels.
+    pub bbox: [f32; 4],
+    #[serde(skip)]
+    pub mask: Vec<bool>,
+    pub mask_pixels: usize,
+    /// The centre-heatmap probability of every class at the detection's centre (the largest
+    /// in the 3×3 cells around it): the detector's second guesses. Empty when unknown (e.g.
+    /// a detections file).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub class_scores: Vec<f32>,
+    /// The mask head's `M × M` probabilities of every class in the box (class-major), to
+    /// paste the mask of another class ([`Instance::mask_of`]); empty when unknown.
+    #[serde(skip)]
+    pub mask_probs: Vec<f32>,
+}
+
+impl Instance {
+    /// A detection known only by its class, score, box and mask (e.g. from a file).
+    pub fn from_mask(class: usize, score: f32, bbox: [f32; 4], mask: Vec<bool>) -> Self {
+        let mask_pixels = mask.iter().filter(|&&b| b).count();
+        Self {
+            class,
+            score,
+            bbox,
+            mask,
+            mask_pixels,
+            class_scores: Vec::new(),
+            mask_probs: Vec::new(),
+        }
+    }
+
+    /// The full-image mask (`w × h`) and its pixel count the mask head gives this box for
+    /// `class`: its own mask for its class, and for another class the head's mask of that
+    /// class when its probabilities are kept, else its own; `None` for a class the
+    /// probabilities do not have.
+    pub fn mask_of(&self, class: usize, w: u32, h: u32) -> Option<(Vec<bool>, usize)> {
+        if class == self.class || self.mask_probs.is_empty() {
+            return Some((self.mask.clone(), self.mask_pixels));
+        }
+        let n = self.class_scores.len();
+        if n == 0 || class >= n || self.mask_probs.len() % n != 0 {
+            return None;
+        }
+        let mm = self.mask_probs.len() / n;
+        let ms = (mm as f64).sqrt().round() as usize;
+        if ms * ms != mm {
+            return None;
+        }
+        Some(paste_mask(
+            &self.mask_probs[class * mm..(class + 1) * mm],
+            ms,
+            self.bbox,
+            w,
+            h,
+        ))
+    }
+}
+
+/// The full-image (`full_w × full_h`) mask of the `ms × ms` probabilities `m` over the box
+/// `bb` (image pixels): bilinear, bin centres at `(i + 0.5)·side/ms`, probability above 0.5;
+/// with its pixel count.
+pub fn paste_mask(
+    m: &[f32],
+    ms: usize,
+    bb: [f32; 4],
+    full_w: u32,
+    full_h: u32,
+) -> (Vec<bool>, usize) {
+    let mut mask = vec![false; (full_w * full_h) as usize];
+    let (bw, bh) = ((bb[2] - bb[0]).max(1e-3), (bb[3] - bb[1]).max(1e-3));
+    let (x0, y0) = (bb[0].floor().max(0.0) as u32, bb[1].floor().max(0.0) as u32);
+    let (x1, y1) = (
+        (bb[2].ceil().max(0.0) as u32).min(full_w),
+        (bb[3].ceil().max(0.0) as u32).min(full_h),
+    );
+    let mut count = 0;
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let u = ((x as f32 - bb[0]) / bw * ms as f32 - 0.5).clamp(0.0, (ms - 1) as f32);
+            let v = ((y as f32 - bb[1]) / bh * ms as f32 - 0.5).clamp(0.0, (ms - 1) as f32);
+            let (u0, v0) = (u.floor() as usize, v.floor() as usize);
+            let (u1, v1) = ((u0 + 1).min(ms - 1), (v0 + 1).min(ms - 1));
+            let (fu, fv) = (u - u0 as f32, v - v0 as f32);
+            let p = (m[v0 * ms + u0] * (1.0 - fu) + m[v0 * ms + u1] * fu) * (1.0 - fv)
+                + (m[v1 * ms + u0] * (1.0 - fu) + m[v1 * ms + u1] * fu) * fv;
+            if p > 0.5 {
+                mask[(y * full_w + x) as usize] = true;
+                count += 1;
+            }
+        }
+    }
+    (mask, count)
 }

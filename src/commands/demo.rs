@@ -7,9 +7,9 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 
+use crate::base::modality::Modality;
 use crate::data::models::load_models;
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
-use crate::nets::coord::net::Modality;
 use crate::nets::coord::train::CoordConfig;
 
 /// The arguments of `ipose demo`.
@@ -168,7 +168,7 @@ pub fn run(args: &DemoArgs) -> Result<String> {
         &test,
         &mut pipe,
         crate::pipeline::SegSource::Net,
-        crate::nets::coord::net::Modality::Rgb,
+        crate::base::modality::Modality::Rgb,
         &Default::default(),
     )?;
     say(format!(

@@ -6,12 +6,13 @@ use std::path::PathBuf;
 use anyhow::{anyhow, Result};
 use image::Rgb;
 
+use crate::base::modality::Modality;
 use crate::data::bop::BopDataset;
 use crate::data::detections::{write_detections, DetectionSet};
 use crate::eval::bop_results::{write_csv, BopResult};
 use crate::eval::draw::{bar_chart, box3d, outline};
 use crate::eval::runner::{summarize, EvalOptions, Record, Summary};
-use crate::nets::coord::net::Modality;
+use crate::pipeline::verified::ClassVerification;
 use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
 use crate::render::Renderer;
 use crate::util::save_png_atomic;
@@ -43,6 +44,13 @@ pub struct EvalArgs {
     /// mirrored image and average the two views); default: the checkpoint's `infer_flip`.
     #[arg(long)]
     pub seg_flip: Option<bool>,
+    /// The verified stage 1 (`--seg net`): each detection posed as this many candidate
+    /// classes (its own, then the heatmap's next ones) and relabelled, rescored and re-masked
+    /// by the best-verified pose; 0 = the detector's own classes and scores. Needs the
+    /// coordinate network of every object the segmentation network detects. Default: 3 for
+    /// RGB, 0 for RGB-D.
+    #[arg(long)]
+    pub verify_classes: Option<usize>,
     /// Coordinate source.
     #[arg(long, value_enum, default_value = "gt")]
     pub coords: CoordSource,
@@ -98,69 +106,6 @@ pub fn scored_objects<'m>(
     Ok((objects, sel))
 }
 
-/// Stage 1's detection figures as markdown: AP, recall and where it is lost, recall by size,
-/// what the detections are, and which objects are taken for which (`names`: the detector's
-/// class names, in class order).
-pub fn detection_markdown(m: &crate::nets::seg::train::SegMetrics, names: &[String]) -> String {
-    let pc = |v: f64| 100.0 * v;
-    let mut md = format!(
-        "\n## detection (stage 1)\n\nbox mAP@0.5 {:.1}%, mask mAP@0.5 {:.1}%; of {} instances ≥ {:.0}% visible: {:.1}% found (mask IoU ≥ 0.5), {:.1}% with a box of the right class, {:.1}% of any class\n\n| visible box side (px) | instances | box recall |\n|---|---|---|\n",
-        pc(m.mean_box_ap50),
-        pc(m.mean_mask_ap50),
-        m.instances_visible,
-        pc(crate::nets::seg::train::RECALL_MIN_VISIB),
-        pc(m.recall50_visible),
-        pc(m.box_recall),
-        pc(m.box_recall_any_class),
-    );
-    for (lo, hi, n, r) in &m.box_recall_by_size {
-        let hi = if hi.is_finite() {
-            format!("{hi:.0}")
-        } else {
-            "∞".into()
-        };
-        md.push_str(&format!("| {lo:.0}–{hi} | {n} | {:.1}% |\n", pc(*r)));
-    }
-    let k = &m.detections;
-    md.push_str(&format!(
-        "\n| detections | right | wrong class | mislocalised | background |\n|---|---|---|---|---|\n| {} | {} | {} | {} | {} |\n",
-        k.right + k.wrong_class + k.mislocalised + k.background,
-        k.right,
-        k.wrong_class,
-        k.mislocalised,
-        k.background
-    ));
-    if !k.confusions.is_empty() {
-        let name = |c: usize| {
-            names
-                .get(c)
-                .cloned()
-                .unwrap_or_else(|| format!("class {c}"))
-        };
-        md.push_str(
-            "\n| wrong-class detections: instance of | detected as | detections |\n|---|---|---|\n",
-        );
-        for c in k.confusions.iter().take(MAX_CONFUSION_ROWS) {
-            md.push_str(&format!(
-                "| {} | {} | {} |\n",
-                name(c.truth),
-                name(c.detected),
-                c.count
-            ));
-        }
-        if k.confusions.len() > MAX_CONFUSION_ROWS {
-            md.push_str(&format!(
-                "\n({} rarer pairs in `metrics.json`)\n",
-                k.confusions.len() - MAX_CONFUSION_ROWS
-            ));
-        }
-    }
-    md
-}
-
-/// Class confusions listed in `metrics.md` (all are in `metrics.json`).
-const MAX_CONFUSION_ROWS: usize = 10;
-
 /// Markdown table of a summary.
 pub fn summary_markdown(s: &Summary) -> String {
     let mut md = format!("## {}\n\n| object | instances | ADD(-S) | 2D proj 5px | 2D proj 10px | AR MSSD | AR MSPD | coord inliers |\n|---|---|---|---|---|---|---|---|\n", s.variant);
@@ -204,7 +149,9 @@ pub struct EvalReport {
     /// The detections used (`net` or `detections` source), BOP detections format.
     pub detections: Option<String>,
     /// Box and mask AP@0.5 of the detector source.
-    pub detection_ap50: Option<crate::nets::seg::train::SegMetrics>,
+    pub detection_ap50: Option<crate::eval::detection::SegMetrics>,
+    /// What the verified stage 1 did (with `--verify-classes` above 0).
+    pub verified_stage1: Option<crate::pipeline::verified::VerifiedCounts>,
     pub metrics: String,
     pub plot: String,
 }
@@ -219,14 +166,28 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     }
     pipe.seg_rescore = args.seg_rescore;
     pipe.seg_flip = args.seg_flip;
+    if args.seg == SegSource::Net {
+        pipe.class_verification =
+            ClassVerification::for_modality(args.modality, args.verify_classes).map(|c| {
+                ClassVerification {
+                    objects: selection.as_ref().map(|s| s.iter().copied().collect()),
+                    ..c
+                }
+            });
+    }
     let v = Variant {
         seg: args.seg,
         coords: args.coords,
         modality: args.modality,
         stages: args.stages,
     };
-    if let Some(why) = missing_sources(&v, &objects, &args.checkpoints, args.detections.as_deref())
-    {
+    if let Some(why) = missing_sources(
+        &v,
+        &objects,
+        &args.checkpoints,
+        args.detections.as_deref(),
+        pipe.class_verification.is_some(),
+    ) {
         return Err(anyhow!("{}: {why}", v.label()));
     }
     if args.detections.is_some() && args.seg != SegSource::Detections {
@@ -237,6 +198,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     }
     if args.seg.is_detector() {
         pipe.detection_log = Some(Vec::new());
+        pipe.detection_cache = Some(Default::default());
     }
     let opts = EvalOptions {
         max_images: args.max_images,
@@ -342,6 +304,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     let json = serde_json::json!({
         "summary": s,
         "detection_ap50": detection_ap,
+        "verified_stage1": pipe.class_verification.is_some().then_some(pipe.verified_counts),
         "pose_score": score,
         "instances": records,
         "returned_poses": returned,
@@ -366,7 +329,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     }
     if let Some(ap) = &detection_ap {
         let names: Vec<String> = pipe.models.iter().map(|m| m.name.clone()).collect();
-        md.push_str(&detection_markdown(ap, &names));
+        md.push_str(&crate::eval::detection::detection_markdown(ap, &names));
     }
     crate::util::write_atomic(&args.out.join("metrics.md"), md.as_bytes())?;
     let labels: Vec<String> = s
@@ -398,6 +361,10 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         results_csv: csv.display().to_string(),
         detections,
         detection_ap50: detection_ap,
+        verified_stage1: pipe
+            .class_verification
+            .is_some()
+            .then_some(pipe.verified_counts),
         metrics: args.out.join("metrics.json").display().to_string(),
         plot: args
             .out

@@ -9,6 +9,7 @@ use image::Rgb;
 use serde::{Deserialize, Serialize};
 
 use crate::base::camera::Intrinsics;
+use crate::base::modality::Modality;
 use crate::base::pose::pose_to_rt;
 use crate::base::rle::RleJson;
 use crate::data::bop::{load_depth, load_image};
@@ -16,7 +17,6 @@ use crate::data::model_info::find_model;
 use crate::data::models::load_models;
 use crate::eval::bop_results::BopResult;
 use crate::nets::common::model_set::ModelSet;
-use crate::nets::coord::net::Modality;
 use crate::pipeline::estimator::{
     Estimator, EstimatorOptions, ImagePoses, Stage1, DEFAULT_MIN_SCORE,
 };
@@ -72,6 +72,11 @@ pub struct PredictArgs {
     /// Write no overlays.
     #[arg(long)]
     pub no_overlays: bool,
+    /// The verified stage 1: each detection posed as this many candidate classes (its own,
+    /// then the detector's next guesses) and relabelled and rescored by the best-verified
+    /// pose; 0 = the detector's own classes. Default: 3 for RGB, 0 for RGB-D.
+    #[arg(long)]
+    pub verify_classes: Option<usize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(skip)]
@@ -395,6 +400,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         min_score: args.min_score,
         stages: args.stages,
         seed: args.seed,
+        verify_classes: args.verify_classes,
     };
     let stage1 = match &args.detections {
         Some(p) => Stage1::Detections(crate::data::detections::DetectionSet::load(p)?),

@@ -5,9 +5,9 @@ use std::path::PathBuf;
 use anyhow::{anyhow, bail, Context, Result};
 use image::{Rgb, RgbImage};
 
+use crate::base::modality::Modality;
 use crate::data::bop::{load_image, Mask};
 use crate::data::model_info::find_model;
-use crate::nets::coord::net::Modality;
 use crate::nets::seg::config::SegConfig;
 use crate::nets::seg::predict::SegPredictor;
 use crate::nets::seg::run::SegTrainReport;
@@ -176,18 +176,20 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
             .collect();
         let s0 = &ds.scenes[0];
         let k = s0.load_frame(s0.image_ids()[0])?.k;
-        let gen = crate::nets::stream::SegGenerator::new(crate::nets::stream::SegGeneratorSpec {
-            cfg: cfg.stream.clone(),
-            width: cfg.net.input_width,
-            height: cfg.net.input_height,
-            k,
-            models: &targets,
-            distractors,
-            backgrounds: crate::data::synth::Backgrounds::load(args.backgrounds.as_deref())?,
-            seed: args.seed,
-            depth: cfg.net.depth,
-            reliefs: cfg.net.reliefs(),
-        })?;
+        let gen = crate::nets::seg::stream::SegGenerator::new(
+            crate::nets::seg::stream::SegGeneratorSpec {
+                cfg: cfg.stream.clone(),
+                width: cfg.net.input_width,
+                height: cfg.net.input_height,
+                k,
+                models: &targets,
+                distractors,
+                backgrounds: crate::data::synth::Backgrounds::load(args.backgrounds.as_deref())?,
+                seed: args.seed,
+                depth: cfg.net.depth,
+                reliefs: cfg.net.reliefs(),
+            },
+        )?;
         tr = tr.with_stream(gen);
     }
     if let Some(vd) = &args.val_dataset {
@@ -212,7 +214,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
     pb.set_position(tr.meta.step);
     let has_cls = tr.meta.config.net.roi_classifier;
     let report = crate::nets::seg::run::run(&mut tr, budget, &args.checkpoints, &mut |p| {
-        let fmt = |m: &crate::nets::seg::train::SegMetrics| {
+        let fmt = |m: &crate::eval::detection::SegMetrics| {
             format!(
                 "box AP50 {:.2} mask AP50 {:.2} recall {:.2}",
                 m.mean_box_ap50, m.mean_mask_ap50, m.recall50_visible

@@ -6,17 +6,17 @@ use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
 
+use crate::base::modality::Modality;
 use crate::base::object::ObjectModel;
 use crate::data::model_info::find_model;
 use crate::data::models::{load_models, models_for};
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
-use crate::nets::coord::net::Modality;
 use crate::nets::coord::run::{self as coord_run, Budget, TrainReport};
+use crate::nets::coord::stream::{Generator, GeneratorSpec};
 use crate::nets::coord::train::{
     checkpoint_paths, loss_symmetries, ood_crops, prepare_pools, stream_pools, CoordConfig,
     CoordTrainer,
 };
-use crate::nets::stream::{Generator, GeneratorSpec};
 
 /// The arguments of `ipose train` (also what `ipose demo` passes).
 #[derive(Debug, Clone, clap::Args)]

@@ -9,11 +9,11 @@ use std::path::Path;
 use anyhow::{anyhow, bail, Result};
 
 use super::train::{build_trainer, resolve_config, TrainArgs};
+use crate::base::modality::Modality;
 use crate::data::model_info::find_model;
 use crate::data::models::load_models;
 use crate::nets::common::budget::Budget;
 use crate::nets::common::model_set::{ModelSet, NetEntry, NetKind};
-use crate::nets::coord::net::Modality;
 use crate::nets::coord::train::{checkpoint_paths, CoordCheckpointMeta};
 use crate::nets::seg::config::{seg_paths, SegCheckpointMeta};
 
@@ -295,7 +295,7 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                 quiet: true,
                 ..Default::default()
             })?;
-            let fmt = |m: &Option<crate::nets::seg::train::SegMetrics>| {
+            let fmt = |m: &Option<crate::eval::detection::SegMetrics>| {
                 m.as_ref().map(|m| {
                     serde_json::json!({
                         "box_ap50": m.mean_box_ap50,

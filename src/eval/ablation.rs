@@ -8,9 +8,9 @@ use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
 use super::runner::{evaluate_variant, summarize, EvalOptions, Summary};
+use crate::base::modality::Modality;
 use crate::base::object::ObjectModel;
 use crate::data::bop::BopDataset;
-use crate::nets::coord::net::Modality;
 use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -24,6 +24,9 @@ pub struct AblateConfig {
     pub max_images: Option<usize>,
     /// BOP detections file for the `detections` segmentation rows.
     pub detections: Option<std::path::PathBuf>,
+    /// Candidate classes of the verified stage 1 in the `net` segmentation rows
+    /// ([`crate::pipeline::verified`]; 0 = off); default: its modality's.
+    pub verify_classes: Option<usize>,
 }
 
 impl Default for AblateConfig {
@@ -36,6 +39,7 @@ impl Default for AblateConfig {
             split: "test".into(),
             max_images: None,
             detections: None,
+            verify_classes: None,
         }
     }
 }
@@ -94,6 +98,7 @@ pub fn missing_sources(
     objects: &[&ObjectModel],
     checkpoints: &Path,
     detections: Option<&Path>,
+    verified_stage1: bool,
 ) -> Option<String> {
     let mut why = Vec::new();
     if v.seg == SegSource::Detections {
@@ -104,7 +109,8 @@ pub fn missing_sources(
         }
     }
     why.extend(super::runner::seg_net_refusal(v, checkpoints));
-    if v.coords == CoordSource::Net {
+    let stage1_needs_coords = verified_stage1 && v.seg == SegSource::Net;
+    if v.coords == CoordSource::Net || stage1_needs_coords {
         let missing: Vec<&str> = objects
             .iter()
             .filter(|m| {
@@ -116,11 +122,16 @@ pub fn missing_sources(
             .collect();
         if !missing.is_empty() {
             why.push(format!(
-                "no {} coordinate network for {} in {} (ipose train --object NAME --modality {}, or restrict with --objects)",
+                "no {} coordinate network for {} in {} (ipose train --object NAME --modality {}, or restrict with --objects{})",
                 v.modality.name(),
                 missing.join(", "),
                 checkpoints.display(),
-                v.modality.name()
+                v.modality.name(),
+                if stage1_needs_coords {
+                    "; the verified stage 1 poses each detection with them, off with --verify-classes 0"
+                } else {
+                    ""
+                }
             ));
         }
     }
@@ -183,7 +194,25 @@ pub fn ablation(
             Modality::Rgbd => "ADD(-S) 10%",
             Modality::Rgb => "2D proj 5px",
         };
-        let unavailable = missing_sources(v, objects, checkpoints, cfg.detections.as_deref());
+        pipe.class_verification = if v.seg == SegSource::Net {
+            crate::pipeline::verified::ClassVerification::for_modality(
+                v.modality,
+                cfg.verify_classes,
+            )
+            .map(|c| crate::pipeline::verified::ClassVerification {
+                objects: opts.objects.as_ref().map(|s| s.iter().copied().collect()),
+                ..c
+            })
+        } else {
+            None
+        };
+        let unavailable = missing_sources(
+            v,
+            objects,
+            checkpoints,
+            cfg.detections.as_deref(),
+            pipe.class_verification.is_some(),
+        );
         if let Some(note) = unavailable {
             rows.push(AblationRow {
                 variant: v.label(),

@@ -368,12 +368,12 @@ pub fn summarize(variant: &Variant, records: &[Record], models: &[ObjectModel]) 
 /// pipeline's objects (GT instances below `min_visib` are not targets); `net` is the
 /// segmentation network of `modality`'s pipeline.
 pub fn detection_ap(
-    ds: &BopDataset,
-    pipe: &mut Pipeline,
+    ds: &crate::data::bop::BopDataset,
+    pipe: &mut crate::pipeline::Pipeline,
     seg: crate::pipeline::SegSource,
-    modality: crate::nets::coord::net::Modality,
-    opts: &EvalOptions,
-) -> Result<crate::nets::seg::train::SegMetrics> {
+    modality: crate::base::modality::Modality,
+    opts: &crate::eval::runner::EvalOptions,
+) -> anyhow::Result<crate::eval::detection::SegMetrics> {
     let mut images = ds.images();
     if let Some(m) = opts.max_images {
         images.truncate(m);
@@ -416,14 +416,14 @@ pub fn detection_ap(
                 })
                 .collect::<Vec<_>>(),
         );
-        vals.push(crate::nets::seg::train::SegVal {
+        vals.push(crate::eval::detection::SegVal {
             rgb: image::RgbImage::new(0, 0),
             depth: None,
             gts,
             visib,
         });
     }
-    Ok(crate::nets::seg::train::ap50(&preds, &vals, ids.len()))
+    Ok(crate::eval::detection::ap50(&preds, &vals, ids.len()))
 }
 
 /// Why `v` cannot run with the segmentation networks in `checkpoints`: `seg = net` and no

@@ -7,7 +7,7 @@
 //! let mut est = Estimator::load(
 //!     &models,
 //!     "checkpoints".as_ref(),
-//!     ipose::nets::coord::net::Modality::Rgb,
+//!     ipose::base::modality::Modality::Rgb,
 //!     EstimatorOptions::default(),
 //! )?;
 //! let rgb = image::open("photo.png")?.to_rgb8();
@@ -31,15 +31,16 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, Result};
 use image::RgbImage;
 
+use super::verified::ClassVerification;
 use super::{detection_seed, InstanceTimes, Pipeline, SegSource, Stages, MIN_MASK_PIXELS};
 use crate::base::camera::Intrinsics;
 use crate::base::mask::Mask;
+use crate::base::modality::Modality;
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::Frame;
 use crate::data::detections::DetectionSet;
 use crate::geometry::verify::Verification;
-use crate::nets::coord::net::Modality;
 
 /// Poses whose verified score is below this are not returned by default: measured on our
 /// own out-of-domain split (README, *Poses for your own images*).
@@ -83,6 +84,9 @@ pub struct EstimatorOptions {
     pub stages: Stages,
     /// Seed of the RANSAC hypotheses (per image: [`Estimator::estimate_seeded`]).
     pub seed: u64,
+    /// Candidate classes per detection of the verified stage 1 ([`super::verified`]) with
+    /// the segmentation network; `None`: the modality's default, 0: off.
+    pub verify_classes: Option<usize>,
 }
 
 impl Default for EstimatorOptions {
@@ -92,6 +96,7 @@ impl Default for EstimatorOptions {
             min_score: DEFAULT_MIN_SCORE,
             stages: Stages::Refine,
             seed: 0,
+            verify_classes: None,
         }
     }
 }
@@ -210,6 +215,15 @@ impl<'a> Estimator<'a> {
         for &id in &objects {
             let m = pipe.model(id)?;
             pipe.predictor(m, modality)?;
+        }
+        if seg == SegSource::Net {
+            pipe.class_verification =
+                ClassVerification::for_modality(modality, opts.verify_classes).map(|c| {
+                    ClassVerification {
+                        objects: Some(objects.clone()),
+                        ..c
+                    }
+                });
         }
         Ok(Self {
             pipe,

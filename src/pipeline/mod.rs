@@ -11,6 +11,7 @@
 
 pub mod estimator;
 pub mod sources;
+pub mod verified;
 
 pub use sources::{
     detection_seed, instance_mask, match_detection, source_mask, CoordSource, SegSource, Stages,
@@ -26,6 +27,7 @@ use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 
 use crate::base::mask::Mask;
+use crate::base::modality::Modality;
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::Frame;
@@ -34,10 +36,9 @@ use crate::geometry::rgb_pose::{estimate_rgb_pose, RgbPoseParams};
 use crate::geometry::rgbd_pose::{estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams};
 use crate::geometry::verify::{verify_pose, Verification, VerifyInput, VerifyParams};
 use crate::nets::coord::crops::{make_input, CropWindow};
-use crate::nets::coord::net::Modality;
 use crate::nets::coord::predict::CoordPredictor;
 use crate::nets::coord::train::{loss_symmetries, INLIER_MM};
-use crate::nets::seg::net::Instance;
+use crate::nets::seg::decode::Instance;
 use crate::nets::seg::predict::SegPredictor;
 use crate::render::Renderer;
 
@@ -98,6 +99,15 @@ pub struct Pipeline<'a> {
     /// Whether the segmentation network flips at test time, instead of its checkpoint's
     /// setting.
     pub seg_flip: Option<bool>,
+    /// The verified stage 1 ([`verified`]): the network's detections relabelled and
+    /// rescored by stages 2 and 3; `None`: the detector's own classes and scores.
+    pub class_verification: Option<verified::ClassVerification>,
+    /// What the verified stage 1 did, summed over the frames since this was last taken.
+    pub verified_counts: verified::VerifiedCounts,
+    /// When set, each image's detections are kept here (by scene, image, source and
+    /// modality) and a second request returns them without running stage 1 again (the
+    /// evaluation's pose and detection passes share one stage 1).
+    pub detection_cache: Option<DetectionCache>,
     renderer: Renderer,
     pub rgb_params: RgbPoseParams,
     pub rgbd_params: RgbdPoseParams,
@@ -107,6 +117,9 @@ pub struct Pipeline<'a> {
     /// coordinates of the mask pixels of `model` in `frame`, `None` where it has none.
     pub coordinate_override: Option<CoordinateOverride<'a>>,
 }
+
+/// See [`Pipeline::detection_cache`].
+pub type DetectionCache = HashMap<(u32, u32, SegSource, Modality), Vec<(u32, Instance)>>;
 
 /// See [`Pipeline::coordinate_override`].
 pub type CoordinateOverride<'a> =
@@ -125,6 +138,9 @@ impl<'a> Pipeline<'a> {
             seg_scales: None,
             seg_rescore: None,
             seg_flip: None,
+            class_verification: None,
+            verified_counts: Default::default(),
+            detection_cache: None,
             renderer: Renderer::new(),
             rgb_params: RgbPoseParams::default(),
             rgbd_params: RgbdPoseParams::default(),
@@ -222,32 +238,61 @@ impl<'a> Pipeline<'a> {
         mask: &Mask,
         use_mask: bool,
     ) -> Result<Vec<(u32, u32, Point3<f64>)>> {
+        Ok(self
+            .net_coords_batch(model, modality, frame, &[mask], use_mask)?
+            .pop()
+            .expect("one result per mask"))
+    }
+
+    /// [`Self::net_coords`] for several masks of one object in one pass of its network.
+    pub fn net_coords_batch(
+        &mut self,
+        model: &ObjectModel,
+        modality: Modality,
+        frame: &Frame,
+        masks: &[&Mask],
+        use_mask: bool,
+    ) -> Result<Vec<Vec<(u32, u32, Point3<f64>)>>> {
         let pred = self.predictor(model, modality)?;
         let size = pred.meta.config.net.input_size;
-        let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding)
-            .ok_or_else(|| anyhow!("empty mask"))?;
-        let input = make_input(
-            &frame.rgb,
-            frame.depth.as_deref(),
-            if use_mask { Some(mask) } else { None },
-            &win,
-            size,
-            modality,
-            model.diameter(),
-        );
-        let x = Tensor::from_vec(input, (1, modality.channels(), size, size), &Device::Cpu)?;
+        let mut wins = Vec::with_capacity(masks.len());
+        let mut input = Vec::with_capacity(masks.len() * modality.channels() * size * size);
+        for mask in masks {
+            let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding)
+                .ok_or_else(|| anyhow!("empty mask"))?;
+            input.extend(make_input(
+                &frame.rgb,
+                frame.depth.as_deref(),
+                if use_mask { Some(mask) } else { None },
+                &win,
+                size,
+                modality,
+                model.diameter(),
+            ));
+            wins.push(win);
+        }
+        let x = Tensor::from_vec(
+            input,
+            (masks.len(), modality.channels(), size, size),
+            &Device::Cpu,
+        )?;
         let out = pred.predict(&x)?;
         let plane = size * size;
         let norm = pred.meta.norm;
-        let mut res = Vec::new();
-        for (x, y) in mask.pixels() {
-            if let Some((i, j)) = win.to_crop(x as f64, y as f64, size) {
-                let o = j * size + i;
-                let p = norm.denormalize(&[out[o], out[plane + o], out[2 * plane + o]]);
-                res.push((x, y, Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)));
+        let mut all = Vec::with_capacity(masks.len());
+        for (b, (mask, win)) in masks.iter().zip(&wins).enumerate() {
+            let out = &out[b * 3 * plane..(b + 1) * 3 * plane];
+            let mut res = Vec::new();
+            for (x, y) in mask.pixels() {
+                if let Some((i, j)) = win.to_crop(x as f64, y as f64, size) {
+                    let o = j * size + i;
+                    let p = norm.denormalize(&[out[o], out[plane + o], out[2 * plane + o]]);
+                    res.push((x, y, Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)));
+                }
             }
+            all.push(res);
         }
-        Ok(res)
+        Ok(all)
     }
 
     /// Stage 3: the pose of `model` from 2D–3D correspondences — PnP with pre-emptive RANSAC
@@ -358,38 +403,68 @@ impl<'a> Pipeline<'a> {
         modality: Modality,
         use_mask: bool,
     ) -> Result<Correspondences> {
+        self.correspondences_batch(frame, obj_id, &[mask], modality, use_mask)?
+            .pop()
+            .expect("one result per mask")
+    }
+
+    /// [`Self::correspondences`] for several instances of one object, the crops through its
+    /// network in one pass; one result per mask (a mask too small, or too few pixels with
+    /// coordinates, is an error of its own). The outer error is the network's.
+    pub fn correspondences_batch(
+        &mut self,
+        frame: &Frame,
+        obj_id: u32,
+        masks: &[&Mask],
+        modality: Modality,
+        use_mask: bool,
+    ) -> Result<Vec<Result<Correspondences>>> {
         let model = self.model(obj_id)?;
-        let pixels = mask.pixels();
-        if pixels.len() < MIN_MASK_PIXELS {
-            bail!(
-                "the mask has {} pixels (at least {MIN_MASK_PIXELS} are needed)",
-                pixels.len()
-            );
-        }
-        let corr = match &self.coordinate_override {
+        let pixels: Vec<Vec<(u32, u32)>> = masks.iter().map(|m| m.pixels()).collect();
+        let usable: Vec<usize> = (0..masks.len())
+            .filter(|&i| pixels[i].len() >= MIN_MASK_PIXELS)
+            .collect();
+        let mut found: Vec<Option<Correspondences>> = vec![None; masks.len()];
+        match &self.coordinate_override {
             Some(f) => {
-                let (p, c): (Vec<_>, Vec<_>) = pixels
-                    .iter()
-                    .zip(f(model, frame, &pixels))
-                    .filter_map(|(p, c)| c.map(|c| (*p, c)))
-                    .unzip();
-                Correspondences {
-                    pixels: p,
-                    coords: c,
+                for &i in &usable {
+                    let (p, c): (Vec<_>, Vec<_>) = pixels[i]
+                        .iter()
+                        .zip(f(model, frame, &pixels[i]))
+                        .filter_map(|(p, c)| c.map(|c| (*p, c)))
+                        .unzip();
+                    found[i] = Some(Correspondences {
+                        pixels: p,
+                        coords: c,
+                    });
                 }
             }
-            None => {
-                let pred = self.net_coords(model, modality, frame, mask, use_mask)?;
-                Correspondences {
-                    pixels: pred.iter().map(|&(x, y, _)| (x, y)).collect(),
-                    coords: pred.into_iter().map(|(_, _, p)| p).collect(),
+            None if !usable.is_empty() => {
+                let sel: Vec<&Mask> = usable.iter().map(|&i| masks[i]).collect();
+                let preds = self.net_coords_batch(model, modality, frame, &sel, use_mask)?;
+                for (&i, pred) in usable.iter().zip(preds) {
+                    found[i] = Some(Correspondences {
+                        pixels: pred.iter().map(|&(x, y, _)| (x, y)).collect(),
+                        coords: pred.into_iter().map(|(_, _, p)| p).collect(),
+                    });
                 }
             }
-        };
-        if corr.pixels.len() < MIN_MASK_PIXELS {
-            bail!("{} pixels with object coordinates", corr.pixels.len());
+            None => {}
         }
-        Ok(corr)
+        Ok(found
+            .into_iter()
+            .zip(&pixels)
+            .map(|(c, px)| match c {
+                None => Err(anyhow!(
+                    "the mask has {} pixels (at least {MIN_MASK_PIXELS} are needed)",
+                    px.len()
+                )),
+                Some(c) if c.pixels.len() < MIN_MASK_PIXELS => {
+                    Err(anyhow!("{} pixels with object coordinates", c.pixels.len()))
+                }
+                Some(c) => Ok(c),
+            })
+            .collect())
     }
 
     /// Stages 2 and 3 for one detected instance, without ground truth: the coordinate
@@ -606,6 +681,9 @@ impl Solver {
     }
 }
 
+/// Seeds the verified stage 1's hypotheses (with the scene and image ids).
+const VERIFIED_SEED: u64 = 0x5747_4531_5645_5246;
+
 /// Fewest mask pixels a pose is estimated from.
 pub const MIN_MASK_PIXELS: usize = 4;
 
@@ -622,9 +700,33 @@ impl Pipeline<'_> {
         seg: SegSource,
         modality: Modality,
     ) -> Result<Option<Vec<(u32, Instance)>>> {
+        let key = (scene_id, im_id, seg, modality);
+        if let Some(d) = self.detection_cache.as_ref().and_then(|c| c.get(&key)) {
+            return Ok(Some(d.clone()));
+        }
         let t0 = std::time::Instant::now();
         let dets = match seg {
-            SegSource::Net => self.segment(frame, modality)?,
+            SegSource::Net => {
+                let dets = self.segment(frame, modality)?;
+                match self.class_verification.clone() {
+                    Some(cv) => {
+                        let ids = self.segnet(modality)?.meta.obj_ids.clone();
+                        let seed = detection_seed(
+                            VERIFIED_SEED ^ ((scene_id as u64) << 32 | im_id as u64),
+                            0,
+                        );
+                        let (dets, c) =
+                            self.verify_detections(frame, dets, &ids, modality, &cv, seed)?;
+                        let t = &mut self.verified_counts;
+                        t.proposals += c.proposals;
+                        t.candidates += c.candidates;
+                        t.relabelled += c.relabelled;
+                        t.dropped += c.dropped;
+                        dets
+                    }
+                    None => dets,
+                }
+            }
             SegSource::Detections => {
                 let set = self.external.as_ref().ok_or_else(|| {
                     anyhow!("segmentation source 'detections' needs a detections file (--detections FILE)")
@@ -632,16 +734,9 @@ impl Pipeline<'_> {
                 set.image(scene_id, im_id, frame.k.width, frame.k.height)?
                     .into_iter()
                     .map(|d| {
-                        let n = d.mask.count();
                         (
                             d.obj_id,
-                            Instance {
-                                class: 0,
-                                score: d.score as f32,
-                                bbox: d.bbox,
-                                mask: d.mask.data,
-                                mask_pixels: n,
-                            },
+                            Instance::from_mask(0, d.score as f32, d.bbox, d.mask.data),
                         )
                     })
                     .collect()
@@ -665,6 +760,9 @@ impl Pipeline<'_> {
                     secs,
                 ));
             }
+        }
+        if let Some(c) = &mut self.detection_cache {
+            c.insert(key, dets.clone());
         }
         Ok(Some(dets))
     }

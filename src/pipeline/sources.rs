@@ -5,9 +5,9 @@ use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::base::mask::Mask;
+use crate::base::modality::Modality;
 use crate::geometry::rgbd_pose::RgbdStages;
-use crate::nets::coord::net::Modality;
-use crate::nets::seg::net::Instance;
+use crate::nets::seg::decode::Instance;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]

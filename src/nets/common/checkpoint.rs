@@ -20,7 +20,6 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::nets::common::adam::Adam;
-use crate::nets::common::engine::CoordEngine;
 
 /// Suffix of a file written but not yet committed.
 const PARTIAL: &str = "partial";
@@ -36,12 +35,6 @@ pub trait OptimizerState {
 impl OptimizerState for Adam {
     fn state_bytes(&self) -> Result<Vec<u8>> {
         self.state_bytes()
-    }
-}
-
-impl OptimizerState for CoordEngine {
-    fn state_bytes(&self) -> Result<Vec<u8>> {
-        self.optimizer_bytes()
     }
 }
 

@@ -1,11 +1,13 @@
-//! What both networks use: custom ops, the training engine, the optimiser, RoIAlign,
-//! schedules, budgets, checkpoint sets and the model-set manifest.
+//! What both networks use: custom ops, the optimiser, RoIAlign,
+//! schedules, budgets, checkpoint sets, the model-set manifest, the worker-queue sample
+//! stream and the streams' random lighting and materials.
 
 pub mod adam;
 pub mod budget;
 pub mod checkpoint;
-pub mod engine;
+pub mod look;
 pub mod model_set;
 pub mod ops;
 pub mod roi;
 pub mod schedule;
+pub mod stream;

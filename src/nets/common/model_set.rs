@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::nets::coord::net::Modality;
+use crate::base::modality::Modality;
 
 /// The manifest's file name in a checkpoints folder.
 pub const MODEL_SET_FILE: &str = "model.json";

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::nets::common::schedule::{scheduled_lr, LrSchedule};
 use crate::nets::coord::net::CoordNetConfig;
-use crate::nets::stream::StreamConfig;
+use crate::nets::coord::stream::StreamConfig;
 
 /// Inlier distance of the paper's coordinate metric (mm).
 pub const INLIER_MM: f32 = 20.0;

@@ -7,9 +7,9 @@ use nalgebra::Point3;
 
 use crate::base::camera::Intrinsics;
 use crate::base::mask::Mask;
+use crate::base::modality::Modality;
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
-use crate::nets::coord::net::Modality;
 use crate::render::Renderer;
 
 /// RGB normalisation: (v/255 − mean) / std.

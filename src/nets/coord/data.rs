@@ -10,6 +10,7 @@ use nalgebra::Point3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use crate::base::modality::Modality;
 use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
@@ -17,8 +18,7 @@ use crate::data::bop::BopDataset;
 use crate::nets::coord::config::{CoordConfig, INLIER_MM, MAX_LOSS_SYMMETRIES};
 use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 use crate::nets::coord::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
-use crate::nets::coord::net::Modality;
-use crate::nets::stream::Generator;
+use crate::nets::coord::stream::Generator;
 use crate::render::Renderer;
 
 pub use crate::nets::coord::crops::CoordSample;

@@ -11,35 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::nets::common::ops;
 
-/// Input modality: 3 channels (RGB) or 4 (RGB + depth normalised per crop).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Modality {
-    Rgb,
-    Rgbd,
-}
-
-impl Modality {
-    pub fn channels(self) -> usize {
-        match self {
-            Modality::Rgb => 3,
-            Modality::Rgbd => 4,
-        }
-    }
-    pub fn name(self) -> &'static str {
-        match self {
-            Modality::Rgb => "rgb",
-            Modality::Rgbd => "rgbd",
-        }
-    }
-    pub fn parse(s: &str) -> Option<Self> {
-        match s {
-            "rgb" => Some(Modality::Rgb),
-            "rgbd" => Some(Modality::Rgbd),
-            _ => None,
-        }
-    }
-}
+pub use crate::base::modality::Modality;
 
 /// Encoder convolutions and decoder layers.
 pub const DEPTH: usize = 5;
@@ -152,7 +124,7 @@ impl CoordNetConfig {
     }
 
     /// The network, layer by layer, in forward order: the one description from which both
-    /// the candle module ([`CoordNet`]) and the training engine ([`crate::nets::common::engine`]) are built.
+    /// the candle module ([`CoordNet`]) and the training engine ([`crate::nets::coord::engine`]) are built.
     /// Encoder: [`DEPTH`] stride-2 convolutions; 3 fully connected layers on the flattened
     /// bottleneck (the last one's output is reshaped back to it); [`DEPTH`] stride-2
     /// transposed convolutions whose input is the layer below with the symmetric encoder

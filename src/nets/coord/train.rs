@@ -15,7 +15,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::base::object::ObjectModel;
 use crate::nets::common::adam::AdamParams;
-use crate::nets::common::engine::{Batch, CoordEngine};
 pub use crate::nets::coord::config::{CoordConfig, TrainConfig, INLIER_MM, MAX_LOSS_SYMMETRIES};
 use crate::nets::coord::crops::CoordNorm;
 pub use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
@@ -24,8 +23,9 @@ pub use crate::nets::coord::data::{
     split_instances, stack_samples, stream_pools, CoordPools, CoordSample, PoolSpec,
     OCCLUDED_VISIB,
 };
+use crate::nets::coord::engine::{Batch, CoordEngine};
 use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality};
-use crate::nets::stream::{worker_count, CoordStream, Generator};
+use crate::nets::coord::stream::{worker_count, CoordStream, Generator};
 
 /// Sidecar of a checkpoint: what is needed to rebuild and resume.
 #[derive(Debug, Clone, Serialize, Deserialize)]

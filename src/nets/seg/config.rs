@@ -7,10 +7,11 @@ use anyhow::Result;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+use crate::base::modality::Modality;
 use crate::nets::common::schedule::{scheduled_lr, LrSchedule};
-use crate::nets::coord::net::Modality;
-use crate::nets::seg::net::{DetectParams, SegNetConfig};
-use crate::nets::stream::SegStreamConfig;
+use crate::nets::seg::decode::DetectParams;
+use crate::nets::seg::net::SegNetConfig;
+use crate::nets::seg::stream::SegStreamConfig;
 
 /// Most inference scales a config may list.
 pub const MAX_INFER_SCALES: usize = 4;
@@ -176,8 +177,8 @@ pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
             let p = rgb.get_pixel(sx, sy).0;
             for c in 0..3 {
                 out[c * plane + y * w + x] = (p[c] as f32 / 255.0
-                    - crate::nets::seg::net::INPUT_MEAN)
-                    / crate::nets::seg::net::INPUT_STD;
+                    - crate::nets::seg::input::INPUT_MEAN)
+                    / crate::nets::seg::input::INPUT_STD;
             }
         }
     }
@@ -201,7 +202,7 @@ pub fn net_input(
             )
         })?;
         let (iw, ih) = rgb.dimensions();
-        x.extend(crate::nets::seg::net::depth_input(
+        x.extend(crate::nets::seg::input::depth_input(
             d,
             iw as usize,
             ih as usize,

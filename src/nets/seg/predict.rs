@@ -8,11 +8,10 @@ use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use image::RgbImage;
 
-use crate::nets::coord::net::Modality;
+use crate::base::modality::Modality;
 use crate::nets::seg::config::{net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig};
-use crate::nets::seg::net::{
-    build, detect_flipped, init_varmap, mirror_w, Instance, SegNet, SegNetConfig, DEEP_STRIDE,
-};
+use crate::nets::seg::decode::{detect_flipped, Instance};
+use crate::nets::seg::net::{build, init_varmap, mirror_w, SegNet, SegNetConfig, DEEP_STRIDE};
 
 /// Runs the network on one full-resolution image at each of the config's inference scales
 /// and merges the detections (per-class NMS on the full-resolution boxes). `depth` (mm,

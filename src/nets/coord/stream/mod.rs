@@ -23,32 +23,26 @@
 //! Sample `i` is a function of the seed and `i` only, whatever the number of workers, so a run
 //! is reproducible and a resumed run continues the same stream.
 
-mod config;
+pub(crate) mod config;
 mod dataset;
 mod masks;
-mod scene;
-mod seg;
+pub(crate) mod scene;
 
 use dataset::{load_patches, Patch};
 use masks::jitter_mask;
 
 pub use config::StreamConfig;
 pub use scene::crop_intrinsics;
-pub use seg::{
-    DrawnObject, SegGenerator, SegGeneratorSpec, SegInspection, SegStreamConfig, SEG_STREAM_FACES,
-};
-
-use std::collections::BTreeMap;
-use std::sync::{Arc, Condvar, Mutex};
 
 use anyhow::{anyhow, bail, Result};
 use nalgebra::Point3;
 use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 
 use crate::base::camera::Intrinsics;
 use crate::base::mask::Mask;
 use crate::base::mesh::Mesh;
+use crate::base::modality::Modality;
 use crate::base::object::{ObjectModel, CULLABLE_CONSISTENCY};
 use crate::base::pose::Pose;
 use crate::data::appearance::{augment, depth_sensor};
@@ -56,8 +50,9 @@ use crate::data::bop::BopDataset;
 use crate::data::synth::{footprint_radius, Backgrounds};
 use crate::nets::coord::crops::{make_input, CoordNorm, CropWindow};
 use crate::nets::coord::crops::{CoordSample, MIN_VISIBLE_PIXELS};
-use crate::nets::coord::net::Modality;
 use crate::render::Renderer;
+
+pub use crate::nets::common::stream::{sub_rng, worker_count, SampleSource, Stream};
 
 /// Faces of the target mesh the stream renders (a crop of at most 64×64 pixels gains nothing
 /// from more; the LM-O models have 12k–46k). Its object coordinates deviate from the full
@@ -67,8 +62,6 @@ pub const STREAM_MESH_FACES: usize = 6000;
 const COARSE_SIZE: usize = 32;
 /// Draws per sample before giving up (a draw fails when the target is hidden or off-image).
 const MAX_DRAWS: usize = 24;
-/// Golden-ratio increment that spreads sample indices over seeds.
-const SEED_MIX: u64 = 0x9E37_79B9_7F4A_7C15;
 /// Seed domain of the held-out in-domain validation samples (never used in training).
 const VAL_DOMAIN: u64 = 0x5EED_0F_7A11_DA7E;
 
@@ -95,6 +88,8 @@ struct View {
     /// Target's true visible pixels and their object coordinates (model frame, mm).
     visib: Vec<bool>,
     coords: Vec<[f32; 3]>,
+    /// Pixels of other objects (occluders, distractors; empty where unknown).
+    others: Vec<bool>,
     /// Whether `depth` is a clean render (gets the sensor model) or already a sensor's.
     clean_depth: bool,
     /// Synthetic views: the target's pose and the view's intrinsics (`n × n`).
@@ -114,6 +109,7 @@ impl View {
             lum: vec![0.5; np],
             visib: vec![false; np],
             coords: vec![[0.0; 3]; np],
+            others: Vec::new(),
             clean_depth,
             pose,
         }
@@ -169,10 +165,6 @@ pub struct GeneratorSpec<'a> {
     pub backgrounds: Backgrounds,
     /// Optional dataset whose crops of the target are mixed in.
     pub dataset: Option<&'a BopDataset>,
-}
-
-fn sub_rng(seed: u64, i: u64, salt: u64) -> StdRng {
-    StdRng::seed_from_u64(seed ^ i.wrapping_mul(SEED_MIX) ^ salt.rotate_left(17))
 }
 
 impl Generator {
@@ -328,7 +320,7 @@ impl Generator {
             height: n as u32,
             data: v.visib,
         };
-        let input_mask = jitter_mask(&truth, v.scale, cfg, rng);
+        let input_mask = jitter_mask(&truth, &v.others, v.scale, cfg, rng);
         if input_mask.count() < 4 {
             return None;
         }
@@ -394,16 +386,6 @@ impl Generator {
     }
 }
 
-/// Something that makes sample `i` of an endless stream from its index alone (so the stream
-/// is the same for any number of workers), shared by the worker threads of a [`Stream`].
-pub trait SampleSource: Send + Sync + 'static {
-    type Sample: Send + 'static;
-    /// Sample `i`.
-    fn make(&self, i: u64) -> Result<Self::Sample>;
-    /// Samples generated ahead of the consumer.
-    fn queue_len(&self) -> usize;
-}
-
 impl SampleSource for Generator {
     type Sample = CoordSample;
     fn make(&self, i: u64) -> Result<CoordSample> {
@@ -414,125 +396,5 @@ impl SampleSource for Generator {
     }
 }
 
-struct Queue<T> {
-    next_job: u64,
-    taken: u64,
-    ready: BTreeMap<u64, Result<T, String>>,
-    stop: bool,
-}
-
-struct Shared<G: SampleSource> {
-    gen: Arc<G>,
-    q: Mutex<Queue<G::Sample>>,
-    cv_ready: Condvar,
-    cv_space: Condvar,
-    cap: u64,
-}
-
-/// Samples `start, start + 1, …` of a [`SampleSource`], produced ahead by worker threads and
-/// handed out in order.
-pub struct Stream<G: SampleSource> {
-    shared: Arc<Shared<G>>,
-    workers: Vec<std::thread::JoinHandle<()>>,
-    next: u64,
-}
-
 /// The coordinate network's stream.
 pub type CoordStream = Stream<Generator>;
-
-impl<G: SampleSource> Stream<G> {
-    /// Starts `workers` threads (0 = generate on the caller's thread) at sample `start`.
-    pub fn start(gen: Arc<G>, start: u64, workers: usize) -> Self {
-        let cap = gen.queue_len().max(1) as u64;
-        let shared = Arc::new(Shared {
-            gen,
-            q: Mutex::new(Queue {
-                next_job: start,
-                taken: start,
-                ready: BTreeMap::new(),
-                stop: false,
-            }),
-            cv_ready: Condvar::new(),
-            cv_space: Condvar::new(),
-            cap,
-        });
-        let workers = (0..workers)
-            .map(|_| {
-                let sh = shared.clone();
-                std::thread::spawn(move || worker(&sh))
-            })
-            .collect();
-        Self {
-            shared,
-            workers,
-            next: start,
-        }
-    }
-
-    /// Index of the next sample [`Stream::take`] returns.
-    pub fn position(&self) -> u64 {
-        self.next
-    }
-
-    /// The next sample (waits for a worker if needed).
-    pub fn take(&mut self) -> Result<G::Sample> {
-        let i = self.next;
-        self.next += 1;
-        if self.workers.is_empty() {
-            return self.shared.gen.make(i);
-        }
-        let mut q = self.shared.q.lock().expect("stream queue");
-        let r = loop {
-            if let Some(r) = q.ready.remove(&i) {
-                break r;
-            }
-            q = self.shared.cv_ready.wait(q).expect("stream queue");
-        };
-        q.taken = i + 1;
-        self.shared.cv_space.notify_all();
-        r.map_err(|e| anyhow!(e))
-    }
-}
-
-fn worker<G: SampleSource>(sh: &Shared<G>) {
-    loop {
-        let job = {
-            let mut q = sh.q.lock().expect("stream queue");
-            while !q.stop && q.next_job >= q.taken + sh.cap {
-                q = sh.cv_space.wait(q).expect("stream queue");
-            }
-            if q.stop {
-                return;
-            }
-            q.next_job += 1;
-            q.next_job - 1
-        };
-        let r = sh.gen.make(job).map_err(|e| format!("{e:#}"));
-        let mut q = sh.q.lock().expect("stream queue");
-        q.ready.insert(job, r);
-        sh.cv_ready.notify_all();
-    }
-}
-
-impl<G: SampleSource> Drop for Stream<G> {
-    fn drop(&mut self) {
-        if let Ok(mut q) = self.shared.q.lock() {
-            q.stop = true;
-        }
-        self.shared.cv_space.notify_all();
-        for w in self.workers.drain(..) {
-            let _ = w.join();
-        }
-    }
-}
-
-/// Worker threads for `requested` (0 = one per two cores, at least one).
-pub fn worker_count(requested: usize) -> usize {
-    if requested > 0 {
-        return requested;
-    }
-    let cores = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(2);
-    (cores / 2).max(1)
-}

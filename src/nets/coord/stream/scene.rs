@@ -7,12 +7,13 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::Rng;
 
-use super::{Generator, StreamConfig, View, COARSE_SIZE};
+use super::{Generator, View, COARSE_SIZE};
 use crate::base::camera::Intrinsics;
 use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, Pose};
+use crate::nets::common::look::{random_lighting, Material};
 use crate::nets::coord::crops::CropWindow;
-use crate::render::{Light, Lighting, RenderItem, RenderOptions, Renderer};
+use crate::render::{Lighting, RenderItem, RenderOptions, Renderer};
 
 impl Generator {
     /// A random synthetic scene around the target, rendered into a crop-sized view.
@@ -187,6 +188,7 @@ impl Generator {
             .sample_patch(n, win.side * rng.random_range(0.6..=1.6), rng);
         let mut view = View::blank(n, win.side / n as f64, true, Some((target_pose, kv)));
         view.rgb = bg;
+        view.others = vec![false; n * n];
         // The table plane (world z = 0) behind everything, for depth.
         let c2w = w2c.inverse();
         let cam_w = c2w.translation.vector;
@@ -200,11 +202,11 @@ impl Generator {
                         view.rgb[i] = lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
                         view.lum[i] = 0.299 * alb[0] + 0.587 * alb[1] + 0.114 * alb[2];
                         view.depth[i] = sp.position.z as f32;
-                        if sp.item == 0 {
-                            if let Some(p) = r.xyz(&items, x, y) {
-                                view.visib[i] = true;
-                                view.coords[i] = [p.x as f32, p.y as f32, p.z as f32];
-                            }
+                        if sp.item != 0 {
+                            view.others[i] = true;
+                        } else if let Some(p) = r.xyz(&items, x, y) {
+                            view.visib[i] = true;
+                            view.coords[i] = [p.x as f32, p.y as f32, p.z as f32];
                         }
                     }
                     None => {
@@ -221,86 +223,7 @@ impl Generator {
     }
 
     fn random_lighting(&self, w2c: &Pose, rng: &mut StdRng) -> Lighting {
-        random_lighting(&self.cfg, w2c, rng)
-    }
-}
-
-/// A random change of a surface's material: the albedo raised to a power drawn
-/// log-uniformly from `gamma` (no draw when the range is a single value), then per-channel
-/// gains and a saturation factor, each `1 ± jitter`.
-#[derive(Debug, Clone, Copy)]
-pub(super) struct Material {
-    gamma: f32,
-    gain: [f32; 3],
-    saturation: f32,
-}
-
-impl Material {
-    pub(super) fn random(jitter: f32, gamma: [f32; 2], rng: &mut StdRng) -> Self {
-        let gamma = if gamma[0] < gamma[1] {
-            rng.random_range(gamma[0].ln()..=gamma[1].ln()).exp()
-        } else {
-            gamma[0]
-        };
-        let gain = [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * jitter);
-        let saturation = 1.0 + rng.random_range(-1.0..=1.0f32) * jitter;
-        Self {
-            gamma,
-            gain,
-            saturation,
-        }
-    }
-
-    /// The albedo `a` (RGB in [0, 1]) under this material, clamped to [0, 1].
-    pub(super) fn albedo(&self, a: [f32; 3]) -> [f32; 3] {
-        let a = if self.gamma == 1.0 {
-            a
-        } else {
-            a.map(|v| v.max(0.0).powf(self.gamma))
-        };
-        let g = (a[0] + a[1] + a[2]) / 3.0;
-        [0, 1, 2].map(|c| ((g + (a[c] - g) * self.saturation) * self.gain[c]).clamp(0.0, 1.0))
-    }
-}
-
-/// Random lighting of a sample seen through world-to-camera `w2c` (world +z up): ambient
-/// plus `cfg.lights` coloured directional lights, mostly from above and from the camera's
-/// side, with a specular term.
-pub(super) fn random_lighting(cfg: &StreamConfig, w2c: &Pose, rng: &mut StdRng) -> Lighting {
-    {
-        let up = w2c.rotation * Vector3::z();
-        let n = rng.random_range(cfg.lights[0].max(1)..=cfg.lights[1].max(1));
-        let tint = |rng: &mut StdRng| {
-            [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * cfg.light_tint)
-        };
-        let lights = (0..n)
-            .map(|_| {
-                // Mostly from above and from the camera's side of the object.
-                let dir = (up * rng.random_range(0.0..1.5)
-                    + Vector3::new(
-                        rng.random_range(-1.0..1.0),
-                        rng.random_range(-1.0..1.0),
-                        -rng.random_range(0.2..1.5),
-                    ))
-                .try_normalize(1e-9)
-                .unwrap_or(-Vector3::z());
-                let s =
-                    rng.random_range(cfg.light_intensity[0]..=cfg.light_intensity[1]) / n as f32;
-                let t = tint(rng);
-                Light {
-                    dir,
-                    color: t.map(|c| c * s * 1.4),
-                }
-            })
-            .collect();
-        let a = rng.random_range(cfg.ambient[0]..=cfg.ambient[1]);
-        let t = tint(rng);
-        Lighting {
-            ambient: t.map(|c| c * a),
-            lights,
-            specular: rng.random_range(cfg.specular[0]..=cfg.specular[1]),
-            shininess: rng.random_range(5.0..60.0),
-        }
+        random_lighting(&self.cfg.light_ranges(), w2c, rng)
     }
 }
 

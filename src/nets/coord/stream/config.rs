@@ -3,6 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::data::appearance::{AppearanceConfig, DepthSensorConfig};
+use crate::nets::common::look::{check_range, check_view, LightRanges, DEFAULT_ALBEDO_JITTER};
 
 /// Settings of the stream (the `[stream]` table of `configs/coordnet.toml`). Lengths in mm,
 /// angles in degrees; pixel sizes are image pixels.
@@ -51,6 +52,16 @@ pub struct StreamConfig {
     pub mask_jitter_px: f64,
     /// Probability that a blob is added to or cut from the input mask (a partly wrong mask).
     pub mask_blob_prob: f64,
+    /// Probability that the input mask takes in the pixels of a neighbouring object (those
+    /// within a dilation of the mask: a detector's mask that leaks into an occluder or a
+    /// neighbour). Synthetic views only.
+    pub mask_neighbour_prob: f64,
+    /// Probability that the input mask loses what lies beyond a random line through it
+    /// (10–50% of it: a detector that misses a part, e.g. beyond an occluder's edge).
+    pub mask_cut_prob: f64,
+    /// Probability that the input mask is the filled box of the true one (a detector whose
+    /// mask head failed, or a box-only detector).
+    pub mask_box_prob: f64,
     pub appearance: AppearanceConfig,
     pub depth_sensor: DepthSensorConfig,
 }
@@ -70,18 +81,21 @@ impl Default for StreamConfig {
             behind: [0, 3],
             occluders: [1, 2],
             min_visib: 0.25,
-            lights: [1, 3],
-            ambient: [0.1, 0.55],
-            light_intensity: [0.5, 1.2],
-            light_tint: 0.25,
-            specular: [0.0, 0.5],
-            albedo_jitter: 0.15,
+            lights: LightRanges::default().lights,
+            ambient: LightRanges::default().ambient,
+            light_intensity: LightRanges::default().light_intensity,
+            light_tint: LightRanges::default().light_tint,
+            specular: LightRanges::default().specular,
+            albedo_jitter: DEFAULT_ALBEDO_JITTER,
             albedo_gamma: [1.0, 1.0],
             crop_shift: 0.08,
             crop_scale: [0.9, 1.25],
             mask_jitter_prob: 0.6,
             mask_jitter_px: 4.0,
             mask_blob_prob: 0.2,
+            mask_neighbour_prob: DETECTOR_MASK_PROB,
+            mask_cut_prob: DETECTOR_MASK_PROB,
+            mask_box_prob: 0.05,
             appearance: AppearanceConfig::default(),
             depth_sensor: DepthSensorConfig::default(),
         }
@@ -89,38 +103,40 @@ impl Default for StreamConfig {
 }
 
 impl StreamConfig {
+    /// The lighting ranges of this config.
+    pub fn light_ranges(&self) -> LightRanges {
+        LightRanges {
+            lights: self.lights,
+            ambient: self.ambient,
+            light_intensity: self.light_intensity,
+            light_tint: self.light_tint,
+            specular: self.specular,
+        }
+    }
+
     /// Checks every range; the error names the key.
     pub fn validate(&self) -> Result<(), String> {
-        check_range("distance_mm", self.distance_mm, 50.0, 1e5)?;
-        check_range("elevation_deg", self.elevation_deg, 0.0, 89.0)?;
-        check_range("crop_scale", self.crop_scale, 0.3, 4.0)?;
-        let f = |a: [f32; 2]| [a[0] as f64, a[1] as f64];
-        check_range("ambient", f(self.ambient), 0.0, 2.0)?;
-        check_range("light_intensity", f(self.light_intensity), 0.0, 5.0)?;
-        check_range("specular", f(self.specular), 0.0, 2.0)?;
-        check_range(
-            "albedo_gamma",
-            f(self.albedo_gamma),
-            MIN_ALBEDO_GAMMA,
-            MAX_ALBEDO_GAMMA,
+        check_view(
+            self.distance_mm,
+            self.elevation_deg,
+            self.roll_deg,
+            self.albedo_gamma,
         )?;
-        for (name, r) in [
-            ("behind", self.behind),
-            ("occluders", self.occluders),
-            ("lights", self.lights),
-        ] {
+        self.light_ranges().validate()?;
+        check_range("crop_scale", self.crop_scale, 0.3, 4.0)?;
+        for (name, r) in [("behind", self.behind), ("occluders", self.occluders)] {
             if r[0] > r[1] || r[1] > 8 {
                 return Err(format!("stream.{name} = {r:?}: needs min ≤ max ≤ 8"));
             }
-        }
-        if self.lights[1] == 0 {
-            return Err("stream.lights: at least one light".into());
         }
         for (name, p) in [
             ("dataset_ratio", self.dataset_ratio),
             ("min_visib", self.min_visib),
             ("mask_jitter_prob", self.mask_jitter_prob),
             ("mask_blob_prob", self.mask_blob_prob),
+            ("mask_neighbour_prob", self.mask_neighbour_prob),
+            ("mask_cut_prob", self.mask_cut_prob),
+            ("mask_box_prob", self.mask_box_prob),
         ] {
             if !(0.0..=1.0).contains(&p) {
                 return Err(format!("stream.{name} = {p}: needs 0 ≤ p ≤ 1"));
@@ -137,17 +153,6 @@ impl StreamConfig {
     }
 }
 
-/// Bounds of the albedo power range a config may ask for.
-pub const MIN_ALBEDO_GAMMA: f64 = 0.2;
-pub const MAX_ALBEDO_GAMMA: f64 = 5.0;
-
-/// `stream.NAME = [min, max]` must satisfy `lo ≤ min ≤ max ≤ hi`; the error names the key.
-pub(super) fn check_range(name: &str, r: [f64; 2], lo: f64, hi: f64) -> Result<(), String> {
-    if !(r[0] <= r[1] && r[0] >= lo && r[1] <= hi) {
-        Err(format!(
-            "stream.{name} = {r:?}: needs {lo} ≤ min ≤ max ≤ {hi}"
-        ))
-    } else {
-        Ok(())
-    }
-}
+/// Default probability of each of the structured mask errors of a detector
+/// (`mask_neighbour_prob`, `mask_cut_prob`).
+pub const DETECTOR_MASK_PROB: f64 = 0.15;

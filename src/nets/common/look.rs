@@ -1,0 +1,175 @@
+//! The randomised look both training streams share: lights drawn from ranges, and the
+//! materials' random albedo changes.
+
+use nalgebra::Vector3;
+use rand::rngs::StdRng;
+use rand::Rng;
+
+use crate::base::pose::Pose;
+use crate::render::{Light, Lighting};
+
+/// Material albedo jitter of both streams by default (gain and saturation `1 ± this`).
+pub const DEFAULT_ALBEDO_JITTER: f32 = 0.15;
+
+/// Ranges of the random lighting (`[stream]` keys of both networks' configs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LightRanges {
+    /// Directional lights (inclusive range).
+    pub lights: [usize; 2],
+    pub ambient: [f32; 2],
+    pub light_intensity: [f32; 2],
+    /// Light colour: each channel `1 ± this`.
+    pub light_tint: f32,
+    pub specular: [f32; 2],
+}
+
+impl LightRanges {
+    /// Checks every range; the error names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        let f = |a: [f32; 2]| [a[0] as f64, a[1] as f64];
+        check_range("ambient", f(self.ambient), 0.0, 2.0)?;
+        check_range("light_intensity", f(self.light_intensity), 0.0, 5.0)?;
+        check_range("specular", f(self.specular), 0.0, 2.0)?;
+        if self.lights[0] > self.lights[1] || self.lights[1] > MAX_LIGHTS {
+            return Err(format!(
+                "stream.lights = {:?}: needs min ≤ max ≤ {MAX_LIGHTS}",
+                self.lights
+            ));
+        }
+        if self.lights[1] == 0 {
+            return Err("stream.lights: at least one light".into());
+        }
+        Ok(())
+    }
+}
+
+/// The camera distance (mm), elevation (degrees) and albedo power ranges and the roll
+/// (degrees) both streams draw their views and materials from; the error names the key.
+pub fn check_view(
+    distance_mm: [f64; 2],
+    elevation_deg: [f64; 2],
+    roll_deg: f64,
+    albedo_gamma: [f32; 2],
+) -> Result<(), String> {
+    check_range("distance_mm", distance_mm, 50.0, 1e5)?;
+    check_range("elevation_deg", elevation_deg, 0.0, 89.0)?;
+    check_range(
+        "albedo_gamma",
+        [albedo_gamma[0] as f64, albedo_gamma[1] as f64],
+        MIN_ALBEDO_GAMMA,
+        MAX_ALBEDO_GAMMA,
+    )?;
+    if !(roll_deg >= 0.0) {
+        return Err(format!("stream.roll_deg = {roll_deg}: needs ≥ 0"));
+    }
+    Ok(())
+}
+
+/// Most directional lights a config may ask for.
+pub const MAX_LIGHTS: usize = 8;
+
+/// Bounds of the albedo power range a config may ask for.
+pub const MIN_ALBEDO_GAMMA: f64 = 0.2;
+pub const MAX_ALBEDO_GAMMA: f64 = 5.0;
+
+impl Default for LightRanges {
+    fn default() -> Self {
+        Self {
+            lights: [1, 3],
+            ambient: [0.1, 0.55],
+            light_intensity: [0.5, 1.2],
+            light_tint: 0.25,
+            specular: [0.0, 0.5],
+        }
+    }
+}
+
+/// A random change of a surface's material: the albedo raised to a power drawn
+/// log-uniformly from `gamma` (no draw when the range is a single value), then per-channel
+/// gains and a saturation factor, each `1 ± jitter`.
+#[derive(Debug, Clone, Copy)]
+pub struct Material {
+    gamma: f32,
+    gain: [f32; 3],
+    saturation: f32,
+}
+
+impl Material {
+    pub fn random(jitter: f32, gamma: [f32; 2], rng: &mut StdRng) -> Self {
+        let gamma = if gamma[0] < gamma[1] {
+            rng.random_range(gamma[0].ln()..=gamma[1].ln()).exp()
+        } else {
+            gamma[0]
+        };
+        let gain = [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * jitter);
+        let saturation = 1.0 + rng.random_range(-1.0..=1.0f32) * jitter;
+        Self {
+            gamma,
+            gain,
+            saturation,
+        }
+    }
+
+    /// The albedo `a` (RGB in [0, 1]) under this material, clamped to [0, 1].
+    pub fn albedo(&self, a: [f32; 3]) -> [f32; 3] {
+        let a = if self.gamma == 1.0 {
+            a
+        } else {
+            a.map(|v| v.max(0.0).powf(self.gamma))
+        };
+        let g = (a[0] + a[1] + a[2]) / 3.0;
+        [0, 1, 2].map(|c| ((g + (a[c] - g) * self.saturation) * self.gain[c]).clamp(0.0, 1.0))
+    }
+}
+
+/// Random lighting of a sample seen through world-to-camera `w2c` (world +z up): ambient
+/// plus `cfg.lights` coloured directional lights, mostly from above and from the camera's
+/// side, with a specular term.
+pub fn random_lighting(cfg: &LightRanges, w2c: &Pose, rng: &mut StdRng) -> Lighting {
+    {
+        let up = w2c.rotation * Vector3::z();
+        let n = rng.random_range(cfg.lights[0].max(1)..=cfg.lights[1].max(1));
+        let tint = |rng: &mut StdRng| {
+            [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * cfg.light_tint)
+        };
+        let lights = (0..n)
+            .map(|_| {
+                // Mostly from above and from the camera's side of the object.
+                let dir = (up * rng.random_range(0.0..1.5)
+                    + Vector3::new(
+                        rng.random_range(-1.0..1.0),
+                        rng.random_range(-1.0..1.0),
+                        -rng.random_range(0.2..1.5),
+                    ))
+                .try_normalize(1e-9)
+                .unwrap_or(-Vector3::z());
+                let s =
+                    rng.random_range(cfg.light_intensity[0]..=cfg.light_intensity[1]) / n as f32;
+                let t = tint(rng);
+                Light {
+                    dir,
+                    color: t.map(|c| c * s * 1.4),
+                }
+            })
+            .collect();
+        let a = rng.random_range(cfg.ambient[0]..=cfg.ambient[1]);
+        let t = tint(rng);
+        Lighting {
+            ambient: t.map(|c| c * a),
+            lights,
+            specular: rng.random_range(cfg.specular[0]..=cfg.specular[1]),
+            shininess: rng.random_range(5.0..60.0),
+        }
+    }
+}
+
+/// `stream.NAME = [min, max]` must satisfy `lo ≤ min ≤ max ≤ hi`; the error names the key.
+pub fn check_range(name: &str, r: [f64; 2], lo: f64, hi: f64) -> Result<(), String> {
+    if !(r[0] <= r[1] && r[0] >= lo && r[1] <= hi) {
+        Err(format!(
+            "stream.{name} = {r:?}: needs {lo} ≤ min ≤ max ≤ {hi}"
+        ))
+    } else {
+        Ok(())
+    }
+}
