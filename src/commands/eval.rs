@@ -47,8 +47,8 @@ pub struct EvalArgs {
     /// The verified stage 1 (`--seg net`): each detection posed as this many candidate
     /// classes (its own, then the heatmap's next ones) and relabelled, rescored and re-masked
     /// by the best-verified pose; 0 = the detector's own classes and scores. Needs the
-    /// coordinate network of every object the segmentation network detects. Default: 3 for
-    /// RGB, 0 for RGB-D.
+    /// coordinate network of every object the segmentation network detects. Default 0 (off):
+    /// experimental, out of domain it lowers the detection AP (docs/stage1.md).
     #[arg(long)]
     pub verify_classes: Option<usize>,
     /// Coordinate source.
@@ -168,11 +168,9 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     pipe.seg_flip = args.seg_flip;
     if args.seg == SegSource::Net {
         pipe.class_verification =
-            ClassVerification::for_modality(args.modality, args.verify_classes).map(|c| {
-                ClassVerification {
-                    objects: selection.as_ref().map(|s| s.iter().copied().collect()),
-                    ..c
-                }
+            ClassVerification::from_flag(args.verify_classes).map(|c| ClassVerification {
+                objects: selection.as_ref().map(|s| s.iter().copied().collect()),
+                ..c
             });
     }
     let v = Variant {

@@ -74,7 +74,8 @@ pub struct PredictArgs {
     pub no_overlays: bool,
     /// The verified stage 1: each detection posed as this many candidate classes (its own,
     /// then the detector's next guesses) and relabelled and rescored by the best-verified
-    /// pose; 0 = the detector's own classes. Default: 3 for RGB, 0 for RGB-D.
+    /// pose; 0 = the detector's own classes. Default 0 (off): experimental, out of domain
+    /// it lowers the detection AP (docs/stage1.md).
     #[arg(long)]
     pub verify_classes: Option<usize>,
     #[arg(long, default_value_t = 0)]

@@ -218,11 +218,9 @@ impl<'a> Estimator<'a> {
         }
         if seg == SegSource::Net {
             pipe.class_verification =
-                ClassVerification::for_modality(modality, opts.verify_classes).map(|c| {
-                    ClassVerification {
-                        objects: Some(objects.clone()),
-                        ..c
-                    }
+                ClassVerification::from_flag(opts.verify_classes).map(|c| ClassVerification {
+                    objects: Some(objects.clone()),
+                    ..c
                 });
         }
         Ok(Self {

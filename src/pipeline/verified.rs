@@ -26,7 +26,8 @@ use crate::base::modality::Modality;
 use crate::data::bop::Frame;
 use crate::nets::seg::decode::Instance;
 
-/// Candidate classes per detection by default: its own and the next two of the heatmap.
+/// Candidate classes per detection of [`ClassVerification::default`]: its own and the next
+/// two of the heatmap.
 pub const DEFAULT_CANDIDATES: usize = 3;
 /// Two detections whose masks overlap by at least this IoU are one object.
 pub const VERIFIED_NMS_IOU: f64 = 0.5;
@@ -46,14 +47,11 @@ pub struct ClassVerification {
 }
 
 impl ClassVerification {
-    /// The verified stage 1 of `modality` with `candidates` per detection (`None`: the
-    /// default, [`DEFAULT_CANDIDATES`] for RGB and off for RGB-D, whose detector already
-    /// sees the relief in the depth); `Some(0)` turns it off.
-    pub fn for_modality(modality: Modality, candidates: Option<usize>) -> Option<Self> {
-        let k = candidates.unwrap_or(match modality {
-            Modality::Rgb => DEFAULT_CANDIDATES,
-            Modality::Rgbd => 0,
-        });
+    /// The verified stage 1 with `candidates` per detection, as `--verify-classes` gives it
+    /// (`None` or `Some(0)`: off, the default in both modalities: measured out of domain it
+    /// lowers the detection AP instead of raising it, `docs/stage1.md`, *The verified stage 1*).
+    pub fn from_flag(candidates: Option<usize>) -> Option<Self> {
+        let k = candidates.unwrap_or(0);
         (k > 0).then(|| Self {
             candidates: k.min(MAX_CANDIDATES),
             ..Default::default()
@@ -84,8 +82,10 @@ pub struct VerifiedCounts {
     pub dropped: usize,
 }
 
-/// The candidate classes of a detection (indices into `class_ids`), its own first, then the
-/// others by the heatmap's probability at its centre; only classes whose object is allowed.
+/// The candidate classes of a detection (indices into `class_ids`): its own first, then the
+/// others by the heatmap's probability at its centre, `candidates` in all, of which those
+/// whose object is allowed (a detection is never turned into an object the detector did not
+/// rank among its first `candidates`).
 pub fn candidate_classes(
     d: &Instance,
     class_ids: &[u32],
@@ -102,8 +102,8 @@ pub fn candidate_classes(
     });
     std::iter::once(d.class)
         .chain(order)
-        .filter(|&k| class_ids.get(k).is_some_and(|&id| allowed(id)))
         .take(candidates.clamp(1, MAX_CANDIDATES))
+        .filter(|&k| class_ids.get(k).is_some_and(|&id| allowed(id)))
         .collect()
 }
 
@@ -285,9 +285,11 @@ mod tests {
         assert_eq!(candidate_classes(&d, &ids, &all, 3), vec![2, 3, 0]);
         assert_eq!(candidate_classes(&d, &ids, &all, 1), vec![2]);
         assert_eq!(candidate_classes(&d, &ids, &all, 9), vec![2, 3, 0, 1]);
-        // Objects not allowed are skipped, the own class included.
+        // Objects not allowed are left out, the own class included: no class beyond the
+        // first `candidates` takes their place.
         let no_cat = |id: u32| id != 6;
-        assert_eq!(candidate_classes(&d, &ids, &no_cat, 2), vec![3, 0]);
+        assert_eq!(candidate_classes(&d, &ids, &no_cat, 2), vec![3]);
+        assert_eq!(candidate_classes(&d, &ids, &no_cat, 1), Vec::<usize>::new());
         // Without the heatmap's scores (a detections file), only the own class.
         let f = Instance::from_mask(1, 0.5, [0.0, 0.0, 2.0, 2.0], vec![true; 4]);
         assert_eq!(candidate_classes(&f, &ids, &all, 3), vec![1]);

@@ -89,7 +89,8 @@ impl Default for LightRanges {
 /// gains and a saturation factor, each `1 ± jitter`.
 #[derive(Debug, Clone, Copy)]
 pub struct Material {
-    gamma: f32,
+    /// The power applied to the vertex colours.
+    pub(crate) gamma: f32,
     gain: [f32; 3],
     saturation: f32,
 }
