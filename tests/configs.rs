@@ -39,6 +39,20 @@ fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks_run_at
     assert_eq!(cfg.train.infer_scales, vec![1.5]);
 }
 
+/// The RGB stage-1 recipe parses to a colour-only network with fine masks run at 1.5.
+#[test]
+fn the_rgb_stage1_recipe_parses_to_a_colour_network_with_fine_masks_run_at_1_5() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/recipes/segnet_rgb_30min.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let cfg: ipose::nets::seg::config::SegConfig =
+        toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert!(!cfg.net.depth && cfg.net.mask_fine);
+    assert!(cfg.net.validate().is_ok());
+    assert_eq!(cfg.net.in_channels(), 3);
+    assert!(cfg.train.validate().is_ok());
+    assert_eq!(cfg.train.infer_scales, vec![1.5]);
+}
+
 /// A value that would panic or silently produce garbage is an error naming the key.
 #[test]
 fn zero_and_reversed_config_values_are_errors_naming_the_key() {

@@ -719,5 +719,27 @@ fn the_verified_stage1_relabels_by_the_pose_and_drops_what_it_cannot_pose() {
             out1.iter().all(|(id, d)| *id == absent && d.score < 0.6),
             "{modality:?}"
         );
+        // With the detector's weight at 1 a candidate scores what the detector gave its
+        // class, whatever the pose: every score is one of the detector's.
+        let cv = ClassVerification {
+            candidates: 3,
+            detector_weight: 1.0,
+            ..Default::default()
+        };
+        let (outd, _) = pipe
+            .verify_detections(&frame, dets.clone(), &class_ids, modality, &cv, 11)
+            .unwrap();
+        assert!(!outd.is_empty());
+        let given: Vec<f32> = dets
+            .iter()
+            .flat_map(|(_, d)| std::iter::once(d.score).chain(d.class_scores.iter().copied()))
+            .collect();
+        for (id, d) in &outd {
+            assert!(
+                given.iter().any(|g| (g - d.score).abs() < 1e-5),
+                "{modality:?}: {id} scored {}, not a detector score",
+                d.score
+            );
+        }
     }
 }

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, bail, Result};
 use image::Rgb;
 
 use crate::base::modality::Modality;
@@ -51,6 +51,10 @@ pub struct EvalArgs {
     /// experimental, out of domain it lowers the detection AP (docs/stage1.md).
     #[arg(long)]
     pub verify_classes: Option<usize>,
+    /// With `--verify-classes`: the detector's weight `a` in a candidate's score
+    /// `verification^(1-a) · detector^a` (0 = the verification alone).
+    #[arg(long, default_value_t = 0.0)]
+    pub verify_detector_weight: f64,
     /// Coordinate source.
     #[arg(long, value_enum, default_value = "gt")]
     pub coords: CoordSource,
@@ -157,6 +161,12 @@ pub struct EvalReport {
 }
 
 pub fn run(args: &EvalArgs) -> Result<EvalReport> {
+    if !(0.0..=1.0).contains(&args.verify_detector_weight) {
+        bail!(
+            "--verify-detector-weight {} is outside 0–1",
+            args.verify_detector_weight
+        );
+    }
     let ds = super::open_dataset(&args.dataset, &args.split, args.quiet)?;
     let models = ds.models()?;
     let (objects, selection) = scored_objects(&ds, &models, &args.objects)?;
@@ -170,6 +180,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         pipe.class_verification =
             ClassVerification::from_flag(args.verify_classes).map(|c| ClassVerification {
                 objects: selection.as_ref().map(|s| s.iter().copied().collect()),
+                detector_weight: args.verify_detector_weight,
                 ..c
             });
     }

@@ -14,7 +14,7 @@ use crate::data::model_info::find_model;
 use crate::data::models::load_models;
 use crate::nets::common::budget::Budget;
 use crate::nets::common::model_set::{ModelSet, NetEntry, NetKind};
-use crate::nets::coord::train::{checkpoint_paths, CoordCheckpointMeta};
+use crate::nets::coord::config::{checkpoint_paths, CoordCheckpointMeta};
 use crate::nets::seg::config::{seg_paths, SegCheckpointMeta};
 
 /// Reads a checkpoint sidecar's step and planned total (`None` without a readable one).

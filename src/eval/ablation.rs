@@ -114,7 +114,7 @@ pub fn missing_sources(
         let missing: Vec<&str> = objects
             .iter()
             .filter(|m| {
-                !crate::nets::coord::train::checkpoint_paths(checkpoints, &m.name, v.modality)
+                !crate::nets::coord::config::checkpoint_paths(checkpoints, &m.name, v.modality)
                     .0
                     .exists()
             })

@@ -44,6 +44,10 @@ pub struct ClassVerification {
     pub objects: Option<Vec<u32>>,
     /// RGB-D pose stages of the candidates' poses.
     pub stages: Stages,
+    /// Weight `a` of the detector in a candidate's score, `v^(1-a) · d^a` (`v` the pose's
+    /// verification score, `d` the detector's score for that class: its own score, or the
+    /// heatmap's at its centre for the other candidates); 0 = the verification alone.
+    pub detector_weight: f64,
 }
 
 impl ClassVerification {
@@ -65,6 +69,7 @@ impl Default for ClassVerification {
             candidates: DEFAULT_CANDIDATES,
             objects: None,
             stages: Stages::Ransac,
+            detector_weight: 0.0,
         }
     }
 }
@@ -224,12 +229,24 @@ impl Pipeline<'_> {
         counts.candidates = items.len();
         let solved = self.pose_many(frame, &items, modality, params.stages);
         // The best candidate of each detection.
+        let a = params.detector_weight.clamp(0.0, 1.0);
         let mut best: Vec<Option<(f64, usize)>> = vec![None; dets.len()];
         for (c, r) in solved.iter().enumerate() {
             if let Ok((_, v, _)) = r {
-                let i = owners[c].0;
-                if best[i].is_none_or(|(s, _)| v.score > s) {
-                    best[i] = Some((v.score, c));
+                let (i, k) = (owners[c].0, owners[c].1);
+                let score = if a > 0.0 {
+                    let d = &dets[i].1;
+                    let det = if k == d.class {
+                        d.score
+                    } else {
+                        d.class_scores.get(k).copied().unwrap_or(0.0)
+                    };
+                    v.score.max(0.0).powf(1.0 - a) * (det.max(0.0) as f64).powf(a)
+                } else {
+                    v.score
+                };
+                if best[i].is_none_or(|(s, _)| score > s) {
+                    best[i] = Some((score, c));
                 }
             }
         }

@@ -1,10 +1,14 @@
-//! The coordinate network's configuration (`configs/coordnet.toml`) and the constants of its
-//! samples and metric, shared by the stream, the data, the trainer and the predictor.
+//! The coordinate network's configuration (`configs/coordnet.toml`), the constants of its
+//! samples and metric, and its checkpoint's sidecar, shared by the stream, the data, the
+//! trainer and the predictor.
+
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use crate::nets::common::schedule::{scheduled_lr, LrSchedule};
-use crate::nets::coord::net::CoordNetConfig;
+use crate::nets::coord::crops::CoordNorm;
+use crate::nets::coord::net::{CoordNetConfig, Modality};
 use crate::nets::coord::stream::StreamConfig;
 
 /// Inlier distance of the paper's coordinate metric (mm).
@@ -144,4 +148,42 @@ impl CoordConfig {
         self.train.validate()?;
         self.stream.validate()
     }
+}
+
+/// Sidecar of a checkpoint: what is needed to rebuild and resume.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CoordCheckpointMeta {
+    pub object: String,
+    pub obj_id: u32,
+    pub modality: Modality,
+    pub config: CoordConfig,
+    pub norm: CoordNorm,
+    pub diameter: f64,
+    pub step: u64,
+    pub seed: u64,
+    /// (step, train loss, validation inlier rate)
+    pub history: Vec<(u64, f64, Option<f64>)>,
+    /// (step, inlier rate on the occluded held-out crops)
+    #[serde(default)]
+    pub history_occluded: Vec<(u64, f64)>,
+    /// (step, inlier rate on the out-of-domain validation set, and on its occluded instances)
+    #[serde(default)]
+    pub history_ood: Vec<(u64, Option<f64>, Option<f64>)>,
+    /// Steps of the run the learning-rate schedule spans.
+    #[serde(default)]
+    pub total_steps: u64,
+}
+
+/// Checkpoint file paths for an object and modality under `dir`.
+pub fn checkpoint_paths(
+    dir: &Path,
+    object: &str,
+    modality: Modality,
+) -> (PathBuf, PathBuf, PathBuf) {
+    let base = format!("{object}_{}", modality.name());
+    (
+        dir.join(format!("{base}.safetensors")),
+        dir.join(format!("{base}.json")),
+        dir.join(format!("{base}.optim.safetensors")),
+    )
 }

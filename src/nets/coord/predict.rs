@@ -7,8 +7,8 @@ use anyhow::{bail, Result};
 use candle_core::Module;
 use candle_core::Tensor;
 
+use crate::nets::coord::config::{checkpoint_paths, CoordCheckpointMeta};
 use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality};
-use crate::nets::coord::train::{checkpoint_paths, CoordCheckpointMeta};
 
 /// A trained network for inference.
 pub struct CoordPredictor {

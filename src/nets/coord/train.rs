@@ -1,21 +1,22 @@
 //! Training of the object-coordinate network: the configuration, the trainer (samples from the
 //! stream or a fixed pool, Adam on the masked Huber loss with a warm-up and cosine schedule),
 //! validation by the inlier rate (share of mask pixels predicted within 20 mm), atomic
-//! checkpoints, an exact resume, and the predictor used for inference. The data it trains on
+//! checkpoints and an exact resume (inference: [`crate::nets::coord::predict`]). The data it trains on
 //! is [`crate::nets::coord::data`]; a whole run is [`crate::nets::coord::run`].
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use candle_core::Module;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use serde::{Deserialize, Serialize};
 
 use crate::base::object::ObjectModel;
 use crate::nets::common::adam::AdamParams;
-pub use crate::nets::coord::config::{CoordConfig, TrainConfig, INLIER_MM, MAX_LOSS_SYMMETRIES};
+pub use crate::nets::coord::config::{
+    checkpoint_paths, CoordCheckpointMeta, CoordConfig, TrainConfig, INLIER_MM, MAX_LOSS_SYMMETRIES,
+};
 use crate::nets::coord::crops::CoordNorm;
 pub use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 pub use crate::nets::coord::data::{
@@ -26,44 +27,6 @@ pub use crate::nets::coord::data::{
 use crate::nets::coord::engine::{Batch, CoordEngine};
 use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality};
 use crate::nets::coord::stream::{worker_count, CoordStream, Generator};
-
-/// Sidecar of a checkpoint: what is needed to rebuild and resume.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct CoordCheckpointMeta {
-    pub object: String,
-    pub obj_id: u32,
-    pub modality: Modality,
-    pub config: CoordConfig,
-    pub norm: CoordNorm,
-    pub diameter: f64,
-    pub step: u64,
-    pub seed: u64,
-    /// (step, train loss, validation inlier rate)
-    pub history: Vec<(u64, f64, Option<f64>)>,
-    /// (step, inlier rate on the occluded held-out crops)
-    #[serde(default)]
-    pub history_occluded: Vec<(u64, f64)>,
-    /// (step, inlier rate on the out-of-domain validation set, and on its occluded instances)
-    #[serde(default)]
-    pub history_ood: Vec<(u64, Option<f64>, Option<f64>)>,
-    /// Steps of the run the learning-rate schedule spans.
-    #[serde(default)]
-    pub total_steps: u64,
-}
-
-/// Checkpoint file paths for an object and modality under `dir`.
-pub fn checkpoint_paths(
-    dir: &Path,
-    object: &str,
-    modality: Modality,
-) -> (PathBuf, PathBuf, PathBuf) {
-    let base = format!("{object}_{}", modality.name());
-    (
-        dir.join(format!("{base}.safetensors")),
-        dir.join(format!("{base}.json")),
-        dir.join(format!("{base}.optim.safetensors")),
-    )
-}
 
 /// A trainer for one object and modality. The [`CoordEngine`] holds the master weights and
 /// Adam state; `varmap`/`net` (the candle network used for inference and checkpoints) are

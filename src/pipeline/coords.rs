@@ -1,0 +1,172 @@
+//! Stage 2 of the pipeline: object coordinates of a mask's pixels, from the ground-truth pose
+//! (rendered) or from the object's coordinate network (one pass for several crops).
+
+use anyhow::{anyhow, Result};
+use candle_core::{Device, Tensor};
+use nalgebra::Point3;
+
+use super::{Correspondences, Pipeline, MIN_MASK_PIXELS};
+use crate::base::mask::Mask;
+use crate::base::modality::Modality;
+use crate::base::object::ObjectModel;
+use crate::base::pose::Pose;
+use crate::data::bop::Frame;
+use crate::nets::coord::crops::{make_input, CropWindow};
+
+impl Pipeline<'_> {
+    /// True object coordinates of `pixels` (rendered from the GT pose; `None` where the
+    /// object is not drawn).
+    pub fn gt_coords(
+        &mut self,
+        model: &ObjectModel,
+        gt: &Pose,
+        frame: &Frame,
+        pixels: &[(u32, u32)],
+    ) -> Vec<Option<Point3<f64>>> {
+        let item = self.renderer.render_model(model, gt, &frame.k);
+        pixels
+            .iter()
+            .map(|&(x, y)| self.renderer.xyz(&item, x, y))
+            .collect()
+    }
+
+    /// Predicted object coordinates of the mask pixels.
+    pub fn net_coords(
+        &mut self,
+        model: &ObjectModel,
+        modality: Modality,
+        frame: &Frame,
+        mask: &Mask,
+        use_mask: bool,
+    ) -> Result<Vec<(u32, u32, Point3<f64>)>> {
+        Ok(self
+            .net_coords_batch(model, modality, frame, &[mask], use_mask)?
+            .pop()
+            .expect("one result per mask"))
+    }
+
+    /// [`Self::net_coords`] for several masks of one object in one pass of its network.
+    pub fn net_coords_batch(
+        &mut self,
+        model: &ObjectModel,
+        modality: Modality,
+        frame: &Frame,
+        masks: &[&Mask],
+        use_mask: bool,
+    ) -> Result<Vec<Vec<(u32, u32, Point3<f64>)>>> {
+        let pred = self.predictor(model, modality)?;
+        let size = pred.meta.config.net.input_size;
+        let mut wins = Vec::with_capacity(masks.len());
+        let mut input = Vec::with_capacity(masks.len() * modality.channels() * size * size);
+        for mask in masks {
+            let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding)
+                .ok_or_else(|| anyhow!("empty mask"))?;
+            input.extend(make_input(
+                &frame.rgb,
+                frame.depth.as_deref(),
+                if use_mask { Some(mask) } else { None },
+                &win,
+                size,
+                modality,
+                model.diameter(),
+            ));
+            wins.push(win);
+        }
+        let x = Tensor::from_vec(
+            input,
+            (masks.len(), modality.channels(), size, size),
+            &Device::Cpu,
+        )?;
+        let out = pred.predict(&x)?;
+        let plane = size * size;
+        let norm = pred.meta.norm;
+        let mut all = Vec::with_capacity(masks.len());
+        for (b, (mask, win)) in masks.iter().zip(&wins).enumerate() {
+            let out = &out[b * 3 * plane..(b + 1) * 3 * plane];
+            let mut res = Vec::new();
+            for (x, y) in mask.pixels() {
+                if let Some((i, j)) = win.to_crop(x as f64, y as f64, size) {
+                    let o = j * size + i;
+                    let p = norm.denormalize(&[out[o], out[plane + o], out[2 * plane + o]]);
+                    res.push((x, y, Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)));
+                }
+            }
+            all.push(res);
+        }
+        Ok(all)
+    }
+
+    /// Stage 2 alone for one detected instance: the object coordinates of the mask pixels
+    /// (the coordinate network on the crop of `mask`, or [`Self::coordinate_override`]).
+    pub fn correspondences(
+        &mut self,
+        frame: &Frame,
+        obj_id: u32,
+        mask: &Mask,
+        modality: Modality,
+        use_mask: bool,
+    ) -> Result<Correspondences> {
+        self.correspondences_batch(frame, obj_id, &[mask], modality, use_mask)?
+            .pop()
+            .expect("one result per mask")
+    }
+
+    /// [`Self::correspondences`] for several instances of one object, the crops through its
+    /// network in one pass; one result per mask (a mask too small, or too few pixels with
+    /// coordinates, is an error of its own). The outer error is the network's.
+    pub fn correspondences_batch(
+        &mut self,
+        frame: &Frame,
+        obj_id: u32,
+        masks: &[&Mask],
+        modality: Modality,
+        use_mask: bool,
+    ) -> Result<Vec<Result<Correspondences>>> {
+        let model = self.model(obj_id)?;
+        let pixels: Vec<Vec<(u32, u32)>> = masks.iter().map(|m| m.pixels()).collect();
+        let usable: Vec<usize> = (0..masks.len())
+            .filter(|&i| pixels[i].len() >= MIN_MASK_PIXELS)
+            .collect();
+        let mut found: Vec<Option<Correspondences>> = vec![None; masks.len()];
+        match &self.coordinate_override {
+            Some(f) => {
+                for &i in &usable {
+                    let (p, c): (Vec<_>, Vec<_>) = pixels[i]
+                        .iter()
+                        .zip(f(model, frame, &pixels[i]))
+                        .filter_map(|(p, c)| c.map(|c| (*p, c)))
+                        .unzip();
+                    found[i] = Some(Correspondences {
+                        pixels: p,
+                        coords: c,
+                    });
+                }
+            }
+            None if !usable.is_empty() => {
+                let sel: Vec<&Mask> = usable.iter().map(|&i| masks[i]).collect();
+                let preds = self.net_coords_batch(model, modality, frame, &sel, use_mask)?;
+                for (&i, pred) in usable.iter().zip(preds) {
+                    found[i] = Some(Correspondences {
+                        pixels: pred.iter().map(|&(x, y, _)| (x, y)).collect(),
+                        coords: pred.into_iter().map(|(_, _, p)| p).collect(),
+                    });
+                }
+            }
+            None => {}
+        }
+        Ok(found
+            .into_iter()
+            .zip(&pixels)
+            .map(|(c, px)| match c {
+                None => Err(anyhow!(
+                    "the mask has {} pixels (at least {MIN_MASK_PIXELS} are needed)",
+                    px.len()
+                )),
+                Some(c) if c.pixels.len() < MIN_MASK_PIXELS => {
+                    Err(anyhow!("{} pixels with object coordinates", c.pixels.len()))
+                }
+                Some(c) => Ok(c),
+            })
+            .collect())
+    }
+}
