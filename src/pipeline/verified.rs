@@ -14,7 +14,9 @@
 //! * a detection none of whose candidates could be posed is dropped, and of two detections
 //!   whose masks overlap by [`VERIFIED_NMS_IOU`] or more — one object's visible pixels — the
 //!   lower-scored is dropped, whatever their classes (visible masks of two objects do not
-//!   overlap).
+//!   overlap) — with one candidate (rescoring only, the classes the detector's) only within a
+//!   class, as the detector's own NMS: measured, merging across classes there drops right
+//!   detections (`docs/stage1.md`).
 //!
 //! Cost: one coordinate network and one stage 3 per candidate (`candidates` per detection).
 
@@ -271,10 +273,9 @@ impl Pipeline<'_> {
         out.sort_by(|a, b| b.1.score.total_cmp(&a.1.score));
         let mut kept: Vec<(u32, Instance)> = Vec::new();
         for (id, d) in out {
-            if kept
-                .iter()
-                .any(|(_, k)| detection_iou(k, &d, w) >= VERIFIED_NMS_IOU)
-            {
+            if kept.iter().any(|(kid, k)| {
+                (params.candidates > 1 || *kid == id) && detection_iou(k, &d, w) >= VERIFIED_NMS_IOU
+            }) {
                 counts.dropped += 1;
             } else {
                 kept.push((id, d));
