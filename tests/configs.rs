@@ -25,13 +25,19 @@ fn shipped_configs_equal_the_defaults() {
     same_as_default::<ipose::commands::ablate::AblateConfig>("ablate.toml");
 }
 
+/// A segmentation recipe of `configs/recipes/`, parsed.
+fn seg_recipe(name: &str) -> ipose::nets::seg::config::SegConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("configs/recipes")
+        .join(name);
+    let text = std::fs::read_to_string(&path).unwrap();
+    toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
 /// The recipe of the README's 30-minute RGB-D stage-1 figures parses and is what it says.
 #[test]
 fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks_run_at_1_5() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/recipes/segnet_rgbd_30min.toml");
-    let text = std::fs::read_to_string(&path).unwrap();
-    let cfg: ipose::nets::seg::config::SegConfig =
-        toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let cfg = seg_recipe("segnet_rgbd_30min.toml");
     assert!(cfg.net.depth && cfg.net.depth_relief && cfg.net.mask_fine);
     assert!(cfg.net.validate().is_ok());
     assert_eq!(cfg.net.in_channels(), 6);
@@ -42,10 +48,7 @@ fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks_run_at
 /// The RGB stage-1 recipe parses to a colour-only network with fine masks run at 1.5.
 #[test]
 fn the_rgb_stage1_recipe_parses_to_a_colour_network_with_fine_masks_run_at_1_5() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/recipes/segnet_rgb_30min.toml");
-    let text = std::fs::read_to_string(&path).unwrap();
-    let cfg: ipose::nets::seg::config::SegConfig =
-        toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let cfg = seg_recipe("segnet_rgb_30min.toml");
     assert!(!cfg.net.depth && cfg.net.mask_fine);
     assert!(cfg.net.validate().is_ok());
     assert_eq!(cfg.net.in_channels(), 3);

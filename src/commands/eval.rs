@@ -177,12 +177,14 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     pipe.seg_rescore = args.seg_rescore;
     pipe.seg_flip = args.seg_flip;
     if args.seg == SegSource::Net {
-        pipe.class_verification =
-            ClassVerification::from_flag(args.verify_classes).map(|c| ClassVerification {
-                objects: selection.as_ref().map(|s| s.iter().copied().collect()),
-                detector_weight: args.verify_detector_weight,
-                ..c
-            });
+        pipe.class_verification = ClassVerification::from_flag(
+            args.verify_classes,
+            selection.as_ref().map(|s| s.iter().copied().collect()),
+        )
+        .map(|c| ClassVerification {
+            detector_weight: args.verify_detector_weight,
+            ..c
+        });
     }
     let v = Variant {
         seg: args.seg,

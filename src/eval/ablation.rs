@@ -128,7 +128,7 @@ pub fn missing_sources(
                 checkpoints.display(),
                 v.modality.name(),
                 if stage1_needs_coords {
-                    "; the verified stage 1 poses each detection with them, off without verify_classes"
+                    "; the verified stage 1 poses each detection with them, off with verify_classes = 0"
                 } else {
                     ""
                 }
@@ -195,12 +195,10 @@ pub fn ablation(
             Modality::Rgb => "2D proj 5px",
         };
         pipe.class_verification = if v.seg == SegSource::Net {
-            crate::pipeline::verified::ClassVerification::from_flag(cfg.verify_classes).map(|c| {
-                crate::pipeline::verified::ClassVerification {
-                    objects: opts.objects.as_ref().map(|s| s.iter().copied().collect()),
-                    ..c
-                }
-            })
+            crate::pipeline::verified::ClassVerification::from_flag(
+                cfg.verify_classes,
+                opts.objects.as_ref().map(|s| s.iter().copied().collect()),
+            )
         } else {
             None
         };

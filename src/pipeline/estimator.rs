@@ -218,10 +218,7 @@ impl<'a> Estimator<'a> {
         }
         if seg == SegSource::Net {
             pipe.class_verification =
-                ClassVerification::from_flag(opts.verify_classes).map(|c| ClassVerification {
-                    objects: Some(objects.clone()),
-                    ..c
-                });
+                ClassVerification::from_flag(opts.verify_classes, Some(objects.clone()));
         }
         Ok(Self {
             pipe,

@@ -56,12 +56,21 @@ impl ClassVerification {
     /// The verified stage 1 with `candidates` per detection, as `--verify-classes` gives it
     /// (`None` or `Some(0)`: off, the default in both modalities: measured out of domain it
     /// lowers the detection AP instead of raising it, `docs/stage1.md`, *The verified stage 1*).
-    pub fn from_flag(candidates: Option<usize>) -> Option<Self> {
+    /// `objects`: those a detection may become (`None`: all with a network).
+    pub fn from_flag(candidates: Option<usize>, objects: Option<Vec<u32>>) -> Option<Self> {
         let k = candidates.unwrap_or(0);
         (k > 0).then(|| Self {
             candidates: k.min(MAX_CANDIDATES),
+            objects,
             ..Default::default()
         })
+    }
+
+    /// A candidate's score from its pose's verification score `v` and the detector's score
+    /// `det` for its class: `v^(1-a) · det^a` (just `v` at `a` = 0).
+    pub fn candidate_score(&self, v: f64, det: f32) -> f64 {
+        let a = self.detector_weight.clamp(0.0, 1.0);
+        v.max(0.0).powf(1.0 - a) * (det.max(0.0) as f64).powf(a)
     }
 }
 
@@ -231,22 +240,17 @@ impl Pipeline<'_> {
         counts.candidates = items.len();
         let solved = self.pose_many(frame, &items, modality, params.stages);
         // The best candidate of each detection.
-        let a = params.detector_weight.clamp(0.0, 1.0);
         let mut best: Vec<Option<(f64, usize)>> = vec![None; dets.len()];
         for (c, r) in solved.iter().enumerate() {
             if let Ok((_, v, _)) = r {
                 let (i, k) = (owners[c].0, owners[c].1);
-                let score = if a > 0.0 {
-                    let d = &dets[i].1;
-                    let det = if k == d.class {
-                        d.score
-                    } else {
-                        d.class_scores.get(k).copied().unwrap_or(0.0)
-                    };
-                    v.score.max(0.0).powf(1.0 - a) * (det.max(0.0) as f64).powf(a)
+                let d = &dets[i].1;
+                let det = if k == d.class {
+                    d.score
                 } else {
-                    v.score
+                    d.class_scores.get(k).copied().unwrap_or(0.0)
                 };
+                let score = params.candidate_score(v.score, det);
                 if best[i].is_none_or(|(s, _)| score > s) {
                     best[i] = Some((score, c));
                 }
