@@ -80,7 +80,7 @@ fn network(cfg: &SegNetConfig) {
     let vars = ipose::nets::common::adam::named_vars(&vm);
     let mut adam = Adam::new(vars, AdamParams::default());
     let t = time_ms(1, 8, || {
-        let lt = losses(&net, &x, &targets, &mut rng).unwrap();
+        let lt = losses(&net, &x, &targets, None, &mut rng).unwrap();
         let l = (((lt.heat + lt.reg).unwrap() + lt.mask).unwrap() + lt.cls).unwrap();
         let g = l.backward().unwrap();
         adam.step(&g).unwrap();
@@ -141,6 +141,7 @@ fn stream(cfg: &SegNetConfig) {
             seed: 0,
             depth: false,
             reliefs: Vec::new(),
+            contrast: false,
         })
         .unwrap();
     let mut i = 0;

@@ -37,6 +37,7 @@ fn generator_with(workers_seed: u64, depth: bool) -> SegGenerator {
             ..Default::default()
         }
         .reliefs(),
+        contrast: false,
     })
     .unwrap()
 }

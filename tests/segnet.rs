@@ -168,6 +168,7 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         seed: 5,
         depth: false,
         reliefs: Vec::new(),
+        contrast: false,
     })
     .unwrap();
     let test = BopDataset::open(&root, "test").unwrap();
@@ -291,8 +292,13 @@ fn stream_trainer_with(
     models: &[ipose::base::object::ObjectModel],
     net: SegNetConfig,
 ) -> SegTrainer {
-    let (width, height, depth, reliefs) =
-        (net.input_width, net.input_height, net.depth, net.reliefs());
+    let (width, height, depth, reliefs, contrast) = (
+        net.input_width,
+        net.input_height,
+        net.depth,
+        net.reliefs(),
+        net.rgb_contrast,
+    );
     let cfg = SegConfig {
         net,
         train: SegTrainConfig {
@@ -318,6 +324,7 @@ fn stream_trainer_with(
         seed: 11,
         depth,
         reliefs,
+        contrast,
     })
     .unwrap();
     SegTrainer::new(
@@ -649,6 +656,268 @@ fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloa
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The colour's contrast planes: a change of the light's gain and offset leaves them (nearly:
+/// the ε under the standard deviation) as they are, a flat patch reads 0, an edge reads at
+/// near full contrast once a few dozen grey levels high, and they commute with mirroring (test-time
+/// flipping mirrors the input after them).
+#[test]
+fn the_contrast_planes_ignore_the_lights_gain_and_offset_and_commute_with_mirroring() {
+    use ipose::nets::seg::input::{
+        contrast_planes, normalise_image, CONTRAST_CLAMP, CONTRAST_PLANES,
+    };
+    let (w, h) = (40usize, 30usize);
+    // A dim and a bright version of one scene: a grey step and a sinusoidal shading.
+    let scene = |gain: f32, offset: f32| {
+        image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+            let base = if x < 20 { 60.0 } else { 140.0 } + 20.0 * ((y as f32) * 0.7).sin();
+            let v = |k: f32| (gain * (base + k) + offset).round().clamp(0.0, 255.0) as u8;
+            image::Rgb([v(0.0), v(10.0), v(-20.0)])
+        })
+    };
+    let dim = contrast_planes(&normalise_image(&scene(0.5, 10.0)), w, h);
+    let bright = contrast_planes(&normalise_image(&scene(1.2, 20.0)), w, h);
+    assert_eq!(dim.len(), CONTRAST_PLANES * w * h);
+    let worst = dim
+        .iter()
+        .zip(&bright)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    // The raw inputs differ by up to ~1.6 normalised units; the contrast planes by little.
+    let raw_gap = normalise_image(&scene(0.5, 10.0))
+        .iter()
+        .zip(&normalise_image(&scene(1.2, 20.0)))
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    eprintln!("contrast planes: dim vs bright differ by ≤ {worst:.3} (raw input {raw_gap:.3})");
+    assert!(raw_gap > 1.0 && worst < 0.35, "{worst} (raw {raw_gap})");
+    // At a plain step (x = 19 | 20, red channel) dark then bright at near full contrast
+    // (4 of 9 columns on the other side: |z| = (4/9)/√(4/9·5/9) ≈ 0.89, less the ε's damping:
+    // 0.77 for 80 grey levels, 0.86 for 190).
+    let at = |p: &[f32], x: usize, y: usize| p[y * w + x];
+    for (lo, hi) in [(40u8, 120u8), (30, 220)] {
+        let step = image::RgbImage::from_fn(w as u32, h as u32, |x, _| {
+            image::Rgb([if x < 20 { lo } else { hi }; 3])
+        });
+        let s = contrast_planes(&normalise_image(&step), w, h);
+        let (l, r) = (at(&s, 19, 15), at(&s, 20, 15));
+        assert!(l < -0.7 && r > 0.7, "step {lo}→{hi}: {l} {r}");
+    }
+    assert!(dim.iter().all(|v| v.abs() <= CONTRAST_CLAMP));
+    // A flat image reads 0.
+    let flat = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([90, 120, 200]));
+    assert!(contrast_planes(&normalise_image(&flat), w, h)
+        .iter()
+        .all(|v| v.abs() < 1e-4));
+    // Mirroring before or after.
+    let img = ramp_image();
+    let (iw, ih) = (img.width() as usize, img.height() as usize);
+    let mirrored = image::imageops::flip_horizontal(&img);
+    let a = contrast_planes(&normalise_image(&img), iw, ih);
+    let b = contrast_planes(&normalise_image(&mirrored), iw, ih);
+    for c in 0..CONTRAST_PLANES {
+        for y in 0..ih {
+            for x in 0..iw {
+                let (u, v) = (a[(c * ih + y) * iw + x], b[(c * ih + y) * iw + iw - 1 - x]);
+                assert!((u - v).abs() < 1e-4, "plane {c} ({x}, {y}): {u} vs {v}");
+            }
+        }
+    }
+}
+
+/// Steps of the contrast-plane network's run.
+const CONTRAST_STEPS: usize = 120;
+
+#[test]
+fn a_network_with_the_contrast_planes_trains_on_the_stream_and_reloads() {
+    let models = builtin_models();
+    let dir = std::env::temp_dir().join(format!("ipose-seg-contrast-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let net = SegNetConfig {
+        input_width: 64,
+        input_height: 48,
+        channels: vec![8, 16, 16, 32],
+        rgb_contrast: true,
+        roi_classifier: false,
+        ..Default::default()
+    };
+    assert_eq!(net.in_channels(), 6);
+    let mut tr = stream_trainer_with(&models, net.clone());
+    tr.meta.total_steps = CONTRAST_STEPS as u64;
+    let enc1 = tr.varmap.data().lock().unwrap()["enc1.weight"]
+        .as_tensor()
+        .dims()
+        .to_vec();
+    assert_eq!(enc1[1], 6, "{enc1:?}");
+    let losses: Vec<f64> = (0..CONTRAST_STEPS)
+        .map(|_| tr.step().unwrap().total)
+        .collect();
+    assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (mean(&losses[..10]), mean(&losses[CONTRAST_STEPS - 10..]));
+    eprintln!("rgb_contrast: loss {first:.3} → {last:.3}");
+    assert!(last < 0.8 * first, "loss {first:.3} → {last:.3}");
+    tr.save(&dir).unwrap();
+    let mut p = ipose::nets::seg::predict::SegPredictor::load(&dir, Modality::Rgb).unwrap();
+    assert_eq!(p.meta.config.net, net);
+    let img = ramp_image();
+    tr.meta.config.train.score_threshold = 0.0;
+    p.meta.config.train.score_threshold = 0.0;
+    assert_same_detections(
+        &tr.predict(&img, None).unwrap(),
+        &p.predict(&img, None).unwrap(),
+    );
+    // An older sidecar, without the key, has no contrast planes.
+    let old: ipose::nets::seg::config::SegCheckpointMeta = serde_json::from_str(
+        r#"{"obj_ids": [1], "names": ["ape"], "step": 10, "seed": 0, "history": [],
+            "config": {"net": {}, "train": {}, "stream": {}}}"#,
+    )
+    .unwrap();
+    assert!(!old.config.net.rgb_contrast);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// MixStyle: with every λ = 1 the identity; with λ = 0 and the batch swapped each image keeps
+/// its own normalised pattern in the other's per-channel mean and standard deviation; the
+/// gradient reaches the input; λ is drawn U-shaped (Beta(0.1, 0.1)) and the order is a
+/// permutation.
+#[test]
+fn mixstyle_swaps_the_feature_statistics_and_keeps_the_content() {
+    use candle_core::{Device, Tensor, Var};
+    use ipose::nets::seg::net::{mix_style, StyleMix};
+    use rand::SeedableRng;
+    let (n, c, h, w) = (2usize, 3usize, 5usize, 7usize);
+    let vals: Vec<f32> = (0..n * c * h * w)
+        .map(|i| ((i * 37 % 11) as f32) * if i < c * h * w { 0.3 } else { 2.0 } + i as f32 * 0.01)
+        .collect();
+    let x = Var::from_tensor(&Tensor::from_vec(vals, (n, c, h, w), &Device::Cpu).unwrap()).unwrap();
+    let stats = |t: &Tensor, i: usize, ch: usize| {
+        let v: Vec<f32> = t
+            .get(i)
+            .unwrap()
+            .get(ch)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let m = v.iter().sum::<f32>() / v.len() as f32;
+        let sd = (v.iter().map(|a| (a - m).powi(2)).sum::<f32>() / v.len() as f32).sqrt();
+        (m, sd, v.iter().map(|a| (a - m) / sd).collect::<Vec<f32>>())
+    };
+    let same = mix_style(
+        &x,
+        &StyleMix {
+            perm: vec![1, 0],
+            lambda: vec![1.0, 1.0],
+        },
+    )
+    .unwrap();
+    let d = (&same - x.as_tensor())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(d < 1e-3, "λ = 1 moved the features by {d}");
+    let swapped = mix_style(
+        &x,
+        &StyleMix {
+            perm: vec![1, 0],
+            lambda: vec![0.0, 0.0],
+        },
+    )
+    .unwrap();
+    for ch in 0..c {
+        for (i, j) in [(0, 1), (1, 0)] {
+            let (m_out, sd_out, z_out) = stats(&swapped, i, ch);
+            let (m_in, sd_in, _) = stats(x.as_tensor(), j, ch);
+            let (_, _, z_own) = stats(x.as_tensor(), i, ch);
+            assert!(
+                (m_out - m_in).abs() < 1e-3 * (1.0 + m_in.abs()),
+                "mean {m_out} vs {m_in}"
+            );
+            assert!(
+                (sd_out - sd_in).abs() < 1e-3 * (1.0 + sd_in),
+                "sd {sd_out} vs {sd_in}"
+            );
+            let dz = z_out
+                .iter()
+                .zip(&z_own)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(dz < 1e-3, "pattern moved by {dz}");
+        }
+    }
+    let g = swapped.sum_all().unwrap().backward().unwrap();
+    let gx = g.get(&x).expect("a gradient reaches the input");
+    assert!(
+        gx.abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            > 0.0
+    );
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let m = StyleMix::draw(2000, 0.1, &mut rng);
+    let mut p = m.perm.clone();
+    p.sort_unstable();
+    assert_eq!(p, (0..2000).collect::<Vec<u32>>());
+    assert!(
+        m.perm
+            .iter()
+            .enumerate()
+            .filter(|(i, &v)| *i as u32 != v)
+            .count()
+            > 1900
+    );
+    let mid = m
+        .lambda
+        .iter()
+        .filter(|&&l| (0.1..=0.9).contains(&l))
+        .count() as f64
+        / 2000.0;
+    let mean = m.lambda.iter().map(|&l| l as f64).sum::<f64>() / 2000.0;
+    eprintln!(
+        "Beta(0.1, 0.1): {:.1}% in 0.1–0.9, mean {mean:.3}",
+        100.0 * mid
+    );
+    // Beta(0.1, 0.1) puts ~25% of its mass in 0.1–0.9 (a uniform λ would put 80%).
+    assert!(mid < 0.35 && (mean - 0.5).abs() < 0.05, "{mid} {mean}");
+    assert!(m.lambda.iter().all(|l| (0.0..=1.0).contains(l)));
+}
+
+/// Steps of the MixStyle network's run.
+const MIXSTYLE_STEPS: usize = 100;
+
+#[test]
+fn a_network_trained_with_mixstyle_learns_and_its_config_is_checked() {
+    let models = builtin_models();
+    let mut tr = stream_trainer(&models, false);
+    tr.meta.config.train.mixstyle_prob = 1.0;
+    tr.meta.total_steps = MIXSTYLE_STEPS as u64;
+    let losses: Vec<f64> = (0..MIXSTYLE_STEPS)
+        .map(|_| tr.step().unwrap().total)
+        .collect();
+    assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (mean(&losses[..10]), mean(&losses[MIXSTYLE_STEPS - 10..]));
+    eprintln!("mixstyle: loss {first:.3} → {last:.3}");
+    assert!(last < 0.8 * first, "loss {first:.3} → {last:.3}");
+    for (p, a) in [(1.5, 0.1), (0.5, 0.0), (0.5, f64::NAN)] {
+        let cfg = ipose::nets::seg::config::SegTrainConfig {
+            mixstyle_prob: p,
+            mixstyle_alpha: a,
+            ..Default::default()
+        };
+        let e = cfg.validate().unwrap_err();
+        assert!(e.contains("mixstyle"), "{e}");
+    }
+}
+
 /// Share of the instance boxes of `n` stream images from a seed domain training never drew
 /// whose most likely object class by the RoI classifier is their own.
 fn roi_class_accuracy(tr: &SegTrainer, models: &[ipose::base::object::ObjectModel], n: u64) -> f64 {
@@ -664,6 +933,7 @@ fn roi_class_accuracy(tr: &SegTrainer, models: &[ipose::base::object::ObjectMode
         seed: 1234,
         depth: false,
         reliefs: Vec::new(),
+        contrast: false,
     })
     .unwrap();
     let (w, h) = (cfg.net.input_width, cfg.net.input_height);

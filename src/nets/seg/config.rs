@@ -52,6 +52,12 @@ pub struct SegTrainConfig {
     pub roi_rescore: bool,
     /// Learning-rate schedule after the warm-up.
     pub lr_schedule: LrSchedule,
+    /// Probability that a training batch mixes the feature styles of its images after the
+    /// first two stages (MixStyle: [`crate::nets::seg::net::mix_style`]); 0 = off.
+    pub mixstyle_prob: f64,
+    /// MixStyle's `λ ~ Beta(α, α)` (the paper's 0.1: mostly near one image's style or the
+    /// other's).
+    pub mixstyle_alpha: f64,
     /// Steps of linear warm-up from 0 to `lr`.
     pub warmup_steps: u64,
     /// The cosine schedule ends at `lr × min_lr_factor`.
@@ -101,6 +107,7 @@ impl SegTrainConfig {
             ("paste_fraction", self.paste_fraction),
             ("val_fraction", self.val_fraction),
             ("min_lr_factor", self.min_lr_factor),
+            ("mixstyle_prob", self.mixstyle_prob),
             ("score_threshold", self.score_threshold as f64),
             ("nms_iou", self.nms_iou as f64),
         ] {
@@ -119,6 +126,12 @@ impl SegTrainConfig {
                 "train.infer_scales = {:?}: needs 1 to {MAX_INFER_SCALES} scales, each in \
                  {MIN_INFER_SCALE}..={MAX_INFER_SCALE}",
                 self.infer_scales
+            ));
+        }
+        if !(self.mixstyle_alpha > 0.0 && self.mixstyle_alpha.is_finite()) {
+            return Err(format!(
+                "train.mixstyle_alpha = {}: needs a positive number",
+                self.mixstyle_alpha
             ));
         }
         if !(self.mask_weight >= 0.0 && self.reg_weight >= 0.0 && self.cls_weight >= 0.0) {
@@ -151,6 +164,8 @@ impl Default for SegTrainConfig {
             cls_weight: 1.0,
             roi_rescore: true,
             lr_schedule: LrSchedule::Cosine,
+            mixstyle_prob: 0.0,
+            mixstyle_alpha: 0.1,
             warmup_steps: 100,
             min_lr_factor: 0.05,
         }
@@ -185,6 +200,17 @@ pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
     out
 }
 
+/// The colour part of the network input of a full-resolution image, resized to `w × h`:
+/// [`image_input`], then with `[net] rgb_contrast` its contrast planes.
+pub fn colour_input(net: &SegNetConfig, rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
+    let mut x = image_input(rgb, w, h);
+    if net.rgb_contrast {
+        let c = crate::nets::seg::input::contrast_planes(&x, w, h);
+        x.extend(c);
+    }
+    x
+}
+
 /// The network input `[C, H, W]` of a full-resolution image (and its depth in mm, needed
 /// when the network takes depth), resized to `w × h`.
 pub fn net_input(
@@ -194,7 +220,7 @@ pub fn net_input(
     w: usize,
     h: usize,
 ) -> Result<Vec<f32>> {
-    let mut x = image_input(rgb, w, h);
+    let mut x = colour_input(net, rgb, w, h);
     if net.depth {
         let d = depth.ok_or_else(|| {
             anyhow::anyhow!(
@@ -250,7 +276,12 @@ fn sidecar_config<'de, D: serde::Deserializer<'de>>(
         .entry("net")
         .or_insert_with(|| serde_json::Value::Object(Default::default()));
     if let Some(net) = net.as_object_mut() {
-        for key in ["depth_relief", "depth_relief_wide", "mask_fine"] {
+        for key in [
+            "depth_relief",
+            "depth_relief_wide",
+            "mask_fine",
+            "rgb_contrast",
+        ] {
             net.entry(key).or_insert(serde_json::Value::Bool(false));
         }
     }

@@ -1,5 +1,5 @@
-//! The segmentation network's input: the normalised image and the depth planes (depth,
-//! its local relief) of an RGB-D network.
+//! The segmentation network's input: the normalised image, its local-contrast planes
+//! (`[net] rgb_contrast`) and the depth planes (depth, its local relief) of an RGB-D network.
 
 /// Image normalisation of the network input: `(v / 255 − MEAN) / STD` per channel.
 pub const INPUT_MEAN: f32 = 0.5;
@@ -13,6 +13,65 @@ pub fn normalise_image(rgb: &image::RgbImage) -> Vec<f32> {
     for (i, p) in rgb.pixels().enumerate() {
         for c in 0..3 {
             out[c * plane + i] = (p.0[c] as f32 / 255.0 - INPUT_MEAN) / INPUT_STD;
+        }
+    }
+    out
+}
+
+/// Planes the local contrast of the colour adds (`[net] rgb_contrast`): one per channel.
+pub const CONTRAST_PLANES: usize = 3;
+/// Half the side of the local-contrast neighbourhood (network pixels): 9×9, as the relief.
+pub const CONTRAST_RADIUS: usize = 4;
+/// Added to the neighbourhood's standard deviation (normalised units: 1 = 64 grey levels),
+/// so that a flat patch's noise is not blown up to full contrast.
+pub const CONTRAST_EPS: f32 = 0.1;
+/// The contrast planes are clamped to ± this.
+pub const CONTRAST_CLAMP: f32 = 3.0;
+
+/// Local contrast of a normalised colour input (`[3, h, w]` as [`normalise_image`] makes it):
+/// per channel, at each pixel, its value minus the mean of its `(2·CONTRAST_RADIUS + 1)²`
+/// neighbourhood (cut at the image border), over that neighbourhood's standard deviation plus
+/// [`CONTRAST_EPS`], clamped to ±[`CONTRAST_CLAMP`]. A local gain and offset of the light
+/// (another renderer's shading, another camera's exposure) cancel out; outlines, shading
+/// ripples and texture stay, the colour's shape cue as the relief is the depth's.
+/// Mirror-equivariant (the neighbourhood is symmetric), so test-time flipping may mirror the
+/// input after it.
+pub fn contrast_planes(rgb: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let plane = w * h;
+    assert!(rgb.len() >= 3 * plane, "contrast_planes: needs [3, h, w]");
+    let iw = w + 1;
+    let r = CONTRAST_RADIUS;
+    let mut out = vec![0f32; CONTRAST_PLANES * plane];
+    let mut integral = vec![[0f64; 2]; iw * (h + 1)];
+    for c in 0..CONTRAST_PLANES {
+        let v = &rgb[c * plane..(c + 1) * plane];
+        for y in 0..h {
+            let mut row = [0f64; 2];
+            for x in 0..w {
+                let p = v[y * w + x] as f64;
+                row[0] += p;
+                row[1] += p * p;
+                let above = integral[y * iw + x + 1];
+                integral[(y + 1) * iw + x + 1] = [above[0] + row[0], above[1] + row[1]];
+            }
+        }
+        let o = &mut out[c * plane..(c + 1) * plane];
+        for y in 0..h {
+            let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
+            for x in 0..w {
+                let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
+                let n = ((y1 - y0) * (x1 - x0)) as f64;
+                let [s, s2] = [0, 1].map(|k| {
+                    integral[y1 * iw + x1][k]
+                        - integral[y0 * iw + x1][k]
+                        - integral[y1 * iw + x0][k]
+                        + integral[y0 * iw + x0][k]
+                });
+                let mean = s / n;
+                let sd = (s2 / n - mean * mean).max(0.0).sqrt();
+                let z = (v[y * w + x] as f64 - mean) / (sd + CONTRAST_EPS as f64);
+                o[y * w + x] = (z as f32).clamp(-CONTRAST_CLAMP, CONTRAST_CLAMP);
+            }
         }
     }
     out

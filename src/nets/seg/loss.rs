@@ -6,7 +6,7 @@ use rand::rngs::StdRng;
 use rand::Rng;
 
 use super::decode::{image_peaks, Peak};
-use super::net::{SegNet, SegOutputs, STRIDE};
+use super::net::{SegNet, SegOutputs, StyleMix, STRIDE};
 use crate::nets::common::roi::RoiBox;
 
 /// A training image at network resolution with its instances.
@@ -130,9 +130,10 @@ pub fn losses(
     net: &SegNet,
     x: &Tensor,
     targets: &[Vec<SegTarget>],
+    mix: Option<&StyleMix>,
     rng: &mut StdRng,
 ) -> Result<LossTerms> {
-    let out = net.dense(x)?;
+    let out = net.dense_mixed(x, mix)?;
     let (n, c, hf, wf) = out.heat.dims4()?;
     let cells = hf * wf;
     // Heatmap targets: Gaussians at centres; positives at the centre cell.

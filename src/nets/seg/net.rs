@@ -62,6 +62,10 @@ pub struct SegNetConfig {
     /// surfaces stand in front of their surroundings as a whole (an object on its table)
     /// where the 9×9 relief shows their own shape. Off by default.
     pub depth_relief_wide: bool,
+    /// Three more input planes after the colour: its local contrast per channel (see
+    /// [`crate::nets::seg::input::contrast_planes`]), which a change of lighting or exposure
+    /// leaves as it is. Off by default; a sidecar that lacks the key has none.
+    pub rgb_contrast: bool,
     /// The mask head also sees the stride-4 backbone features (`channels[1]` wide, RoIAligned
     /// beside the fused stride-8 ones), so that the outline of a small object is drawn from
     /// twice as many feature cells. Off by default: it lifts mask mAP and recall of the
@@ -94,6 +98,7 @@ impl Default for SegNetConfig {
             depth: false,
             depth_relief: true,
             depth_relief_wide: false,
+            rgb_contrast: false,
             mask_fine: false,
             roi_classifier: false,
             roi_classifier_hidden: 256,
@@ -155,13 +160,24 @@ impl SegNetConfig {
         (self.input_width / STRIDE, self.input_height / STRIDE)
     }
 
-    /// Input channels: RGB, and with `depth` the two depth planes and one per relief plane
-    /// ([`Self::reliefs`]).
+    /// Input channels: RGB, with `rgb_contrast` its three contrast planes, and with `depth`
+    /// the two depth planes and one per relief plane ([`Self::reliefs`]).
     pub fn in_channels(&self) -> usize {
-        if self.depth {
-            3 + DEPTH_PLANES + self.reliefs().len()
+        self.colour_channels()
+            + if self.depth {
+                DEPTH_PLANES + self.reliefs().len()
+            } else {
+                0
+            }
+    }
+
+    /// Channels of the colour part of the input: RGB, and its contrast planes with
+    /// `rgb_contrast`.
+    pub fn colour_channels(&self) -> usize {
+        3 + if self.rgb_contrast {
+            crate::nets::seg::input::CONTRAST_PLANES
         } else {
-            3
+            0
         }
     }
 
@@ -350,6 +366,81 @@ impl SegOutputs {
     }
 }
 
+/// Variance floor of MixStyle's per-channel statistics.
+const MIXSTYLE_EPS: f64 = 1e-6;
+
+/// One batch's draw of MixStyle (Zhou et al., "Domain Generalization with MixStyle", ICLR
+/// 2021): image `i` takes the feature style (per-channel mean and standard deviation over the
+/// image) `λ_i · own + (1 − λ_i) · image perm[i]'s`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StyleMix {
+    /// A permutation of the batch.
+    pub perm: Vec<u32>,
+    /// Each image's own share, in [0, 1].
+    pub lambda: Vec<f32>,
+}
+
+impl StyleMix {
+    /// A random permutation of `n` images and `λ ~ Beta(alpha, alpha)` for each.
+    pub fn draw(n: usize, alpha: f64, rng: &mut StdRng) -> Self {
+        let mut perm: Vec<u32> = (0..n as u32).collect();
+        for i in (1..n).rev() {
+            perm.swap(i, rng.random_range(0..=i));
+        }
+        let lambda = (0..n).map(|_| beta_symmetric(alpha, rng) as f32).collect();
+        Self { perm, lambda }
+    }
+}
+
+/// A draw of `Beta(a, a)` (Jöhnk's method, in logarithms so that small `a` does not underflow).
+fn beta_symmetric(a: f64, rng: &mut StdRng) -> f64 {
+    loop {
+        let (u, v): (f64, f64) = (rng.random(), rng.random());
+        if u <= 0.0 || v <= 0.0 {
+            continue;
+        }
+        let (lx, ly) = (u.ln() / a, v.ln() / a);
+        let m = lx.max(ly);
+        let ls = m + ((lx - m).exp() + (ly - m).exp()).ln();
+        if ls <= 0.0 {
+            return (lx - ls).exp();
+        }
+    }
+}
+
+/// MixStyle of `[N, C, H, W]` features: each image's features normalised by their own
+/// per-channel mean and standard deviation over `H × W`, then given the mixed ones of
+/// [`StyleMix`]. The statistics are constants to the gradient (as in the paper), so it
+/// flows through the normalised features only. With every `λ = 1` it is the identity (up
+/// to [`MIXSTYLE_EPS`]). What a feature's statistics carry in the first layers is mostly
+/// the image's style — its colours, contrast, lighting — so mixing them across images makes
+/// new styles of the same content, and the network cannot rely on one.
+pub fn mix_style(x: &Tensor, m: &StyleMix) -> Result<Tensor> {
+    let n = x.dim(0)?;
+    if m.perm.len() != n || m.lambda.len() != n {
+        candle_core::bail!(
+            "mix_style: a draw for {} images on a batch of {n}",
+            m.perm.len()
+        );
+    }
+    let mu = x.mean_keepdim(3)?.mean_keepdim(2)?;
+    let var = x
+        .broadcast_sub(&mu)?
+        .sqr()?
+        .mean_keepdim(3)?
+        .mean_keepdim(2)?;
+    let sig = (var + MIXSTYLE_EPS)?.sqrt()?;
+    let (mu, sig) = (mu.detach(), sig.detach());
+    let normed = x.broadcast_sub(&mu)?.broadcast_div(&sig)?;
+    let idx = Tensor::from_vec(m.perm.clone(), n, x.device())?;
+    let lam = Tensor::from_vec(m.lambda.clone(), (n, 1, 1, 1), x.device())?;
+    let rest = (1.0 - &lam)?;
+    let mix = |t: &Tensor| -> Result<Tensor> {
+        t.broadcast_mul(&lam)? + t.index_select(&idx, 0)?.broadcast_mul(&rest)?
+    };
+    normed.broadcast_mul(&mix(&sig)?)?.broadcast_add(&mix(&mu)?)
+}
+
 /// `x` mirrored left-right (its last dimension reversed).
 pub fn mirror_w(x: &Tensor) -> Result<Tensor> {
     let w = x.dim(candle_core::D::Minus1)?;
@@ -430,8 +521,20 @@ impl SegNet {
     }
 
     pub fn dense(&self, x: &Tensor) -> Result<SegOutputs> {
-        let h = self.conv(x, "enc1", 2, true)?;
-        let h = self.stage(&h, 2)?;
+        self.dense_mixed(x, None)
+    }
+
+    /// [`Self::dense`], with the feature statistics of the first two stages mixed across the
+    /// batch by `mix` (training only: [`mix_style`]).
+    pub fn dense_mixed(&self, x: &Tensor, mix: Option<&StyleMix>) -> Result<SegOutputs> {
+        let styled = |h: Tensor| -> Result<Tensor> {
+            match mix {
+                Some(m) => mix_style(&h, m),
+                None => Ok(h),
+            }
+        };
+        let h = styled(self.conv(x, "enc1", 2, true)?)?;
+        let h = styled(self.stage(&h, 2)?)?;
         let c3 = self.stage(&h, 3)?;
         let fine = self.cfg.mask_fine.then_some(h);
         let c4 = self.stage(&c3, 4)?;

@@ -20,13 +20,13 @@ pub use crate::eval::detection::{ap50, SegMetrics, SegVal, RECALL_MIN_VISIB};
 use crate::nets::common::adam::{Adam, AdamParams};
 use crate::nets::common::stream::{worker_count, Stream};
 use crate::nets::seg::config::{
-    image_input, legacy_seg_paths, net_input, seg_paths, sidecar_takes_depth, SegCheckpointMeta,
+    colour_input, legacy_seg_paths, net_input, seg_paths, sidecar_takes_depth, SegCheckpointMeta,
     SegConfig,
 };
 use crate::nets::seg::decode::Instance;
 pub use crate::nets::seg::loss::SegSample;
 use crate::nets::seg::loss::{losses, SegTarget};
-use crate::nets::seg::net::{build, init_varmap, SegNet};
+use crate::nets::seg::net::{build, init_varmap, SegNet, StyleMix};
 use crate::nets::seg::stream::SegGenerator;
 
 /// Instances with fewer visible pixels are not GT targets.
@@ -175,7 +175,7 @@ pub fn prepare(
             .filter_map(|(m, &c)| target_of(m, c as usize, w, h))
             .collect();
         train.push(SegSample {
-            input: image_input(&s.rgb, w, h),
+            input: colour_input(&cfg.net, &s.rgb, w, h),
             targets,
         });
     }
@@ -375,8 +375,12 @@ impl SegTrainer {
         let c = self.meta.config.net.in_channels();
         let x = Tensor::from_vec(x, (b, c, h, w), &Device::Cpu)?;
         let targets: Vec<Vec<SegTarget>> = samples.into_iter().map(|s| s.targets).collect();
+        let tc = &self.meta.config.train;
+        // Drawn only when on, so that a run without it draws what it drew before.
+        let mix = (tc.mixstyle_prob > 0.0 && rng.random::<f64>() < tc.mixstyle_prob)
+            .then(|| StyleMix::draw(b, tc.mixstyle_alpha, &mut rng));
         let lt = crate::nets::common::ops::timed("forward", || {
-            losses(&self.net, &x, &targets, &mut rng)
+            losses(&self.net, &x, &targets, mix.as_ref(), &mut rng)
         })?;
         let tc = &self.meta.config.train;
         let span = if self.meta.total_steps > 0 {

@@ -101,6 +101,8 @@ pub struct SegGeneratorSpec<'a> {
     pub depth: bool,
     /// With `depth`: the relief planes to add ([`crate::nets::seg::net::SegNetConfig::reliefs`]).
     pub reliefs: Vec<crate::nets::seg::input::Relief>,
+    /// Add the colour's contrast planes (`[net] rgb_contrast`).
+    pub contrast: bool,
 }
 
 /// The segmentation stream's generator.
@@ -118,6 +120,7 @@ pub struct SegGenerator {
     pub seed: u64,
     depth: bool,
     reliefs: Vec<crate::nets::seg::input::Relief>,
+    contrast: bool,
 }
 
 /// An object drawn in an image.
@@ -196,6 +199,7 @@ impl SegGenerator {
             seed: spec.seed,
             depth: spec.depth,
             reliefs: spec.reliefs,
+            contrast: spec.contrast,
         })
     }
 
@@ -383,6 +387,10 @@ impl SegGenerator {
         let scale = (self.full_width as f32 / w as f32).max(1.0);
         let rgb = augment(&mut buf, w, h, scale, &cfg.appearance, rng);
         let mut input = crate::nets::seg::input::normalise_image(&rgb);
+        if self.contrast {
+            let c = crate::nets::seg::input::contrast_planes(&input, w, h);
+            input.extend(c);
+        }
         let depth = if self.depth {
             if rng.random::<f64>() < cfg.far_depth_prob {
                 self.far_depth(&mut depth, &k, &w2c, pasted, rng);
