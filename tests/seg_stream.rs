@@ -17,12 +17,16 @@ fn generator(workers_seed: u64) -> SegGenerator {
 }
 
 fn generator_with(workers_seed: u64, depth: bool) -> SegGenerator {
+    generator_cfg(workers_seed, depth, SegStreamConfig::default())
+}
+
+fn generator_cfg(workers_seed: u64, depth: bool, cfg: SegStreamConfig) -> SegGenerator {
     let models = ipose::data::lmo::models().unwrap();
     let bg = ipose::util::shared_or_skip("backgrounds")
         .map(|p| Backgrounds::load(Some(&p)).unwrap())
         .unwrap_or_else(|| Backgrounds::load(None).unwrap());
     SegGenerator::new(SegGeneratorSpec {
-        cfg: SegStreamConfig::default(),
+        cfg,
         width: 256,
         height: 192,
         k: Intrinsics::linemod(),
@@ -40,6 +44,79 @@ fn generator_with(workers_seed: u64, depth: bool) -> SegGenerator {
         contrast: false,
     })
     .unwrap()
+}
+
+/// Mean absolute difference (0–255, over the channels) between horizontally adjacent pixels
+/// that both show the same distractor, and how many pairs, over images `0..n`.
+fn distractor_texture(g: &SegGenerator, n: u64) -> (f64, usize) {
+    let (w, h) = (g.width, g.height);
+    let (mut sum, mut pairs) = (0.0, 0usize);
+    for i in 0..n {
+        let x = g.inspect(i, false).unwrap();
+        for y in 0..h {
+            for xx in 0..w - 1 {
+                let (a, b) = (x.labels[y * w + xx], x.labels[y * w + xx + 1]);
+                let (Some(a), Some(b)) = (a, b) else { continue };
+                if a != b || x.objects[a].class.is_some() {
+                    continue;
+                }
+                let (p, q) = (
+                    x.rgb.get_pixel(xx as u32, y as u32).0,
+                    x.rgb.get_pixel(xx as u32 + 1, y as u32).0,
+                );
+                sum += (0..3)
+                    .map(|c| (p[c] as f64 - q[c] as f64).abs())
+                    .sum::<f64>()
+                    / 3.0;
+                pairs += 1;
+            }
+        }
+    }
+    (sum / pairs.max(1) as f64, pairs)
+}
+
+/// `distractor_photo_prob = 1`: the distractors wear photo patches, so neighbouring pixels on
+/// them differ far more than on the flat-coloured ones (shading and the camera's noise alone),
+/// and the targets are drawn as before (their masks are what is drawn).
+#[test]
+fn photo_textured_distractors_show_texture_and_keep_the_targets() {
+    let cfg = |p: f64| SegStreamConfig {
+        distractors: [3, 3],
+        distractor_photo_prob: p,
+        ..Default::default()
+    };
+    let (flat, n_flat) = distractor_texture(&generator_cfg(5, false, cfg(0.0)), 12);
+    let g = generator_cfg(5, false, cfg(1.0));
+    let (photo, n_photo) = distractor_texture(&g, 12);
+    eprintln!(
+        "distractor texture: flat {flat:.2} ({n_flat} pairs), photo {photo:.2} ({n_photo} pairs)"
+    );
+    assert!(n_flat > 500 && n_photo > 500, "{n_flat} {n_photo}");
+    assert!(photo > 1.5 * flat, "flat {flat:.2} vs photo {photo:.2}");
+    let dump = std::env::var("IPOSE_DUMP").ok();
+    for i in 0..4 {
+        let x = g.inspect(i, false).unwrap();
+        if let Some(d) = &dump {
+            std::fs::create_dir_all(d).unwrap();
+            x.rgb
+                .save(format!("{d}/photo_distractors_{i}.png"))
+                .unwrap();
+        }
+        assert!(!x.sample.targets.is_empty());
+        for t in &x.sample.targets {
+            let first = t.mask.iter().position(|&b| b).unwrap();
+            let oi = x.labels[first].unwrap();
+            assert_eq!(x.objects[oi].class, Some(t.class));
+        }
+    }
+    let bad = SegStreamConfig {
+        distractor_photo_prob: 1.5,
+        ..Default::default()
+    };
+    assert!(bad
+        .validate()
+        .unwrap_err()
+        .contains("distractor_photo_prob"));
 }
 
 #[test]

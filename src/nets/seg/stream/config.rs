@@ -27,6 +27,10 @@ pub struct SegStreamConfig {
     pub objects: [usize; 2],
     /// Non-target distractor shapes per image (inclusive range).
     pub distractors: [usize; 2],
+    /// Share of the distractors that wear a patch of a background photo (projected along
+    /// the shape's dominant normal axis, at a random scale) instead of one flat colour:
+    /// clutter as real scenes have it, textured like the backgrounds the targets stand on.
+    pub distractor_photo_prob: f64,
     /// Share of pasted (objects over a photo) images; the rest are tabletop scenes.
     pub paste_prob: f64,
     /// Share of tabletop images where one object gets object-centric occluders.
@@ -79,6 +83,7 @@ impl Default for SegStreamConfig {
             dataset_ratio: 0.25,
             objects: [1, 8],
             distractors: [0, 3],
+            distractor_photo_prob: 0.0,
             paste_prob: 0.3,
             occlusion_prob: 0.5,
             distance_mm: [350.0, 1500.0],
@@ -131,6 +136,7 @@ impl SegStreamConfig {
         for (name, p) in [
             ("dataset_ratio", self.dataset_ratio),
             ("paste_prob", self.paste_prob),
+            ("distractor_photo_prob", self.distractor_photo_prob),
             ("occlusion_prob", self.occlusion_prob),
             ("center_shift", self.center_shift),
             ("far_depth_prob", self.far_depth_prob),

@@ -56,6 +56,12 @@ const SEG_SALT: u64 = 0x5E6_57EA;
 const SEG_VAL_SALT: u64 = 0x5E6_7A11;
 /// Side of the table texture (pixels).
 const TABLE_TEXTURE: u32 = 128;
+/// Side (texels) of a photo-textured distractor's patch.
+const DISTRACTOR_TEXTURE: usize = 64;
+/// Photo pixels a distractor's patch is cut from (range of its side).
+const DISTRACTOR_PATCH_PX: [f64; 2] = [40.0, 320.0];
+/// The patch spans this range of multiples of the distractor's footprint diameter.
+const DISTRACTOR_PATCH_SPAN: [f64; 2] = [0.3, 1.5];
 /// Distractor shapes made from the built-in objects not among the targets.
 const DISTRACTOR_VARIANTS: usize = 3;
 /// Depth beyond this (mm) is out of the sensor's range: missing.
@@ -143,6 +149,30 @@ pub struct SegInspection {
     pub labels: Vec<Option<usize>>,
     /// The depth image as the sensor gave it (mm, 0 = missing), when the stream renders depth.
     pub depth: Option<Vec<f32>>,
+}
+
+/// The texel of a photo-textured distractor at a surface point: the model-frame point
+/// projected along its normal's dominant axis (tri-planar), wrapped on the
+/// [`DISTRACTOR_TEXTURE`]² patch at `per_mm` texels per mm.
+fn photo_texel(
+    patch: &[[f32; 3]],
+    per_mm: f64,
+    pose: &Pose,
+    sp: &crate::render::SurfacePoint,
+) -> [f32; 3] {
+    let p = pose.inverse_transform_point(&sp.position);
+    let n = pose.rotation.inverse() * sp.normal;
+    let (a, b) = if n.x.abs() >= n.y.abs() && n.x.abs() >= n.z.abs() {
+        (p.y, p.z)
+    } else if n.y.abs() >= n.z.abs() {
+        (p.x, p.z)
+    } else {
+        (p.x, p.y)
+    };
+    let t = DISTRACTOR_TEXTURE as f64;
+    let u = ((a * per_mm).rem_euclid(t) as usize).min(DISTRACTOR_TEXTURE - 1);
+    let v = ((b * per_mm).rem_euclid(t) as usize).min(DISTRACTOR_TEXTURE - 1);
+    patch[v * DISTRACTOR_TEXTURE + u]
 }
 
 impl SegGenerator {
@@ -278,6 +308,24 @@ impl SegGenerator {
         if placed.is_empty() {
             return None;
         }
+        // Photo-textured distractors: each a patch and its texels per mm.
+        let photo_textures: Vec<Option<(Vec<[f32; 3]>, f64)>> = placed
+            .iter()
+            .map(|(s, class, _)| {
+                (class.is_none()
+                    && cfg.distractor_photo_prob > 0.0
+                    && rng.random::<f64>() < cfg.distractor_photo_prob)
+                    .then(|| {
+                        let side =
+                            rng.random_range(DISTRACTOR_PATCH_PX[0]..=DISTRACTOR_PATCH_PX[1]);
+                        let patch = self.backgrounds.sample_patch(DISTRACTOR_TEXTURE, side, rng);
+                        let span = 2.0
+                            * s.radius.max(1.0)
+                            * rng.random_range(DISTRACTOR_PATCH_SPAN[0]..=DISTRACTOR_PATCH_SPAN[1]);
+                        (patch, DISTRACTOR_TEXTURE as f64 / span)
+                    })
+            })
+            .collect();
         let items: Vec<RenderItem> = placed
             .iter()
             .enumerate()
@@ -371,7 +419,10 @@ impl SegGenerator {
                         }
                     }
                 }
-                if let Some(sp) = r.surface_point(&items, &k, x, y) {
+                if let Some(mut sp) = r.surface_point(&items, &k, x, y) {
+                    if let Some((patch, per_mm)) = &photo_textures[sp.item] {
+                        sp.albedo = photo_texel(patch, *per_mm, &items[sp.item].pose, &sp);
+                    }
                     let alb = materials[sp.item].albedo(sp.albedo);
                     buf[y as usize * w + x as usize] =
                         lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
