@@ -45,7 +45,8 @@ fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks_run_at
     assert_eq!(cfg.train.infer_scales, vec![1.5]);
 }
 
-/// The RGB stage-1 recipe parses to a colour-only network with fine masks run at 1.5.
+/// The RGB stage-1 recipe parses to a colour-only network with fine masks run at 1.5, trained
+/// on a cluttered stream.
 #[test]
 fn the_rgb_stage1_recipe_parses_to_a_colour_network_with_fine_masks_run_at_1_5() {
     let cfg = seg_recipe("segnet_rgb_30min.toml");
@@ -54,6 +55,9 @@ fn the_rgb_stage1_recipe_parses_to_a_colour_network_with_fine_masks_run_at_1_5()
     assert_eq!(cfg.net.in_channels(), 3);
     assert!(cfg.train.validate().is_ok());
     assert_eq!(cfg.train.infer_scales, vec![1.5]);
+    assert!(cfg.stream.validate().is_ok());
+    assert_eq!(cfg.stream.distractors, [2, 8]);
+    assert!(cfg.stream.distractor_photo_prob > 0.5);
 }
 
 /// A value that would panic or silently produce garbage is an error naming the key.
