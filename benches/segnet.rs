@@ -23,7 +23,17 @@ fn main() {
             ..Default::default()
         });
     }
-    stream(&SegNetConfig::default());
+    stream(&SegNetConfig::default(), Default::default(), "the defaults");
+    // The RGB recipe's cluttered stream (configs/recipes/segnet_rgb_30min.toml).
+    stream(
+        &SegNetConfig::default(),
+        ipose::nets::seg::stream::SegStreamConfig {
+            distractors: [2, 8],
+            distractor_photo_prob: 0.7,
+            ..Default::default()
+        },
+        "2–8 distractors, 70% photo-textured",
+    );
 }
 
 /// Training and inference speed of one network layout.
@@ -123,7 +133,7 @@ fn network(cfg: &SegNetConfig) {
 }
 
 /// The image stream's speed on one thread.
-fn stream(cfg: &SegNetConfig) {
+fn stream(cfg: &SegNetConfig, stream_cfg: ipose::nets::seg::stream::SegStreamConfig, what: &str) {
     let (w, h) = (cfg.input_width, cfg.input_height);
     let models = ipose::data::lmo::models().unwrap();
     let bg_dir = ipose::util::shared_dir().join("backgrounds");
@@ -131,7 +141,7 @@ fn stream(cfg: &SegNetConfig) {
     let bg = ipose::data::synth::Backgrounds::load(photos.then_some(bg_dir.as_path())).unwrap();
     let gen =
         ipose::nets::seg::stream::SegGenerator::new(ipose::nets::seg::stream::SegGeneratorSpec {
-            cfg: Default::default(),
+            cfg: stream_cfg,
             width: w,
             height: h,
             k: ipose::base::camera::Intrinsics::linemod(),
@@ -150,7 +160,7 @@ fn stream(cfg: &SegNetConfig) {
         i += 1;
     });
     println!(
-        "segmentation stream {w}×{h} (LM-O, {}): {:.1} images/s on one thread",
+        "segmentation stream {w}×{h} (LM-O, {}, {what}): {:.1} images/s on one thread",
         if photos {
             "photo backgrounds"
         } else {
