@@ -277,14 +277,50 @@ fn stream_trainer(models: &[ipose::base::object::ObjectModel], depth: bool) -> S
     stream_trainer_with(
         models,
         SegNetConfig {
-            input_width: 64,
-            input_height: 48,
-            channels: vec![8, 16, 16, 32],
             depth,
-            roi_classifier: false,
-            ..Default::default()
+            ..tiny_net()
         },
     )
+}
+
+/// The tests' tiny network: 64×48 input, narrow stages, no RoI classifier.
+fn tiny_net() -> SegNetConfig {
+    SegNetConfig {
+        input_width: 64,
+        input_height: 48,
+        channels: vec![8, 16, 16, 32],
+        roi_classifier: false,
+        ..Default::default()
+    }
+}
+
+/// `losses` are finite and the mean of the last 10 is below 0.8× the mean of the first 10.
+fn assert_loss_drops(what: &str, losses: &[f64]) {
+    assert!(losses.iter().all(|l| l.is_finite()), "{what}: {losses:?}");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (mean(&losses[..10]), mean(&losses[losses.len() - 10..]));
+    eprintln!("{what}: {first:.3} → {last:.3} ({:.2}×)", last / first);
+    assert!(last < 0.8 * first, "{what}: {first:.3} → {last:.3}");
+}
+
+/// Saves `tr` to `dir` and loads it as a predictor: the same network config, and the same
+/// detections (at score threshold 0) on the ramp image with `depth`.
+fn assert_reloads_the_same(
+    tr: &mut SegTrainer,
+    dir: &std::path::Path,
+    modality: Modality,
+    depth: Option<&[f32]>,
+) {
+    tr.save(dir).unwrap();
+    let mut p = ipose::nets::seg::predict::SegPredictor::load(dir, modality).unwrap();
+    assert_eq!(p.meta.config.net, tr.meta.config.net);
+    let img = ramp_image();
+    tr.meta.config.train.score_threshold = 0.0;
+    p.meta.config.train.score_threshold = 0.0;
+    assert_same_detections(
+        &tr.predict(&img, depth).unwrap(),
+        &p.predict(&img, depth).unwrap(),
+    );
 }
 
 /// A tiny trainer on the stream alone with this network.
@@ -613,13 +649,10 @@ fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloa
     let dir = std::env::temp_dir().join(format!("ipose-seg-fine-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let net = SegNetConfig {
-        input_width: 64,
-        input_height: 48,
-        channels: vec![8, 16, 16, 32],
         depth: true,
         depth_relief_wide: true,
         mask_fine: true,
-        ..Default::default()
+        ..tiny_net()
     };
     assert_eq!(net.reliefs(), vec![RELIEF, RELIEF_WIDE]);
     assert_eq!(net.in_channels(), 3 + DEPTH_PLANES + 2);
@@ -632,27 +665,12 @@ fn a_network_with_both_relief_planes_and_a_fine_mask_head_learns_masks_and_reloa
         .to_vec();
     assert_eq!(mask1, vec![16, 16 + 16, 3, 3]);
     let masks: Vec<f64> = (0..FINE_STEPS).map(|_| tr.step().unwrap().mask).collect();
-    assert!(masks.iter().all(|l| l.is_finite()), "{masks:?}");
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (first, last) = (mean(&masks[..10]), mean(&masks[FINE_STEPS - 10..]));
-    eprintln!(
-        "mask_fine: mask loss {first:.3} → {last:.3} ({:.2}×)",
-        last / first
-    );
-    assert!(last < 0.8 * first, "mask loss {first:.3} → {last:.3}");
+    assert_loss_drops("mask_fine: mask loss", &masks);
     // The sidecar keeps both keys: a predictor rebuilds the same network and detects the same.
-    tr.save(&dir).unwrap();
-    let mut p = ipose::nets::seg::predict::SegPredictor::load(&dir, Modality::Rgbd).unwrap();
-    assert_eq!(p.meta.config.net, net);
+    assert_eq!(tr.meta.config.net, net);
     let img = ramp_image();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let depth = table_with_box(w, h);
-    tr.meta.config.train.score_threshold = 0.0;
-    p.meta.config.train.score_threshold = 0.0;
-    assert_same_detections(
-        &tr.predict(&img, Some(&depth)).unwrap(),
-        &p.predict(&img, Some(&depth)).unwrap(),
-    );
+    let depth = table_with_box(img.width() as usize, img.height() as usize);
+    assert_reloads_the_same(&mut tr, &dir, Modality::Rgbd, Some(&depth));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -733,12 +751,8 @@ fn a_network_with_the_contrast_planes_trains_on_the_stream_and_reloads() {
     let dir = std::env::temp_dir().join(format!("ipose-seg-contrast-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let net = SegNetConfig {
-        input_width: 64,
-        input_height: 48,
-        channels: vec![8, 16, 16, 32],
         rgb_contrast: true,
-        roi_classifier: false,
-        ..Default::default()
+        ..tiny_net()
     };
     assert_eq!(net.in_channels(), 6);
     let mut tr = stream_trainer_with(&models, net.clone());
@@ -751,21 +765,9 @@ fn a_network_with_the_contrast_planes_trains_on_the_stream_and_reloads() {
     let losses: Vec<f64> = (0..CONTRAST_STEPS)
         .map(|_| tr.step().unwrap().total)
         .collect();
-    assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (first, last) = (mean(&losses[..10]), mean(&losses[CONTRAST_STEPS - 10..]));
-    eprintln!("rgb_contrast: loss {first:.3} → {last:.3}");
-    assert!(last < 0.8 * first, "loss {first:.3} → {last:.3}");
-    tr.save(&dir).unwrap();
-    let mut p = ipose::nets::seg::predict::SegPredictor::load(&dir, Modality::Rgb).unwrap();
-    assert_eq!(p.meta.config.net, net);
-    let img = ramp_image();
-    tr.meta.config.train.score_threshold = 0.0;
-    p.meta.config.train.score_threshold = 0.0;
-    assert_same_detections(
-        &tr.predict(&img, None).unwrap(),
-        &p.predict(&img, None).unwrap(),
-    );
+    assert_loss_drops("rgb_contrast: loss", &losses);
+    assert_eq!(tr.meta.config.net, net);
+    assert_reloads_the_same(&mut tr, &dir, Modality::Rgb, None);
     // An older sidecar, without the key, has no contrast planes.
     let old: ipose::nets::seg::config::SegCheckpointMeta = serde_json::from_str(
         r#"{"obj_ids": [1], "names": ["ape"], "step": 10, "seed": 0, "history": [],
@@ -902,11 +904,7 @@ fn a_network_trained_with_mixstyle_learns_and_its_config_is_checked() {
     let losses: Vec<f64> = (0..MIXSTYLE_STEPS)
         .map(|_| tr.step().unwrap().total)
         .collect();
-    assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (first, last) = (mean(&losses[..10]), mean(&losses[MIXSTYLE_STEPS - 10..]));
-    eprintln!("mixstyle: loss {first:.3} → {last:.3}");
-    assert!(last < 0.8 * first, "loss {first:.3} → {last:.3}");
+    assert_loss_drops("mixstyle: loss", &losses);
     for (p, a) in [(1.5, 0.1), (0.5, 0.0), (0.5, f64::NAN)] {
         let cfg = ipose::nets::seg::config::SegTrainConfig {
             mixstyle_prob: p,
@@ -1130,12 +1128,9 @@ fn a_checkpoint_config_without_the_newer_keys_has_none_of_their_parts() {
 fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
     let models = builtin_models();
     let net = SegNetConfig {
-        input_width: 64,
-        input_height: 48,
-        channels: vec![8, 16, 16, 32],
         depth: true,
         mask_fine: true,
-        ..Default::default()
+        ..tiny_net()
     };
     let mut tr = stream_trainer_with(&models, net);
     tr.meta.total_steps = 30;

@@ -205,8 +205,7 @@ pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
 pub fn colour_input(net: &SegNetConfig, rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
     let mut x = image_input(rgb, w, h);
     if net.rgb_contrast {
-        let c = crate::nets::seg::input::contrast_planes(&x, w, h);
-        x.extend(c);
+        crate::nets::seg::input::push_contrast_planes(&mut x, w, h);
     }
     x
 }

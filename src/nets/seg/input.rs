@@ -77,6 +77,12 @@ pub fn contrast_planes(rgb: &[f32], w: usize, h: usize) -> Vec<f32> {
     out
 }
 
+/// Appends the [`contrast_planes`] of the colour planes `x` begins with (`[3, h, w]`).
+pub fn push_contrast_planes(x: &mut Vec<f32>, w: usize, h: usize) {
+    let c = contrast_planes(x, w, h);
+    x.extend(c);
+}
+
 /// Input planes a depth image adds: the depth relative to the image's median, and whether a
 /// pixel has a depth (and with `[net] depth_relief` one more, [`relief_plane`]).
 pub const DEPTH_PLANES: usize = 2;

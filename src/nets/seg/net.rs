@@ -10,6 +10,7 @@
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
@@ -384,9 +385,7 @@ impl StyleMix {
     /// A random permutation of `n` images and `λ ~ Beta(alpha, alpha)` for each.
     pub fn draw(n: usize, alpha: f64, rng: &mut StdRng) -> Self {
         let mut perm: Vec<u32> = (0..n as u32).collect();
-        for i in (1..n).rev() {
-            perm.swap(i, rng.random_range(0..=i));
-        }
+        perm.shuffle(rng);
         let lambda = (0..n).map(|_| beta_symmetric(alpha, rng) as f32).collect();
         Self { perm, lambda }
     }

@@ -382,7 +382,6 @@ impl SegTrainer {
         let lt = crate::nets::common::ops::timed("forward", || {
             losses(&self.net, &x, &targets, mix.as_ref(), &mut rng)
         })?;
-        let tc = &self.meta.config.train;
         let span = if self.meta.total_steps > 0 {
             self.meta.total_steps
         } else {

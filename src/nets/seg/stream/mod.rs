@@ -439,8 +439,7 @@ impl SegGenerator {
         let rgb = augment(&mut buf, w, h, scale, &cfg.appearance, rng);
         let mut input = crate::nets::seg::input::normalise_image(&rgb);
         if self.contrast {
-            let c = crate::nets::seg::input::contrast_planes(&input, w, h);
-            input.extend(c);
+            crate::nets::seg::input::push_contrast_planes(&mut input, w, h);
         }
         let depth = if self.depth {
             if rng.random::<f64>() < cfg.far_depth_prob {
