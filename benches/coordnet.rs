@@ -83,6 +83,7 @@ fn engine_speed(size: usize, batch: usize, reps: usize) -> f64 {
         input: &x,
         targets: &t,
         mask: &m,
+        fg: &m,
         n: batch,
         k: 1,
     };

@@ -3,7 +3,7 @@
 
 use candle_core::{DType, Device, Module, Tensor, Var};
 use ipose::nets::common::ops::{bias_act, conv2d, conv_transpose2d, group_norm};
-use ipose::nets::coord::net::{build, init_varmap, masked_huber, CoordNetConfig};
+use ipose::nets::coord::net::{build, init_varmap, masked_bce, masked_huber, CoordNetConfig};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -197,6 +197,7 @@ fn network_fast_path_matches_reference_path() {
         input_size: 32,
         channels: vec![4, 6, 8, 8, 8],
         fc: 16,
+        ..Default::default()
     };
     let vm = init_varmap(&cfg, 4, 3).unwrap();
     let mut net = build(&cfg, 4, &vm).unwrap();
@@ -282,12 +283,16 @@ fn masked_huber_gradient_matches_finite_differences() {
 fn training_engine_matches_candle_autograd() {
     use ipose::nets::common::adam::{Adam, AdamParams};
     use ipose::nets::coord::engine::{Batch, CoordEngine};
+    // The third network has the visible-mask head: its loss adds the weighted binary
+    // cross-entropy of the fourth channel on the pixels whose target is not negative.
+    const VISIBLE_WEIGHT: f64 = 0.3;
     for (cfg, in_ch, n, k) in [
         (
             CoordNetConfig {
                 input_size: 32,
                 channels: vec![4, 6, 8, 8, 8],
                 fc: 16,
+                visible_mask: false,
             },
             4,
             2,
@@ -298,10 +303,22 @@ fn training_engine_matches_candle_autograd() {
                 input_size: 64,
                 channels: vec![8, 16, 16, 32, 24],
                 fc: 32,
+                visible_mask: false,
             },
             3,
             3,
             1,
+        ),
+        (
+            CoordNetConfig {
+                input_size: 32,
+                channels: vec![4, 6, 8, 8, 8],
+                fc: 16,
+                visible_mask: true,
+            },
+            3,
+            2,
+            2,
         ),
     ] {
         let s = cfg.input_size;
@@ -310,6 +327,7 @@ fn training_engine_matches_candle_autograd() {
         net.fast = false;
         let params = AdamParams::default();
         let mut engine = CoordEngine::new(&cfg, in_ch, &vm, params).unwrap();
+        engine.visible_weight = VISIBLE_WEIGHT;
         let vars: Vec<(String, Var)> = ipose::nets::common::adam::named_vars(&vm);
         let mut adam = Adam::new(vars.clone(), params);
         let mut rng = StdRng::seed_from_u64(8);
@@ -321,16 +339,29 @@ fn training_engine_matches_candle_autograd() {
                 .unwrap()
                 .to_dtype(DType::F32)
                 .unwrap();
+            // Visible-mask targets −1 (ignored), 0 or 1, about a third each.
+            let fg = rand_t(&mut rng, &[n, 1, s, s])
+                .affine(1.5, 0.0)
+                .unwrap()
+                .round()
+                .unwrap()
+                .clamp(-1.0, 1.0)
+                .unwrap();
             let y = net.forward(&x).unwrap();
-            let l = masked_huber(&y, &tg, &mask, 0.05).unwrap();
+            assert_eq!(y.dim(1).unwrap(), cfg.out_channels());
+            let mut l = masked_huber(&y, &tg, &mask, 0.05).unwrap();
+            if cfg.visible_mask {
+                l = (l + (masked_bce(&y, &fg).unwrap() * VISIBLE_WEIGHT).unwrap()).unwrap();
+            }
             let lr = l.to_scalar::<f32>().unwrap() as f64;
             let gr = l.backward().unwrap();
             let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let (xv, tv, mv) = (flat(&x), flat(&tg), flat(&mask));
+            let (xv, tv, mv, fv) = (flat(&x), flat(&tg), flat(&mask), flat(&fg));
             let batch = Batch {
                 input: &xv,
                 targets: &tv,
                 mask: &mv,
+                fg: &fv,
                 n,
                 k,
             };

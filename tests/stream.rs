@@ -214,6 +214,7 @@ fn tiny() -> CoordConfig {
             input_size: SIZE,
             channels: vec![8, 16, 16, 32, 32],
             fc: 32,
+            ..Default::default()
         },
         train: TrainConfig {
             batch_size: 8,
@@ -291,4 +292,181 @@ fn learning_rate_warms_up_then_decays() {
         ..t
     };
     assert_eq!(c.lr_at(100, 110), 1e-3);
+}
+
+/// The visible-mask targets: 1 exactly on the loss pixels (the object inside the input mask),
+/// 0 on the input mask's other pixels (where a leaking mask took in a neighbour or the
+/// background), −1 outside the input mask, where the input is blank; leaking masks give
+/// such pixels.
+#[test]
+fn visible_mask_targets_mark_the_input_masks_pixels_that_are_not_the_object() {
+    let models = builtin_models();
+    let cfg = StreamConfig {
+        mask_neighbour_prob: 1.0,
+        ..Default::default()
+    };
+    let g = generator(&models, "block", Modality::Rgb, cfg, 5);
+    let plane = SIZE * SIZE;
+    let (mut not_object, mut object) = (0usize, 0usize);
+    for i in 0..40 {
+        let s = g.sample(i).unwrap();
+        assert_eq!(s.fg.len(), plane);
+        for p in 0..plane {
+            let f = s.fg[p];
+            assert!([-1.0, 0.0, 1.0].contains(&f), "sample {i}: target {f}");
+            assert_eq!(f == 1.0, s.mask[p] > 0.5, "sample {i}, pixel {p}");
+            if f < 0.0 {
+                assert!(
+                    (0..3).all(|c| s.input[c * plane + p] == 0.0),
+                    "sample {i}: pixel {p} outside the input mask is not blank"
+                );
+            }
+            not_object += (f == 0.0) as usize;
+            object += (f == 1.0) as usize;
+        }
+    }
+    assert!(
+        not_object * 20 > object,
+        "{not_object} input-mask pixels off the object against {object} on it"
+    );
+}
+
+/// A network with the visible-mask head learns it on the stream: on held-out samples its
+/// balanced accuracy on the input masks' pixels rises from chance (the head starts near
+/// zero) well above it, while the coordinate loss still drops.
+#[test]
+fn the_visible_mask_head_learns_to_tell_the_object_from_a_leaking_mask() {
+    use candle_core::{Device, Module, Tensor};
+    ipose::util::tune_allocator();
+    let models = builtin_models();
+    let mut cfg = tiny();
+    cfg.net.visible_mask = true;
+    cfg.train.steps = 800;
+    cfg.stream.mask_neighbour_prob = 0.5;
+    cfg.stream.mask_box_prob = 0.2;
+    // A stronger weight than the default, so that the tiny network learns the head in
+    // seconds.
+    cfg.train.visible_weight = 1.0;
+    let mut tr = trainer(&cfg, &models, 2);
+    let g = generator(&models, "block", Modality::Rgb, cfg.stream.clone(), 2);
+    let held: Vec<_> = (0..48).map(|i| g.validation_sample(i, true).unwrap()).collect();
+    let accuracy = |tr: &CoordTrainer| {
+        tr.sync().unwrap();
+        let plane = SIZE * SIZE;
+        let (mut tp, mut pos, mut tn, mut neg) = (0usize, 0usize, 0usize, 0usize);
+        for s in &held {
+            let x = Tensor::from_vec(s.input.clone(), (1, 3, SIZE, SIZE), &Device::Cpu).unwrap();
+            let y = tr.net.forward(&x).unwrap().flatten_all().unwrap();
+            let y = y.to_vec1::<f32>().unwrap();
+            assert_eq!(y.len(), 4 * plane);
+            for p in 0..plane {
+                let seen = y[3 * plane + p] >= 0.0;
+                match s.fg[p] {
+                    f if f == 1.0 => (pos, tp) = (pos + 1, tp + seen as usize),
+                    f if f == 0.0 => (neg, tn) = (neg + 1, tn + !seen as usize),
+                    _ => {}
+                }
+            }
+        }
+        assert!(pos > 0 && neg > 0, "{pos} object and {neg} other pixels");
+        0.5 * (tp as f64 / pos as f64 + tn as f64 / neg as f64)
+    };
+    let a0 = accuracy(&tr);
+    let losses: Vec<f64> = (0..cfg.train.steps).map(|_| tr.step().unwrap()).collect();
+    let a1 = accuracy(&tr);
+    let first = losses[..10].iter().sum::<f64>() / 10.0;
+    let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    eprintln!("visible-mask head: balanced accuracy {a0:.3} → {a1:.3}, loss {first:.4} → {last:.4}");
+    assert!(a1 > 0.75 && a1 > a0 + 0.15, "balanced accuracy {a0:.3} → {a1:.3}");
+    assert!(last < 0.7 * first, "loss {first:.4} → {last:.4}");
+}
+
+/// Stage 2 keeps only the mask pixels whose visible-mask logit is ≥ 0: a head that sees the
+/// object everywhere keeps every pixel of the mask (as a network without the head does), one
+/// that sees it nowhere leaves too few pixels, and the error says so.
+#[test]
+fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
+    use candle_core::{Device, Tensor};
+    use ipose::base::mask::Mask;
+    use ipose::data::bop::Frame;
+    use ipose::pipeline::Pipeline;
+    let models = builtin_models();
+    let block = find_model(&models, "block").unwrap();
+    let (w, h) = (96u32, 80u32);
+    let mut rgb = image::RgbImage::new(w, h);
+    for (i, p) in rgb.pixels_mut().enumerate() {
+        *p = image::Rgb([(i * 37 % 251) as u8, (i * 11 % 241) as u8, (i * 5 % 233) as u8]);
+    }
+    let frame = Frame {
+        k: ipose::base::camera::Intrinsics {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 48.0,
+            cy: 40.0,
+            width: w,
+            height: h,
+        },
+        rgb,
+        depth: None,
+    };
+    let mut mask = Mask::new(w, h);
+    mask.fill_rect(30, 20, 60, 56);
+    let pixels = mask.count();
+    let kept = |visible: Option<f32>| {
+        let mut cfg = tiny();
+        cfg.net.visible_mask = visible.is_some();
+        let tr = trainer(&cfg, &models, 3);
+        if let Some(bias) = visible {
+            // The head's logit is its bias alone; the coordinates are left as they are.
+            let data = tr.varmap.data().lock().unwrap();
+            let (wt, b) = (data["out.weight"].clone(), data["out.bias"].clone());
+            let mut wv = wt.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let per = wv.len() / 4;
+            wv[3 * per..].fill(0.0);
+            wt.set(&Tensor::from_vec(wv, wt.dims(), &Device::Cpu).unwrap())
+                .unwrap();
+            b.set(&Tensor::from_vec(vec![0.0, 0.0, 0.0, bias], 4, &Device::Cpu).unwrap())
+                .unwrap();
+        }
+        let dir = std::env::temp_dir().join(format!(
+            "ipose-visible-{}-{:?}",
+            std::process::id(),
+            visible
+        ));
+        tr.save(&dir).unwrap();
+        let mut pipe = Pipeline::new(&models, &dir);
+        let r = pipe
+            .correspondences(&frame, block.id, &mask, Modality::Rgb, true)
+            .map(|c| c.pixels.len())
+            .map_err(|e| format!("{e:#}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        r
+    };
+    assert_eq!(kept(None), Ok(pixels));
+    assert_eq!(kept(Some(4.0)), Ok(pixels));
+    let e = kept(Some(-4.0)).unwrap_err();
+    assert!(e.contains("visible"), "{e}");
+}
+
+/// A checkpoint sidecar written before `[net] visible_mask` existed has no such key: it reads
+/// as a network without the head (its weights have 3 output channels); a sidecar that has
+/// the key keeps it.
+#[test]
+fn a_sidecar_without_the_visible_mask_key_reads_as_a_network_without_the_head() {
+    use ipose::nets::coord::train::CoordCheckpointMeta;
+    let models = builtin_models();
+    let mut cfg = tiny();
+    cfg.net.visible_mask = true;
+    let tr = trainer(&cfg, &models, 3);
+    let mut v = serde_json::to_value(&tr.meta).unwrap();
+    let kept: CoordCheckpointMeta = serde_json::from_value(v.clone()).unwrap();
+    assert!(kept.config.net.visible_mask);
+    v["config"]["net"]
+        .as_object_mut()
+        .unwrap()
+        .remove("visible_mask")
+        .unwrap();
+    let legacy: CoordCheckpointMeta = serde_json::from_value(v).unwrap();
+    assert!(!legacy.config.net.visible_mask);
+    assert_eq!(legacy.config.net.out_channels(), 3);
 }

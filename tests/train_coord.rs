@@ -43,6 +43,7 @@ fn tiny_config() -> CoordConfig {
             input_size: 32,
             channels: vec![8, 16, 16, 32, 32],
             fc: 32,
+            ..Default::default()
         },
         train: TrainConfig {
             batch_size: 8,

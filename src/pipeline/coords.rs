@@ -12,6 +12,10 @@ use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::Frame;
 use crate::nets::coord::crops::{make_input, CropWindow};
+use crate::nets::coord::net::VISIBLE_CHANNEL;
+
+/// A pixel is kept when the visible-mask logit is at least this (probability ≥ 0.5).
+pub const VISIBLE_LOGIT_MIN: f32 = 0.0;
 
 impl Pipeline<'_> {
     /// True object coordinates of `pixels` (rendered from the GT pose; `None` where the
@@ -61,10 +65,20 @@ impl Pipeline<'_> {
         for mask in masks {
             let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding)
                 .ok_or_else(|| anyhow!("empty mask"))?;
+            let r: i64 = std::env::var("IPOSE_IN").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            let mut dilated = Mask::new(mask.width, mask.height);
+            let (w, h) = (mask.width as i64, mask.height as i64);
+            for (x, y) in mask.pixels() {
+                for yy in (y as i64 - r).max(0)..=(y as i64 + r).min(h - 1) {
+                    for xx in (x as i64 - r).max(0)..=(x as i64 + r).min(w - 1) {
+                        dilated.data[(yy * w + xx) as usize] = true;
+                    }
+                }
+            }
             input.extend(make_input(
                 &frame.rgb,
                 frame.depth.as_deref(),
-                if use_mask { Some(mask) } else { None },
+                if use_mask && std::env::var("IPOSE_IN").is_err() { Some(mask) } else if use_mask && std::env::var("IPOSE_IN").unwrap() != "u" { Some(&dilated) } else { None },
                 &win,
                 size,
                 modality,
@@ -79,14 +93,21 @@ impl Pipeline<'_> {
         )?;
         let out = pred.predict(&x)?;
         let plane = size * size;
+        let oc = pred.meta.config.net.out_channels();
         let norm = pred.meta.norm;
         let mut all = Vec::with_capacity(masks.len());
         for (b, (mask, win)) in masks.iter().zip(&wins).enumerate() {
-            let out = &out[b * 3 * plane..(b + 1) * 3 * plane];
+            let out = &out[b * oc * plane..(b + 1) * oc * plane];
             let mut res = Vec::new();
             for (x, y) in mask.pixels() {
                 if let Some((i, j)) = win.to_crop(x as f64, y as f64, size) {
                     let o = j * size + i;
+                    // A network with a visible-mask head drops the mask's pixels it does
+                    // not see as the object (a detector's mask that leaks into the
+                    // background or a neighbour).
+                    if oc > VISIBLE_CHANNEL && out[VISIBLE_CHANNEL * plane + o] < VISIBLE_LOGIT_MIN {
+                        continue;
+                    }
                     let p = norm.denormalize(&[out[o], out[plane + o], out[2 * plane + o]]);
                     res.push((x, y, Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)));
                 }
@@ -162,9 +183,12 @@ impl Pipeline<'_> {
                     "the mask has {} pixels (at least {MIN_MASK_PIXELS} are needed)",
                     px.len()
                 )),
-                Some(c) if c.pixels.len() < MIN_MASK_PIXELS => {
-                    Err(anyhow!("{} pixels with object coordinates", c.pixels.len()))
-                }
+                Some(c) if c.pixels.len() < MIN_MASK_PIXELS => Err(anyhow!(
+                    "{} of the mask's {} pixels with object coordinates (the others are off \
+                     the crop or, for a network with a visible-mask head, not seen as the object)",
+                    c.pixels.len(),
+                    px.len()
+                )),
                 Some(c) => Ok(c),
             })
             .collect())

@@ -13,6 +13,12 @@ use crate::nets::coord::stream::StreamConfig;
 
 /// Inlier distance of the paper's coordinate metric (mm).
 pub const INLIER_MM: f32 = 20.0;
+/// Default weight of the visible-mask loss. The Huber gradient of a pixel is at most
+/// `huber_delta` (0.05) per coordinate and shrinks as the coordinates converge, the
+/// cross-entropy's stays up to 1: measured on the ape (RGB, docs/stage2.md), a weight of 0.1
+/// let the head take over the shared layers (held-out inlier rate 41% after 5 minutes against
+/// 91% without the head), 0.01 left the coordinates as they are.
+pub const DEFAULT_VISIBLE_WEIGHT: f64 = 0.01;
 /// Continuous symmetries are discretised to at most this many targets for the loss.
 pub const MAX_LOSS_SYMMETRIES: usize = 36;
 
@@ -49,6 +55,9 @@ pub struct TrainConfig {
     pub warmup_steps: u64,
     /// The cosine schedule ends at `lr × min_lr_factor`.
     pub min_lr_factor: f64,
+    /// Weight of the visible-mask loss (binary cross-entropy) beside the Huber loss, for a
+    /// network with `[net] visible_mask`.
+    pub visible_weight: f64,
 }
 
 impl TrainConfig {
@@ -100,6 +109,12 @@ impl TrainConfig {
                 "train.val_fraction needs 0 ≤ f < 1 and train.augment_prob 0 ≤ p ≤ 1".into(),
             );
         }
+        if !(self.visible_weight >= 0.0 && self.visible_weight.is_finite()) {
+            return Err(format!(
+                "train.visible_weight = {}: needs a finite number ≥ 0",
+                self.visible_weight
+            ));
+        }
         if !(self.huber_delta > 0.0) || !(self.crop_padding >= 0.0) {
             return Err("train.huber_delta must be > 0 and train.crop_padding ≥ 0".into());
         }
@@ -129,6 +144,7 @@ impl Default for TrainConfig {
             lr_schedule: LrSchedule::Cosine,
             warmup_steps: 100,
             min_lr_factor: 0.05,
+            visible_weight: DEFAULT_VISIBLE_WEIGHT,
         }
     }
 }
@@ -156,6 +172,9 @@ pub struct CoordCheckpointMeta {
     pub object: String,
     pub obj_id: u32,
     pub modality: Modality,
+    /// The run's config. A sidecar written before `[net] visible_mask` existed lacks the
+    /// key: its network has no visible-mask head, whatever the default for new configs.
+    #[serde(deserialize_with = "sidecar_config")]
     pub config: CoordConfig,
     pub norm: CoordNorm,
     pub diameter: f64,
@@ -172,6 +191,25 @@ pub struct CoordCheckpointMeta {
     /// Steps of the run the learning-rate schedule spans.
     #[serde(default)]
     pub total_steps: u64,
+}
+
+/// Reads a sidecar's config, where a missing `net.visible_mask` means off (see
+/// [`CoordCheckpointMeta::config`]).
+fn sidecar_config<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<CoordConfig, D::Error> {
+    let mut v = serde_json::Value::deserialize(d)?;
+    let Some(obj) = v.as_object_mut() else {
+        return Err(serde::de::Error::custom("the config is not a JSON object"));
+    };
+    let net = obj
+        .entry("net")
+        .or_insert_with(|| serde_json::Value::Object(Default::default()));
+    if let Some(net) = net.as_object_mut() {
+        net.entry("visible_mask")
+            .or_insert(serde_json::Value::Bool(false));
+    }
+    serde_json::from_value(v).map_err(serde::de::Error::custom)
 }
 
 /// Checkpoint file paths for an object and modality under `dir`.

@@ -248,8 +248,11 @@ pub struct CoordSample {
     pub input: Vec<f32>,
     /// `[K, 3, S, S]`: one normalised target per symmetry.
     pub targets: Vec<f32>,
-    /// `[S, S]`.
+    /// `[S, S]`: 1 where the loss is taken (the object, inside the input mask).
     pub mask: Vec<f32>,
+    /// `[S, S]`: the visible-mask target — 1 the object, 0 a pixel of the input mask that is
+    /// not the object, −1 outside the input mask (ignored).
+    pub fg: Vec<f32>,
 }
 
 /// Instances with fewer visible pixels are not used.

@@ -171,10 +171,13 @@ pub fn build_pool(
             targets.extend(t);
             mask = m;
         }
+        // The input mask is the visible mask itself: every pixel of it is the object.
+        let fg = mask.iter().map(|&m| if m > 0.5 { 1.0 } else { -1.0 }).collect();
         out.push(CoordSample {
             input,
             targets,
             mask,
+            fg,
         });
     }
     Ok(out)
@@ -182,13 +185,17 @@ pub fn build_pool(
 
 /// Appends the samples' inputs, targets and masks to `(input, targets, mask)`, sample after
 /// sample (the layouts of [`batch_tensors`]).
-pub fn stack_samples(samples: &[&CoordSample], out: &mut (Vec<f32>, Vec<f32>, Vec<f32>)) {
+pub fn stack_samples(samples: &[&CoordSample], out: &mut StackedBatch) {
     for smp in samples {
         out.0.extend_from_slice(&smp.input);
         out.1.extend_from_slice(&smp.targets);
         out.2.extend_from_slice(&smp.mask);
+        out.3.extend_from_slice(&smp.fg);
     }
 }
+
+/// Stacked inputs, targets, masks and visible-mask targets of a batch ([`stack_samples`]).
+pub type StackedBatch = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
 
 /// Stacks samples into `(input [B,C,S,S], targets [B,K,3,S,S], mask [B,1,S,S])`.
 pub fn batch_tensors(
@@ -200,7 +207,7 @@ pub fn batch_tensors(
     let b = samples.len();
     let mut flat = Default::default();
     stack_samples(samples, &mut flat);
-    let (inp, tgt, msk) = flat;
+    let (inp, tgt, msk, _) = flat;
     Ok((
         Tensor::from_vec(inp, (b, c, s, s), &Device::Cpu)?,
         Tensor::from_vec(tgt, (b, k, 3, s, s), &Device::Cpu)?,
@@ -208,8 +215,8 @@ pub fn batch_tensors(
     ))
 }
 
-/// Inlier rate (share of mask pixels within [`INLIER_MM`]) of predictions `[B,3,S,S]`
-/// against the best symmetric target per sample.
+/// Inlier rate (share of mask pixels within [`INLIER_MM`]) of predictions `[B,O,S,S]` (the
+/// coordinates in channels 0–2) against the best symmetric target per sample.
 pub fn inlier_rate(
     pred: &Tensor,
     samples: &[&CoordSample],
@@ -217,11 +224,12 @@ pub fn inlier_rate(
     k: usize,
     s: usize,
 ) -> Result<(usize, usize)> {
+    let oc = pred.dim(1)?;
     let p = pred.flatten_all()?.to_vec1::<f32>()?;
     let plane = s * s;
     let (mut inl, mut tot) = (0usize, 0usize);
     for (bi, smp) in samples.iter().enumerate() {
-        let pb = &p[bi * 3 * plane..(bi + 1) * 3 * plane];
+        let pb = &p[bi * oc * plane..(bi + 1) * oc * plane];
         let n = smp.mask.iter().filter(|&&m| m > 0.5).count();
         let mut best = 0usize;
         for kk in 0..k {

@@ -1,7 +1,10 @@
 //! The object-coordinate network (iPose stage 2): an encoder of 5 stride-2 convolutions, 3
 //! fully connected layers, and a decoder of 5 stride-2 transposed convolutions with skip
 //! connections (concatenation) between symmetric layers, ending in a 1×1 convolution to the
-//! 3 output channels (X, Y, Z in the object's frame, normalised by its bounding box).
+//! 3 output channels (X, Y, Z in the object's frame, normalised by its bounding box) and,
+//! with `[net] visible_mask`, a fourth: the logit of "this pixel shows the object" (the object
+//! probabilities of Brachmann et al. 2014, GDR-Net's visible mask), so that the pixels of an
+//! input mask that are not the object can be dropped before the pose.
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -19,8 +22,10 @@ pub const DEPTH: usize = 5;
 const ENCODER: (usize, usize, usize) = (3, 2, 1);
 /// Decoder transposed convolutions: kernel, stride, padding.
 const DECODER: (usize, usize, usize) = (4, 2, 1);
-/// Output channels: X, Y, Z.
+/// Coordinate output channels: X, Y, Z (channels 0–2 of the output).
 pub const OUT_CHANNELS: usize = 3;
+/// The output channel of the visible-mask logit, when the network has one.
+pub const VISIBLE_CHANNEL: usize = 3;
 
 /// What a layer of the coordinate network is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,6 +66,11 @@ pub struct CoordNetConfig {
     pub channels: Vec<usize>,
     /// Width of the fully connected layers.
     pub fc: usize,
+    /// A fourth output channel: the logit that a pixel of the input mask shows the object
+    /// (trained with a binary cross-entropy on the input mask's pixels, weighted by
+    /// `[train] visible_weight`). A checkpoint sidecar written before this key existed
+    /// lacks it: its network has no such channel, whatever the default for new configs.
+    pub visible_mask: bool,
 }
 
 impl Default for CoordNetConfig {
@@ -69,6 +79,7 @@ impl Default for CoordNetConfig {
             input_size: 64,
             channels: vec![32, 64, 128, 256, 256],
             fc: 256,
+            visible_mask: false,
         }
     }
 }
@@ -116,6 +127,11 @@ impl CoordNetConfig {
             ));
         }
         Ok(())
+    }
+
+    /// Output channels: X, Y, Z, and the visible-mask logit when there is one.
+    pub fn out_channels(&self) -> usize {
+        OUT_CHANNELS + self.visible_mask as usize
     }
 
     /// Spatial size at the bottleneck.
@@ -197,7 +213,7 @@ impl CoordNetConfig {
             name: "out".into(),
             kind: LayerKind::Conv,
             in_ch: below,
-            out_ch: OUT_CHANNELS,
+            out_ch: self.out_channels(),
             kernel: 1,
             stride: 1,
             pad: 0,
@@ -368,7 +384,8 @@ impl CoordNet {
 }
 
 impl Module for CoordNet {
-    /// `[N, C, S, S]` → `[N, 3, S, S]` normalised object coordinates.
+    /// `[N, C, S, S]` → `[N, O, S, S]`: normalised object coordinates (channels 0–2) and,
+    /// with a visible-mask head, its logit (channel [`VISIBLE_CHANNEL`]).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let n = x.dim(0)?;
         let mut skips = Vec::with_capacity(DEPTH);
@@ -407,10 +424,12 @@ pub fn build(cfg: &CoordNetConfig, in_ch: usize, vm: &VarMap) -> Result<CoordNet
 
 /// Masked Huber loss, the minimum over symmetric targets per sample, averaged over the batch.
 ///
-/// `pred [N,3,S,S]`, `targets [N,K,3,S,S]` (K symmetric variants, K ≥ 1), `mask [N,1,S,S]`
-/// (1 inside the object). Huber(a) = q·(a − q/2) with q = min(a, δ).
+/// `pred [N,O,S,S]` (its first 3 channels are the coordinates), `targets [N,K,3,S,S]` (K
+/// symmetric variants, K ≥ 1), `mask [N,1,S,S]` (1 inside the object).
+/// Huber(a) = q·(a − q/2) with q = min(a, δ).
 pub fn masked_huber(pred: &Tensor, targets: &Tensor, mask: &Tensor, delta: f64) -> Result<Tensor> {
     let (n, kk, c, s, s2) = targets.dims5()?;
+    let pred = pred.narrow(1, 0, c)?;
     let p = pred.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
     let a = (p - targets)?.abs()?;
     let q = a.clamp(0.0, delta)?;
@@ -420,6 +439,20 @@ pub fn masked_huber(pred: &Tensor, targets: &Tensor, mask: &Tensor, delta: f64) 
     let cnt = (mask.sum((1, 2, 3))? * c as f64)?.clamp(1.0, f64::INFINITY)?; // [N]
     let best = per.min(1)?; // [N]
     (best / cnt)?.mean_all()
+}
+
+/// The visible-mask loss: binary cross-entropy of the logits `pred[:, VISIBLE_CHANNEL]` against
+/// `fg [N,1,S,S]` (1: the object, 0: not the object, negative: ignored — outside the input
+/// mask), averaged over each sample's counted pixels, then over the batch.
+pub fn masked_bce(pred: &Tensor, fg: &Tensor) -> Result<Tensor> {
+    let z = pred.narrow(1, VISIBLE_CHANNEL, 1)?;
+    let w = fg.ge(0.0)?.to_dtype(DType::F32)?;
+    let t = fg.clamp(0.0, 1.0)?;
+    // log(1 + e^z) − t·z, written stably as max(z, 0) − t·z + log(1 + e^−|z|).
+    let sp = (z.relu()? + (z.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    let l = ((sp - (&t * &z)?)? * &w)?.sum((1, 2, 3))?;
+    let cnt = w.sum((1, 2, 3))?.clamp(1.0, f64::INFINITY)?;
+    (l / cnt)?.mean_all()
 }
 
 #[cfg(test)]
@@ -435,6 +468,7 @@ mod tests {
             input_size: 64,
             channels: vec![8, 16, 24, 32, 40],
             fc: 12,
+            ..Default::default()
         };
         let layers = cfg.layers(4);
         let names: Vec<&str> = layers.iter().map(|l| l.name.as_str()).collect();

@@ -34,7 +34,9 @@ impl CoordPredictor {
         })
     }
 
-    /// Predicts normalised coordinates `[B,3,S,S]` for inputs `[B,C,S,S]`; NaNs are an error.
+    /// Predicts `[B,O,S,S]` for inputs `[B,C,S,S]`: normalised coordinates in channels 0–2 and,
+    /// with a visible-mask head, its logit in channel 3 (`O` = `config.net.out_channels()`);
+    /// NaNs are an error.
     pub fn predict(&self, x: &Tensor) -> Result<Vec<f32>> {
         let v = self.net.forward(x)?.flatten_all()?.to_vec1::<f32>()?;
         if v.iter().any(|f| !f.is_finite()) {

@@ -22,7 +22,7 @@ pub use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 pub use crate::nets::coord::data::{
     batch_tensors, build_pool, inlier_rate, loss_symmetries, ood_crops, prepare_pools,
     split_instances, stack_samples, stream_pools, CoordPools, CoordSample, PoolSpec,
-    OCCLUDED_VISIB,
+    StackedBatch, OCCLUDED_VISIB,
 };
 use crate::nets::coord::engine::{Batch, CoordEngine};
 use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality};
@@ -47,8 +47,8 @@ pub struct CoordTrainer {
     pub ood: Vec<CoordSample>,
     pub ood_occluded: Vec<CoordSample>,
     pub k: usize,
-    /// Reused batch buffers (input, targets, mask).
-    batch: (Vec<f32>, Vec<f32>, Vec<f32>),
+    /// Reused batch buffers (input, targets, mask, visible-mask target).
+    batch: StackedBatch,
     /// Whether `varmap` holds the engine's current weights.
     synced: std::cell::Cell<bool>,
 }
@@ -78,7 +78,7 @@ impl CoordTrainer {
         let varmap = init_varmap(&cfg.net, in_ch, seed)?;
         let net = build(&cfg.net, in_ch, &varmap)?;
         let t = &cfg.train;
-        let engine = CoordEngine::new(
+        let mut engine = CoordEngine::new(
             &cfg.net,
             in_ch,
             &varmap,
@@ -89,6 +89,7 @@ impl CoordTrainer {
                 eps: t.eps,
             },
         )?;
+        engine.visible_weight = t.visible_weight;
         let meta = CoordCheckpointMeta {
             object: model.name.clone(),
             obj_id: model.id,
@@ -137,7 +138,12 @@ impl CoordTrainer {
     pub fn step(&mut self) -> Result<f64> {
         let t = self.meta.step;
         let bs = self.meta.config.train.batch_size;
-        for buf in [&mut self.batch.0, &mut self.batch.1, &mut self.batch.2] {
+        for buf in [
+            &mut self.batch.0,
+            &mut self.batch.1,
+            &mut self.batch.2,
+            &mut self.batch.3,
+        ] {
             buf.clear();
         }
         let n = if let Some(g) = &self.generator {
@@ -160,11 +166,12 @@ impl CoordTrainer {
             idx.len()
         };
         self.engine.adam.lr = self.meta.config.train.lr_at(t, self.meta.total_steps);
-        let (inp, tgt, msk) = &self.batch;
+        let (inp, tgt, msk, fg) = &self.batch;
         let batch = Batch {
             input: inp,
             targets: tgt,
             mask: msk,
+            fg,
             n,
             k: self.k,
         };

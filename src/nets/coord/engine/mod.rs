@@ -31,7 +31,7 @@ use crate::nets::common::adam::AdamParams;
 use crate::nets::common::checkpoint::OptimizerState;
 use crate::nets::common::ops::{gemm_into, timed, Geom, Mat};
 use crate::nets::coord::net::{
-    CoordNetConfig, LayerKind, LayerSpec, DEPTH, OUT_CHANNELS as OUT_CH,
+    CoordNetConfig, LayerKind, LayerSpec, DEPTH, OUT_CHANNELS, VISIBLE_CHANNEL,
 };
 
 /// Rows per block of the deterministic parallel reductions.
@@ -145,6 +145,8 @@ struct Plan {
     fc: Vec<(usize, usize, Wb)>,
     dec: Vec<DecLayer>,
     out: Wb,
+    /// Output channels (3 coordinates, and the visible-mask logit when there is one).
+    oc: usize,
 }
 
 impl Plan {
@@ -203,6 +205,7 @@ impl Plan {
             fc,
             dec,
             out: wb("out"),
+            oc: cfg.out_channels(),
         }
     }
 
@@ -234,7 +237,7 @@ struct Buffers {
     dcat: Vec<f32>,
     /// Column scratch: decoder columns, or patch gradients of an encoder layer.
     cols: Vec<f32>,
-    /// Prediction `[n·S², 3]` and its gradient.
+    /// Prediction `[n·S², O]` and its gradient.
     y: Vec<f32>,
     dy: Vec<f32>,
     /// Partial products of k-split gemms.
@@ -284,8 +287,8 @@ impl Buffers {
             cat,
             dcat,
             cols: z(cols),
-            y: z(px * OUT_CH),
-            dy: z(px * OUT_CH),
+            y: z(px * plan.oc),
+            dy: z(px * plan.oc),
             scratch: Vec::new(),
         }
     }
@@ -300,6 +303,10 @@ pub struct Batch<'a> {
     pub targets: &'a [f32],
     /// `[n, S, S]`, 1 inside the object.
     pub mask: &'a [f32],
+    /// `[n, S, S]`, the visible-mask target: 1 the object, 0 not the object, negative
+    /// ignored (outside the input mask). Read only by a network with a visible-mask head
+    /// (may be empty otherwise).
+    pub fg: &'a [f32],
     pub n: usize,
     pub k: usize,
 }
@@ -310,6 +317,8 @@ pub struct CoordEngine {
     pub cfg: CoordNetConfig,
     pub in_ch: usize,
     pub adam: AdamParams,
+    /// Weight of the visible-mask loss beside the Huber loss (`[train] visible_weight`).
+    pub visible_weight: f64,
     /// Adam steps taken.
     pub t: u64,
     slots: Vec<Slot>,
@@ -374,6 +383,7 @@ impl CoordEngine {
             cfg: cfg.clone(),
             in_ch,
             adam,
+            visible_weight: 1.0,
             t: 0,
             slots,
             plan,
@@ -462,15 +472,18 @@ impl CoordEngine {
     }
 
     /// Forward and backward pass: returns the masked Huber loss (as
-    /// [`crate::nets::coord::net::masked_huber`]) and leaves the gradients in the engine.
+    /// [`crate::nets::coord::net::masked_huber`]), plus `visible_weight` times the
+    /// visible-mask loss ([`crate::nets::coord::net::masked_bce`]) for a network with that
+    /// head, and leaves the gradients in the engine.
     pub fn loss_and_grad(&mut self, batch: &Batch, delta: f64) -> candle_core::Result<f64> {
         let s2 = self.plan.size * self.plan.size;
         let (n, k) = (batch.n, batch.k);
         if n == 0
             || k == 0
             || batch.input.len() != n * self.in_ch * s2
-            || batch.targets.len() != n * k * OUT_CH * s2
+            || batch.targets.len() != n * k * OUT_CHANNELS * s2
             || batch.mask.len() != n * s2
+            || (self.plan.oc > VISIBLE_CHANNEL && batch.fg.len() != n * s2)
         {
             candle_core::bail!(
                 "coordinate batch: sizes {} / {} / {} do not fit n={n}, K={k}, C={}, S²={s2}",
@@ -484,12 +497,12 @@ impl CoordEngine {
             self.bufs = Some(Buffers::new(&self.plan, n));
         }
         let bufs = self.bufs.as_mut().expect("buffers");
-        let (plan, w, g) = (&self.plan, &self.w, &mut self.g);
+        let (plan, w, g, vw) = (&self.plan, &self.w, &mut self.g, self.visible_weight);
         let loss = crate::util::with_flushed_denormals(|| {
             nchw_to_nhwc(batch.input, n, self.in_ch, s2, &mut bufs.x);
             timed("forward", || forward(plan, w, bufs));
             let loss = timed("loss", || {
-                huber_grad(&bufs.y, batch, s2, delta, &mut bufs.dy)
+                huber_grad(&bufs.y, batch, s2, delta, plan.oc, vw, &mut bufs.dy)
             });
             timed("backward", || backward(plan, w, g, bufs));
             loss

@@ -93,15 +93,15 @@ pub(super) fn forward(plan: &Plan, w: &[f32], b: &mut Buffers) {
         });
     }
     // 1×1 output convolution.
-    let ci = plan.out_in();
-    let wo = &w[plan.out.w..plan.out.w + OUT_CH * ci];
-    let bo = &w[plan.out.b..plan.out.b + OUT_CH];
+    let (ci, oc) = (plan.out_in(), plan.oc);
+    let wo = &w[plan.out.w..plan.out.w + oc * ci];
+    let bo = &w[plan.out.b..plan.out.b + oc];
     let last = &b.dec[DEPTH - 1];
-    b.y.par_chunks_mut(CHUNK * OUT_CH)
+    b.y.par_chunks_mut(CHUNK * oc)
         .zip(last.par_chunks(CHUNK * ci))
         .for_each(|(y, a)| {
-            for (yp, ap) in y.chunks_exact_mut(OUT_CH).zip(a.chunks_exact(ci)) {
-                for j in 0..OUT_CH {
+            for (yp, ap) in y.chunks_exact_mut(oc).zip(a.chunks_exact(ci)) {
+                for j in 0..oc {
                     let wj = &wo[j * ci..(j + 1) * ci];
                     yp[j] = bo[j] + ap.iter().zip(wj).map(|(a, w)| a * w).sum::<f32>();
                 }
@@ -113,23 +113,23 @@ pub(super) fn backward(plan: &Plan, w: &[f32], g: &mut [f32], b: &mut Buffers) {
     let n = b.n;
     // 1×1 output convolution.
     {
-        let ci = plan.out_in();
-        let wo = &w[plan.out.w..plan.out.w + OUT_CH * ci];
+        let (ci, oc) = (plan.out_in(), plan.oc);
+        let wo = &w[plan.out.w..plan.out.w + oc * ci];
         let last = &b.dec[DEPTH - 1];
         let dlast = &mut b.ddec[DEPTH - 1];
         let partial: Vec<Vec<f64>> = dlast
             .par_chunks_mut(REDUCE_ROWS * ci)
             .zip(last.par_chunks(REDUCE_ROWS * ci))
-            .zip(b.dy.par_chunks(REDUCE_ROWS * OUT_CH))
+            .zip(b.dy.par_chunks(REDUCE_ROWS * oc))
             .map(|((da, a), dy)| {
-                let mut acc = vec![0f64; OUT_CH * ci + OUT_CH];
+                let mut acc = vec![0f64; oc * ci + oc];
                 for ((dap, ap), dyp) in da
                     .chunks_exact_mut(ci)
                     .zip(a.chunks_exact(ci))
-                    .zip(dy.chunks_exact(OUT_CH))
+                    .zip(dy.chunks_exact(oc))
                 {
                     dap.fill(0.0);
-                    for j in 0..OUT_CH {
+                    for j in 0..oc {
                         let d = dyp[j];
                         if d == 0.0 {
                             continue;
@@ -139,23 +139,23 @@ pub(super) fn backward(plan: &Plan, w: &[f32], g: &mut [f32], b: &mut Buffers) {
                             dap[i] += d * wj[i];
                             acc[j * ci + i] += (d * ap[i]) as f64;
                         }
-                        acc[OUT_CH * ci + j] += d as f64;
+                        acc[oc * ci + j] += d as f64;
                     }
                 }
                 acc
             })
             .collect();
-        let mut tot = vec![0f64; OUT_CH * ci + OUT_CH];
+        let mut tot = vec![0f64; oc * ci + oc];
         for p in &partial {
             for (t, v) in tot.iter_mut().zip(p) {
                 *t += v;
             }
         }
-        for (i, v) in tot[..OUT_CH * ci].iter().enumerate() {
+        for (i, v) in tot[..oc * ci].iter().enumerate() {
             g[plan.out.w + i] = *v as f32;
         }
-        for j in 0..OUT_CH {
-            g[plan.out.b + j] = tot[OUT_CH * ci + j] as f32;
+        for j in 0..oc {
+            g[plan.out.b + j] = tot[oc * ci + j] as f32;
         }
     }
     // Decoder, last layer first.
@@ -407,7 +407,15 @@ fn col2im(cols: &[f32], n: usize, g: &Geom, x: &mut [f32], mode: Col2Im) {
 /// Masked Huber loss with the minimum over symmetric targets (as
 /// [`crate::nets::coord::net::masked_huber`]) and its gradient with respect to the pixel-major
 /// prediction `y [n·S², 3]`.
-pub(super) fn huber_grad(y: &[f32], batch: &Batch, s2: usize, delta: f64, dy: &mut [f32]) -> f64 {
+pub(super) fn huber_grad(
+    y: &[f32],
+    batch: &Batch,
+    s2: usize,
+    delta: f64,
+    oc: usize,
+    visible_weight: f64,
+    dy: &mut [f32],
+) -> f64 {
     let (n, k) = (batch.n, batch.k);
     let d = delta as f32;
     let hub = |a: f32| {
@@ -415,20 +423,20 @@ pub(super) fn huber_grad(y: &[f32], batch: &Batch, s2: usize, delta: f64, dy: &m
         q * (a - 0.5 * q)
     };
     let per: Vec<f64> = dy
-        .par_chunks_mut(s2 * OUT_CH)
-        .zip(y.par_chunks(s2 * OUT_CH))
+        .par_chunks_mut(s2 * oc)
+        .zip(y.par_chunks(s2 * oc))
         .enumerate()
         .map(|(i, (dyi, yi))| {
             let mask = &batch.mask[i * s2..(i + 1) * s2];
-            let tg = &batch.targets[i * k * OUT_CH * s2..(i + 1) * k * OUT_CH * s2];
+            let tg = &batch.targets[i * k * OUT_CHANNELS * s2..(i + 1) * k * OUT_CHANNELS * s2];
             let mut best = (f64::INFINITY, 0usize);
             for kk in 0..k {
-                let t = &tg[kk * OUT_CH * s2..(kk + 1) * OUT_CH * s2];
+                let t = &tg[kk * OUT_CHANNELS * s2..(kk + 1) * OUT_CHANNELS * s2];
                 let mut sum = 0f64;
                 for p in 0..s2 {
                     if mask[p] != 0.0 {
-                        let h: f32 = (0..OUT_CH)
-                            .map(|c| hub((yi[p * OUT_CH + c] - t[c * s2 + p]).abs()))
+                        let h: f32 = (0..OUT_CHANNELS)
+                            .map(|c| hub((yi[p * oc + c] - t[c * s2 + p]).abs()))
                             .sum();
                         sum += (h * mask[p]) as f64;
                     }
@@ -437,16 +445,36 @@ pub(super) fn huber_grad(y: &[f32], batch: &Batch, s2: usize, delta: f64, dy: &m
                     best = (sum, kk);
                 }
             }
-            let cnt = (mask.iter().map(|&m| m as f64).sum::<f64>() * OUT_CH as f64).max(1.0);
-            let t = &tg[best.1 * OUT_CH * s2..(best.1 + 1) * OUT_CH * s2];
+            let cnt = (mask.iter().map(|&m| m as f64).sum::<f64>() * OUT_CHANNELS as f64).max(1.0);
+            let t = &tg[best.1 * OUT_CHANNELS * s2..(best.1 + 1) * OUT_CHANNELS * s2];
             let scale = (1.0 / (cnt * n as f64)) as f32;
             for p in 0..s2 {
-                for c in 0..OUT_CH {
-                    let e = yi[p * OUT_CH + c] - t[c * s2 + p];
-                    dyi[p * OUT_CH + c] = mask[p] * e.clamp(-d, d) * scale;
+                for c in 0..OUT_CHANNELS {
+                    let e = yi[p * oc + c] - t[c * s2 + p];
+                    dyi[p * oc + c] = mask[p] * e.clamp(-d, d) * scale;
                 }
             }
-            best.0 / cnt
+            let mut loss = best.0 / cnt;
+            if oc > VISIBLE_CHANNEL {
+                // Binary cross-entropy of the visible-mask logit on the counted pixels
+                // (`fg ≥ 0`), as `net::masked_bce`.
+                let fg = &batch.fg[i * s2..(i + 1) * s2];
+                let cnt = fg.iter().filter(|&&f| f >= 0.0).count().max(1) as f64;
+                let scale = (visible_weight / (cnt * n as f64)) as f32;
+                let mut bce = 0f64;
+                for p in 0..s2 {
+                    let o = p * oc + VISIBLE_CHANNEL;
+                    if fg[p] < 0.0 {
+                        dyi[o] = 0.0;
+                        continue;
+                    }
+                    let (z, t) = (yi[o], fg[p].min(1.0));
+                    bce += (z.max(0.0) - t * z + (-z.abs()).exp().ln_1p()) as f64;
+                    dyi[o] = (1.0 / (1.0 + (-z).exp()) - t) * scale;
+                }
+                loss += visible_weight * bce / cnt;
+            }
+            loss
         })
         .collect();
     per.iter().sum::<f64>() / n as f64

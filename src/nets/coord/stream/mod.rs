@@ -343,6 +343,7 @@ impl Generator {
         let plane = s * s;
         let mut mask = vec![0f32; plane];
         let mut visible = vec![false; plane];
+        let mut fg = vec![-1f32; plane];
         let mut src = vec![usize::MAX; plane];
         for j in 0..s {
             for i in 0..s {
@@ -350,6 +351,9 @@ impl Generator {
                 let (xi, yi) = (x.round().max(0.0) as usize, y.round().max(0.0) as usize);
                 let o = yi.min(n - 1) * n + xi.min(n - 1);
                 visible[j * s + i] = truth.data[o];
+                if input_mask.data[o] {
+                    fg[j * s + i] = truth.data[o] as u8 as f32;
+                }
                 if truth.data[o] && input_mask.data[o] {
                     mask[j * s + i] = 1.0;
                     src[j * s + i] = o;
@@ -380,6 +384,7 @@ impl Generator {
                 input,
                 targets,
                 mask,
+                fg,
             },
             visible,
         ))
