@@ -349,7 +349,9 @@ fn the_visible_mask_head_learns_to_tell_the_object_from_a_leaking_mask() {
     cfg.train.visible_weight = 1.0;
     let mut tr = trainer(&cfg, &models, 2);
     let g = generator(&models, "block", Modality::Rgb, cfg.stream.clone(), 2);
-    let held: Vec<_> = (0..48).map(|i| g.validation_sample(i, true).unwrap()).collect();
+    let held: Vec<_> = (0..48)
+        .map(|i| g.validation_sample(i, true).unwrap())
+        .collect();
     let accuracy = |tr: &CoordTrainer| {
         tr.sync().unwrap();
         let plane = SIZE * SIZE;
@@ -361,10 +363,10 @@ fn the_visible_mask_head_learns_to_tell_the_object_from_a_leaking_mask() {
             assert_eq!(y.len(), 4 * plane);
             for p in 0..plane {
                 let seen = y[3 * plane + p] >= 0.0;
-                match s.fg[p] {
-                    f if f == 1.0 => (pos, tp) = (pos + 1, tp + seen as usize),
-                    f if f == 0.0 => (neg, tn) = (neg + 1, tn + !seen as usize),
-                    _ => {}
+                if s.fg[p] == 1.0 {
+                    (pos, tp) = (pos + 1, tp + seen as usize);
+                } else if s.fg[p] == 0.0 {
+                    (neg, tn) = (neg + 1, tn + !seen as usize);
                 }
             }
         }
@@ -376,8 +378,13 @@ fn the_visible_mask_head_learns_to_tell_the_object_from_a_leaking_mask() {
     let a1 = accuracy(&tr);
     let first = losses[..10].iter().sum::<f64>() / 10.0;
     let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
-    eprintln!("visible-mask head: balanced accuracy {a0:.3} → {a1:.3}, loss {first:.4} → {last:.4}");
-    assert!(a1 > 0.75 && a1 > a0 + 0.15, "balanced accuracy {a0:.3} → {a1:.3}");
+    eprintln!(
+        "visible-mask head: balanced accuracy {a0:.3} → {a1:.3}, loss {first:.4} → {last:.4}"
+    );
+    assert!(
+        a1 > 0.75 && a1 > a0 + 0.15,
+        "balanced accuracy {a0:.3} → {a1:.3}"
+    );
     assert!(last < 0.7 * first, "loss {first:.4} → {last:.4}");
 }
 
@@ -395,7 +402,11 @@ fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
     let (w, h) = (96u32, 80u32);
     let mut rgb = image::RgbImage::new(w, h);
     for (i, p) in rgb.pixels_mut().enumerate() {
-        *p = image::Rgb([(i * 37 % 251) as u8, (i * 11 % 241) as u8, (i * 5 % 233) as u8]);
+        *p = image::Rgb([
+            (i * 37 % 251) as u8,
+            (i * 11 % 241) as u8,
+            (i * 5 % 233) as u8,
+        ]);
     }
     let frame = Frame {
         k: ipose::base::camera::Intrinsics {
@@ -420,7 +431,12 @@ fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
             // The head's logit is its bias alone; the coordinates are left as they are.
             let data = tr.varmap.data().lock().unwrap();
             let (wt, b) = (data["out.weight"].clone(), data["out.bias"].clone());
-            let mut wv = wt.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let mut wv = wt
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
             let per = wv.len() / 4;
             wv[3 * per..].fill(0.0);
             wt.set(&Tensor::from_vec(wv, wt.dims(), &Device::Cpu).unwrap())

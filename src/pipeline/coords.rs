@@ -65,7 +65,10 @@ impl Pipeline<'_> {
         for mask in masks {
             let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding)
                 .ok_or_else(|| anyhow!("empty mask"))?;
-            let r: i64 = std::env::var("IPOSE_IN").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            let r: i64 = std::env::var("IPOSE_IN")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0);
             let mut dilated = Mask::new(mask.width, mask.height);
             let (w, h) = (mask.width as i64, mask.height as i64);
             for (x, y) in mask.pixels() {
@@ -78,7 +81,13 @@ impl Pipeline<'_> {
             input.extend(make_input(
                 &frame.rgb,
                 frame.depth.as_deref(),
-                if use_mask && std::env::var("IPOSE_IN").is_err() { Some(mask) } else if use_mask && std::env::var("IPOSE_IN").unwrap() != "u" { Some(&dilated) } else { None },
+                if use_mask && std::env::var("IPOSE_IN").is_err() {
+                    Some(mask)
+                } else if use_mask && std::env::var("IPOSE_IN").unwrap() != "u" {
+                    Some(&dilated)
+                } else {
+                    None
+                },
                 &win,
                 size,
                 modality,
@@ -105,7 +114,8 @@ impl Pipeline<'_> {
                     // A network with a visible-mask head drops the mask's pixels it does
                     // not see as the object (a detector's mask that leaks into the
                     // background or a neighbour).
-                    if oc > VISIBLE_CHANNEL && out[VISIBLE_CHANNEL * plane + o] < VISIBLE_LOGIT_MIN {
+                    if oc > VISIBLE_CHANNEL && out[VISIBLE_CHANNEL * plane + o] < VISIBLE_LOGIT_MIN
+                    {
                         continue;
                     }
                     let p = norm.denormalize(&[out[o], out[plane + o], out[2 * plane + o]]);

@@ -172,7 +172,10 @@ pub fn build_pool(
             mask = m;
         }
         // The input mask is the visible mask itself: every pixel of it is the object.
-        let fg = mask.iter().map(|&m| if m > 0.5 { 1.0 } else { -1.0 }).collect();
+        let fg = mask
+            .iter()
+            .map(|&m| if m > 0.5 { 1.0 } else { -1.0 })
+            .collect();
         out.push(CoordSample {
             input,
             targets,

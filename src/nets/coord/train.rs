@@ -21,8 +21,8 @@ use crate::nets::coord::crops::CoordNorm;
 pub use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 pub use crate::nets::coord::data::{
     batch_tensors, build_pool, inlier_rate, loss_symmetries, ood_crops, prepare_pools,
-    split_instances, stack_samples, stream_pools, CoordPools, CoordSample, PoolSpec,
-    StackedBatch, OCCLUDED_VISIB,
+    split_instances, stack_samples, stream_pools, CoordPools, CoordSample, PoolSpec, StackedBatch,
+    OCCLUDED_VISIB,
 };
 use crate::nets::coord::engine::{Batch, CoordEngine};
 use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality};

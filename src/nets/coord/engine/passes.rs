@@ -462,13 +462,13 @@ pub(super) fn huber_grad(
                 let cnt = fg.iter().filter(|&&f| f >= 0.0).count().max(1) as f64;
                 let scale = (visible_weight / (cnt * n as f64)) as f32;
                 let mut bce = 0f64;
-                for p in 0..s2 {
+                for (p, &f) in fg.iter().enumerate() {
                     let o = p * oc + VISIBLE_CHANNEL;
-                    if fg[p] < 0.0 {
+                    if f < 0.0 {
                         dyi[o] = 0.0;
                         continue;
                     }
-                    let (z, t) = (yi[o], fg[p].min(1.0));
+                    let (z, t) = (yi[o], f.min(1.0));
                     bce += (z.max(0.0) - t * z + (-z.abs()).exp().ln_1p()) as f64;
                     dyi[o] = (1.0 / (1.0 + (-z).exp()) - t) * scale;
                 }
