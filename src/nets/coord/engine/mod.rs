@@ -383,7 +383,7 @@ impl CoordEngine {
             cfg: cfg.clone(),
             in_ch,
             adam,
-            visible_weight: 1.0,
+            visible_weight: crate::nets::coord::config::DEFAULT_VISIBLE_WEIGHT,
             t: 0,
             slots,
             plan,

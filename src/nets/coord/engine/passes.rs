@@ -406,7 +406,8 @@ fn col2im(cols: &[f32], n: usize, g: &Geom, x: &mut [f32], mode: Col2Im) {
 
 /// Masked Huber loss with the minimum over symmetric targets (as
 /// [`crate::nets::coord::net::masked_huber`]) and its gradient with respect to the pixel-major
-/// prediction `y [n·S², 3]`.
+/// prediction `y [n·S², oc]`; with a visible-mask channel (`oc` = 4) plus `visible_weight`
+/// times its binary cross-entropy (as [`crate::nets::coord::net::masked_bce`]).
 pub(super) fn huber_grad(
     y: &[f32],
     batch: &Batch,
