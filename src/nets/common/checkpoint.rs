@@ -312,6 +312,32 @@ fn read_json<M: DeserializeOwned>(path: &Path) -> Result<M> {
 }
 
 /// Reads a sidecar, with errors naming the file.
+/// Deserialises a run's config from a sidecar, where each key of `net_keys` missing from its
+/// `net` table means `false` (an option added after the sidecar was written: the network it
+/// describes lacks it, whatever the default for new configs).
+pub fn config_with_legacy_net_keys<'de, D, C>(
+    d: D,
+    net_keys: &[&str],
+) -> std::result::Result<C, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    C: DeserializeOwned,
+{
+    let mut v = serde_json::Value::deserialize(d)?;
+    let Some(obj) = v.as_object_mut() else {
+        return Err(serde::de::Error::custom("the config is not a JSON object"));
+    };
+    let net = obj
+        .entry("net")
+        .or_insert_with(|| serde_json::Value::Object(Default::default()));
+    if let Some(net) = net.as_object_mut() {
+        for key in net_keys {
+            net.entry(*key).or_insert(serde_json::Value::Bool(false));
+        }
+    }
+    serde_json::from_value(v).map_err(serde::de::Error::custom)
+}
+
 pub fn read_meta<M: DeserializeOwned>(path: &Path) -> Result<M> {
     read_json(path)
 }

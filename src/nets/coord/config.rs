@@ -198,18 +198,7 @@ pub struct CoordCheckpointMeta {
 fn sidecar_config<'de, D: serde::Deserializer<'de>>(
     d: D,
 ) -> std::result::Result<CoordConfig, D::Error> {
-    let mut v = serde_json::Value::deserialize(d)?;
-    let Some(obj) = v.as_object_mut() else {
-        return Err(serde::de::Error::custom("the config is not a JSON object"));
-    };
-    let net = obj
-        .entry("net")
-        .or_insert_with(|| serde_json::Value::Object(Default::default()));
-    if let Some(net) = net.as_object_mut() {
-        net.entry("visible_mask")
-            .or_insert(serde_json::Value::Bool(false));
-    }
-    serde_json::from_value(v).map_err(serde::de::Error::custom)
+    crate::nets::common::checkpoint::config_with_legacy_net_keys(d, &["visible_mask"])
 }
 
 /// Checkpoint file paths for an object and modality under `dir`.

@@ -267,24 +267,15 @@ pub struct SegCheckpointMeta {
 fn sidecar_config<'de, D: serde::Deserializer<'de>>(
     d: D,
 ) -> std::result::Result<SegConfig, D::Error> {
-    let mut v = serde_json::Value::deserialize(d)?;
-    let Some(obj) = v.as_object_mut() else {
-        return Err(serde::de::Error::custom("the config is not a JSON object"));
-    };
-    let net = obj
-        .entry("net")
-        .or_insert_with(|| serde_json::Value::Object(Default::default()));
-    if let Some(net) = net.as_object_mut() {
-        for key in [
+    crate::nets::common::checkpoint::config_with_legacy_net_keys(
+        d,
+        &[
             "depth_relief",
             "depth_relief_wide",
             "mask_fine",
             "rgb_contrast",
-        ] {
-            net.entry(key).or_insert(serde_json::Value::Bool(false));
-        }
-    }
-    serde_json::from_value(v).map_err(serde::de::Error::custom)
+        ],
+    )
 }
 
 /// The checkpoint set of the segmentation network trained without depth (`segnet_rgb.*`) or
