@@ -48,6 +48,7 @@ fn generator(modality: Modality, cfg: &CoordConfig, name: &str) -> Option<(Gener
         syms: loss_symmetries(&target).unwrap(),
         backgrounds: bgs,
         dataset: None,
+        detections: None,
     })
     .unwrap();
     Some((g, format!("{} ({what})", target.name)))

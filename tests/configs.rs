@@ -125,3 +125,22 @@ fn zero_and_reversed_config_values_are_errors_naming_the_key() {
     assert!(SegTrainConfig::default().validate().is_ok());
     assert!(SynthConfig::default().validate().is_ok());
 }
+
+/// The RGB stage-2 recipe: its coordinate config mixes dataset crops (taking a detector's
+/// masks where detections are given), its scenes are a valid synthetic set of crowded
+/// tabletops.
+#[test]
+fn the_rgb_stage2_scene_recipes_parse_to_valid_configs() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/recipes");
+    let read = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap();
+    let coord: ipose::nets::coord::train::CoordConfig =
+        toml::from_str(&read("coordnet_rgb_scenes.toml")).unwrap();
+    assert!(coord.validate().is_ok());
+    assert!(coord.stream.dataset_ratio > 0.0 && coord.stream.detector_mask_prob > 0.0);
+    assert!(coord.stream.dataset_cache >= 600);
+    let synth: ipose::data::synth::SynthConfig =
+        toml::from_str(&read("synth_rgb_stage2_scenes.toml")).unwrap();
+    assert!(synth.validate().is_ok());
+    assert_eq!(synth.scenes * synth.images_per_scene, 600);
+    assert!(synth.objects_per_scene[1] >= 8);
+}

@@ -43,6 +43,7 @@ fn generator(
         syms: loss_symmetries(target).unwrap(),
         backgrounds: Backgrounds::load(None).unwrap(),
         dataset: None,
+        detections: None,
     })
     .unwrap()
 }
@@ -485,4 +486,145 @@ fn a_sidecar_without_the_visible_mask_key_reads_as_a_network_without_the_head() 
     let legacy: CoordCheckpointMeta = serde_json::from_value(v).unwrap();
     assert!(!legacy.config.net.visible_mask);
     assert_eq!(legacy.config.net.out_channels(), 3);
+}
+
+/// A tiny BOP dataset of the built-in objects and, for every instance of `block`, a detection
+/// whose mask is its visible mask with a strip of a third of its width added on the right (a
+/// detector's mask that leaks to one side), plus two that must not be taken: the same mask
+/// under another object's id, and a `block` detection far away.
+fn dataset_with_detections(name: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    use ipose::base::mask::Mask;
+    use ipose::data::augment::{index_instances, load_instance};
+    use ipose::data::bop::BopDataset;
+    use ipose::data::detections::{write_detections, DetectionRecord};
+    use ipose::data::synth::{generate, SynthConfig};
+    let root = std::env::temp_dir().join(format!("ipose-stream-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let cfg = SynthConfig {
+        scenes: 1,
+        images_per_scene: 6,
+        objects_per_scene: [3, 3],
+        seed: 4,
+        ..Default::default()
+    };
+    let models = builtin_models();
+    generate(&root, "train", &models, &Backgrounds::load(None).unwrap(), &cfg, &|_, _| {}).unwrap();
+    let ds = BopDataset::open(&root, "train").unwrap();
+    let models = ds.models().unwrap();
+    let block = find_model(&models, "block").unwrap().id;
+    let other = models.iter().find(|m| m.id != block).unwrap().id;
+    let mut recs = Vec::new();
+    for inst in index_instances(&ds, &models).iter().filter(|i| i.obj_id == block) {
+        let s = load_instance(&ds, inst).unwrap();
+        let [x, y, w, h] = s.mask_visib.bbox();
+        if x < 0 {
+            continue;
+        }
+        let mut m = s.mask_visib.clone();
+        m.fill_rect(x + w, y, x + w + w / 3, y + h);
+        let scene_id = ds.scenes[inst.scene].scene_id;
+        recs.push(DetectionRecord::new(scene_id, inst.im_id, block, 0.9, &m, -1.0));
+        recs.push(DetectionRecord::new(scene_id, inst.im_id, other, 0.95, &m, -1.0));
+        let mut far = Mask::new(m.width, m.height);
+        far.fill_rect(0, 0, 6, 6);
+        recs.push(DetectionRecord::new(scene_id, inst.im_id, block, 0.99, &far, -1.0));
+    }
+    assert!(!recs.is_empty());
+    let dets = root.join("detections.json");
+    write_detections(&dets, &recs).unwrap();
+    (root, dets)
+}
+
+/// Dataset crops with detections take the matched detection's mask as their input mask and
+/// centre on its box, as a test-time crop of that detection would: the leaking strip shows as
+/// input-mask pixels off the object (none without detections, every other mask error being
+/// off), and the object sits left of the crop's centre. A detections file that matches no
+/// instance is an error naming it.
+#[test]
+fn dataset_crops_take_the_matched_detections_mask_and_box() {
+    use ipose::data::bop::BopDataset;
+    use ipose::data::detections::DetectionSet;
+    let (root, dets_path) = dataset_with_detections("detmask");
+    let ds = BopDataset::open(&root, "train").unwrap();
+    let models = ds.models().unwrap();
+    let target = find_model(&models, "block").unwrap();
+    let dets = DetectionSet::load(&dets_path).unwrap();
+    let cfg = StreamConfig {
+        dataset_ratio: 1.0,
+        detector_mask_prob: 1.0,
+        crop_shift: 0.0,
+        crop_scale: [1.0, 1.0],
+        mask_jitter_prob: 0.0,
+        mask_blob_prob: 0.0,
+        mask_neighbour_prob: 0.0,
+        mask_cut_prob: 0.0,
+        mask_box_prob: 0.0,
+        ..Default::default()
+    };
+    let make = |d: Option<&DetectionSet>| {
+        Generator::new(GeneratorSpec {
+            cfg: cfg.clone(),
+            modality: Modality::Rgb,
+            size: SIZE,
+            padding: 0.15,
+            occlusion_prob: 0.0,
+            seed: 8,
+            k: Default::default(),
+            models: &models,
+            target,
+            syms: loss_symmetries(target).unwrap(),
+            backgrounds: Backgrounds::load(None).unwrap(),
+            dataset: Some(&ds),
+            detections: d,
+        })
+    };
+    let with = make(Some(&dets)).unwrap();
+    let without = make(None).unwrap();
+    assert!(with.detector_masked_instances() > 0);
+    assert!(with.detector_masked_instances() <= with.dataset_instances());
+    assert_eq!(without.detector_masked_instances(), 0);
+    // Off-object input-mask pixels and the object's mean horizontal offset from the crop's
+    // centre, as a fraction of the crop.
+    let measure = |g: &Generator| {
+        let (mut off, mut on, mut dx, mut n) = (0usize, 0usize, 0f64, 0usize);
+        for i in 0..40 {
+            let s = g.sample(i).unwrap();
+            let (mut sx, mut c) = (0f64, 0usize);
+            for (p, &f) in s.fg.iter().enumerate() {
+                off += (f == 0.0) as usize;
+                if f == 1.0 {
+                    on += 1;
+                    sx += (p % SIZE) as f64 + 0.5;
+                    c += 1;
+                }
+            }
+            if c > 0 {
+                dx += sx / c as f64 / SIZE as f64 - 0.5;
+                n += 1;
+            }
+        }
+        (off, on, dx / n as f64)
+    };
+    let (off_w, on_w, dx_w) = measure(&with);
+    let (off_o, on_o, dx_o) = measure(&without);
+    eprintln!("with: off {off_w} on {on_w} dx {dx_w:.3}; without: off {off_o} on {on_o} dx {dx_o:.3}; {} of {} matched", with.detector_masked_instances(), with.dataset_instances());
+    assert_eq!(off_o, 0, "without detections and mask errors the input mask is the object");
+    assert!(on_o > 0 && on_w > 0);
+    assert!(
+        off_w * 20 > on_w,
+        "the detection's strip: {off_w} input-mask pixels off the object against {on_w} on it"
+    );
+    assert!(
+        dx_w < dx_o - 0.04,
+        "the crop centres on the detection's box: object offset {dx_w:.3} vs {dx_o:.3} without"
+    );
+    // Detections of another dataset's images match nothing: an error that names the file.
+    let empty = root.join("other_detections.json");
+    ipose::data::detections::write_detections(&empty, &[]).unwrap();
+    let err = make(Some(&DetectionSet::load(&empty).unwrap()))
+        .err()
+        .expect("detections that match nothing are refused")
+        .to_string();
+    assert!(err.contains("other_detections.json") && err.contains("block"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
 }

@@ -4,6 +4,11 @@
 
 use serde::Serialize;
 
+/// A detection is assigned to a GT instance of its object when their masks overlap at least
+/// this much (mask IoU): how the evaluation scores stage 1's masks, and which detection's mask
+/// a training crop of a dataset instance takes.
+pub const MATCH_IOU: f64 = 0.5;
+
 /// A detection of one class in one image, matched against ground-truth boxes by IoU.
 #[derive(Debug, Clone)]
 pub struct Detection {

@@ -8,6 +8,7 @@ use anyhow::{anyhow, bail, Context, Result};
 
 use crate::base::modality::Modality;
 use crate::base::object::ObjectModel;
+use crate::data::detections::DetectionSet;
 use crate::data::model_info::find_model;
 use crate::data::models::{load_models, models_for};
 use crate::data::synth::{generate, Backgrounds, SynthConfig};
@@ -60,6 +61,12 @@ pub struct TrainArgs {
     pub dataset: Option<PathBuf>,
     #[arg(long, default_value = "train")]
     pub split: String,
+    /// A detector's detections of --dataset's images (BOP detections JSON, e.g. the
+    /// `detections.json` of `ipose eval --seg net` on it): a crop of an instance that one of
+    /// them matches takes the detection's mask and box (`stream.detector_mask_prob`), so
+    /// that the network learns the masks it will be given.
+    #[arg(long, requires = "dataset")]
+    pub dataset_detections: Option<PathBuf>,
     /// BOP models folder, or `lmo` for the bundled LM-O models (default: the built-in objects,
     /// or the bundled LM-O models for an LM-O name); ignored with --dataset.
     #[arg(long)]
@@ -112,6 +119,7 @@ impl Default for TrainArgs {
             config: None,
             dataset: None,
             split: "train".into(),
+            dataset_detections: None,
             models: None,
             backgrounds: None,
             val_dataset: None,
@@ -281,6 +289,11 @@ pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer
             }
             None => Default::default(),
         };
+        let dets = args
+            .dataset_detections
+            .as_deref()
+            .map(DetectionSet::load)
+            .transpose()?;
         let gen = Generator::new(GeneratorSpec {
             cfg: cfg.stream.clone(),
             modality: args.modality,
@@ -294,7 +307,16 @@ pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer
             syms: loss_symmetries(&model)?,
             backgrounds: Backgrounds::load(args.backgrounds.as_deref())?,
             dataset: ds.as_ref(),
+            detections: dets.as_ref(),
         })?;
+        if ds.is_some() && !args.quiet {
+            eprintln!(
+                "dataset crops of '{}': {} ({} with a detector's mask)",
+                model.name,
+                gen.dataset_instances(),
+                gen.detector_masked_instances()
+            );
+        }
         pools = stream_pools(Arc::new(gen), cfg.train.val_size)?;
     } else {
         let (root, split) = ensure_dataset(args)?;

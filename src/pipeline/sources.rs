@@ -125,8 +125,7 @@ impl Variant {
     }
 }
 
-/// A `net` detection is assigned to a GT instance when their masks overlap at least this much.
-pub const MATCH_IOU: f64 = 0.5;
+pub use crate::base::detection::MATCH_IOU;
 
 /// Stage 1 for one GT instance: its mask under `seg` — the visible mask (`gt`), its box
 /// (`box`), or the best-overlapping detection of its object (`net`, `None` when no detection

@@ -20,6 +20,10 @@ pub struct StreamConfig {
     pub dataset_ratio: f64,
     /// Dataset instances kept in memory for the mix (the first ones, in dataset order).
     pub dataset_cache: usize,
+    /// Share of the dataset crops that a `--dataset-detections` detection matches (mask IoU
+    /// ≥ [`crate::base::detection::MATCH_IOU`]) which take that detection's mask as their input mask,
+    /// and its box as their crop (the others get the jittered true mask).
+    pub detector_mask_prob: f64,
     pub distance_mm: [f64; 2],
     pub elevation_deg: [f64; 2],
     /// In-plane camera roll: ±this.
@@ -74,6 +78,7 @@ impl Default for StreamConfig {
             queue: 64,
             dataset_ratio: 0.5,
             dataset_cache: 400,
+            detector_mask_prob: 1.0,
             distance_mm: [350.0, 1500.0],
             elevation_deg: [5.0, 85.0],
             roll_deg: 35.0,
@@ -131,6 +136,7 @@ impl StreamConfig {
         }
         for (name, p) in [
             ("dataset_ratio", self.dataset_ratio),
+            ("detector_mask_prob", self.detector_mask_prob),
             ("min_visib", self.min_visib),
             ("mask_jitter_prob", self.mask_jitter_prob),
             ("mask_blob_prob", self.mask_blob_prob),

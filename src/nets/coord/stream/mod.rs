@@ -18,7 +18,9 @@
 //! visible pixels inside it.
 //!
 //! Crops of a given BOP dataset can be mixed in (`dataset_ratio`): they get the same crop,
-//! mask and appearance jitter.
+//! mask and appearance jitter, or — given a detector's detections of the dataset's images —
+//! the matched detection's mask and box as a detector would give them at test time
+//! (`detector_mask_prob`).
 //!
 //! Sample `i` is a function of the seed and `i` only, whatever the number of workers, so a run
 //! is reproducible and a resumed run continues the same stream.
@@ -47,6 +49,8 @@ use crate::base::object::{ObjectModel, CULLABLE_CONSISTENCY};
 use crate::base::pose::Pose;
 use crate::data::appearance::{augment, depth_sensor};
 use crate::data::bop::BopDataset;
+use crate::base::detection::MATCH_IOU;
+use crate::data::detections::DetectionSet;
 use crate::data::synth::{footprint_radius, Backgrounds};
 use crate::nets::coord::crops::{make_input, CoordNorm, CropWindow};
 use crate::nets::coord::crops::{CoordSample, MIN_VISIBLE_PIXELS};
@@ -90,6 +94,9 @@ struct View {
     coords: Vec<[f32; 3]>,
     /// Pixels of other objects (occluders, distractors; empty where unknown).
     others: Vec<bool>,
+    /// The input mask when it is given (a detector's, for dataset views); `None`: the true
+    /// mask jittered.
+    input_mask: Option<Vec<bool>>,
     /// Whether `depth` is a clean render (gets the sensor model) or already a sensor's.
     clean_depth: bool,
     /// Synthetic views: the target's pose and the view's intrinsics (`n × n`).
@@ -110,6 +117,7 @@ impl View {
             visib: vec![false; np],
             coords: vec![[0.0; 3]; np],
             others: Vec::new(),
+            input_mask: None,
             clean_depth,
             pose,
         }
@@ -165,6 +173,10 @@ pub struct GeneratorSpec<'a> {
     pub backgrounds: Backgrounds,
     /// Optional dataset whose crops of the target are mixed in.
     pub dataset: Option<&'a BopDataset>,
+    /// Optional detections of the dataset's images (a detector's output, e.g. `ipose eval
+    /// --seg net`'s `detections.json`): a crop whose instance a detection of its object
+    /// matches takes that mask as its input mask (`detector_mask_prob`).
+    pub detections: Option<&'a DetectionSet>,
 }
 
 impl Generator {
@@ -177,7 +189,13 @@ impl Generator {
             .ok_or_else(|| anyhow!("object '{}' is not among the models", spec.target.name))?;
         let patches = match spec.dataset {
             Some(ds) if spec.cfg.dataset_ratio > 0.0 => {
-                load_patches(ds, spec.models, spec.target, spec.cfg.dataset_cache)?
+                load_patches(
+                    ds,
+                    spec.models,
+                    spec.target,
+                    spec.cfg.dataset_cache,
+                    spec.detections,
+                )?
             }
             _ => Vec::new(),
         };
@@ -186,6 +204,16 @@ impl Generator {
                 "the dataset has no instance of '{}' with at least {MIN_VISIBLE_PIXELS} visible pixels",
                 spec.target.name
             );
+        }
+        if let Some(set) = spec.detections {
+            if !patches.is_empty() && !patches.iter().any(|p| p.has_detection()) {
+                bail!(
+                    "{}: no detection of '{}' matches one of its {} dataset instances (mask IoU ≥ {MATCH_IOU}): are these detections of this dataset's images?",
+                    set.path.display(),
+                    spec.target.name,
+                    patches.len()
+                );
+            }
         }
         let target_mesh = spec.target.mesh.decimated(STREAM_MESH_FACES);
         let target_cullable = spec.target.cullable
@@ -214,6 +242,12 @@ impl Generator {
     /// Number of dataset crops available to the mix.
     pub fn dataset_instances(&self) -> usize {
         self.patches.len()
+    }
+
+    /// Number of dataset crops that a detection matches (their input mask can be the
+    /// detector's).
+    pub fn detector_masked_instances(&self) -> usize {
+        self.patches.iter().filter(|p| p.has_detection()).count()
     }
 
     /// Training sample `i` of the stream.
@@ -320,7 +354,14 @@ impl Generator {
             height: n as u32,
             data: v.visib,
         };
-        let input_mask = jitter_mask(&truth, &v.others, v.scale, cfg, rng);
+        let input_mask = match v.input_mask.take() {
+            Some(data) => Mask {
+                width: n as u32,
+                height: n as u32,
+                data,
+            },
+            None => jitter_mask(&truth, &v.others, v.scale, cfg, rng),
+        };
         if input_mask.count() < 4 {
             return None;
         }
