@@ -490,8 +490,9 @@ fn a_sidecar_without_the_visible_mask_key_reads_as_a_network_without_the_head() 
 
 /// A tiny BOP dataset of the built-in objects and, for every instance of `block`, a detection
 /// whose mask is its visible mask with a strip of a third of its width added on the right (a
-/// detector's mask that leaks to one side), plus two that must not be taken: the same mask
-/// under another object's id, and a `block` detection far away.
+/// detector's mask that leaks to one side), plus two that must not be taken: the exact visible
+/// mask under another object's id (the best overlap, were the class not checked), and a
+/// `block` detection far away with the highest score.
 fn dataset_with_detections(name: &str) -> (std::path::PathBuf, std::path::PathBuf) {
     use ipose::base::mask::Mask;
     use ipose::data::augment::{index_instances, load_instance};
@@ -524,7 +525,7 @@ fn dataset_with_detections(name: &str) -> (std::path::PathBuf, std::path::PathBu
         m.fill_rect(x + w, y, x + w + w / 3, y + h);
         let scene_id = ds.scenes[inst.scene].scene_id;
         recs.push(DetectionRecord::new(scene_id, inst.im_id, block, 0.9, &m, -1.0));
-        recs.push(DetectionRecord::new(scene_id, inst.im_id, other, 0.95, &m, -1.0));
+        recs.push(DetectionRecord::new(scene_id, inst.im_id, other, 0.95, &s.mask_visib, -1.0));
         let mut far = Mask::new(m.width, m.height);
         far.fill_rect(0, 0, 6, 6);
         recs.push(DetectionRecord::new(scene_id, inst.im_id, block, 0.99, &far, -1.0));
