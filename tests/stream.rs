@@ -509,13 +509,24 @@ fn dataset_with_detections(name: &str) -> (std::path::PathBuf, std::path::PathBu
         ..Default::default()
     };
     let models = builtin_models();
-    generate(&root, "train", &models, &Backgrounds::load(None).unwrap(), &cfg, &|_, _| {}).unwrap();
+    generate(
+        &root,
+        "train",
+        &models,
+        &Backgrounds::load(None).unwrap(),
+        &cfg,
+        &|_, _| {},
+    )
+    .unwrap();
     let ds = BopDataset::open(&root, "train").unwrap();
     let models = ds.models().unwrap();
     let block = find_model(&models, "block").unwrap().id;
     let other = models.iter().find(|m| m.id != block).unwrap().id;
     let mut recs = Vec::new();
-    for inst in index_instances(&ds, &models).iter().filter(|i| i.obj_id == block) {
+    for inst in index_instances(&ds, &models)
+        .iter()
+        .filter(|i| i.obj_id == block)
+    {
         let s = load_instance(&ds, inst).unwrap();
         let [x, y, w, h] = s.mask_visib.bbox();
         if x < 0 {
@@ -524,11 +535,22 @@ fn dataset_with_detections(name: &str) -> (std::path::PathBuf, std::path::PathBu
         let mut m = s.mask_visib.clone();
         m.fill_rect(x + w, y, x + w + w / 3, y + h);
         let scene_id = ds.scenes[inst.scene].scene_id;
-        recs.push(DetectionRecord::new(scene_id, inst.im_id, block, 0.9, &m, -1.0));
-        recs.push(DetectionRecord::new(scene_id, inst.im_id, other, 0.95, &s.mask_visib, -1.0));
+        recs.push(DetectionRecord::new(
+            scene_id, inst.im_id, block, 0.9, &m, -1.0,
+        ));
+        recs.push(DetectionRecord::new(
+            scene_id,
+            inst.im_id,
+            other,
+            0.95,
+            &s.mask_visib,
+            -1.0,
+        ));
         let mut far = Mask::new(m.width, m.height);
         far.fill_rect(0, 0, 6, 6);
-        recs.push(DetectionRecord::new(scene_id, inst.im_id, block, 0.99, &far, -1.0));
+        recs.push(DetectionRecord::new(
+            scene_id, inst.im_id, block, 0.99, &far, -1.0,
+        ));
     }
     assert!(!recs.is_empty());
     let dets = root.join("detections.json");
@@ -609,7 +631,10 @@ fn dataset_crops_take_the_matched_detections_mask_and_box() {
     let (off_w, on_w, dx_w) = measure(&with);
     let (off_o, on_o, dx_o) = measure(&without);
     eprintln!("with: off {off_w} on {on_w} dx {dx_w:.3}; without: off {off_o} on {on_o} dx {dx_o:.3}; {} of {} matched", with.detector_masked_instances(), with.dataset_instances());
-    assert_eq!(off_o, 0, "without detections and mask errors the input mask is the object");
+    assert_eq!(
+        off_o, 0,
+        "without detections and mask errors the input mask is the object"
+    );
     assert!(on_o > 0 && on_w > 0);
     assert!(
         off_w * 20 > on_w,
@@ -626,6 +651,9 @@ fn dataset_crops_take_the_matched_detections_mask_and_box() {
         .err()
         .expect("detections that match nothing are refused")
         .to_string();
-    assert!(err.contains("other_detections.json") && err.contains("block"), "{err}");
+    assert!(
+        err.contains("other_detections.json") && err.contains("block"),
+        "{err}"
+    );
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -21,8 +21,8 @@ pub struct StreamConfig {
     /// Dataset instances kept in memory for the mix (the first ones, in dataset order).
     pub dataset_cache: usize,
     /// Share of the dataset crops that a `--dataset-detections` detection matches (mask IoU
-    /// ≥ [`crate::base::detection::MATCH_IOU`]) which take that detection's mask as their input mask,
-    /// and its box as their crop (the others get the jittered true mask).
+    /// ≥ [`crate::base::detection::MATCH_IOU`]) which take that detection's mask as their
+    /// input mask and its box as their crop (the others get the jittered true mask).
     pub detector_mask_prob: f64,
     pub distance_mm: [f64; 2],
     pub elevation_deg: [f64; 2],

@@ -8,13 +8,13 @@ use rand::rngs::StdRng;
 use rand::Rng;
 
 use super::{Generator, View};
+use crate::base::detection::MATCH_IOU;
 use crate::base::mask::Mask;
 use crate::base::object::ObjectModel;
 use crate::data::augment::{index_instances, load_instance};
 use crate::data::bop::BopDataset;
 use crate::data::detections::DetectionSet;
 use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
-use crate::base::detection::MATCH_IOU;
 use crate::render::Renderer;
 
 /// A dataset instance kept for the mix: a square patch around it at image resolution.
@@ -109,9 +109,9 @@ pub(super) fn load_patches(
         let det = match detections {
             Some(set) => {
                 let scene_id = ds.scenes[inst.scene].scene_id;
-                let dets = set
-                    .image(scene_id, inst.im_id, iw, ih)
-                    .with_context(|| format!("detections of scene {scene_id} image {}", inst.im_id))?;
+                let dets = set.image(scene_id, inst.im_id, iw, ih).with_context(|| {
+                    format!("detections of scene {scene_id} image {}", inst.im_id)
+                })?;
                 let visib = &s.mask_visib;
                 dets.into_iter()
                     .filter(|d| d.obj_id == target.id)

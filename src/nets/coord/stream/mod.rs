@@ -42,6 +42,7 @@ use rand::rngs::StdRng;
 use rand::Rng;
 
 use crate::base::camera::Intrinsics;
+use crate::base::detection::MATCH_IOU;
 use crate::base::mask::Mask;
 use crate::base::mesh::Mesh;
 use crate::base::modality::Modality;
@@ -49,7 +50,6 @@ use crate::base::object::{ObjectModel, CULLABLE_CONSISTENCY};
 use crate::base::pose::Pose;
 use crate::data::appearance::{augment, depth_sensor};
 use crate::data::bop::BopDataset;
-use crate::base::detection::MATCH_IOU;
 use crate::data::detections::DetectionSet;
 use crate::data::synth::{footprint_radius, Backgrounds};
 use crate::nets::coord::crops::{make_input, CoordNorm, CropWindow};
@@ -188,15 +188,13 @@ impl Generator {
             .position(|m| m.id == spec.target.id)
             .ok_or_else(|| anyhow!("object '{}' is not among the models", spec.target.name))?;
         let patches = match spec.dataset {
-            Some(ds) if spec.cfg.dataset_ratio > 0.0 => {
-                load_patches(
-                    ds,
-                    spec.models,
-                    spec.target,
-                    spec.cfg.dataset_cache,
-                    spec.detections,
-                )?
-            }
+            Some(ds) if spec.cfg.dataset_ratio > 0.0 => load_patches(
+                ds,
+                spec.models,
+                spec.target,
+                spec.cfg.dataset_cache,
+                spec.detections,
+            )?,
             _ => Vec::new(),
         };
         if spec.dataset.is_some() && spec.cfg.dataset_ratio > 0.0 && patches.is_empty() {
