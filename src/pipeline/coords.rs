@@ -65,29 +65,10 @@ impl Pipeline<'_> {
         for mask in masks {
             let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding)
                 .ok_or_else(|| anyhow!("empty mask"))?;
-            let r: i64 = std::env::var("IPOSE_IN")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0);
-            let mut dilated = Mask::new(mask.width, mask.height);
-            let (w, h) = (mask.width as i64, mask.height as i64);
-            for (x, y) in mask.pixels() {
-                for yy in (y as i64 - r).max(0)..=(y as i64 + r).min(h - 1) {
-                    for xx in (x as i64 - r).max(0)..=(x as i64 + r).min(w - 1) {
-                        dilated.data[(yy * w + xx) as usize] = true;
-                    }
-                }
-            }
             input.extend(make_input(
                 &frame.rgb,
                 frame.depth.as_deref(),
-                if use_mask && std::env::var("IPOSE_IN").is_err() {
-                    Some(mask)
-                } else if use_mask && std::env::var("IPOSE_IN").unwrap() != "u" {
-                    Some(&dilated)
-                } else {
-                    None
-                },
+                use_mask.then_some(*mask),
                 &win,
                 size,
                 modality,

@@ -125,14 +125,13 @@ pub(super) fn load_patches(
         let [x, y, w, h] = s.mask_visib.bbox();
         // The patch centres on the visible box, twice its side, wide enough for the
         // detection's box too.
+        let (cx, cy) = (x + w / 2, y + h / 2);
         let mut side = w.max(h) * 2;
         if let Some(d) = &det {
             let [dx, dy, dw, dh] = d.bbox();
-            let (cx, cy) = (x + w / 2, y + h / 2);
             let reach = [cx - dx, dx + dw - cx, cy - dy, dy + dh - cy];
             side = side.max(2 * reach.iter().copied().max().unwrap_or(0) + 2);
         }
-        let (cx, cy) = (x + w / 2, y + h / 2);
         let (x0, y0) = ((cx - side / 2).max(0), (cy - side / 2).max(0));
         let (x1, y1) = (
             (cx + side / 2).min(iw as i64),
