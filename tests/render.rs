@@ -210,3 +210,62 @@ fn occlusion_between_items_follows_depth() {
     let c = r.color(&items, cx, cy, &light).unwrap();
     assert!(c.iter().any(|&v| v > 0.05));
 }
+
+/// A shadow map of an object lit from above (camera −y): a point under it is in shadow, a
+/// point beside it and every surface point facing the light are lit (no self-shadowing
+/// acne), and a filter softens the shadow's edge into shares between 0 and 1 where hard
+/// shadows have none.
+#[test]
+fn shadow_maps_shadow_what_lies_behind_an_object_and_nothing_else() {
+    use ipose::render::ShadowMap;
+    let model = builtin_models()
+        .into_iter()
+        .find(|m| m.name == "block")
+        .unwrap();
+    let k = Intrinsics::linemod();
+    let pose = ipose::Pose::translation(0.0, 0.0, 800.0);
+    let items = [RenderItem {
+        mesh: &model.mesh,
+        pose,
+        label: 1,
+    }];
+    let light = Vector3::new(0.0, -1.0, 0.0);
+    let centre = Point3::new(0.0, 0.0, 800.0);
+    let radius = model.mesh.diameter();
+    let hard = ShadowMap::new(&items, &light, &centre, radius, 256, 0).unwrap();
+    let soft = ShadowMap::new(&items, &light, &centre, radius, 256, 3).unwrap();
+    // Under the object along the light's rays, and well beside it.
+    assert_eq!(hard.visibility(&Point3::new(0.0, 150.0, 800.0)), 0.0);
+    assert_eq!(hard.visibility(&Point3::new(0.0, 150.0, 1000.0)), 1.0);
+    assert_eq!(hard.visibility(&Point3::new(radius, 150.0, 800.0)), 1.0);
+    // Above it (between the object and the light) nothing casts a shadow.
+    assert_eq!(hard.visibility(&Point3::new(0.0, -150.0, 800.0)), 1.0);
+    // The object's own lit side, seen from the camera.
+    let mut r = Renderer::new();
+    r.render(&items, &k, &RenderOptions::default());
+    let (mut facing, mut lit) = (0, 0);
+    for y in 0..k.height {
+        for x in 0..k.width {
+            if let Some(sp) = r.surface_point(&items, &k, x, y) {
+                if sp.normal.dot(&light) > 0.5 {
+                    facing += 1;
+                    lit += (hard.visibility(&sp.position) == 1.0) as usize;
+                }
+            }
+        }
+    }
+    eprintln!("surface pixels facing the light: {facing}, lit {lit}");
+    assert!(facing > 200, "{facing}");
+    assert!(lit as f64 >= 0.98 * facing as f64, "{lit} of {facing}");
+    // Across the shadow's edge on a plane under the object.
+    let (mut hard_mid, mut soft_mid) = (0, 0);
+    for i in 0..400 {
+        let p = Point3::new(-radius + i as f64 * radius / 200.0, 150.0, 800.0);
+        let (h, s) = (hard.visibility(&p), soft.visibility(&p));
+        hard_mid += (h > 0.0 && h < 1.0) as usize;
+        soft_mid += (s > 0.0 && s < 1.0) as usize;
+        assert!((0.0..=1.0).contains(&s));
+    }
+    assert_eq!(hard_mid, 0);
+    assert!(soft_mid >= 4, "{soft_mid}");
+}

@@ -284,3 +284,54 @@ fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
         "of 12 images {far_images} have a depth nearly everywhere, {open_images} miss it beyond the scene"
     );
 }
+
+/// `shadow_prob`: an image drawn with shadows is the same image drawn without them (a
+/// vanishing `shadow_prob` makes the same random draws) up to darker pixels where the
+/// lights are blocked — the same targets and masks, many pixels darker, almost none brighter
+/// (the camera noise and JPEG are drawn alike; JPEG blocks around a new shadow edge may move a
+/// few pixels either way).
+#[test]
+fn shadows_darken_the_same_scene_and_change_no_mask() {
+    let cfg = |p: f64| SegStreamConfig {
+        shadow_prob: p,
+        paste_prob: 0.0,
+        ..Default::default()
+    };
+    let lit = generator_cfg(11, false, cfg(1e-12));
+    let shadowed = generator_cfg(11, false, cfg(1.0));
+    let (mut darker, mut brighter, mut total) = (0usize, 0usize, 0usize);
+    let dump = std::env::var("IPOSE_DUMP").ok();
+    for i in 0..6 {
+        let a = lit.inspect(i, false).unwrap();
+        let b = shadowed.inspect(i, false).unwrap();
+        if let Some(d) = &dump {
+            std::fs::create_dir_all(d).unwrap();
+            a.rgb.save(format!("{d}/shadow_off_{i}.png")).unwrap();
+            b.rgb.save(format!("{d}/shadow_on_{i}.png")).unwrap();
+        }
+        assert_eq!(a.labels, b.labels, "image {i}");
+        assert_eq!(a.sample.targets.len(), b.sample.targets.len());
+        for (ta, tb) in a.sample.targets.iter().zip(&b.sample.targets) {
+            assert_eq!(ta.mask, tb.mask);
+            assert_eq!(ta.class, tb.class);
+        }
+        for (p, q) in a.rgb.pixels().zip(b.rgb.pixels()) {
+            let l = |x: [u8; 3]| x.iter().map(|&v| v as i32).sum::<i32>();
+            let d = l(q.0) - l(p.0);
+            darker += (d < -30) as usize;
+            brighter += (d > 30) as usize;
+            total += 1;
+        }
+    }
+    eprintln!("of {total} pixels: {darker} darker, {brighter} brighter by > 10 levels");
+    assert!(darker as f64 > 0.01 * total as f64, "{darker} of {total}");
+    assert!(
+        brighter as f64 * 10.0 < darker as f64,
+        "{brighter} brighter, {darker} darker"
+    );
+    let bad = SegStreamConfig {
+        shadow_prob: -0.1,
+        ..Default::default()
+    };
+    assert!(bad.validate().unwrap_err().contains("shadow_prob"));
+}

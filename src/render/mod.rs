@@ -18,7 +18,9 @@ use crate::base::mesh::Mesh;
 use crate::base::pose::Pose;
 
 pub mod shade;
+pub mod shadow;
 pub use shade::{Light, Lighting, SurfacePoint};
+pub use shadow::ShadowMap;
 
 /// Default near distance (mm).
 pub const DEFAULT_NEAR_MM: f64 = 10.0;

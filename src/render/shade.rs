@@ -58,6 +58,13 @@ impl Lighting {
     /// Colour of a surface point of albedo `albedo` (not clamped: the caller's exposure and
     /// tone curve decide).
     pub fn shade(&self, p: &SurfacePoint, albedo: [f32; 3]) -> [f32; 3] {
+        self.shade_visible(p, albedo, &[])
+    }
+
+    /// [`Lighting::shade`] with light `i`'s diffuse and specular terms scaled by `visible[i]`
+    /// (the share of it that reaches the point past the shadow casters, in [0, 1]; lights
+    /// beyond the slice reach it fully). The ambient term is never shadowed.
+    pub fn shade_visible(&self, p: &SurfacePoint, albedo: [f32; 3], visible: &[f32]) -> [f32; 3] {
         let n = p.normal;
         let view = (-p.position.coords)
             .try_normalize(1e-9)
@@ -68,9 +75,10 @@ impl Lighting {
         for c in 0..3 {
             out[c] = self.ambient[c] * albedo[c];
         }
-        for l in &self.lights {
+        for (i, l) in self.lights.iter().enumerate() {
+            let vis = visible.get(i).copied().unwrap_or(1.0);
             let diffuse = n.dot(&l.dir).max(0.0) as f32;
-            if diffuse <= 0.0 {
+            if diffuse <= 0.0 || vis <= 0.0 {
                 continue;
             }
             let spec = if self.specular > 0.0 {
@@ -80,7 +88,7 @@ impl Lighting {
                 0.0
             };
             for c in 0..3 {
-                out[c] += l.color[c] * (diffuse * albedo[c] + spec);
+                out[c] += vis * l.color[c] * (diffuse * albedo[c] + spec);
             }
         }
         out

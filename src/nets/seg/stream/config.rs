@@ -55,6 +55,11 @@ pub struct SegStreamConfig {
     pub specular: [f32; 2],
     pub albedo_jitter: f32,
     pub albedo_gamma: [f32; 2],
+    /// Share of the images whose directional lights cast shadows (shadow maps of the objects:
+    /// on the table and on each other, soft-edged at a random filter width); the rest are
+    /// lit as if nothing stood in the way. Real tabletops have them; 0 draws nothing, so the
+    /// stream is what it was without the key.
+    pub shadow_prob: f64,
     pub appearance: AppearanceConfig,
     /// Depth images (for a network with depth input): the share of images where what lies
     /// beyond the objects and the table has a depth (a floor below the table, a wall behind
@@ -99,6 +104,7 @@ impl Default for SegStreamConfig {
             specular: l.specular,
             albedo_jitter: DEFAULT_ALBEDO_JITTER,
             albedo_gamma: SEG_ALBEDO_GAMMA,
+            shadow_prob: 0.0,
             appearance: AppearanceConfig::default(),
             far_depth_prob: 0.5,
             floor_drop_mm: [0.0, 900.0],
@@ -138,6 +144,7 @@ impl SegStreamConfig {
             ("paste_prob", self.paste_prob),
             ("distractor_photo_prob", self.distractor_photo_prob),
             ("occlusion_prob", self.occlusion_prob),
+            ("shadow_prob", self.shadow_prob),
             ("center_shift", self.center_shift),
             ("far_depth_prob", self.far_depth_prob),
             ("rgb_dropout", self.rgb_dropout),

@@ -22,6 +22,10 @@
 //! is blanked in `rgb_dropout` of those images. RGB networks get exactly the images they got
 //! before (the depth's random draws come after the colour's).
 //!
+//! In `shadow_prob` of the images the lights cast shadows ([`crate::render::ShadowMap`]: each
+//! directional light's map of the objects, soft-edged by a filter of random width) on the
+//! table and on the objects; the ambient term fills them.
+//!
 //! Sample `i` depends only on the seed and `i`.
 
 use std::f64::consts::{FRAC_PI_4, TAU};
@@ -37,10 +41,10 @@ use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, random_rotation, Pose};
 use crate::data::appearance::{augment, depth_sensor, DepthSensorConfig};
 use crate::data::synth::{footprint_radius, Backgrounds};
-use crate::nets::common::look::{random_lighting, LightRanges, Material};
+use crate::nets::common::look::{random_lighting, LightRanges, Material, MAX_LIGHTS};
 use crate::nets::common::stream::{sub_rng, SampleSource};
 use crate::nets::seg::loss::{SegSample, SegTarget};
-use crate::render::{RenderItem, RenderOptions, Renderer};
+use crate::render::{RenderItem, RenderOptions, Renderer, ShadowMap};
 
 mod config;
 pub use config::{SegStreamConfig, SEG_ALBEDO_GAMMA};
@@ -56,6 +60,14 @@ const SEG_SALT: u64 = 0x5E6_57EA;
 const SEG_VAL_SALT: u64 = 0x5E6_7A11;
 /// Side of the table texture (pixels).
 const TABLE_TEXTURE: u32 = 128;
+/// Side (texels) of a shadow map: about 2 mm per texel over a 0.5 m scene's reach.
+const SHADOW_MAP_PX: u32 = 256;
+/// A shadow map covers the objects' bounding sphere × this, so that the shadows of a low
+/// light, cast beyond the objects onto the table, stay on the map.
+const SHADOW_REACH: f64 = 2.0;
+/// Half width (texels) of the shadows' percentage-closer filter, drawn per image: 0 = hard
+/// edges (one small light), 3 = a 7×7-texel penumbra (a lamp shade, a window).
+const SHADOW_FILTER_TEXELS: [u32; 2] = [0, 3];
 /// Side (texels) of a photo-textured distractor's patch.
 const DISTRACTOR_TEXTURE: usize = 64;
 /// Photo pixels a distractor's patch is cut from (range of its side).
@@ -378,6 +390,54 @@ impl SegGenerator {
             .map(|_| Material::random(cfg.albedo_jitter, cfg.albedo_gamma, rng))
             .collect();
         let bg = self.backgrounds.sample(w as u32, h as u32, rng);
+        // Cast shadows: one map per light of the objects as they stand. Drawn only when asked
+        // for, so a stream without them draws what it drew before; both draws are made
+        // whether or not the image gets shadows, so the rest of the image does not depend on
+        // whether it did.
+        let shadowed = (cfg.shadow_prob > 0.0).then(|| {
+            let on = rng.random::<f64>() < cfg.shadow_prob;
+            let filter = rng.random_range(SHADOW_FILTER_TEXELS[0]..=SHADOW_FILTER_TEXELS[1]);
+            (on, filter)
+        });
+        let shadows: Vec<Option<ShadowMap>> = match shadowed {
+            Some((true, filter)) => {
+                let centre = Point3::from(
+                    placed
+                        .iter()
+                        .map(|(_, _, p)| p.translation.vector)
+                        .sum::<Vector3<f64>>()
+                        / placed.len() as f64,
+                );
+                let radius = placed
+                    .iter()
+                    .map(|(s, _, p)| (p.translation.vector - centre.coords).norm() + s.radius)
+                    .fold(0.0, f64::max);
+                lighting
+                    .lights
+                    .iter()
+                    .map(|l| {
+                        ShadowMap::new(
+                            &items,
+                            &l.dir,
+                            &centre,
+                            radius * SHADOW_REACH,
+                            SHADOW_MAP_PX,
+                            filter,
+                        )
+                    })
+                    .collect()
+            }
+            _ => Vec::new(),
+        };
+        let visible = |p: &Point3<f64>| {
+            let mut v = [1.0f32; MAX_LIGHTS];
+            for (vi, m) in v.iter_mut().zip(&shadows) {
+                if let Some(m) = m {
+                    *vi = m.visibility(p);
+                }
+            }
+            v
+        };
         let mut buf: Vec<[f32; 3]> = bg.pixels().map(|p| p.0.map(|v| v as f32 / 255.0)).collect();
         let c2w = w2c.inverse();
         let up_cam = w2c.rotation * Vector3::z();
@@ -408,8 +468,9 @@ impl SegGenerator {
                                     normal: up_cam,
                                     position: Point3::from(w2c.rotation * (dir * t)),
                                 };
-                                buf[y as usize * w + x as usize] =
-                                    lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
+                                buf[y as usize * w + x as usize] = lighting
+                                    .shade_visible(&sp, alb, &visible(&sp.position))
+                                    .map(|v| v.clamp(0.0, 1.0));
                                 if self.depth {
                                     let i = y as usize * w + x as usize;
                                     depth[i] = sp.position.z as f32;
@@ -424,8 +485,9 @@ impl SegGenerator {
                         sp.albedo = photo_texel(patch, *per_mm, &items[sp.item].pose, &sp);
                     }
                     let alb = materials[sp.item].albedo(sp.albedo);
-                    buf[y as usize * w + x as usize] =
-                        lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
+                    buf[y as usize * w + x as usize] = lighting
+                        .shade_visible(&sp, alb, &visible(&sp.position))
+                        .map(|v| v.clamp(0.0, 1.0));
                     if self.depth {
                         let i = y as usize * w + x as usize;
                         depth[i] = sp.position.z as f32;
