@@ -34,6 +34,17 @@ fn main() {
         },
         "2–8 distractors, 70% photo-textured",
     );
+    // The same with cast shadows in every image (`shadow_prob = 1`: a shadow map per light).
+    stream(
+        &SegNetConfig::default(),
+        ipose::nets::seg::stream::SegStreamConfig {
+            distractors: [2, 8],
+            distractor_photo_prob: 0.7,
+            shadow_prob: 1.0,
+            ..Default::default()
+        },
+        "2–8 distractors, 70% photo-textured, shadows in every image",
+    );
 }
 
 /// Training and inference speed of one network layout.
