@@ -51,7 +51,7 @@ impl ShadowMap {
         filter: u32,
     ) -> Option<Self> {
         let dir = dir.try_normalize(1e-9)?;
-        if items.is_empty() || !(radius > 0.0) || size < 2 {
+        if items.is_empty() || radius.is_nan() || radius <= 0.0 || size < 2 {
             return None;
         }
         let dist = SHADOW_DISTANCE_FACTOR * radius;
