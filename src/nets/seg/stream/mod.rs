@@ -60,7 +60,8 @@ const SEG_SALT: u64 = 0x5E6_57EA;
 const SEG_VAL_SALT: u64 = 0x5E6_7A11;
 /// Side of the table texture (pixels).
 const TABLE_TEXTURE: u32 = 128;
-/// Side (texels) of a shadow map: about 2 mm per texel over a 0.5 m scene's reach.
+/// Side (texels) of a shadow map: a map 0.5 m across (the objects' sphere × [`SHADOW_REACH`])
+/// has texels of about 2 mm.
 const SHADOW_MAP_PX: u32 = 256;
 /// A shadow map covers the objects' bounding sphere × this, so that the shadows of a low
 /// light, cast beyond the objects onto the table, stay on the map.
