@@ -45,6 +45,18 @@ fn main() {
         },
         "2–8 distractors, 70% photo-textured, shadows in every image",
     );
+    // The same with a display tone drawn for every image (`shade_gamma`: one power per image,
+    // applied to every rendered pixel).
+    stream(
+        &SegNetConfig::default(),
+        ipose::nets::seg::stream::SegStreamConfig {
+            distractors: [2, 8],
+            distractor_photo_prob: 0.7,
+            shade_gamma: [0.4545, 1.0],
+            ..Default::default()
+        },
+        "2–8 distractors, 70% photo-textured, display tone 1/2.2–1",
+    );
 }
 
 /// Training and inference speed of one network layout.

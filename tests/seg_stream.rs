@@ -335,3 +335,71 @@ fn shadows_darken_the_same_scene_and_change_no_mask() {
     };
     assert!(bad.validate().unwrap_err().contains("shadow_prob"));
 }
+
+#[test]
+fn a_display_tone_lifts_the_rendered_pixels_and_leaves_the_photo() {
+    // One power for every image, so both streams draw the same scenes (a range draws γ).
+    let cfg = |g: f32| SegStreamConfig {
+        shade_gamma: [g, g],
+        paste_prob: 1.0,
+        ..Default::default()
+    };
+    let linear = generator_cfg(13, false, cfg(1.0));
+    let encoded = generator_cfg(13, false, cfg(1.0 / 2.2));
+    let l = |x: [u8; 3]| x.iter().map(|&v| v as f64).sum::<f64>() / 3.0;
+    let (mut lift, mut n_obj, mut moved, mut n_bg) = (0.0, 0usize, 0usize, 0usize);
+    let dump = std::env::var("IPOSE_DUMP").ok();
+    for i in 0..6 {
+        let a = linear.inspect(i, false).unwrap();
+        let b = encoded.inspect(i, false).unwrap();
+        if let Some(d) = &dump {
+            std::fs::create_dir_all(d).unwrap();
+            a.rgb.save(format!("{d}/tone_linear_{i}.png")).unwrap();
+            b.rgb.save(format!("{d}/tone_display_{i}.png")).unwrap();
+        }
+        assert_eq!(a.labels, b.labels, "image {i}");
+        for (ta, tb) in a.sample.targets.iter().zip(&b.sample.targets) {
+            assert_eq!((ta.class, &ta.mask), (tb.class, &tb.mask));
+        }
+        let w = a.rgb.width() as usize;
+        for (j, (p, q)) in a.rgb.pixels().zip(b.rgb.pixels()).enumerate() {
+            // Pixels of objects, and photo pixels two or more pixels from any object (the
+            // camera's blur and JPEG mix the two at an edge).
+            let near = |r: i64| {
+                let (x, y) = ((j % w) as i64, (j / w) as i64);
+                (-r..=r).any(|dy| {
+                    (-r..=r).any(|dx| {
+                        let (xx, yy) = (x + dx, y + dy);
+                        xx >= 0
+                            && yy >= 0
+                            && (xx as usize) < w
+                            && ((yy as usize) * w + (xx as usize)) < a.labels.len()
+                            && a.labels[yy as usize * w + xx as usize].is_some()
+                    })
+                })
+            };
+            if a.labels[j].is_some() {
+                lift += l(q.0) - l(p.0);
+                n_obj += 1;
+            } else if !near(2) {
+                moved += ((l(q.0) - l(p.0)).abs() > 8.0) as usize;
+                n_bg += 1;
+            }
+        }
+    }
+    let lift = lift / n_obj as f64;
+    eprintln!(
+        "{n_obj} object pixels brighter by {lift:.1} levels on average; {moved} of {n_bg} photo pixels moved by > 8"
+    );
+    assert!(n_obj > 1000 && n_bg > 10_000, "{n_obj} {n_bg}");
+    assert!(lift > 20.0, "object pixels lifted by {lift:.1} levels only");
+    assert!(
+        (moved as f64) < 0.01 * n_bg as f64,
+        "{moved} of {n_bg} photo pixels changed"
+    );
+    let bad = SegStreamConfig {
+        shade_gamma: [0.1, 1.0],
+        ..Default::default()
+    };
+    assert!(bad.validate().unwrap_err().contains("shade_gamma"));
+}

@@ -1252,3 +1252,69 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
         .zip(&a0)
         .any(|(x, y)| (x.score - y.score).abs() > 1e-3));
 }
+
+/// The input decoding (`infer_gamma`): the network run with it on an image detects exactly
+/// what it detects, without it, on that image decoded beforehand, and not what it detects on
+/// the image as it is (so the decoding is applied, once); the levels follow `v^γ`; an older
+/// sidecar without the key reads as 1 (as it is); a power out of range is refused, naming the
+/// key.
+#[test]
+fn the_input_decoding_is_what_the_network_sees_and_older_sidecars_leave_images_as_they_are() {
+    use ipose::nets::seg::predict::{decode_image, predict};
+    let models = builtin_models();
+    let mut tr = stream_trainer_with(&models, tiny_net());
+    tr.meta.total_steps = 30;
+    for _ in 0..30 {
+        tr.step().unwrap();
+    }
+    let img = image::imageops::resize(&ramp_image(), 64, 48, image::imageops::Nearest);
+    let cfg_at = |g: f32| {
+        let mut c = tr.meta.config.clone();
+        (c.train.score_threshold, c.train.infer_gamma) = (0.0, g);
+        c
+    };
+    let decoded = decode_image(&img, 2.2);
+    let with = predict(&tr.net, &cfg_at(2.2), &img, None).unwrap();
+    let before = predict(&tr.net, &cfg_at(1.0), &decoded, None).unwrap();
+    let plain = predict(&tr.net, &cfg_at(1.0), &img, None).unwrap();
+    assert!(with.len() >= 3, "{} detections", with.len());
+    assert_eq!(with.len(), before.len());
+    for (x, y) in with.iter().zip(&before) {
+        assert_eq!((x.class, x.score, x.bbox), (y.class, y.score, y.bbox));
+        assert_eq!(x.mask, y.mask);
+    }
+    let moved = with
+        .iter()
+        .zip(&plain)
+        .filter(|(x, y)| (x.score - y.score).abs() > 1e-4)
+        .count();
+    assert!(moved > 0, "decoding changed no detection's score");
+    // Levels: black and white stay, mid grey darkens to (128/255)^2.2.
+    let g = image::RgbImage::from_fn(3, 1, |x, _| image::Rgb([[0u8, 128, 255][x as usize]; 3]));
+    let d = decode_image(&g, 2.2);
+    let want = ((128.0f32 / 255.0).powf(2.2) * 255.0).round() as u8;
+    assert_eq!(
+        [d.get_pixel(0, 0).0[0], d.get_pixel(1, 0).0[0], d.get_pixel(2, 0).0[0]],
+        [0, want, 255]
+    );
+    // What `eval --seg-gamma` sets reaches the loaded network; the checkpoint's otherwise.
+    let dir = std::env::temp_dir().join(format!("ipose-seg-gamma-{}", std::process::id()));
+    tr.save(&dir).unwrap();
+    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
+    assert_eq!(pipe.segnet(Modality::Rgb).unwrap().meta.config.train.infer_gamma, 1.0);
+    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
+    pipe.seg_gamma = Some(2.2);
+    assert_eq!(pipe.segnet(Modality::Rgb).unwrap().meta.config.train.infer_gamma, 2.2);
+    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
+    pipe.seg_gamma = Some(9.0);
+    let e = pipe.segnet(Modality::Rgb).err().unwrap().to_string();
+    assert!(e.contains("infer_gamma"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+    let old: SegTrainConfig = serde_json::from_str("{}").unwrap();
+    assert_eq!(old.infer_gamma, 1.0);
+    let bad = SegTrainConfig {
+        infer_gamma: 0.0,
+        ..Default::default()
+    };
+    assert!(bad.validate().unwrap_err().contains("infer_gamma"));
+}

@@ -657,3 +657,37 @@ fn dataset_crops_take_the_matched_detections_mask_and_box() {
     );
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn a_display_tone_lifts_the_objects_pixels_and_moves_no_target() {
+    let models = builtin_models();
+    let cfg = |g: f32| StreamConfig {
+        shade_gamma: [g, g],
+        appearance: AppearanceConfig::none(),
+        ..Default::default()
+    };
+    let a = generator(&models, "pebble", Modality::Rgb, cfg(1.0), 5);
+    let b = generator(&models, "pebble", Modality::Rgb, cfg(1.0 / 2.2), 5);
+    let plane = SIZE * SIZE;
+    let (mut lift, mut n) = (0.0f64, 0usize);
+    for i in 0..20 {
+        let (sa, sb) = (a.sample(i).unwrap(), b.sample(i).unwrap());
+        assert_eq!(bits(&sa.targets), bits(&sb.targets), "sample {i}");
+        assert_eq!(bits(&sa.mask), bits(&sb.mask), "sample {i}");
+        for o in (0..plane).filter(|&o| sa.mask[o] > 0.5) {
+            for c in 0..3 {
+                lift += (sb.input[c * plane + o] - sa.input[c * plane + o]) as f64;
+            }
+            n += 1;
+        }
+    }
+    // Inputs are (v − 0.5) / 0.25: a lift of 0.2 in the input is 0.05 of the range (13 levels).
+    let lift = lift / (3 * n) as f64;
+    eprintln!("{n} object pixels, input lifted by {lift:.3} on average");
+    assert!(n > 2000 && lift > 0.2, "{n} pixels, lift {lift:.3}");
+    let bad = StreamConfig {
+        shade_gamma: [0.0, 1.0],
+        ..Default::default()
+    };
+    assert!(bad.validate().unwrap_err().contains("shade_gamma"));
+}

@@ -44,6 +44,12 @@ pub struct EvalArgs {
     /// mirrored image and average the two views); default: the checkpoint's `infer_flip`.
     #[arg(long)]
     pub seg_flip: Option<bool>,
+    /// Decoding of the images before the segmentation network: each colour value v (0–1)
+    /// becomes v^G (1: as they are, right for `ipose synth`'s renders; 2.2: a camera's
+    /// display-encoded image, and a renderer's that writes sRGB, turned back into linear
+    /// light as ipose renders it); default: the checkpoint's `infer_gamma`.
+    #[arg(long)]
+    pub seg_gamma: Option<f32>,
     /// The verified stage 1 (`--seg net`): each detection posed as this many candidate
     /// classes (its own, then the heatmap's next ones) and relabelled, rescored and re-masked
     /// by the best-verified pose; 0 = the detector's own classes and scores. Needs the
@@ -176,6 +182,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     }
     pipe.seg_rescore = args.seg_rescore;
     pipe.seg_flip = args.seg_flip;
+    pipe.seg_gamma = args.seg_gamma;
     if args.seg == SegSource::Net {
         pipe.class_verification = ClassVerification::from_flag(
             args.verify_classes,

@@ -78,6 +78,11 @@ pub struct PredictArgs {
     /// it lowers the detection AP (docs/stage1.md).
     #[arg(long)]
     pub verify_classes: Option<usize>,
+    /// Decoding of the photos before the segmentation network: each colour value v (0–1)
+    /// becomes v^G (2.2: a camera's display-encoded photo turned back into linear light, as
+    /// ipose renders it; 1: as it is); default: the checkpoint's `infer_gamma`.
+    #[arg(long)]
+    pub seg_gamma: Option<f32>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(skip)]
@@ -402,6 +407,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         stages: args.stages,
         seed: args.seed,
         verify_classes: args.verify_classes,
+        seg_gamma: args.seg_gamma,
     };
     let stage1 = match &args.detections {
         Some(p) => Stage1::Detections(crate::data::detections::DetectionSet::load(p)?),

@@ -90,6 +90,11 @@ pub struct SegmentArgs {
     /// two views); default: the checkpoint's `infer_flip`.
     #[arg(long)]
     pub flip: Option<bool>,
+    /// Decoding of the image before the network: each colour value v (0–1) becomes v^G (1:
+    /// as it is; 2.2: a camera's display-encoded photo turned back into linear light, as
+    /// ipose renders it); default: the checkpoint's `infer_gamma`.
+    #[arg(long)]
+    pub gamma: Option<f32>,
     /// Depth image (16-bit PNG, the size of `--image`) for a network trained with depth
     /// (`[net] depth = true`).
     #[arg(long, requires = "depth_scale")]
@@ -287,6 +292,9 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     }
     if let Some(on) = args.flip {
         p.set_flip(on);
+    }
+    if let Some(g) = args.gamma {
+        p.set_gamma(g)?;
     }
     let depth = match (&args.depth, args.depth_scale) {
         (Some(d), Some(scale)) => {

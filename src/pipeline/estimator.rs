@@ -87,6 +87,9 @@ pub struct EstimatorOptions {
     /// Candidate classes per detection of the verified stage 1 ([`super::verified`]) with
     /// the segmentation network; `None`: the modality's default, 0: off.
     pub verify_classes: Option<usize>,
+    /// The segmentation network's input decoding (`infer_gamma`: 1 the image as it is, 2.2
+    /// a camera's photo decoded to linear light); `None`: the checkpoint's.
+    pub seg_gamma: Option<f32>,
 }
 
 impl Default for EstimatorOptions {
@@ -97,6 +100,7 @@ impl Default for EstimatorOptions {
             stages: Stages::Refine,
             seed: 0,
             verify_classes: None,
+            seg_gamma: None,
         }
     }
 }
@@ -177,6 +181,7 @@ impl<'a> Estimator<'a> {
         stage1: Stage1,
     ) -> Result<Self> {
         let mut pipe = Pipeline::new(models, checkpoints);
+        pipe.seg_gamma = opts.seg_gamma;
         let seg = match stage1 {
             Stage1::Network => SegSource::Net,
             Stage1::Detections(set) => {

@@ -99,6 +99,9 @@ pub struct Pipeline<'a> {
     /// Whether the segmentation network flips at test time, instead of its checkpoint's
     /// setting.
     pub seg_flip: Option<bool>,
+    /// The segmentation network's input decoding (`infer_gamma`: 1 the image as it is, 2.2
+    /// a camera's image decoded to linear light), instead of its checkpoint's setting.
+    pub seg_gamma: Option<f32>,
     /// The verified stage 1 ([`verified`]): the network's detections relabelled and
     /// rescored by stages 2 and 3; `None`: the detector's own classes and scores.
     pub class_verification: Option<verified::ClassVerification>,
@@ -138,6 +141,7 @@ impl<'a> Pipeline<'a> {
             seg_scales: None,
             seg_rescore: None,
             seg_flip: None,
+            seg_gamma: None,
             class_verification: None,
             verified_counts: Default::default(),
             detection_cache: None,
@@ -191,6 +195,9 @@ impl<'a> Pipeline<'a> {
             }
             if let Some(on) = self.seg_flip {
                 p.set_flip(on);
+            }
+            if let Some(g) = self.seg_gamma {
+                p.set_gamma(g)?;
             }
             self.segnets.insert(modality, p);
         }

@@ -123,6 +123,67 @@ impl Material {
     }
 }
 
+/// Bounds of the display-encoding power range (`shade_gamma`) a config may ask for.
+pub const MIN_SHADE_GAMMA: f64 = 0.2;
+pub const MAX_SHADE_GAMMA: f64 = 5.0;
+/// The power that display-encodes linear radiance (sRGB's curve, approximately): 1 / 2.2.
+pub const DISPLAY_GAMMA: f32 = 1.0 / 2.2;
+
+/// The tone curve between the shaded radiance and the image: every rendered pixel's shaded
+/// colour `v` (RGB in [0, 1], after lighting) becomes `v^γ`. A camera encodes the light it
+/// measures for display (γ ≈ 1/2.2, [`DISPLAY_GAMMA`]), and so does a renderer that writes
+/// sRGB, while the shading of ipose's renderer is written as it is (γ = 1); an encoding
+/// lifts the dark, shaded sides of an object towards its lit ones and makes a light object
+/// paler. Unlike the albedo power of [`Material`], it acts on the light as well as on the
+/// colour; unlike the appearance gamma (`data::appearance`), it leaves the background
+/// photo, which a camera already encoded, as it is. One curve per image, as one camera.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShadeTone {
+    pub gamma: f32,
+}
+
+impl ShadeTone {
+    /// γ drawn log-uniformly from `range`; `None` (and nothing drawn) for `[1, 1]`, the
+    /// renderer's own output, and no draw for any other single value.
+    pub fn random(range: [f32; 2], rng: &mut StdRng) -> Option<Self> {
+        if range == [1.0, 1.0] {
+            return None;
+        }
+        let gamma = if range[0] < range[1] {
+            rng.random_range(range[0].ln()..=range[1].ln()).exp()
+        } else {
+            range[0]
+        };
+        Some(Self { gamma })
+    }
+
+    /// The shaded colour `c` (each channel clamped to [0, 1]) through the curve.
+    #[inline]
+    pub fn apply(&self, c: [f32; 3]) -> [f32; 3] {
+        c.map(|v| v.clamp(0.0, 1.0).powf(self.gamma))
+    }
+}
+
+/// The shaded colour `c` clamped to [0, 1] and, when there is one, through `tone`.
+#[inline]
+pub fn toned(c: [f32; 3], tone: Option<&ShadeTone>) -> [f32; 3] {
+    match tone {
+        Some(t) => t.apply(c),
+        None => c.map(|v| v.clamp(0.0, 1.0)),
+    }
+}
+
+/// `stream.shade_gamma` must lie within [`MIN_SHADE_GAMMA`, `MAX_SHADE_GAMMA`]; the error
+/// names the key.
+pub fn check_shade_gamma(range: [f32; 2]) -> Result<(), String> {
+    check_range(
+        "shade_gamma",
+        [range[0] as f64, range[1] as f64],
+        MIN_SHADE_GAMMA,
+        MAX_SHADE_GAMMA,
+    )
+}
+
 /// Random lighting of a sample seen through world-to-camera `w2c` (world +z up): ambient
 /// plus `cfg.lights` coloured directional lights, mostly from above and from the camera's
 /// side, with a specular term.

@@ -18,6 +18,11 @@ pub const MAX_INFER_SCALES: usize = 4;
 /// Smallest and largest inference scale.
 pub const MIN_INFER_SCALE: f32 = 0.25;
 pub const MAX_INFER_SCALE: f32 = 4.0;
+/// The power that decodes a camera's display-encoded (sRGB-like) image to linear light.
+pub const CAMERA_DECODE_GAMMA: f32 = 2.2;
+/// Smallest and largest input decoding power (`infer_gamma`).
+pub const MIN_INFER_GAMMA: f32 = 0.2;
+pub const MAX_INFER_GAMMA: f32 = 5.0;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -43,6 +48,15 @@ pub struct SegTrainConfig {
     /// two views' heatmaps, box sizes, centre offsets and mask logits are averaged (twice
     /// the inference time). A sidecar without the key (an older checkpoint) flips too.
     pub infer_flip: bool,
+    /// Input decoding at inference: every colour value `v` (0–1) of an image becomes
+    /// `v^infer_gamma` before the network sees it. ipose renders its objects in linear light
+    /// (the shading written as it is), while a camera — and a renderer that writes sRGB —
+    /// encodes the light for display (≈ `v^(1/2.2)`), so 2.2 ([`CAMERA_DECODE_GAMMA`])
+    /// turns a photo back into what the network was trained on; 1 leaves the image as it is,
+    /// right for ipose's own renders (`ipose synth`). Applies to `eval`, `predict`, `segment`
+    /// and `train-seg`'s `--val-dataset` validation, not to the training images or the
+    /// held-out images of the training dataset. A sidecar without the key reads as 1.
+    pub infer_gamma: f32,
     pub mask_weight: f64,
     pub reg_weight: f64,
     /// Weight of the RoI classifier's loss (`net.roi_classifier`).
@@ -115,6 +129,13 @@ impl SegTrainConfig {
                 return Err(format!("train.{k} = {v}: needs 0 ≤ value ≤ 1"));
             }
         }
+        if !(MIN_INFER_GAMMA..=MAX_INFER_GAMMA).contains(&self.infer_gamma) {
+            return Err(format!(
+                "train.infer_gamma = {}: needs {MIN_INFER_GAMMA} ≤ value ≤ {MAX_INFER_GAMMA} \
+                 (1: the image as it is; {CAMERA_DECODE_GAMMA}: a camera's image decoded)",
+                self.infer_gamma
+            ));
+        }
         if self.infer_scales.is_empty()
             || self.infer_scales.len() > MAX_INFER_SCALES
             || self
@@ -159,6 +180,7 @@ impl Default for SegTrainConfig {
             max_detections: 20,
             infer_scales: vec![1.0],
             infer_flip: true,
+            infer_gamma: 1.0,
             mask_weight: 1.0,
             reg_weight: 1.0,
             cls_weight: 1.0,

@@ -23,6 +23,20 @@ pub fn predict(
     rgb: &RgbImage,
     depth: Option<&[f32]>,
 ) -> Result<Vec<Instance>> {
+    predict_decoded(net, cfg, rgb, depth, cfg.train.infer_gamma)
+}
+
+/// [`predict`] with the image decoded by `gamma` ([`decode_image`]) instead of the config's
+/// `infer_gamma` (1: as it is).
+pub fn predict_decoded(
+    net: &SegNet,
+    cfg: &SegConfig,
+    rgb: &RgbImage,
+    depth: Option<&[f32]>,
+    gamma: f32,
+) -> Result<Vec<Instance>> {
+    let decoded = (gamma != 1.0).then(|| decode_image(rgb, gamma));
+    let rgb = decoded.as_ref().unwrap_or(rgb);
     let t = &cfg.train;
     let scales = &t.infer_scales;
     let mut all = Vec::new();
@@ -59,6 +73,19 @@ pub fn predict(
     let keep = t.detect_params().select(&boxes, &scores, &classes);
     let mut slots: Vec<Option<Instance>> = all.into_iter().map(Some).collect();
     Ok(keep.into_iter().filter_map(|i| slots[i].take()).collect())
+}
+
+/// The image with every colour value `v` (0–1) raised to `gamma` (`SegTrainConfig::infer_gamma`:
+/// 2.2 decodes a camera's display encoding to linear light), rounded to the nearest level.
+pub fn decode_image(rgb: &RgbImage, gamma: f32) -> RgbImage {
+    let lut: Vec<u8> = (0..=255u32)
+        .map(|v| ((v as f32 / 255.0).powf(gamma) * 255.0).round() as u8)
+        .collect();
+    let mut out = rgb.clone();
+    for p in out.pixels_mut() {
+        p.0 = p.0.map(|v| lut[v as usize]);
+    }
+    out
 }
 
 /// The network input size at inference scale `s`: the training size times `s`, rounded to a
@@ -130,5 +157,16 @@ impl SegPredictor {
     /// Turns test-time flipping on or off (the checkpoint's `infer_flip` otherwise).
     pub fn set_flip(&mut self, on: bool) {
         self.meta.config.train.infer_flip = on;
+    }
+
+    /// Decodes the images by this power instead of the checkpoint's `infer_gamma` (1: as
+    /// they are; 2.2: a camera's images); an error names the allowed range.
+    pub fn set_gamma(&mut self, gamma: f32) -> Result<()> {
+        let mut t = self.meta.config.train.clone();
+        t.infer_gamma = gamma;
+        t.validate()
+            .map_err(|e| anyhow::anyhow!("segmentation input decoding: {e}"))?;
+        self.meta.config.train = t;
+        Ok(())
     }
 }

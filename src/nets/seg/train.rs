@@ -411,22 +411,33 @@ impl SegTrainer {
         crate::nets::seg::predict::predict(&self.net, &self.meta.config, rgb, depth)
     }
 
+    /// Box and mask AP@0.5 and recall on the held-out images of the training dataset, as
+    /// they are (the images training sees are never decoded).
     pub fn validate(&self) -> Result<Option<SegMetrics>> {
-        self.validate_on(&self.val)
+        self.validate_on(&self.val, 1.0)
     }
 
-    /// Box and mask AP@0.5 and recall on the other dataset's images (`None` without one).
+    /// Box and mask AP@0.5 and recall on the other dataset's images (`None` without one),
+    /// decoded by the config's `infer_gamma` as at inference.
     pub fn validate_ood(&self) -> Result<Option<SegMetrics>> {
-        self.validate_on(&self.ood)
+        self.validate_on(&self.ood, self.meta.config.train.infer_gamma)
     }
 
-    fn validate_on(&self, set: &[SegVal]) -> Result<Option<SegMetrics>> {
+    fn validate_on(&self, set: &[SegVal], gamma: f32) -> Result<Option<SegMetrics>> {
         if set.is_empty() {
             return Ok(None);
         }
         let preds = set
             .iter()
-            .map(|v| self.predict(&v.rgb, v.depth.as_deref()))
+            .map(|v| {
+                crate::nets::seg::predict::predict_decoded(
+                    &self.net,
+                    &self.meta.config,
+                    &v.rgb,
+                    v.depth.as_deref(),
+                    gamma,
+                )
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(Some(ap50(&preds, set, self.meta.obj_ids.len())))
     }

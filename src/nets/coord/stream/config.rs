@@ -3,7 +3,9 @@
 use serde::{Deserialize, Serialize};
 
 use crate::data::appearance::{AppearanceConfig, DepthSensorConfig};
-use crate::nets::common::look::{check_range, check_view, LightRanges, DEFAULT_ALBEDO_JITTER};
+use crate::nets::common::look::{
+    check_range, check_shade_gamma, check_view, LightRanges, DEFAULT_ALBEDO_JITTER,
+};
 
 /// Settings of the stream (the `[stream]` table of `configs/coordnet.toml`). Lengths in mm,
 /// angles in degrees; pixel sizes are image pixels.
@@ -47,6 +49,10 @@ pub struct StreamConfig {
     /// Material: albedo raised to a power drawn log-uniformly from this range (colours read
     /// as sRGB or as linear by another renderer, another camera's tone curve); `[1, 1]`: off.
     pub albedo_gamma: [f32; 2],
+    /// The tone curve of the rendered pixels: each sample's shaded colours raised to a power
+    /// drawn log-uniformly from this range (`look::ShadeTone`: ≈ 1/2.2 is a camera's display
+    /// encoding, 1 the renderer's own output); `[1, 1]` draws nothing.
+    pub shade_gamma: [f32; 2],
     /// Crop window: centre shift up to ± this fraction of its side...
     pub crop_shift: f64,
     /// ...and side scaled by a factor in this range.
@@ -93,6 +99,7 @@ impl Default for StreamConfig {
             specular: LightRanges::default().specular,
             albedo_jitter: DEFAULT_ALBEDO_JITTER,
             albedo_gamma: [1.0, 1.0],
+            shade_gamma: [1.0, 1.0],
             crop_shift: 0.08,
             crop_scale: [0.9, 1.25],
             mask_jitter_prob: 0.6,
@@ -128,6 +135,7 @@ impl StreamConfig {
             self.albedo_gamma,
         )?;
         self.light_ranges().validate()?;
+        check_shade_gamma(self.shade_gamma)?;
         check_range("crop_scale", self.crop_scale, 0.3, 4.0)?;
         for (name, r) in [("behind", self.behind), ("occluders", self.occluders)] {
             if r[0] > r[1] || r[1] > 8 {

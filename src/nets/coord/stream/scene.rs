@@ -11,7 +11,7 @@ use super::{Generator, View, COARSE_SIZE};
 use crate::base::camera::Intrinsics;
 use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, Pose};
-use crate::nets::common::look::{random_lighting, Material};
+use crate::nets::common::look::{random_lighting, toned, Material, ShadeTone};
 use crate::nets::coord::crops::CropWindow;
 use crate::render::{Lighting, RenderItem, RenderOptions, Renderer};
 
@@ -186,6 +186,7 @@ impl Generator {
         let bg = self
             .backgrounds
             .sample_patch(n, win.side * rng.random_range(0.6..=1.6), rng);
+        let tone = ShadeTone::random(cfg.shade_gamma, rng);
         let mut view = View::blank(n, win.side / n as f64, true, Some((target_pose, kv)));
         view.rgb = bg;
         view.others = vec![false; n * n];
@@ -199,7 +200,7 @@ impl Generator {
                 match r.surface_point(&items, &kv, x, y) {
                     Some(sp) => {
                         let alb = materials[sp.item].albedo(sp.albedo);
-                        view.rgb[i] = lighting.shade(&sp, alb).map(|v| v.clamp(0.0, 1.0));
+                        view.rgb[i] = toned(lighting.shade(&sp, alb), tone.as_ref());
                         view.lum[i] = 0.299 * alb[0] + 0.587 * alb[1] + 0.114 * alb[2];
                         view.depth[i] = sp.position.z as f32;
                         if sp.item != 0 {

@@ -3,7 +3,9 @@
 use serde::{Deserialize, Serialize};
 
 use crate::data::appearance::{AppearanceConfig, DepthSensorConfig};
-use crate::nets::common::look::{check_range, check_view, LightRanges, DEFAULT_ALBEDO_JITTER};
+use crate::nets::common::look::{
+    check_range, check_shade_gamma, check_view, LightRanges, DEFAULT_ALBEDO_JITTER,
+};
 
 use super::MAX_SENSOR_DEPTH_MM;
 
@@ -60,6 +62,11 @@ pub struct SegStreamConfig {
     /// lit as if nothing stood in the way. Real tabletops have them; 0 draws nothing, so the
     /// stream is what it was without the key.
     pub shadow_prob: f64,
+    /// The tone curve of the rendered pixels (objects, distractors, table): each image's
+    /// shaded colours raised to a power drawn log-uniformly from this range
+    /// (`look::ShadeTone`). A camera, and a renderer that writes sRGB, encode the light for
+    /// display (≈ 1/2.2); ipose's renderer writes it as it is (1). `[1, 1]` draws nothing.
+    pub shade_gamma: [f32; 2],
     pub appearance: AppearanceConfig,
     /// Depth images (for a network with depth input): the share of images where what lies
     /// beyond the objects and the table has a depth (a floor below the table, a wall behind
@@ -105,6 +112,7 @@ impl Default for SegStreamConfig {
             albedo_jitter: DEFAULT_ALBEDO_JITTER,
             albedo_gamma: SEG_ALBEDO_GAMMA,
             shadow_prob: 0.0,
+            shade_gamma: [1.0, 1.0],
             appearance: AppearanceConfig::default(),
             far_depth_prob: 0.5,
             floor_drop_mm: [0.0, 900.0],
@@ -125,6 +133,7 @@ impl SegStreamConfig {
             self.albedo_gamma,
         )?;
         self.light_ranges().validate()?;
+        check_shade_gamma(self.shade_gamma)?;
         self.appearance.validate()?;
         check_range("focal_jitter", self.focal_jitter, 0.2, 5.0)?;
         if self.objects[0] == 0 || self.objects[0] > self.objects[1] || self.objects[1] > 32 {

@@ -41,7 +41,9 @@ use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, random_rotation, Pose};
 use crate::data::appearance::{augment, depth_sensor, DepthSensorConfig};
 use crate::data::synth::{footprint_radius, Backgrounds};
-use crate::nets::common::look::{random_lighting, LightRanges, Material, MAX_LIGHTS};
+use crate::nets::common::look::{
+    random_lighting, toned, LightRanges, Material, ShadeTone, MAX_LIGHTS,
+};
 use crate::nets::common::stream::{sub_rng, SampleSource};
 use crate::nets::seg::loss::{SegSample, SegTarget};
 use crate::render::{RenderItem, RenderOptions, Renderer, ShadowMap};
@@ -439,6 +441,8 @@ impl SegGenerator {
             }
             v
         };
+        // The camera's (or another renderer's) tone curve of what is rendered, one per image.
+        let tone = ShadeTone::random(cfg.shade_gamma, rng);
         let mut buf: Vec<[f32; 3]> = bg.pixels().map(|p| p.0.map(|v| v as f32 / 255.0)).collect();
         let c2w = w2c.inverse();
         let up_cam = w2c.rotation * Vector3::z();
@@ -469,9 +473,10 @@ impl SegGenerator {
                                     normal: up_cam,
                                     position: Point3::from(w2c.rotation * (dir * t)),
                                 };
-                                buf[y as usize * w + x as usize] = lighting
-                                    .shade_visible(&sp, alb, &visible(&sp.position))
-                                    .map(|v| v.clamp(0.0, 1.0));
+                                buf[y as usize * w + x as usize] = toned(
+                                    lighting.shade_visible(&sp, alb, &visible(&sp.position)),
+                                    tone.as_ref(),
+                                );
                                 if self.depth {
                                     let i = y as usize * w + x as usize;
                                     depth[i] = sp.position.z as f32;
@@ -486,9 +491,10 @@ impl SegGenerator {
                         sp.albedo = photo_texel(patch, *per_mm, &items[sp.item].pose, &sp);
                     }
                     let alb = materials[sp.item].albedo(sp.albedo);
-                    buf[y as usize * w + x as usize] = lighting
-                        .shade_visible(&sp, alb, &visible(&sp.position))
-                        .map(|v| v.clamp(0.0, 1.0));
+                    buf[y as usize * w + x as usize] = toned(
+                        lighting.shade_visible(&sp, alb, &visible(&sp.position)),
+                        tone.as_ref(),
+                    );
                     if self.depth {
                         let i = y as usize * w + x as usize;
                         depth[i] = sp.position.z as f32;
