@@ -23,6 +23,17 @@ fn main() {
             ..Default::default()
         });
     }
+    // Decoding a 640×480 camera image before the network (`infer_gamma = 2.2`).
+    let photo = image::RgbImage::from_fn(640, 480, |x, y| {
+        image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8])
+    });
+    let t = time_ms(2, 20, || {
+        let _ = ipose::nets::seg::predict::decode_image(&photo, 2.2);
+    });
+    println!(
+        "segnet input decoding (v^2.2) of a 640×480 image: median {:.2} ms",
+        median(&t)
+    );
     stream(&SegNetConfig::default(), Default::default(), "the defaults");
     // The RGB recipe's cluttered stream (configs/recipes/segnet_rgb_30min.toml).
     stream(

@@ -52,8 +52,9 @@ pub struct SegTrainConfig {
     /// `v^infer_gamma` before the network sees it. ipose renders its objects in linear light
     /// (the shading written as it is), while a camera — and a renderer that writes sRGB —
     /// encodes the light for display (≈ `v^(1/2.2)`), so 2.2 ([`CAMERA_DECODE_GAMMA`])
-    /// turns a photo back into what the network was trained on; 1 leaves the image as it is,
-    /// right for ipose's own renders (`ipose synth`). Applies to `eval`, `predict`, `segment`
+    /// undoes that encoding and brings the objects' brightness back into the range training
+    /// shows (docs/stage1.md, *Where the colour gap lies*); 1 leaves the image as it is, as
+    /// ipose's own renders (`ipose synth`) are made. Applies to `eval`, `predict`, `segment`
     /// and `train-seg`'s `--val-dataset` validation, not to the training images or the
     /// held-out images of the training dataset. A sidecar without the key reads as 1.
     pub infer_gamma: f32,
