@@ -9,9 +9,10 @@
 //! ```
 //!
 //! `GAMMA` (default 1): the shaded colours are raised to this power before they are written
-//! (1/2.2 ≈ 0.4545 is a display encoding of linear radiance). Writes `OUT_DIR/test/SCENE/rgb/IMAGE.png` (the rest of the BOP tree is the dataset's:
-//! link it beside) and prints, per object, the mean colour (0–255) of its visible pixels in
-//! the dataset's images and in the re-rendered ones.
+//! (1/2.2 ≈ 0.4545 is a display encoding of linear radiance). Writes
+//! `OUT_DIR/test/SCENE/rgb/IMAGE.png` (the rest of the BOP tree is the dataset's: link it
+//! beside) and prints, per object, the mean colour (0–255) of its visible pixels in the
+//! dataset's images and in the re-rendered ones.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -74,7 +75,9 @@ fn main() -> Result<()> {
                         continue;
                     }
                     let c = o.color[i].map(|v| (v.clamp(0.0, 1.0).powf(gamma) * 255.0) as u8);
-                    let e = stats.entry(gts[l - 1].obj_id).or_insert(([0.0; 3], [0.0; 3], 0));
+                    let e = stats
+                        .entry(gts[l - 1].obj_id)
+                        .or_insert(([0.0; 3], [0.0; 3], 0));
                     let orig = frame.rgb.get_pixel(x, y).0;
                     for k in 0..3 {
                         e.0[k] += orig[k] as f64;

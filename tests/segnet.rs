@@ -1294,17 +1294,37 @@ fn the_input_decoding_is_what_the_network_sees_and_older_sidecars_leave_images_a
     let d = decode_image(&g, 2.2);
     let want = ((128.0f32 / 255.0).powf(2.2) * 255.0).round() as u8;
     assert_eq!(
-        [d.get_pixel(0, 0).0[0], d.get_pixel(1, 0).0[0], d.get_pixel(2, 0).0[0]],
+        [
+            d.get_pixel(0, 0).0[0],
+            d.get_pixel(1, 0).0[0],
+            d.get_pixel(2, 0).0[0]
+        ],
         [0, want, 255]
     );
     // What `eval --seg-gamma` sets reaches the loaded network; the checkpoint's otherwise.
     let dir = std::env::temp_dir().join(format!("ipose-seg-gamma-{}", std::process::id()));
     tr.save(&dir).unwrap();
     let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
-    assert_eq!(pipe.segnet(Modality::Rgb).unwrap().meta.config.train.infer_gamma, 1.0);
+    assert_eq!(
+        pipe.segnet(Modality::Rgb)
+            .unwrap()
+            .meta
+            .config
+            .train
+            .infer_gamma,
+        1.0
+    );
     let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
     pipe.seg_gamma = Some(2.2);
-    assert_eq!(pipe.segnet(Modality::Rgb).unwrap().meta.config.train.infer_gamma, 2.2);
+    assert_eq!(
+        pipe.segnet(Modality::Rgb)
+            .unwrap()
+            .meta
+            .config
+            .train
+            .infer_gamma,
+        2.2
+    );
     let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
     pipe.seg_gamma = Some(9.0);
     let e = pipe.segnet(Modality::Rgb).err().unwrap().to_string();

@@ -97,11 +97,7 @@ pub struct Material {
 
 impl Material {
     pub fn random(jitter: f32, gamma: [f32; 2], rng: &mut StdRng) -> Self {
-        let gamma = if gamma[0] < gamma[1] {
-            rng.random_range(gamma[0].ln()..=gamma[1].ln()).exp()
-        } else {
-            gamma[0]
-        };
+        let gamma = log_uniform_power(gamma, rng);
         let gain = [0; 3].map(|_| 1.0 + rng.random_range(-1.0..=1.0f32) * jitter);
         let saturation = 1.0 + rng.random_range(-1.0..=1.0f32) * jitter;
         Self {
@@ -123,15 +119,23 @@ impl Material {
     }
 }
 
+/// A power drawn log-uniformly from `range` (the albedo's and the shading's), or its lower
+/// end, without a draw, when the range is a single value.
+fn log_uniform_power(range: [f32; 2], rng: &mut StdRng) -> f32 {
+    if range[0] < range[1] {
+        rng.random_range(range[0].ln()..=range[1].ln()).exp()
+    } else {
+        range[0]
+    }
+}
+
 /// Bounds of the display-encoding power range (`shade_gamma`) a config may ask for.
 pub const MIN_SHADE_GAMMA: f64 = 0.2;
 pub const MAX_SHADE_GAMMA: f64 = 5.0;
-/// The power that display-encodes linear radiance (sRGB's curve, approximately): 1 / 2.2.
-pub const DISPLAY_GAMMA: f32 = 1.0 / 2.2;
 
 /// The tone curve between the shaded radiance and the image: every rendered pixel's shaded
 /// colour `v` (RGB in [0, 1], after lighting) becomes `v^γ`. A camera encodes the light it
-/// measures for display (γ ≈ 1/2.2, [`DISPLAY_GAMMA`]), and so does a renderer that writes
+/// measures for display (γ ≈ 1/2.2, sRGB's curve), and so does a renderer that writes
 /// sRGB, while the shading of ipose's renderer is written as it is (γ = 1); an encoding
 /// lifts the dark, shaded sides of an object towards its lit ones and makes a light object
 /// paler. Unlike the albedo power of [`Material`], it acts on the light as well as on the
@@ -149,12 +153,9 @@ impl ShadeTone {
         if range == [1.0, 1.0] {
             return None;
         }
-        let gamma = if range[0] < range[1] {
-            rng.random_range(range[0].ln()..=range[1].ln()).exp()
-        } else {
-            range[0]
-        };
-        Some(Self { gamma })
+        Some(Self {
+            gamma: log_uniform_power(range, rng),
+        })
     }
 
     /// The shaded colour `c` (each channel clamped to [0, 1]) through the curve.
