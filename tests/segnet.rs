@@ -1338,3 +1338,136 @@ fn the_input_decoding_is_what_the_network_sees_and_older_sidecars_leave_images_a
     };
     assert!(bad.validate().unwrap_err().contains("infer_gamma"));
 }
+
+/// A disc of one colour family on a background of another, and a detector's mask of it that
+/// is 4 px too large and off-centre: the refinement by colour re-draws it on the disc's edge
+/// (IoU with the disc computed before and after), leaves everything farther than the band
+/// from the mask's outline as it was, and leaves masks too small for a colour model, or of
+/// another size than the image, unchanged.
+#[test]
+fn a_mask_too_large_is_redrawn_on_the_objects_edges_by_the_image_colours() {
+    use ipose::base::mask::Mask;
+    use ipose::nets::seg::refine::{refine_mask, RefineParams};
+    let (w, h) = (160u32, 120u32);
+    let mut rng = StdRng::seed_from_u64(7);
+    let disc = |cx: f64, cy: f64, r: f64| {
+        let mut m = Mask::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (dx, dy) = (x as f64 - cx, y as f64 - cy);
+                m.data[(y * w + x) as usize] = dx * dx + dy * dy <= r * r;
+            }
+        }
+        m
+    };
+    let truth = disc(80.0, 60.0, 25.0);
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        let n = rng.random_range(0..40u8);
+        if truth.get(x, y) {
+            image::Rgb([190 + n, 70 + n, 30 + n / 2])
+        } else {
+            image::Rgb([30 + n, 100 + n, 140 + n])
+        }
+    });
+    let mask = disc(81.5, 60.5, 29.0);
+    let p = RefineParams::default();
+    let refined = refine_mask(&img, &mask, &p);
+    let (before, after) = (mask.iou(&truth), refined.iou(&truth));
+    assert!(
+        before < 0.8,
+        "the test mask is already close: IoU {before:.3}"
+    );
+    assert!(
+        after > 0.95 && after > before + 0.1,
+        "IoU with the disc {before:.3} → {after:.3}"
+    );
+    // Nothing changes beyond the widest band around the mask's outline.
+    let far = |x: u32, y: u32, inside: bool| {
+        let d = ((x as f64 - 81.5).powi(2) + (y as f64 - 60.5).powi(2)).sqrt();
+        if inside {
+            d < 29.0 - p.band_max_px - 2.0
+        } else {
+            d > 29.0 + p.band_max_px + 2.0
+        }
+    };
+    for y in 0..h {
+        for x in 0..w {
+            if far(x, y, true) {
+                assert!(refined.get(x, y), "interior pixel ({x}, {y}) cleared");
+            }
+            if far(x, y, false) {
+                assert!(!refined.get(x, y), "far pixel ({x}, {y}) set");
+            }
+        }
+    }
+    let mut two = Mask::new(w, h);
+    two.data[(60 * w + 80) as usize] = true;
+    two.data[(60 * w + 81) as usize] = true;
+    assert_eq!(refine_mask(&img, &two, &p), two);
+    let other = Mask::new(w / 2, h / 2);
+    assert_eq!(refine_mask(&img, &other, &p), other);
+}
+
+/// With `infer_refine` the network's detections are its detections without it, each mask
+/// re-drawn by `refine_instances` (boxes, classes, scores as they were), and at least one
+/// mask changes; `Pipeline::seg_refine` (what `eval --seg-refine` sets) reaches the loaded
+/// network, and an older sidecar without the key reads as off.
+#[test]
+fn mask_refinement_at_inference_redraws_the_networks_masks_and_nothing_else() {
+    use ipose::nets::seg::predict::predict;
+    use ipose::nets::seg::refine::{refine_instances, RefineParams};
+    let models = builtin_models();
+    let mut tr = stream_trainer_with(&models, tiny_net());
+    tr.meta.total_steps = 30;
+    for _ in 0..30 {
+        tr.step().unwrap();
+    }
+    let img = image::imageops::resize(&ramp_image(), 64, 48, image::imageops::Nearest);
+    let cfg_at = |on: bool| {
+        let mut c = tr.meta.config.clone();
+        (c.train.score_threshold, c.train.infer_refine) = (0.0, on);
+        c
+    };
+    let with = predict(&tr.net, &cfg_at(true), &img, None).unwrap();
+    let mut want = predict(&tr.net, &cfg_at(false), &img, None).unwrap();
+    let plain = want.clone();
+    refine_instances(&img, &mut want, &RefineParams::default());
+    assert!(with.len() >= 3, "{} detections", with.len());
+    assert_eq!(with.len(), want.len());
+    for (x, y) in with.iter().zip(&want) {
+        assert_eq!((x.class, x.score, x.bbox), (y.class, y.score, y.bbox));
+        assert_eq!(x.mask, y.mask);
+        assert_eq!(x.mask_pixels, x.mask.iter().filter(|&&b| b).count());
+    }
+    let changed = with
+        .iter()
+        .zip(&plain)
+        .filter(|(x, y)| x.mask != y.mask)
+        .count();
+    assert!(changed > 0, "the refinement changed no mask");
+    let dir = std::env::temp_dir().join(format!("ipose-seg-refine-{}", std::process::id()));
+    tr.save(&dir).unwrap();
+    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
+    assert!(
+        !pipe
+            .segnet(Modality::Rgb)
+            .unwrap()
+            .meta
+            .config
+            .train
+            .infer_refine
+    );
+    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
+    pipe.seg_refine = Some(true);
+    assert!(
+        pipe.segnet(Modality::Rgb)
+            .unwrap()
+            .meta
+            .config
+            .train
+            .infer_refine
+    );
+    std::fs::remove_dir_all(&dir).ok();
+    let old: SegTrainConfig = serde_json::from_str("{}").unwrap();
+    assert!(!old.infer_refine);
+}

@@ -50,6 +50,11 @@ pub struct EvalArgs {
     /// light as ipose renders it); default: the checkpoint's `infer_gamma`.
     #[arg(long)]
     pub seg_gamma: Option<f32>,
+    /// Refine the segmentation network's masks by the image's colours (`true` or `false`:
+    /// each mask re-drawn within a band around its outline, so that it follows the image's
+    /// edges); default: the checkpoint's `infer_refine`. Not applied to `--seg detections`.
+    #[arg(long)]
+    pub seg_refine: Option<bool>,
     /// The verified stage 1 (`--seg net`): each detection posed as this many candidate
     /// classes (its own, then the heatmap's next ones) and relabelled, rescored and re-masked
     /// by the best-verified pose; 0 = the detector's own classes and scores. Needs the
@@ -183,6 +188,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     pipe.seg_rescore = args.seg_rescore;
     pipe.seg_flip = args.seg_flip;
     pipe.seg_gamma = args.seg_gamma;
+    pipe.seg_refine = args.seg_refine;
     if args.seg == SegSource::Net {
         pipe.class_verification = ClassVerification::from_flag(
             args.verify_classes,

@@ -83,6 +83,11 @@ pub struct PredictArgs {
     /// ipose renders it; 1: as it is); default: the checkpoint's `infer_gamma`.
     #[arg(long)]
     pub seg_gamma: Option<f32>,
+    /// Refine the segmentation network's masks by the photo's colours (`true` or `false`:
+    /// each mask re-drawn within a band around its outline, so that it follows the photo's
+    /// edges); default: the checkpoint's `infer_refine`. Not applied to `--detections`.
+    #[arg(long)]
+    pub seg_refine: Option<bool>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(skip)]
@@ -408,6 +413,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         seed: args.seed,
         verify_classes: args.verify_classes,
         seg_gamma: args.seg_gamma,
+        seg_refine: args.seg_refine,
     };
     let stage1 = match &args.detections {
         Some(p) => Stage1::Detections(crate::data::detections::DetectionSet::load(p)?),

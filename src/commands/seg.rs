@@ -95,6 +95,10 @@ pub struct SegmentArgs {
     /// ipose renders it); default: the checkpoint's `infer_gamma`.
     #[arg(long)]
     pub gamma: Option<f32>,
+    /// Refine the masks by the image's colours (`true` or `false`: each re-drawn within a
+    /// band around its outline); default: the checkpoint's `infer_refine`.
+    #[arg(long)]
+    pub refine: Option<bool>,
     /// Depth image (16-bit PNG, the size of `--image`) for a network trained with depth
     /// (`[net] depth = true`).
     #[arg(long, requires = "depth_scale")]
@@ -295,6 +299,9 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     }
     if let Some(g) = args.gamma {
         p.set_gamma(g)?;
+    }
+    if let Some(on) = args.refine {
+        p.set_refine(on);
     }
     let depth = match (&args.depth, args.depth_scale) {
         (Some(d), Some(scale)) => {

@@ -90,6 +90,9 @@ pub struct EstimatorOptions {
     /// The segmentation network's input decoding (`infer_gamma`: 1 the image as it is, 2.2
     /// a camera's photo decoded to linear light); `None`: the checkpoint's.
     pub seg_gamma: Option<f32>,
+    /// The segmentation network's mask refinement by colour (`infer_refine`); `None`: the
+    /// checkpoint's.
+    pub seg_refine: Option<bool>,
 }
 
 impl Default for EstimatorOptions {
@@ -101,6 +104,7 @@ impl Default for EstimatorOptions {
             seed: 0,
             verify_classes: None,
             seg_gamma: None,
+            seg_refine: None,
         }
     }
 }
@@ -182,6 +186,7 @@ impl<'a> Estimator<'a> {
     ) -> Result<Self> {
         let mut pipe = Pipeline::new(models, checkpoints);
         pipe.seg_gamma = opts.seg_gamma;
+        pipe.seg_refine = opts.seg_refine;
         let seg = match stage1 {
             Stage1::Network => SegSource::Net,
             Stage1::Detections(set) => {

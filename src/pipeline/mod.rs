@@ -102,6 +102,9 @@ pub struct Pipeline<'a> {
     /// The segmentation network's input decoding (`infer_gamma`: 1 the image as it is, 2.2
     /// a camera's image decoded to linear light), instead of its checkpoint's setting.
     pub seg_gamma: Option<f32>,
+    /// The segmentation network's mask refinement by colour (`infer_refine`), instead of its
+    /// checkpoint's setting.
+    pub seg_refine: Option<bool>,
     /// The verified stage 1 ([`verified`]): the network's detections relabelled and
     /// rescored by stages 2 and 3; `None`: the detector's own classes and scores.
     pub class_verification: Option<verified::ClassVerification>,
@@ -142,6 +145,7 @@ impl<'a> Pipeline<'a> {
             seg_rescore: None,
             seg_flip: None,
             seg_gamma: None,
+            seg_refine: None,
             class_verification: None,
             verified_counts: Default::default(),
             detection_cache: None,
@@ -198,6 +202,9 @@ impl<'a> Pipeline<'a> {
             }
             if let Some(g) = self.seg_gamma {
                 p.set_gamma(g)?;
+            }
+            if let Some(on) = self.seg_refine {
+                p.set_refine(on);
             }
             self.segnets.insert(modality, p);
         }

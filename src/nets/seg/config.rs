@@ -58,6 +58,12 @@ pub struct SegTrainConfig {
     /// and `train-seg`'s `--val-dataset` validation, not to the training images or the
     /// held-out images of the training dataset. A sidecar without the key reads as 1.
     pub infer_gamma: f32,
+    /// Mask refinement at inference ([`crate::nets::seg::refine`]): each detection's mask
+    /// re-drawn within a band around its outline by the colours of the image (as it is, not
+    /// decoded), so that the outline follows the image's edges rather than the mask head's
+    /// blur. Boxes, classes and scores stay the network's. Applies where `infer_gamma`
+    /// does; a sidecar without the key reads as off.
+    pub infer_refine: bool,
     pub mask_weight: f64,
     pub reg_weight: f64,
     /// Weight of the RoI classifier's loss (`net.roi_classifier`).
@@ -182,6 +188,7 @@ impl Default for SegTrainConfig {
             infer_scales: vec![1.0],
             infer_flip: true,
             infer_gamma: 1.0,
+            infer_refine: false,
             mask_weight: 1.0,
             reg_weight: 1.0,
             cls_weight: 1.0,

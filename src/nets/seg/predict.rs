@@ -12,11 +12,13 @@ use crate::base::modality::Modality;
 use crate::nets::seg::config::{net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig};
 use crate::nets::seg::decode::{detect_flipped, Instance};
 use crate::nets::seg::net::{build, init_varmap, mirror_w, SegNet, SegNetConfig, DEEP_STRIDE};
+use crate::nets::seg::refine::{refine_instances, RefineParams};
 
 /// Runs the network on one full-resolution image at each of the config's inference scales
-/// and merges the detections (per-class NMS on the full-resolution boxes). `depth` (mm,
-/// row-major at the image's size, 0 = missing) is needed by a network with depth input and
-/// ignored by the others.
+/// and merges the detections (per-class NMS on the full-resolution boxes); with
+/// `infer_refine`, the masks are then re-drawn by the image's colours. `depth` (mm, row-major
+/// at the image's size, 0 = missing) is needed by a network with depth input and ignored by
+/// the others.
 pub fn predict(
     net: &SegNet,
     cfg: &SegConfig,
@@ -35,6 +37,7 @@ pub fn predict_decoded(
     depth: Option<&[f32]>,
     gamma: f32,
 ) -> Result<Vec<Instance>> {
+    let image = rgb;
     let decoded = (gamma != 1.0).then(|| decode_image(rgb, gamma));
     let rgb = decoded.as_ref().unwrap_or(rgb);
     let t = &cfg.train;
@@ -64,15 +67,20 @@ pub fn predict_decoded(
             &t.detect_params(),
         )?);
     }
-    if scales.len() == 1 {
-        return Ok(all);
+    let mut found = if scales.len() == 1 {
+        all
+    } else {
+        let boxes: Vec<[f32; 4]> = all.iter().map(|d| d.bbox).collect();
+        let scores: Vec<f32> = all.iter().map(|d| d.score).collect();
+        let classes: Vec<usize> = all.iter().map(|d| d.class).collect();
+        let keep = t.detect_params().select(&boxes, &scores, &classes);
+        let mut slots: Vec<Option<Instance>> = all.into_iter().map(Some).collect();
+        keep.into_iter().filter_map(|i| slots[i].take()).collect()
+    };
+    if t.infer_refine {
+        refine_instances(image, &mut found, &RefineParams::default());
     }
-    let boxes: Vec<[f32; 4]> = all.iter().map(|d| d.bbox).collect();
-    let scores: Vec<f32> = all.iter().map(|d| d.score).collect();
-    let classes: Vec<usize> = all.iter().map(|d| d.class).collect();
-    let keep = t.detect_params().select(&boxes, &scores, &classes);
-    let mut slots: Vec<Option<Instance>> = all.into_iter().map(Some).collect();
-    Ok(keep.into_iter().filter_map(|i| slots[i].take()).collect())
+    Ok(found)
 }
 
 /// The image with every colour value `v` (0–1) raised to `gamma` (`SegTrainConfig::infer_gamma`:
@@ -157,6 +165,12 @@ impl SegPredictor {
     /// Turns test-time flipping on or off (the checkpoint's `infer_flip` otherwise).
     pub fn set_flip(&mut self, on: bool) {
         self.meta.config.train.infer_flip = on;
+    }
+
+    /// Turns the masks' refinement by the image's colours on or off (the checkpoint's
+    /// `infer_refine` otherwise).
+    pub fn set_refine(&mut self, on: bool) {
+        self.meta.config.train.infer_refine = on;
     }
 
     /// Decodes the images by this power instead of the checkpoint's `infer_gamma` (1: as
