@@ -34,6 +34,27 @@ fn main() {
         "segnet input decoding (v^2.2) of a 640×480 image: median {:.2} ms",
         median(&t)
     );
+    // Refining one detection's mask by the image's colours (`infer_refine`): a 60-px disc and
+    // a 120-px one, 4 px too large, on a textured 640×480 image (the default parameters, two
+    // passes).
+    for r in [30.0f64, 60.0] {
+        let mut mask = ipose::base::mask::Mask::new(640, 480);
+        for y in 0..480u32 {
+            for x in 0..640u32 {
+                let (dx, dy) = (x as f64 - 320.0, y as f64 - 240.0);
+                mask.data[(y * 640 + x) as usize] = dx * dx + dy * dy <= (r + 4.0) * (r + 4.0);
+            }
+        }
+        let p = ipose::nets::seg::refine::RefineParams::default();
+        let t = time_ms(2, 50, || {
+            let _ = ipose::nets::seg::refine::refine_mask(&photo, &mask, &p);
+        });
+        println!(
+            "segnet mask refinement of a {}-px detection in a 640×480 image: median {:.2} ms",
+            2.0 * r,
+            median(&t)
+        );
+    }
     stream(&SegNetConfig::default(), Default::default(), "the defaults");
     // The RGB recipe's cluttered stream (configs/recipes/segnet_rgb_30min.toml).
     stream(

@@ -27,6 +27,7 @@ use crate::base::mask::Mask;
 use crate::base::modality::Modality;
 use crate::data::bop::Frame;
 use crate::nets::seg::decode::Instance;
+use crate::nets::seg::refine::{refine_mask, RefineParams};
 
 /// Candidate classes per detection of [`ClassVerification::default`]: its own and the next
 /// two of the heatmap.
@@ -189,6 +190,12 @@ impl Pipeline<'_> {
         // The candidates, grouped by object so that each object's crops go through its
         // network in one pass.
         let mut cands: Vec<(usize, usize, usize, Mask, usize)> = Vec::new();
+        // The network's own masks are refined already where its `infer_refine` says so; the
+        // masks of the other candidate classes are pasted here, and refined alike.
+        let refine = self
+            .segnets
+            .get(&modality)
+            .is_some_and(|p| p.meta.config.train.infer_refine);
         for (i, (_, d)) in dets.iter().enumerate() {
             for (j, k) in candidate_classes(d, class_ids, &allowed, params.candidates)
                 .into_iter()
@@ -200,11 +207,19 @@ impl Pipeline<'_> {
                 if n < MIN_MASK_PIXELS {
                     continue;
                 }
-                let m = Mask {
+                let mut m = Mask {
                     width: w,
                     height: h,
                     data: mask,
                 };
+                let mut n = n;
+                if refine && k != d.class {
+                    m = refine_mask(&frame.rgb, &m, &RefineParams::default());
+                    n = m.count();
+                    if n < MIN_MASK_PIXELS {
+                        continue;
+                    }
+                }
                 cands.push((i, j, k, m, n));
             }
         }
