@@ -191,7 +191,8 @@ impl Pipeline<'_> {
         // network in one pass.
         let mut cands: Vec<(usize, usize, usize, Mask, usize)> = Vec::new();
         // The network's own masks are refined already where its `infer_refine` says so; the
-        // masks of the other candidate classes are pasted here, and refined alike.
+        // masks of the other candidate classes are pasted here from the mask head's
+        // probabilities, and refined alike (a detection without them offers its own mask).
         let refine = self
             .segnets
             .get(&modality)
@@ -213,7 +214,7 @@ impl Pipeline<'_> {
                     data: mask,
                 };
                 let mut n = n;
-                if refine && k != d.class {
+                if refine && k != d.class && !d.mask_probs.is_empty() {
                     m = refine_mask(&frame.rgb, &m, &RefineParams::default());
                     n = m.count();
                     if n < MIN_MASK_PIXELS {
