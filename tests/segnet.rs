@@ -1253,6 +1253,18 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
         .any(|(x, y)| (x.score - y.score).abs() > 1e-3));
 }
 
+/// The tiny network trained 30 steps on the stream, and a 64×48 test image for it: what the
+/// inference-setting tests (decoding, mask refinement) run.
+fn tiny_trained(models: &[ipose::base::object::ObjectModel]) -> (SegTrainer, image::RgbImage) {
+    let mut tr = stream_trainer_with(models, tiny_net());
+    tr.meta.total_steps = 30;
+    for _ in 0..30 {
+        tr.step().unwrap();
+    }
+    let img = image::imageops::resize(&ramp_image(), 64, 48, image::imageops::Nearest);
+    (tr, img)
+}
+
 /// The input decoding (`infer_gamma`): the network run with it on an image detects exactly
 /// what it detects, without it, on that image decoded beforehand, and not what it detects on
 /// the image as it is (so the decoding is applied, once); the levels follow `v^γ`; an older
@@ -1262,12 +1274,7 @@ fn test_time_flipping_gives_the_mirror_of_its_detections_on_the_mirror_image() {
 fn the_input_decoding_is_what_the_network_sees_and_older_sidecars_leave_images_as_they_are() {
     use ipose::nets::seg::predict::{decode_image, predict};
     let models = builtin_models();
-    let mut tr = stream_trainer_with(&models, tiny_net());
-    tr.meta.total_steps = 30;
-    for _ in 0..30 {
-        tr.step().unwrap();
-    }
-    let img = image::imageops::resize(&ramp_image(), 64, 48, image::imageops::Nearest);
+    let (tr, img) = tiny_trained(&models);
     let cfg_at = |g: f32| {
         let mut c = tr.meta.config.clone();
         (c.train.score_threshold, c.train.infer_gamma) = (0.0, g);
@@ -1417,12 +1424,7 @@ fn mask_refinement_at_inference_redraws_the_networks_masks_and_nothing_else() {
     use ipose::nets::seg::predict::predict;
     use ipose::nets::seg::refine::{refine_instances, RefineParams};
     let models = builtin_models();
-    let mut tr = stream_trainer_with(&models, tiny_net());
-    tr.meta.total_steps = 30;
-    for _ in 0..30 {
-        tr.step().unwrap();
-    }
-    let img = image::imageops::resize(&ramp_image(), 64, 48, image::imageops::Nearest);
+    let (tr, img) = tiny_trained(&models);
     let cfg_at = |on: bool| {
         let mut c = tr.meta.config.clone();
         (c.train.score_threshold, c.train.infer_refine) = (0.0, on);
