@@ -1265,6 +1265,18 @@ fn tiny_trained(models: &[ipose::base::object::ObjectModel]) -> (SegTrainer, ima
     (tr, img)
 }
 
+/// The inference settings of the RGB segmentation network in `dir` as a pipeline loads it after
+/// `set` changed the pipeline's overrides (what `eval --seg-gamma`, `--seg-refine` set).
+fn loaded_train_config(
+    models: &[ipose::base::object::ObjectModel],
+    dir: &std::path::Path,
+    set: &dyn Fn(&mut ipose::pipeline::Pipeline),
+) -> anyhow::Result<SegTrainConfig> {
+    let mut pipe = ipose::pipeline::Pipeline::new(models, dir);
+    set(&mut pipe);
+    Ok(pipe.segnet(Modality::Rgb)?.meta.config.train.clone())
+}
+
 /// The input decoding (`infer_gamma`): the network run with it on an image detects exactly
 /// what it detects, without it, on that image decoded beforehand, and not what it detects on
 /// the image as it is (so the decoding is applied, once); the levels follow `v^γ`; an older
@@ -1311,30 +1323,16 @@ fn the_input_decoding_is_what_the_network_sees_and_older_sidecars_leave_images_a
     // What `eval --seg-gamma` sets reaches the loaded network; the checkpoint's otherwise.
     let dir = std::env::temp_dir().join(format!("ipose-seg-gamma-{}", std::process::id()));
     tr.save(&dir).unwrap();
-    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
+    let loaded =
+        |set: &dyn Fn(&mut ipose::pipeline::Pipeline)| loaded_train_config(&models, &dir, set);
+    assert_eq!(loaded(&|_| {}).unwrap().infer_gamma, 1.0);
     assert_eq!(
-        pipe.segnet(Modality::Rgb)
-            .unwrap()
-            .meta
-            .config
-            .train
-            .infer_gamma,
-        1.0
-    );
-    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
-    pipe.seg_gamma = Some(2.2);
-    assert_eq!(
-        pipe.segnet(Modality::Rgb)
-            .unwrap()
-            .meta
-            .config
-            .train
-            .infer_gamma,
+        loaded(&|p| p.seg_gamma = Some(2.2)).unwrap().infer_gamma,
         2.2
     );
-    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
-    pipe.seg_gamma = Some(9.0);
-    let e = pipe.segnet(Modality::Rgb).err().unwrap().to_string();
+    let e = loaded(&|p| p.seg_gamma = Some(9.0))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("infer_gamma"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
     let old: SegTrainConfig = serde_json::from_str("{}").unwrap();
@@ -1449,24 +1447,14 @@ fn mask_refinement_at_inference_redraws_the_networks_masks_and_nothing_else() {
     assert!(changed > 0, "the refinement changed no mask");
     let dir = std::env::temp_dir().join(format!("ipose-seg-refine-{}", std::process::id()));
     tr.save(&dir).unwrap();
-    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
     assert!(
-        !pipe
-            .segnet(Modality::Rgb)
+        !loaded_train_config(&models, &dir, &|_| {})
             .unwrap()
-            .meta
-            .config
-            .train
             .infer_refine
     );
-    let mut pipe = ipose::pipeline::Pipeline::new(&models, &dir);
-    pipe.seg_refine = Some(true);
     assert!(
-        pipe.segnet(Modality::Rgb)
+        loaded_train_config(&models, &dir, &|p| p.seg_refine = Some(true))
             .unwrap()
-            .meta
-            .config
-            .train
             .infer_refine
     );
     std::fs::remove_dir_all(&dir).ok();
