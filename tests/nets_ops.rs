@@ -3,7 +3,9 @@
 
 use candle_core::{DType, Device, Module, Tensor, Var};
 use ipose::nets::common::ops::{bias_act, conv2d, conv_transpose2d, group_norm};
-use ipose::nets::coord::net::{build, init_varmap, masked_bce, masked_huber, CoordNetConfig};
+use ipose::nets::coord::net::{
+    build, init_varmap, masked_bce, masked_huber, symmetry_bce, CoordNetConfig,
+};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -284,8 +286,11 @@ fn training_engine_matches_candle_autograd() {
     use ipose::nets::common::adam::{Adam, AdamParams};
     use ipose::nets::coord::engine::{Batch, CoordEngine};
     // The third network has the visible-mask head: its loss adds the weighted binary
-    // cross-entropy of the fourth channel on the pixels whose target is not negative.
+    // cross-entropy of the fourth channel on the pixels whose target is not negative. The
+    // fourth has that head and the symmetry head too (two symmetric targets): its loss adds the
+    // weighted binary cross-entropy of the fifth channel against the variant the minimum chose.
     const VISIBLE_WEIGHT: f64 = 0.3;
+    const SYMMETRY_WEIGHT: f64 = 0.2;
     for (cfg, in_ch, n, k) in [
         (
             CoordNetConfig {
@@ -293,6 +298,7 @@ fn training_engine_matches_candle_autograd() {
                 channels: vec![4, 6, 8, 8, 8],
                 fc: 16,
                 visible_mask: false,
+                symmetry_head: false,
             },
             4,
             2,
@@ -304,6 +310,7 @@ fn training_engine_matches_candle_autograd() {
                 channels: vec![8, 16, 16, 32, 24],
                 fc: 32,
                 visible_mask: false,
+                symmetry_head: false,
             },
             3,
             3,
@@ -315,8 +322,21 @@ fn training_engine_matches_candle_autograd() {
                 channels: vec![4, 6, 8, 8, 8],
                 fc: 16,
                 visible_mask: true,
+                symmetry_head: false,
             },
             3,
+            2,
+            2,
+        ),
+        (
+            CoordNetConfig {
+                input_size: 32,
+                channels: vec![4, 6, 8, 8, 8],
+                fc: 16,
+                visible_mask: true,
+                symmetry_head: true,
+            },
+            4,
             2,
             2,
         ),
@@ -328,6 +348,7 @@ fn training_engine_matches_candle_autograd() {
         let params = AdamParams::default();
         let mut engine = CoordEngine::new(&cfg, in_ch, &vm, params).unwrap();
         engine.visible_weight = VISIBLE_WEIGHT;
+        engine.symmetry_weight = SYMMETRY_WEIGHT;
         let vars: Vec<(String, Var)> = ipose::nets::common::adam::named_vars(&vm);
         let mut adam = Adam::new(vars.clone(), params);
         let mut rng = StdRng::seed_from_u64(8);
@@ -352,6 +373,10 @@ fn training_engine_matches_candle_autograd() {
             let mut l = masked_huber(&y, &tg, &mask, 0.05).unwrap();
             if cfg.visible_mask {
                 l = (l + (masked_bce(&y, &fg).unwrap() * VISIBLE_WEIGHT).unwrap()).unwrap();
+            }
+            if let Some(ch) = cfg.symmetry_channel() {
+                let sb = symmetry_bce(&y, &tg, &mask, 0.05, ch).unwrap();
+                l = (l + (sb * SYMMETRY_WEIGHT).unwrap()).unwrap();
             }
             let lr = l.to_scalar::<f32>().unwrap() as f64;
             let gr = l.backward().unwrap();

@@ -389,17 +389,8 @@ fn the_visible_mask_head_learns_to_tell_the_object_from_a_leaking_mask() {
     assert!(last < 0.7 * first, "loss {first:.4} → {last:.4}");
 }
 
-/// Stage 2 keeps only the mask pixels whose visible-mask logit is ≥ 0: a head that sees the
-/// object everywhere keeps every pixel of the mask (as a network without the head does), one
-/// that sees it nowhere leaves too few pixels, and the error says so.
-#[test]
-fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
-    use candle_core::{Device, Tensor};
-    use ipose::base::mask::Mask;
-    use ipose::data::bop::Frame;
-    use ipose::pipeline::Pipeline;
-    let models = builtin_models();
-    let block = find_model(&models, "block").unwrap();
+/// A 96×80 frame of a fixed pixel pattern and a 30×36 rectangular mask on it.
+fn patterned_frame() -> (ipose::data::bop::Frame, ipose::base::mask::Mask) {
     let (w, h) = (96u32, 80u32);
     let mut rgb = image::RgbImage::new(w, h);
     for (i, p) in rgb.pixels_mut().enumerate() {
@@ -409,7 +400,7 @@ fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
             (i * 5 % 233) as u8,
         ]);
     }
-    let frame = Frame {
+    let frame = ipose::data::bop::Frame {
         k: ipose::base::camera::Intrinsics {
             fx: 100.0,
             fy: 100.0,
@@ -421,8 +412,43 @@ fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
         rgb,
         depth: None,
     };
-    let mut mask = Mask::new(w, h);
+    let mut mask = ipose::base::mask::Mask::new(w, h);
     mask.fill_rect(30, 20, 60, 56);
+    (frame, mask)
+}
+
+/// Makes the logit of output channel `ch` its bias alone (`bias` at every pixel), leaving the
+/// other channels as they are.
+fn set_head_bias(tr: &CoordTrainer, ch: usize, bias: f32) {
+    use candle_core::{Device, Tensor};
+    let data = tr.varmap.data().lock().unwrap();
+    let (wt, b) = (data["out.weight"].clone(), data["out.bias"].clone());
+    let oc = b.dims()[0];
+    let mut wv = wt
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let per = wv.len() / oc;
+    wv[ch * per..(ch + 1) * per].fill(0.0);
+    wt.set(&Tensor::from_vec(wv, wt.dims(), &Device::Cpu).unwrap())
+        .unwrap();
+    let mut bv = b.as_tensor().to_vec1::<f32>().unwrap();
+    bv[ch] = bias;
+    b.set(&Tensor::from_vec(bv, oc, &Device::Cpu).unwrap())
+        .unwrap();
+}
+
+/// Stage 2 keeps only the mask pixels whose visible-mask logit is ≥ 0: a head that sees the
+/// object everywhere keeps every pixel of the mask (as a network without the head does), one
+/// that sees it nowhere leaves too few pixels, and the error says so.
+#[test]
+fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
+    use ipose::pipeline::Pipeline;
+    let models = builtin_models();
+    let block = find_model(&models, "block").unwrap();
+    let (frame, mask) = patterned_frame();
     let pixels = mask.count();
     let kept = |visible: Option<f32>| {
         let mut cfg = tiny();
@@ -430,20 +456,7 @@ fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
         let tr = trainer(&cfg, &models, 3);
         if let Some(bias) = visible {
             // The head's logit is its bias alone; the coordinates are left as they are.
-            let data = tr.varmap.data().lock().unwrap();
-            let (wt, b) = (data["out.weight"].clone(), data["out.bias"].clone());
-            let mut wv = wt
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            let per = wv.len() / 4;
-            wv[3 * per..].fill(0.0);
-            wt.set(&Tensor::from_vec(wv, wt.dims(), &Device::Cpu).unwrap())
-                .unwrap();
-            b.set(&Tensor::from_vec(vec![0.0, 0.0, 0.0, bias], 4, &Device::Cpu).unwrap())
-                .unwrap();
+            set_head_bias(&tr, 3, bias);
         }
         let dir = std::env::temp_dir().join(format!(
             "ipose-visible-{}-{:?}",
@@ -463,6 +476,126 @@ fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
     assert_eq!(kept(Some(4.0)), Ok(pixels));
     let e = kept(Some(-4.0)).unwrap_err();
     assert!(e.contains("visible"), "{e}");
+}
+
+/// The built-in block declared symmetric under a half turn about its z axis (its bumps and
+/// colours still tell the two poses apart, as the eggbox's and the glue's colours do).
+fn half_turn_block_models() -> Vec<ObjectModel> {
+    let mut models = builtin_models();
+    let block = models.iter_mut().find(|m| m.name == "block").unwrap();
+    block.info.symmetries_discrete = vec![vec![
+        -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+    ]];
+    models
+}
+
+/// Stage 2 turns a crop's coordinates by the object's symmetry where the symmetry head's mean
+/// logit is positive, and leaves them where it is negative; an object without exactly one
+/// symmetry gets no head even when the config asks for one, and a sidecar without the key
+/// reads as a network without the head.
+#[test]
+fn stage_two_turns_the_coordinates_where_the_symmetry_head_says_so() {
+    use ipose::nets::coord::train::CoordCheckpointMeta;
+    use ipose::pipeline::Pipeline;
+    let models = half_turn_block_models();
+    let block = find_model(&models, "block").unwrap();
+    let turn = loss_symmetries(block).unwrap()[1];
+    let (frame, mask) = patterned_frame();
+    let mut cfg = tiny();
+    cfg.net.symmetry_head = true;
+    let coords = |bias: f32| {
+        let tr = trainer(&cfg, &models, 3);
+        assert!(tr.meta.config.net.symmetry_head);
+        let ch = tr.meta.config.net.symmetry_channel().unwrap();
+        assert_eq!(ch, 3);
+        set_head_bias(&tr, ch, bias);
+        let dir = std::env::temp_dir().join(format!(
+            "ipose-symmetry-head-{}-{bias}",
+            std::process::id()
+        ));
+        tr.save(&dir).unwrap();
+        let mut pipe = Pipeline::new(&models, &dir);
+        let c = pipe
+            .correspondences(&frame, block.id, &mask, Modality::Rgb, true)
+            .unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        c
+    };
+    let (kept, turned) = (coords(-4.0), coords(4.0));
+    assert_eq!(kept.pixels, turned.pixels);
+    assert_eq!(kept.pixels.len(), mask.count());
+    let mut moved = 0f64;
+    for (a, b) in kept.coords.iter().zip(&turned.coords) {
+        assert!((turn * *a - *b).norm() < 1e-4, "{a} turned is not {b}");
+        moved = moved.max((a - b).norm());
+    }
+    assert!(moved > 1.0, "the turn moved no coordinate: {moved} mm");
+
+    let plain = trainer(&cfg, &builtin_models(), 3);
+    assert!(!plain.meta.config.net.symmetry_head);
+    assert_eq!(plain.meta.config.net.out_channels(), 3);
+
+    let tr = trainer(&cfg, &models, 3);
+    let mut v = serde_json::to_value(&tr.meta).unwrap();
+    v["config"]["net"]
+        .as_object_mut()
+        .unwrap()
+        .remove("symmetry_head")
+        .unwrap();
+    let legacy: CoordCheckpointMeta = serde_json::from_value(v).unwrap();
+    assert!(!legacy.config.net.symmetry_head);
+}
+
+/// A network with the symmetry head learns on the stream which of the half-turn block's two
+/// variants a crop shows: its coordinates alone (the minimum over the symmetric targets lets
+/// them take either) name the ground truth's variant on held-out crops about as often as a
+/// coin would, turned where the head says so they name it on most.
+#[test]
+fn the_symmetry_head_learns_which_variant_a_crop_shows() {
+    use candle_core::{Device, Module, Tensor};
+    use ipose::nets::coord::data::variant_hits;
+    ipose::util::tune_allocator();
+    let models = half_turn_block_models();
+    let mut cfg = tiny();
+    cfg.net.symmetry_head = true;
+    cfg.train.steps = 800;
+    // A stronger weight than the default, so that the tiny network learns the head in
+    // seconds.
+    cfg.train.symmetry_weight = 1.0;
+    let mut tr = trainer(&cfg, &models, 2);
+    assert_eq!(tr.k, 2);
+    let g = generator(&models, "block", Modality::Rgb, cfg.stream.clone(), 2);
+    let held: Vec<_> = (0..64)
+        .map(|i| g.validation_sample(i, false).unwrap())
+        .collect();
+    let accuracy = |tr: &CoordTrainer, head: bool| {
+        tr.sync().unwrap();
+        let ch = tr.meta.config.net.symmetry_channel().filter(|_| head);
+        let (mut hits, mut tot) = (0, 0);
+        for s in &held {
+            let x = Tensor::from_vec(s.input.clone(), (1, 3, SIZE, SIZE), &Device::Cpu).unwrap();
+            let y = tr.net.forward(&x).unwrap();
+            let (h, t) = variant_hits(&y, &[s], 2, SIZE, ch).unwrap().unwrap();
+            hits += h;
+            tot += t;
+        }
+        hits as f64 / tot.max(1) as f64
+    };
+    let a0 = accuracy(&tr, true);
+    let losses: Vec<f64> = (0..cfg.train.steps).map(|_| tr.step().unwrap()).collect();
+    let (alone, with_head) = (accuracy(&tr, false), accuracy(&tr, true));
+    let first = losses[..10].iter().sum::<f64>() / 10.0;
+    let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    eprintln!(
+        "symmetry head: variant named {a0:.3} → coordinates alone {alone:.3}, with the head \
+         {with_head:.3}; loss {first:.4} → {last:.4}"
+    );
+    assert_eq!(tr.validate_variant().unwrap().0.is_some(), true);
+    assert!(
+        with_head > 0.8 && with_head > alone + 0.15,
+        "variant named: coordinates alone {alone:.3}, with the head {with_head:.3}"
+    );
+    assert!(last < 0.7 * first, "loss {first:.4} → {last:.4}");
 }
 
 /// A checkpoint sidecar written before `[net] visible_mask` existed has no such key: it reads

@@ -55,6 +55,11 @@ pub struct EvalArgs {
     /// edges); default: the checkpoint's `infer_refine`. Not applied to `--seg detections`.
     #[arg(long)]
     pub seg_refine: Option<bool>,
+    /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
+    /// the symmetric variant whose rendered colours agree best with the image (`true` or
+    /// `false`): the variants share silhouette and depth, only the colours tell them apart.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub symmetry_colours: bool,
     /// The verified stage 1 (`--seg net`): each detection posed as this many candidate
     /// classes (its own, then the heatmap's next ones) and relabelled, rescored and re-masked
     /// by the best-verified pose; 0 = the detector's own classes and scores. Needs the
@@ -189,6 +194,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     pipe.seg_flip = args.seg_flip;
     pipe.seg_gamma = args.seg_gamma;
     pipe.seg_refine = args.seg_refine;
+    pipe.colour_turns = args.symmetry_colours;
     if args.seg == SegSource::Net {
         pipe.class_verification = ClassVerification::from_flag(
             args.verify_classes,

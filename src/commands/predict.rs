@@ -88,6 +88,11 @@ pub struct PredictArgs {
     /// edges); default: the checkpoint's `infer_refine`. Not applied to `--detections`.
     #[arg(long)]
     pub seg_refine: Option<bool>,
+    /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
+    /// the symmetric variant whose rendered colours agree best with the photo (`true` or
+    /// `false`): the variants share silhouette and depth, only the colours tell them apart.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub symmetry_colours: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(skip)]
@@ -414,6 +419,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         verify_classes: args.verify_classes,
         seg_gamma: args.seg_gamma,
         seg_refine: args.seg_refine,
+        symmetry_colours: args.symmetry_colours,
     };
     let stage1 = match &args.detections {
         Some(p) => Stage1::Detections(crate::data::detections::DetectionSet::load(p)?),

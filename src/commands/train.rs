@@ -360,6 +360,13 @@ pub fn run(args: &TrainArgs) -> Result<TrainReport> {
     crate::util::tune_allocator();
     let cfg = resolve_config(args)?;
     let mut tr = build_trainer(args, &cfg)?;
+    if cfg.net.symmetry_head && !tr.meta.config.net.symmetry_head && !args.quiet {
+        eprintln!(
+            "note: '{}' has not exactly one symmetry besides the identity: trained without the \
+             symmetry head",
+            tr.meta.object
+        );
+    }
     if args.resume {
         let (w, _, _) = checkpoint_paths(&args.checkpoints, &tr.meta.object, args.modality);
         if !w.exists() {

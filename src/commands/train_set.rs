@@ -258,6 +258,8 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                     "occluded_inlier_rate": r.val_occluded_inlier_rate,
                     "ood_inlier_rate": r.ood_inlier_rate,
                     "ood_occluded_inlier_rate": r.ood_occluded_inlier_rate,
+                    "variant_accuracy": r.val_variant_accuracy,
+                    "ood_variant_accuracy": r.ood_variant_accuracy,
                 }),
             )?;
         }

@@ -12,10 +12,28 @@ use crate::base::object::ObjectModel;
 use crate::base::pose::Pose;
 use crate::data::bop::Frame;
 use crate::nets::coord::crops::{make_input, CropWindow};
-use crate::nets::coord::net::VISIBLE_CHANNEL;
+use crate::nets::coord::data::loss_symmetries;
 
 /// A pixel is kept when the visible-mask logit is at least this (probability ≥ 0.5).
 pub const VISIBLE_LOGIT_MIN: f32 = 0.0;
+/// The coordinates of a crop are turned by the object's symmetry when the symmetry head's
+/// mean logit over the kept pixels is above this (mean probability-like score ≥ 0.5).
+pub const SYMMETRY_LOGIT_MIN: f64 = 0.0;
+
+/// The symmetry a symmetry head's logit refers to: the second of the loss's targets (the
+/// first is the identity).
+pub fn symmetry_turn(model: &ObjectModel) -> Result<Pose> {
+    let syms = loss_symmetries(model)?;
+    match syms.as_slice() {
+        [_, s] => Ok(*s),
+        _ => Err(anyhow!(
+            "'{}': a coordinate network with a symmetry head needs an object with exactly one \
+             symmetry besides the identity; its models_info has {}",
+            model.name,
+            syms.len().saturating_sub(1)
+        )),
+    }
+}
 
 impl Pipeline<'_> {
     /// True object coordinates of `pixels` (rendered from the GT pose; `None` where the
@@ -83,24 +101,44 @@ impl Pipeline<'_> {
         )?;
         let out = pred.predict(&x)?;
         let plane = size * size;
-        let oc = pred.meta.config.net.out_channels();
+        let net_cfg = &pred.meta.config.net;
+        let (oc, visible, symmetry) = (
+            net_cfg.out_channels(),
+            net_cfg.visible_channel(),
+            net_cfg.symmetry_channel(),
+        );
         let norm = pred.meta.norm;
+        // The symmetry a symmetry head's logit refers to (the second loss target).
+        let turn = match symmetry {
+            Some(_) => Some(symmetry_turn(model)?),
+            None => None,
+        };
         let mut all = Vec::with_capacity(masks.len());
         for (b, (mask, win)) in masks.iter().zip(&wins).enumerate() {
             let out = &out[b * oc * plane..(b + 1) * oc * plane];
             let mut res = Vec::new();
+            let mut logit_sum = 0f64;
             for (x, y) in mask.pixels() {
                 if let Some((i, j)) = win.to_crop(x as f64, y as f64, size) {
                     let o = j * size + i;
                     // A network with a visible-mask head drops the mask's pixels it does
                     // not see as the object (a detector's mask that leaks into the
                     // background or a neighbour).
-                    if oc > VISIBLE_CHANNEL && out[VISIBLE_CHANNEL * plane + o] < VISIBLE_LOGIT_MIN
-                    {
+                    if visible.is_some_and(|c| out[c * plane + o] < VISIBLE_LOGIT_MIN) {
                         continue;
+                    }
+                    if let Some(c) = symmetry {
+                        logit_sum += out[c * plane + o] as f64;
                     }
                     let p = norm.denormalize(&[out[o], out[plane + o], out[2 * plane + o]]);
                     res.push((x, y, Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)));
+                }
+            }
+            // The symmetry head says the crop shows the object turned by its symmetry
+            // relative to the coordinates: the ground truth's frame is that turn of them.
+            if let Some(s) = turn.filter(|_| logit_sum > SYMMETRY_LOGIT_MIN * res.len() as f64) {
+                for (_, _, p) in res.iter_mut() {
+                    *p = s * *p;
                 }
             }
             all.push(res);

@@ -93,6 +93,8 @@ pub struct EstimatorOptions {
     /// The segmentation network's mask refinement by colour (`infer_refine`); `None`: the
     /// checkpoint's.
     pub seg_refine: Option<bool>,
+    /// Stage 3's turn of a symmetric object's pose by its colours ([`Pipeline::colour_turns`]).
+    pub symmetry_colours: bool,
 }
 
 impl Default for EstimatorOptions {
@@ -105,6 +107,7 @@ impl Default for EstimatorOptions {
             verify_classes: None,
             seg_gamma: None,
             seg_refine: None,
+            symmetry_colours: true,
         }
     }
 }
@@ -187,6 +190,7 @@ impl<'a> Estimator<'a> {
         let mut pipe = Pipeline::new(models, checkpoints);
         pipe.seg_gamma = opts.seg_gamma;
         pipe.seg_refine = opts.seg_refine;
+        pipe.colour_turns = opts.symmetry_colours;
         let seg = match stage1 {
             Stage1::Network => SegSource::Net,
             Stage1::Detections(set) => {

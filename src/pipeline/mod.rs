@@ -12,8 +12,10 @@
 mod coords;
 pub mod estimator;
 pub mod sources;
+pub mod symmetry;
 pub mod verified;
 
+pub use symmetry::colour_agreement;
 pub use sources::{
     detection_seed, instance_mask, match_detection, source_mask, CoordSource, SegSource, Stages,
     Variant, MATCH_IOU,
@@ -105,6 +107,10 @@ pub struct Pipeline<'a> {
     /// The segmentation network's mask refinement by colour (`infer_refine`), instead of its
     /// checkpoint's setting.
     pub seg_refine: Option<bool>,
+    /// Stage 3's last step for an object with discrete symmetries: the pose turned to the
+    /// symmetric variant whose rendered colours agree best with the image
+    /// ([`symmetry::turn_by_colour`]). On by default.
+    pub colour_turns: bool,
     /// The verified stage 1 ([`verified`]): the network's detections relabelled and
     /// rescored by stages 2 and 3; `None`: the detector's own classes and scores.
     pub class_verification: Option<verified::ClassVerification>,
@@ -146,6 +152,7 @@ impl<'a> Pipeline<'a> {
             seg_flip: None,
             seg_gamma: None,
             seg_refine: None,
+            colour_turns: true,
             class_verification: None,
             verified_counts: Default::default(),
             detection_cache: None,
@@ -245,6 +252,7 @@ impl<'a> Pipeline<'a> {
             rgb: self.rgb_params,
             rgbd: self.rgbd_params,
             verify: self.verify_params,
+            colour_turns: self.colour_turns,
         };
         solver.pose(
             frame,
@@ -280,6 +288,7 @@ impl<'a> Pipeline<'a> {
             rgb: self.rgb_params,
             rgbd: self.rgbd_params,
             verify: self.verify_params,
+            colour_turns: self.colour_turns,
         };
         let rgbd = &self.rgbd_models;
         items
@@ -321,6 +330,7 @@ impl<'a> Pipeline<'a> {
             rgb: self.rgb_params,
             rgbd: self.rgbd_params,
             verify: self.verify_params,
+            colour_turns: self.colour_turns,
         };
         solver.verify(frame, model, pose, mask, corr, modality, &mut self.renderer)
     }
@@ -470,6 +480,8 @@ struct Solver {
     rgb: RgbPoseParams,
     rgbd: RgbdPoseParams,
     verify: VerifyParams,
+    /// [`Pipeline::colour_turns`].
+    colour_turns: bool,
 }
 
 impl Solver {
@@ -484,7 +496,7 @@ impl Solver {
         seed: u64,
         renderer: &mut Renderer,
     ) -> Result<Pose> {
-        match modality {
+        let pose = match modality {
             Modality::Rgb => {
                 let img: Vec<Point2<f64>> = corr
                     .pixels
@@ -492,7 +504,7 @@ impl Solver {
                     .map(|&(x, y)| Point2::new(x as f64, y as f64))
                     .collect();
                 let params = RgbPoseParams { seed, ..self.rgb };
-                Ok(estimate_rgb_pose(&frame.k, &corr.coords, &img, &params)?.pose)
+                estimate_rgb_pose(&frame.k, &corr.coords, &img, &params)?.pose
             }
             Modality::Rgbd => {
                 let depth = frame
@@ -510,9 +522,21 @@ impl Solver {
                     stages: stages.rgbd(),
                     ..self.rgbd
                 };
-                Ok(estimate_rgbd_pose(&obs, rm, &params, renderer)?.pose)
+                estimate_rgbd_pose(&obs, rm, &params, renderer)?.pose
             }
+        };
+        if !self.colour_turns {
+            return Ok(pose);
         }
+        let (pose, _) = symmetry::turn_by_colour(
+            renderer,
+            rm.model,
+            &pose,
+            frame,
+            &corr.pixels,
+            symmetry::TURN_MARGIN,
+        );
+        Ok(pose)
     }
 
     #[allow(clippy::too_many_arguments)]

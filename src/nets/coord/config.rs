@@ -19,6 +19,9 @@ pub const INLIER_MM: f32 = 20.0;
 /// let the head take over the shared layers (held-out inlier rate 41% after 5 minutes against
 /// 91% without the head), 0.01 left the coordinates as they are.
 pub const DEFAULT_VISIBLE_WEIGHT: f64 = 0.01;
+/// Default weight of the symmetry head's loss (as [`DEFAULT_VISIBLE_WEIGHT`], a weight the
+/// shared layers bear beside the Huber loss).
+pub const DEFAULT_SYMMETRY_WEIGHT: f64 = 0.01;
 /// Continuous symmetries are discretised to at most this many targets for the loss.
 pub const MAX_LOSS_SYMMETRIES: usize = 36;
 
@@ -58,6 +61,9 @@ pub struct TrainConfig {
     /// Weight of the visible-mask loss (binary cross-entropy) beside the Huber loss, for a
     /// network with `[net] visible_mask`.
     pub visible_weight: f64,
+    /// Weight of the symmetry head's loss (binary cross-entropy) beside the Huber loss, for a
+    /// network with `[net] symmetry_head`.
+    pub symmetry_weight: f64,
 }
 
 impl TrainConfig {
@@ -109,11 +115,13 @@ impl TrainConfig {
                 "train.val_fraction needs 0 ≤ f < 1 and train.augment_prob 0 ≤ p ≤ 1".into(),
             );
         }
-        if !(self.visible_weight >= 0.0 && self.visible_weight.is_finite()) {
-            return Err(format!(
-                "train.visible_weight = {}: needs a finite number ≥ 0",
-                self.visible_weight
-            ));
+        for (key, w) in [
+            ("visible_weight", self.visible_weight),
+            ("symmetry_weight", self.symmetry_weight),
+        ] {
+            if !(w >= 0.0 && w.is_finite()) {
+                return Err(format!("train.{key} = {w}: needs a finite number ≥ 0"));
+            }
         }
         if !(self.huber_delta > 0.0) || !(self.crop_padding >= 0.0) {
             return Err("train.huber_delta must be > 0 and train.crop_padding ≥ 0".into());
@@ -145,6 +153,7 @@ impl Default for TrainConfig {
             warmup_steps: 100,
             min_lr_factor: 0.05,
             visible_weight: DEFAULT_VISIBLE_WEIGHT,
+            symmetry_weight: DEFAULT_SYMMETRY_WEIGHT,
         }
     }
 }
@@ -172,8 +181,9 @@ pub struct CoordCheckpointMeta {
     pub object: String,
     pub obj_id: u32,
     pub modality: Modality,
-    /// The run's config. A sidecar written before `[net] visible_mask` existed lacks the
-    /// key: its network has no visible-mask head, whatever the default for new configs.
+    /// The run's config. A sidecar written before `[net] visible_mask` or `symmetry_head`
+    /// existed lacks the key: its network has no such head, whatever the default for new
+    /// configs.
     #[serde(deserialize_with = "sidecar_config")]
     pub config: CoordConfig,
     pub norm: CoordNorm,
@@ -193,12 +203,13 @@ pub struct CoordCheckpointMeta {
     pub total_steps: u64,
 }
 
-/// Reads a sidecar's config, where a missing `net.visible_mask` means off (see
+/// Reads a sidecar's config, where a missing `net.visible_mask` or `net.symmetry_head` means
+/// off (see
 /// [`CoordCheckpointMeta::config`]).
 fn sidecar_config<'de, D: serde::Deserializer<'de>>(
     d: D,
 ) -> std::result::Result<CoordConfig, D::Error> {
-    crate::nets::common::checkpoint::config_with_legacy_net_keys(d, &["visible_mask"])
+    crate::nets::common::checkpoint::config_with_legacy_net_keys(d, &["visible_mask", "symmetry_head"])
 }
 
 /// Checkpoint file paths for an object and modality under `dir`.

@@ -16,6 +16,7 @@ use crate::base::pose::Pose;
 use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
 use crate::data::bop::BopDataset;
 use crate::nets::coord::config::{CoordConfig, INLIER_MM, MAX_LOSS_SYMMETRIES};
+use crate::nets::coord::net::SYMMETRY_HEAD_VARIANTS;
 use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 use crate::nets::coord::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
 use crate::nets::coord::stream::Generator;
@@ -252,6 +253,48 @@ pub fn inlier_rate(
         tot += n;
     }
     Ok((inl, tot))
+}
+
+/// Symmetric variant hits of predictions `[B,O,S,S]` for an object with
+/// [`SYMMETRY_HEAD_VARIANTS`] targets: a crop is a hit when its coordinates, turned by the
+/// symmetry where the symmetry head (channel `symmetry`; none: never turned) says so (mean
+/// logit over the mask > 0, as stage 2 decides), are nearer (masked L1) the identity target
+/// than the symmetric one, i.e. name the ground truth's variant. Returns (hits, crops with a
+/// mask pixel); `None` for another number of targets.
+pub fn variant_hits(
+    pred: &Tensor,
+    samples: &[&CoordSample],
+    k: usize,
+    s: usize,
+    symmetry: Option<usize>,
+) -> Result<Option<(usize, usize)>> {
+    if k != SYMMETRY_HEAD_VARIANTS {
+        return Ok(None);
+    }
+    let oc = pred.dim(1)?;
+    let p = pred.flatten_all()?.to_vec1::<f32>()?;
+    let plane = s * s;
+    let (mut hits, mut tot) = (0usize, 0usize);
+    for (bi, smp) in samples.iter().enumerate() {
+        let pb = &p[bi * oc * plane..(bi + 1) * oc * plane];
+        let on: Vec<usize> = (0..plane).filter(|&o| smp.mask[o] > 0.5).collect();
+        if on.is_empty() {
+            continue;
+        }
+        let dist = |kk: usize| -> f64 {
+            let t = &smp.targets[kk * 3 * plane..(kk + 1) * 3 * plane];
+            on.iter()
+                .map(|&o| (0..3).map(|c| (pb[c * plane + o] - t[c * plane + o]).abs() as f64).sum::<f64>())
+                .sum()
+        };
+        let nearer_turned = dist(1) < dist(0);
+        let turned = symmetry.is_some_and(|c| {
+            on.iter().map(|&o| pb[c * plane + o] as f64).sum::<f64>() > 0.0
+        });
+        hits += (nearer_turned == turned) as usize;
+        tot += 1;
+    }
+    Ok(Some((hits, tot)))
 }
 
 /// Prepared crops of one object: training pool, held-out validation crops (as they are, and

@@ -26,6 +26,9 @@ const DECODER: (usize, usize, usize) = (4, 2, 1);
 pub const OUT_CHANNELS: usize = 3;
 /// The output channel of the visible-mask logit, when the network has one.
 pub const VISIBLE_CHANNEL: usize = 3;
+/// Symmetric targets a symmetry head tells apart: the identity and one symmetry (a 180°
+/// turn, as LM-O's eggbox and glue).
+pub const SYMMETRY_HEAD_VARIANTS: usize = 2;
 
 /// What a layer of the coordinate network is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -71,6 +74,17 @@ pub struct CoordNetConfig {
     /// `[train] visible_weight`). A checkpoint sidecar written before this key existed
     /// lacks it: its network has no such channel, whatever the default for new configs.
     pub visible_mask: bool,
+    /// For an object with exactly one symmetry besides the identity (a 180° turn): a last
+    /// output channel, the logit that the crop shows the object turned by its symmetry
+    /// relative to the coordinates predicted (trained with a binary cross-entropy on the mask's
+    /// pixels against the symmetric target the loss's minimum chose, weighted by
+    /// `[train] symmetry_weight`). The coordinates alone are right up to the symmetry (the
+    /// loss is the minimum over the symmetric targets); where the object's colours tell the
+    /// two apart, the head says which one the ground truth uses, and inference turns the
+    /// coordinates by the symmetry where its mean logit over the mask is positive. Dropped
+    /// (and recorded as off in the checkpoint) for an object without exactly one symmetry.
+    /// A sidecar without the key: off.
+    pub symmetry_head: bool,
 }
 
 impl Default for CoordNetConfig {
@@ -80,6 +94,7 @@ impl Default for CoordNetConfig {
             channels: vec![32, 64, 128, 256, 256],
             fc: 256,
             visible_mask: false,
+            symmetry_head: false,
         }
     }
 }
@@ -129,9 +144,20 @@ impl CoordNetConfig {
         Ok(())
     }
 
-    /// Output channels: X, Y, Z, and the visible-mask logit when there is one.
+    /// Output channels: X, Y, Z, the visible-mask logit when there is one, and the
+    /// symmetry logit when there is one (last).
     pub fn out_channels(&self) -> usize {
-        OUT_CHANNELS + self.visible_mask as usize
+        OUT_CHANNELS + self.visible_mask as usize + self.symmetry_head as usize
+    }
+
+    /// The channel of the visible-mask logit ([`VISIBLE_CHANNEL`]), if the network has one.
+    pub fn visible_channel(&self) -> Option<usize> {
+        self.visible_mask.then_some(VISIBLE_CHANNEL)
+    }
+
+    /// The channel of the symmetry logit (the last), if the network has one.
+    pub fn symmetry_channel(&self) -> Option<usize> {
+        self.symmetry_head.then(|| self.out_channels() - 1)
     }
 
     /// Spatial size at the bottleneck.
@@ -452,6 +478,38 @@ pub fn masked_bce(pred: &Tensor, fg: &Tensor) -> Result<Tensor> {
     let sp = (z.relu()? + (z.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
     let l = ((sp - (&t * &z)?)? * &w)?.sum((1, 2, 3))?;
     let cnt = w.sum((1, 2, 3))?.clamp(1.0, f64::INFINITY)?;
+    (l / cnt)?.mean_all()
+}
+
+/// The symmetry head's loss: binary cross-entropy of the logits `pred[:, channel]` on the
+/// mask's pixels against 1 where the minimum of [`masked_huber`] chose the second of the
+/// [`SYMMETRY_HEAD_VARIANTS`] targets, 0 where it chose the first (the identity); averaged
+/// over each sample's mask pixels, then over the batch. `targets [N,2,3,S,S]`.
+pub fn symmetry_bce(
+    pred: &Tensor,
+    targets: &Tensor,
+    mask: &Tensor,
+    delta: f64,
+    channel: usize,
+) -> Result<Tensor> {
+    let (n, kk, c, s, s2) = targets.dims5()?;
+    if kk != SYMMETRY_HEAD_VARIANTS {
+        candle_core::bail!("a symmetry head needs {SYMMETRY_HEAD_VARIANTS} targets, got {kk}");
+    }
+    let coords = pred.narrow(1, 0, c)?.detach();
+    let p = coords.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
+    let a = (p - targets)?.abs()?;
+    let q = a.clamp(0.0, delta)?;
+    let hub = (&q * (a - (&q * 0.5)?)?)?;
+    let m = mask.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
+    let per = (hub * &m)?.sum((2, 3, 4))?.to_vec2::<f32>()?; // [N, K]
+    // The identity wins a tie, as in the loss.
+    let chose: Vec<f32> = per.iter().map(|r| (r[1] < r[0]) as u8 as f32).collect();
+    let t = Tensor::from_vec(chose, (n, 1, 1, 1), pred.device())?.broadcast_as((n, 1, s, s2))?;
+    let z = pred.narrow(1, channel, 1)?;
+    let sp = (z.relu()? + (z.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    let l = ((sp - (&t * &z)?)? * mask)?.sum((1, 2, 3))?;
+    let cnt = mask.sum((1, 2, 3))?.clamp(1.0, f64::INFINITY)?;
     (l / cnt)?.mean_all()
 }
 

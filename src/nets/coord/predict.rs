@@ -35,8 +35,8 @@ impl CoordPredictor {
     }
 
     /// Predicts `[B,O,S,S]` for inputs `[B,C,S,S]`: normalised coordinates in channels 0–2 and,
-    /// with a visible-mask head, its logit in channel 3 (`O` = `config.net.out_channels()`);
-    /// NaNs are an error.
+    /// with a visible-mask head, its logit in channel 3, with a symmetry head, its logit in the
+    /// last channel (`O` = `config.net.out_channels()`); NaNs are an error.
     pub fn predict(&self, x: &Tensor) -> Result<Vec<f32>> {
         let v = self.net.forward(x)?.flatten_all()?.to_vec1::<f32>()?;
         if v.iter().any(|f| !f.is_finite()) {

@@ -42,6 +42,11 @@ pub struct TrainReport {
     /// Out-of-domain (`--val-dataset`) inlier rate, and on its occluded instances.
     pub ood_inlier_rate: Option<f64>,
     pub ood_occluded_inlier_rate: Option<f64>,
+    /// For an object with one symmetry: the share of held-out crops, and of out-of-domain
+    /// ones, whose coordinates (with the symmetry head's turn, if the network has one) name
+    /// the ground truth's symmetric variant (`CoordTrainer::validate_variant`).
+    pub val_variant_accuracy: Option<f64>,
+    pub ood_variant_accuracy: Option<f64>,
     pub train_seconds: f64,
     pub images_per_second: f64,
     /// Seconds the trainer waited for the sample stream.
@@ -124,6 +129,7 @@ pub fn run(
     }
     let secs = t0.elapsed().as_secs_f64();
     let run = tr.meta.step - start;
+    let (val_variant, ood_variant) = tr.validate_variant()?;
     Ok(TrainReport {
         object: tr.meta.object.clone(),
         modality: tr.meta.modality.name().into(),
@@ -133,6 +139,8 @@ pub fn run(
         val_occluded_inlier_rate: last.val_occluded,
         ood_inlier_rate: last.ood,
         ood_occluded_inlier_rate: last.ood_occluded,
+        val_variant_accuracy: val_variant,
+        ood_variant_accuracy: ood_variant,
         train_seconds: secs,
         images_per_second: run as f64 * bs as f64 / secs.max(1e-9),
         stream_wait_seconds: tr.stream_wait_s,

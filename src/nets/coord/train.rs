@@ -20,12 +20,12 @@ pub use crate::nets::coord::config::{
 use crate::nets::coord::crops::CoordNorm;
 pub use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 pub use crate::nets::coord::data::{
-    batch_tensors, build_pool, inlier_rate, loss_symmetries, ood_crops, prepare_pools,
+    batch_tensors, build_pool, inlier_rate, loss_symmetries, ood_crops, prepare_pools, variant_hits,
     split_instances, stack_samples, stream_pools, CoordPools, CoordSample, PoolSpec, StackedBatch,
     OCCLUDED_VISIB,
 };
 use crate::nets::coord::engine::{Batch, CoordEngine};
-use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality};
+use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality, SYMMETRY_HEAD_VARIANTS};
 use crate::nets::coord::stream::{worker_count, CoordStream, Generator};
 
 /// A trainer for one object and modality. The [`CoordEngine`] holds the master weights and
@@ -71,6 +71,10 @@ impl CoordTrainer {
             k,
         } = pools;
         cfg.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
+        // A symmetry head only for an object with exactly one symmetry besides the identity;
+        // the checkpoint records the network as built.
+        let mut cfg = cfg;
+        cfg.net.symmetry_head &= k == SYMMETRY_HEAD_VARIANTS;
         if pool.is_empty() && generator.is_none() {
             bail!("nothing to train on: neither a sample pool nor a stream");
         }
@@ -90,6 +94,7 @@ impl CoordTrainer {
             },
         )?;
         engine.visible_weight = t.visible_weight;
+        engine.symmetry_weight = t.symmetry_weight;
         let meta = CoordCheckpointMeta {
             object: model.name.clone(),
             obj_id: model.id,
@@ -211,6 +216,36 @@ impl CoordTrainer {
             self.inlier_rate_on(&self.ood)?,
             self.inlier_rate_on(&self.ood_occluded)?,
         ))
+    }
+
+    /// Share of the held-out crops and of the out-of-domain ones (`--val-dataset`) whose
+    /// coordinates, with the symmetry head's turn, name the ground truth's symmetric variant
+    /// ([`variant_hits`]); `None` for an object without exactly one symmetry, or no crops.
+    pub fn validate_variant(&self) -> Result<(Option<f64>, Option<f64>)> {
+        Ok((
+            self.variant_accuracy_on(&self.val)?,
+            self.variant_accuracy_on(&self.ood)?,
+        ))
+    }
+
+    fn variant_accuracy_on(&self, set: &[CoordSample]) -> Result<Option<f64>> {
+        if set.is_empty() || self.k != SYMMETRY_HEAD_VARIANTS {
+            return Ok(None);
+        }
+        self.sync()?;
+        let (c, s) = (self.net.in_ch, self.meta.config.net.input_size);
+        let ch = self.meta.config.net.symmetry_channel();
+        let (mut hits, mut tot) = (0, 0);
+        for chunk in set.chunks(16) {
+            let samples: Vec<&CoordSample> = chunk.iter().collect();
+            let (x, _, _) = batch_tensors(&samples, c, self.k, s)?;
+            let pred = self.net.forward(&x)?;
+            if let Some((h, t)) = variant_hits(&pred, &samples, self.k, s, ch)? {
+                hits += h;
+                tot += t;
+            }
+        }
+        Ok((tot > 0).then(|| hits as f64 / tot as f64))
     }
 
     fn inlier_rate_on(&self, set: &[CoordSample]) -> Result<Option<f64>> {

@@ -25,13 +25,13 @@ use candle_nn::VarMap;
 
 mod passes;
 
-use passes::{backward, forward, gather, huber_grad, nchw_to_nhwc, scatter};
+use passes::{backward, forward, gather, huber_grad, nchw_to_nhwc, scatter, Heads};
 
 use crate::nets::common::adam::AdamParams;
 use crate::nets::common::checkpoint::OptimizerState;
 use crate::nets::common::ops::{gemm_into, timed, Geom, Mat};
 use crate::nets::coord::net::{
-    CoordNetConfig, LayerKind, LayerSpec, DEPTH, OUT_CHANNELS, VISIBLE_CHANNEL,
+    CoordNetConfig, LayerKind, LayerSpec, DEPTH, OUT_CHANNELS, SYMMETRY_HEAD_VARIANTS,
 };
 
 /// Rows per block of the deterministic parallel reductions.
@@ -145,8 +145,11 @@ struct Plan {
     fc: Vec<(usize, usize, Wb)>,
     dec: Vec<DecLayer>,
     out: Wb,
-    /// Output channels (3 coordinates, and the visible-mask logit when there is one).
+    /// Output channels (3 coordinates, the visible-mask logit and the symmetry logit when
+    /// there are).
     oc: usize,
+    visible: Option<usize>,
+    symmetry: Option<usize>,
 }
 
 impl Plan {
@@ -206,6 +209,8 @@ impl Plan {
             dec,
             out: wb("out"),
             oc: cfg.out_channels(),
+            visible: cfg.visible_channel(),
+            symmetry: cfg.symmetry_channel(),
         }
     }
 
@@ -319,6 +324,8 @@ pub struct CoordEngine {
     pub adam: AdamParams,
     /// Weight of the visible-mask loss beside the Huber loss (`[train] visible_weight`).
     pub visible_weight: f64,
+    /// Weight of the symmetry head's loss (`[train] symmetry_weight`).
+    pub symmetry_weight: f64,
     /// Adam steps taken.
     pub t: u64,
     slots: Vec<Slot>,
@@ -384,6 +391,7 @@ impl CoordEngine {
             in_ch,
             adam,
             visible_weight: crate::nets::coord::config::DEFAULT_VISIBLE_WEIGHT,
+            symmetry_weight: crate::nets::coord::config::DEFAULT_SYMMETRY_WEIGHT,
             t: 0,
             slots,
             plan,
@@ -474,7 +482,9 @@ impl CoordEngine {
     /// Forward and backward pass: returns the masked Huber loss (as
     /// [`crate::nets::coord::net::masked_huber`]), plus `visible_weight` times the
     /// visible-mask loss ([`crate::nets::coord::net::masked_bce`]) for a network with that
-    /// head, and leaves the gradients in the engine.
+    /// head, plus `symmetry_weight` times the symmetry head's
+    /// ([`crate::nets::coord::net::symmetry_bce`]) for a network with that one, and leaves the
+    /// gradients in the engine.
     pub fn loss_and_grad(&mut self, batch: &Batch, delta: f64) -> candle_core::Result<f64> {
         let s2 = self.plan.size * self.plan.size;
         let (n, k) = (batch.n, batch.k);
@@ -483,7 +493,7 @@ impl CoordEngine {
             || batch.input.len() != n * self.in_ch * s2
             || batch.targets.len() != n * k * OUT_CHANNELS * s2
             || batch.mask.len() != n * s2
-            || (self.plan.oc > VISIBLE_CHANNEL && batch.fg.len() != n * s2)
+            || (self.plan.visible.is_some() && batch.fg.len() != n * s2)
         {
             candle_core::bail!(
                 "coordinate batch: sizes {} / {} / {} do not fit n={n}, K={k}, C={}, S²={s2}",
@@ -493,16 +503,26 @@ impl CoordEngine {
                 self.in_ch
             );
         }
+        if self.plan.symmetry.is_some() && k != SYMMETRY_HEAD_VARIANTS {
+            candle_core::bail!(
+                "coordinate batch: a symmetry head needs {SYMMETRY_HEAD_VARIANTS} symmetric targets, got {k}"
+            );
+        }
         if self.bufs.as_ref().map(|b| b.n) != Some(n) {
             self.bufs = Some(Buffers::new(&self.plan, n));
         }
         let bufs = self.bufs.as_mut().expect("buffers");
-        let (plan, w, g, vw) = (&self.plan, &self.w, &mut self.g, self.visible_weight);
+        let (plan, w, g) = (&self.plan, &self.w, &mut self.g);
+        let heads = Heads {
+            oc: plan.oc,
+            visible: plan.visible.map(|c| (c, self.visible_weight)),
+            symmetry: plan.symmetry.map(|c| (c, self.symmetry_weight)),
+        };
         let loss = crate::util::with_flushed_denormals(|| {
             nchw_to_nhwc(batch.input, n, self.in_ch, s2, &mut bufs.x);
             timed("forward", || forward(plan, w, bufs));
             let loss = timed("loss", || {
-                huber_grad(&bufs.y, batch, s2, delta, plan.oc, vw, &mut bufs.dy)
+                huber_grad(&bufs.y, batch, s2, delta, &heads, &mut bufs.dy)
             });
             timed("backward", || backward(plan, w, g, bufs));
             loss

@@ -406,18 +406,19 @@ fn col2im(cols: &[f32], n: usize, g: &Geom, x: &mut [f32], mode: Col2Im) {
 
 /// Masked Huber loss with the minimum over symmetric targets (as
 /// [`crate::nets::coord::net::masked_huber`]) and its gradient with respect to the pixel-major
-/// prediction `y [n·S², oc]`; with a visible-mask channel (`oc` = 4) plus `visible_weight`
-/// times its binary cross-entropy (as [`crate::nets::coord::net::masked_bce`]).
+/// prediction `y [n·S², oc]`; with a visible-mask channel plus its weight times its binary
+/// cross-entropy (as [`crate::nets::coord::net::masked_bce`]), with a symmetry channel plus its
+/// weight times its binary cross-entropy against the variant the minimum chose (as
+/// [`crate::nets::coord::net::symmetry_bce`]).
 pub(super) fn huber_grad(
     y: &[f32],
     batch: &Batch,
     s2: usize,
     delta: f64,
-    oc: usize,
-    visible_weight: f64,
+    heads: &Heads,
     dy: &mut [f32],
 ) -> f64 {
-    let (n, k) = (batch.n, batch.k);
+    let (n, k, oc) = (batch.n, batch.k, heads.oc);
     let d = delta as f32;
     let hub = |a: f32| {
         let q = a.min(d);
@@ -456,15 +457,15 @@ pub(super) fn huber_grad(
                 }
             }
             let mut loss = best.0 / cnt;
-            if oc > VISIBLE_CHANNEL {
+            if let Some((ch, weight)) = heads.visible {
                 // Binary cross-entropy of the visible-mask logit on the counted pixels
                 // (`fg ≥ 0`), as `net::masked_bce`.
                 let fg = &batch.fg[i * s2..(i + 1) * s2];
                 let cnt = fg.iter().filter(|&&f| f >= 0.0).count().max(1) as f64;
-                let scale = (visible_weight / (cnt * n as f64)) as f32;
+                let scale = (weight / (cnt * n as f64)) as f32;
                 let mut bce = 0f64;
                 for (p, &f) in fg.iter().enumerate() {
-                    let o = p * oc + VISIBLE_CHANNEL;
+                    let o = p * oc + ch;
                     if f < 0.0 {
                         dyi[o] = 0.0;
                         continue;
@@ -473,10 +474,35 @@ pub(super) fn huber_grad(
                     bce += (z.max(0.0) - t * z + (-z.abs()).exp().ln_1p()) as f64;
                     dyi[o] = (1.0 / (1.0 + (-z).exp()) - t) * scale;
                 }
-                loss += visible_weight * bce / cnt;
+                loss += weight * bce / cnt;
+            }
+            if let Some((ch, weight)) = heads.symmetry {
+                // Binary cross-entropy of the symmetry logit on the mask's pixels against the
+                // variant the minimum chose, as `net::symmetry_bce`.
+                let t = (best.1 == 1) as u8 as f32;
+                let cnt = mask.iter().map(|&m| m as f64).sum::<f64>().max(1.0);
+                let scale = (weight / (cnt * n as f64)) as f32;
+                let mut bce = 0f64;
+                for (p, &m) in mask.iter().enumerate() {
+                    let o = p * oc + ch;
+                    let z = yi[o];
+                    bce += (m * (z.max(0.0) - t * z + (-z.abs()).exp().ln_1p())) as f64;
+                    dyi[o] = m * (1.0 / (1.0 + (-z).exp()) - t) * scale;
+                }
+                loss += weight * bce / cnt;
             }
             loss
         })
         .collect();
     per.iter().sum::<f64>() / n as f64
+}
+
+/// The output layout and loss weights of the heads beside the coordinates.
+pub(super) struct Heads {
+    /// Output channels per pixel.
+    pub oc: usize,
+    /// (channel, weight) of the visible-mask logit.
+    pub visible: Option<(usize, f64)>,
+    /// (channel, weight) of the symmetry logit.
+    pub symmetry: Option<(usize, f64)>,
 }
