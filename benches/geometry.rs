@@ -242,6 +242,58 @@ fn bench_rgbd_pose() {
     );
 }
 
+fn bench_colour_turn() {
+    // Stage 3's turn of a symmetric pose by colour: the bundled LM-O glue (one half-turn
+    // symmetry) at 0.8–1.2 m, its image rendered with the default shading; each pose handed
+    // in turned, so the step renders both variants and turns back.
+    use ipose::pipeline::symmetry::turn_by_colour;
+    use ipose::render::Shading;
+    let models = ipose::data::lmo::models().unwrap();
+    let glue = models.iter().find(|m| m.name == "glue").unwrap();
+    let turn = glue.info.symmetry_transforms().unwrap()[1];
+    let k = Intrinsics::linemod();
+    let mut rng = StdRng::seed_from_u64(5);
+    let mut r = Renderer::new();
+    let (mut times, mut right, mut pixels) = (Vec::new(), 0, Vec::new());
+    for _ in 0..20 {
+        let gt = random_pose(&mut rng, (800.0, 1200.0), 0.05);
+        let items = r.render_model(glue, &gt, &k);
+        let mut rgb = image::RgbImage::from_pixel(k.width, k.height, image::Rgb([100; 3]));
+        let mut px = Vec::new();
+        for y in 0..k.height {
+            for x in 0..k.width {
+                if let Some(c) = r.color(&items, x, y, &Shading::default()) {
+                    rgb.put_pixel(x, y, image::Rgb(c.map(|v| (v * 255.0) as u8)));
+                    px.push((x, y));
+                }
+            }
+        }
+        let frame = ipose::data::bop::Frame {
+            k,
+            rgb,
+            depth: None,
+        };
+        let mut out = None;
+        let t = time_ms(1, 5, || {
+            out = Some(turn_by_colour(&mut r, glue, &(gt * turn), &frame, &px, 0.0))
+        });
+        times.push(median(&t));
+        let (p, _) = out.unwrap();
+        right += (rotation_error_deg(&p, &gt) < 1.0) as usize;
+        pixels.push(px.len() as f64);
+    }
+    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    report(
+        "colour turn (LM-O glue, 2 variants)",
+        &times,
+        &format!(
+            "turned back {right}/20, median {:.0} mask px",
+            median(&pixels)
+        ),
+        "≤ 5 ms per symmetric instance",
+    );
+}
+
 fn main() {
     let filter = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     let run = |name: &str| filter.as_deref().map(|f| name.contains(f)).unwrap_or(true);
@@ -257,5 +309,8 @@ fn main() {
     }
     if run("rgbd_pose") {
         bench_rgbd_pose();
+    }
+    if run("colour_turn") {
+        bench_colour_turn();
     }
 }

@@ -21,7 +21,9 @@ use ipose::render::Renderer;
 
 fn main() -> Result<()> {
     let a: Vec<String> = std::env::args().collect();
-    let root = a.get(1).context("usage: symmetric_colours DATASET [SPLIT]")?;
+    let root = a
+        .get(1)
+        .context("usage: symmetric_colours DATASET [SPLIT]")?;
     let split = a.get(2).map(String::as_str).unwrap_or("test");
     let ds = BopDataset::open(Path::new(root), split)?;
     let models = ds.models()?;

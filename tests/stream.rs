@@ -509,10 +509,8 @@ fn stage_two_turns_the_coordinates_where_the_symmetry_head_says_so() {
         let ch = tr.meta.config.net.symmetry_channel().unwrap();
         assert_eq!(ch, 3);
         set_head_bias(&tr, ch, bias);
-        let dir = std::env::temp_dir().join(format!(
-            "ipose-symmetry-head-{}-{bias}",
-            std::process::id()
-        ));
+        let dir =
+            std::env::temp_dir().join(format!("ipose-symmetry-head-{}-{bias}", std::process::id()));
         tr.save(&dir).unwrap();
         let mut pipe = Pipeline::new(&models, &dir);
         let c = pipe
@@ -590,7 +588,7 @@ fn the_symmetry_head_learns_which_variant_a_crop_shows() {
         "symmetry head: variant named {a0:.3} → coordinates alone {alone:.3}, with the head \
          {with_head:.3}; loss {first:.4} → {last:.4}"
     );
-    assert_eq!(tr.validate_variant().unwrap().0.is_some(), true);
+    assert!(tr.validate_variant().unwrap().0.is_some());
     assert!(
         with_head > 0.8 && with_head > alone + 0.15,
         "variant named: coordinates alone {alone:.3}, with the head {with_head:.3}"
@@ -823,4 +821,103 @@ fn a_display_tone_lifts_the_objects_pixels_and_moves_no_target() {
         ..Default::default()
     };
     assert!(bad.validate().unwrap_err().contains("shade_gamma"));
+}
+
+/// Stage 3's turn by colour: the half-turn block rendered at a pose with the renderer's
+/// shading, its image then given another gain and offset per channel (as a camera and its
+/// light would); the pose turned by the symmetry is turned back, the true pose is kept, an
+/// object declared asymmetric is never turned. Through the pipeline, coordinates of the
+/// turned variant (what a coordinate network trained with the minimum over the symmetries may
+/// give) pose the turned variant without the step and the true pose with it.
+#[test]
+fn stage_three_turns_a_symmetric_pose_to_the_variant_the_colours_show() {
+    use ipose::base::mask::Mask;
+    use ipose::base::pose::Pose;
+    use ipose::data::bop::Frame;
+    use ipose::pipeline::symmetry::turn_by_colour;
+    use ipose::pipeline::{Pipeline, Stages};
+    use ipose::render::Shading;
+    use nalgebra::{Translation3, UnitQuaternion};
+    let models = half_turn_block_models();
+    let block = find_model(&models, "block").unwrap();
+    let turn = loss_symmetries(block).unwrap()[1];
+    let k = ipose::base::camera::Intrinsics {
+        fx: 300.0,
+        fy: 300.0,
+        cx: 80.0,
+        cy: 60.0,
+        width: 160,
+        height: 120,
+    };
+    let pose = Pose::from_parts(
+        Translation3::new(5.0, -3.0, 450.0),
+        UnitQuaternion::from_euler_angles(2.2, 0.3, 0.8),
+    );
+    let mut r = Renderer::new();
+    let items = r.render_model(block, &pose, &k);
+    let mut rgb = image::RgbImage::from_pixel(k.width, k.height, image::Rgb([90, 100, 110]));
+    let mut mask = Mask::new(k.width, k.height);
+    for y in 0..k.height {
+        for x in 0..k.width {
+            if let Some(c) = r.color(&items, x, y, &Shading::default()) {
+                let (gain, offset) = ([0.7, 0.9, 1.1], [20.0, 5.0, -10.0]);
+                let v = |i: usize| (c[i] * 255.0 * gain[i] + offset[i]).clamp(0.0, 255.0) as u8;
+                rgb.put_pixel(x, y, image::Rgb([v(0), v(1), v(2)]));
+                mask.data[(y * k.width + x) as usize] = true;
+            }
+        }
+    }
+    assert!(mask.count() > 1000, "{} pixels", mask.count());
+    let frame = Frame {
+        k,
+        rgb,
+        depth: None,
+    };
+    let pixels = mask.pixels();
+    let angle = |a: &Pose, b: &Pose| (a.rotation.inverse() * b.rotation).angle().to_degrees();
+    let (back, turned) = turn_by_colour(&mut r, block, &(pose * turn), &frame, &pixels, 0.0);
+    assert!(
+        turned && angle(&back, &pose) < 1e-6,
+        "{}°",
+        angle(&back, &pose)
+    );
+    let (kept, turned) = turn_by_colour(&mut r, block, &pose, &frame, &pixels, 0.0);
+    assert!(!turned && angle(&kept, &pose) < 1e-9);
+    let plain = find_model(&builtin_models(), "block").unwrap().clone();
+    let (kept, turned) = turn_by_colour(&mut r, &plain, &(pose * turn), &frame, &pixels, 0.0);
+    assert!(!turned && angle(&kept, &(pose * turn)) < 1e-9);
+
+    let dir = std::env::temp_dir().join(format!("ipose-colour-turn-{}", std::process::id()));
+    let posed = |on: bool| {
+        let mut pipe = Pipeline::new(&models, &dir);
+        pipe.colour_turns = on;
+        let renderer = std::cell::RefCell::new(Renderer::new());
+        pipe.coordinate_override = Some(Box::new(move |m, f, px| {
+            let mut r = renderer.borrow_mut();
+            let item = r.render_model(m, &pose, &f.k);
+            let inv = turn.inverse();
+            px.iter()
+                .map(|&(x, y)| r.xyz(&item, x, y).map(|p| inv * p))
+                .collect()
+        }));
+        pipe.pose_instance(
+            &frame,
+            block.id,
+            &mask,
+            Modality::Rgb,
+            Stages::Refine,
+            true,
+            3,
+        )
+        .unwrap()
+        .pose
+    };
+    let (off, on) = (posed(false), posed(true));
+    assert!(
+        angle(&off, &(pose * turn)) < 0.5,
+        "{}°",
+        angle(&off, &(pose * turn))
+    );
+    assert!(angle(&on, &pose) < 0.5, "{}°", angle(&on, &pose));
+    assert!((on.translation.vector - pose.translation.vector).norm() < 2.0);
 }

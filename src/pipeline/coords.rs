@@ -16,13 +16,14 @@ use crate::nets::coord::data::loss_symmetries;
 
 /// A pixel is kept when the visible-mask logit is at least this (probability ≥ 0.5).
 pub const VISIBLE_LOGIT_MIN: f32 = 0.0;
-/// The coordinates of a crop are turned by the object's symmetry when the symmetry head's
-/// mean logit over the kept pixels is above this (mean probability-like score ≥ 0.5).
+/// The coordinates of a crop are turned by the object's symmetry when the mean of the
+/// symmetry head's logits over the kept pixels is above this (0: the head's mean says the turn
+/// is likelier than not).
 pub const SYMMETRY_LOGIT_MIN: f64 = 0.0;
 
 /// The symmetry a symmetry head's logit refers to: the second of the loss's targets (the
 /// first is the identity).
-pub fn symmetry_turn(model: &ObjectModel) -> Result<Pose> {
+fn symmetry_turn(model: &ObjectModel) -> Result<Pose> {
     let syms = loss_symmetries(model)?;
     match syms.as_slice() {
         [_, s] => Ok(*s),

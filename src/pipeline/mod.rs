@@ -15,11 +15,11 @@ pub mod sources;
 pub mod symmetry;
 pub mod verified;
 
-pub use symmetry::colour_agreement;
 pub use sources::{
     detection_seed, instance_mask, match_detection, source_mask, CoordSource, SegSource, Stages,
     Variant, MATCH_IOU,
 };
+pub use symmetry::colour_agreement;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

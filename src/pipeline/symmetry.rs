@@ -88,8 +88,7 @@ pub fn turn_by_colour(
     pixels: &[(u32, u32)],
     min_margin: f64,
 ) -> (Pose, bool) {
-    if model.info.symmetries_discrete.is_empty() || !model.info.symmetries_continuous.is_empty()
-    {
+    if model.info.symmetries_discrete.is_empty() || !model.info.symmetries_continuous.is_empty() {
         return (*pose, false);
     }
     let Ok(syms) = model.info.symmetry_transforms() else {

@@ -209,7 +209,10 @@ pub struct CoordCheckpointMeta {
 fn sidecar_config<'de, D: serde::Deserializer<'de>>(
     d: D,
 ) -> std::result::Result<CoordConfig, D::Error> {
-    crate::nets::common::checkpoint::config_with_legacy_net_keys(d, &["visible_mask", "symmetry_head"])
+    crate::nets::common::checkpoint::config_with_legacy_net_keys(
+        d,
+        &["visible_mask", "symmetry_head"],
+    )
 }
 
 /// Checkpoint file paths for an object and modality under `dir`.

@@ -16,9 +16,9 @@ use crate::base::pose::Pose;
 use crate::data::augment::{index_instances, load_instance, occlude, InstanceRef, OcclusionParams};
 use crate::data::bop::BopDataset;
 use crate::nets::coord::config::{CoordConfig, INLIER_MM, MAX_LOSS_SYMMETRIES};
-use crate::nets::coord::net::SYMMETRY_HEAD_VARIANTS;
 use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 use crate::nets::coord::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
+use crate::nets::coord::net::SYMMETRY_HEAD_VARIANTS;
 use crate::nets::coord::stream::Generator;
 use crate::render::Renderer;
 
@@ -284,13 +284,16 @@ pub fn variant_hits(
         let dist = |kk: usize| -> f64 {
             let t = &smp.targets[kk * 3 * plane..(kk + 1) * 3 * plane];
             on.iter()
-                .map(|&o| (0..3).map(|c| (pb[c * plane + o] - t[c * plane + o]).abs() as f64).sum::<f64>())
+                .map(|&o| {
+                    (0..3)
+                        .map(|c| (pb[c * plane + o] - t[c * plane + o]).abs() as f64)
+                        .sum::<f64>()
+                })
                 .sum()
         };
         let nearer_turned = dist(1) < dist(0);
-        let turned = symmetry.is_some_and(|c| {
-            on.iter().map(|&o| pb[c * plane + o] as f64).sum::<f64>() > 0.0
-        });
+        let turned = symmetry
+            .is_some_and(|c| on.iter().map(|&o| pb[c * plane + o] as f64).sum::<f64>() > 0.0);
         hits += (nearer_turned == turned) as usize;
         tot += 1;
     }

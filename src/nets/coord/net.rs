@@ -503,7 +503,7 @@ pub fn symmetry_bce(
     let hub = (&q * (a - (&q * 0.5)?)?)?;
     let m = mask.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
     let per = (hub * &m)?.sum((2, 3, 4))?.to_vec2::<f32>()?; // [N, K]
-    // The identity wins a tie, as in the loss.
+                                                             // The identity wins a tie, as in the loss.
     let chose: Vec<f32> = per.iter().map(|r| (r[1] < r[0]) as u8 as f32).collect();
     let t = Tensor::from_vec(chose, (n, 1, 1, 1), pred.device())?.broadcast_as((n, 1, s, s2))?;
     let z = pred.narrow(1, channel, 1)?;

@@ -20,9 +20,9 @@ pub use crate::nets::coord::config::{
 use crate::nets::coord::crops::CoordNorm;
 pub use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 pub use crate::nets::coord::data::{
-    batch_tensors, build_pool, inlier_rate, loss_symmetries, ood_crops, prepare_pools, variant_hits,
-    split_instances, stack_samples, stream_pools, CoordPools, CoordSample, PoolSpec, StackedBatch,
-    OCCLUDED_VISIB,
+    batch_tensors, build_pool, inlier_rate, loss_symmetries, ood_crops, prepare_pools,
+    split_instances, stack_samples, stream_pools, variant_hits, CoordPools, CoordSample, PoolSpec,
+    StackedBatch, OCCLUDED_VISIB,
 };
 use crate::nets::coord::engine::{Batch, CoordEngine};
 use crate::nets::coord::net::{build, init_varmap, CoordNet, Modality, SYMMETRY_HEAD_VARIANTS};
