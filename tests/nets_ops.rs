@@ -291,19 +291,15 @@ fn training_engine_matches_candle_autograd() {
     // weighted binary cross-entropy of the fifth channel against the variant the minimum chose.
     const VISIBLE_WEIGHT: f64 = 0.3;
     const SYMMETRY_WEIGHT: f64 = 0.2;
+    let small = |visible_mask, symmetry_head| CoordNetConfig {
+        input_size: 32,
+        channels: vec![4, 6, 8, 8, 8],
+        fc: 16,
+        visible_mask,
+        symmetry_head,
+    };
     for (cfg, in_ch, n, k) in [
-        (
-            CoordNetConfig {
-                input_size: 32,
-                channels: vec![4, 6, 8, 8, 8],
-                fc: 16,
-                visible_mask: false,
-                symmetry_head: false,
-            },
-            4,
-            2,
-            2,
-        ),
+        (small(false, false), 4, 2, 2),
         (
             CoordNetConfig {
                 input_size: 64,
@@ -316,30 +312,8 @@ fn training_engine_matches_candle_autograd() {
             3,
             1,
         ),
-        (
-            CoordNetConfig {
-                input_size: 32,
-                channels: vec![4, 6, 8, 8, 8],
-                fc: 16,
-                visible_mask: true,
-                symmetry_head: false,
-            },
-            3,
-            2,
-            2,
-        ),
-        (
-            CoordNetConfig {
-                input_size: 32,
-                channels: vec![4, 6, 8, 8, 8],
-                fc: 16,
-                visible_mask: true,
-                symmetry_head: true,
-            },
-            4,
-            2,
-            2,
-        ),
+        (small(true, false), 3, 2, 2),
+        (small(true, true), 4, 2, 2),
     ] {
         let s = cfg.input_size;
         let vm = init_varmap(&cfg, in_ch, 7).unwrap();

@@ -478,13 +478,16 @@ fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
     assert!(e.contains("visible"), "{e}");
 }
 
-/// The built-in block declared symmetric under a half turn about its z axis (its bumps and
-/// colours still tell the two poses apart, as the eggbox's and the glue's colours do).
-fn half_turn_block_models() -> Vec<ObjectModel> {
+/// The built-in block declared symmetric under a turn of `degrees` about its z axis (its bumps
+/// and colours still tell the two poses apart, as the eggbox's and the glue's colours do).
+/// BOP's fitted symmetries are not exact half turns (LM-O's glue turns by 178.5°: twice it is
+/// not the identity).
+fn turned_block_models(degrees: f64) -> Vec<ObjectModel> {
     let mut models = builtin_models();
     let block = models.iter_mut().find(|m| m.name == "block").unwrap();
+    let (c, s) = (degrees.to_radians().cos(), degrees.to_radians().sin());
     block.info.symmetries_discrete = vec![vec![
-        -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        c, -s, 0.0, 0.0, s, c, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
     ]];
     models
 }
@@ -497,7 +500,7 @@ fn half_turn_block_models() -> Vec<ObjectModel> {
 fn stage_two_turns_the_coordinates_where_the_symmetry_head_says_so() {
     use ipose::nets::coord::train::CoordCheckpointMeta;
     use ipose::pipeline::Pipeline;
-    let models = half_turn_block_models();
+    let models = turned_block_models(178.5);
     let block = find_model(&models, "block").unwrap();
     let turn = loss_symmetries(block).unwrap()[1];
     let (frame, mask) = patterned_frame();
@@ -544,7 +547,7 @@ fn stage_two_turns_the_coordinates_where_the_symmetry_head_says_so() {
     assert!(!legacy.config.net.symmetry_head);
 }
 
-/// A network with the symmetry head learns on the stream which of the half-turn block's two
+/// A network with the symmetry head learns on the stream which of the half-turned block's two
 /// variants a crop shows: its coordinates alone (the minimum over the symmetric targets lets
 /// them take either) name the ground truth's variant on held-out crops about as often as a
 /// coin would, turned where the head says so they name it on most.
@@ -553,7 +556,7 @@ fn the_symmetry_head_learns_which_variant_a_crop_shows() {
     use candle_core::{Device, Module, Tensor};
     use ipose::nets::coord::data::variant_hits;
     ipose::util::tune_allocator();
-    let models = half_turn_block_models();
+    let models = turned_block_models(180.0);
     let mut cfg = tiny();
     cfg.net.symmetry_head = true;
     cfg.train.steps = 800;
@@ -823,7 +826,7 @@ fn a_display_tone_lifts_the_objects_pixels_and_moves_no_target() {
     assert!(bad.validate().unwrap_err().contains("shade_gamma"));
 }
 
-/// Stage 3's turn by colour: the half-turn block rendered at a pose with the renderer's
+/// Stage 3's turn by colour: the block turned by 178.5° as its symmetry, rendered at a pose with the renderer's
 /// shading, its image then given another gain and offset per channel (as a camera and its
 /// light would); the pose turned by the symmetry is turned back, the true pose is kept, an
 /// object declared asymmetric is never turned. Through the pipeline, coordinates of the
@@ -838,7 +841,7 @@ fn stage_three_turns_a_symmetric_pose_to_the_variant_the_colours_show() {
     use ipose::pipeline::{Pipeline, Stages};
     use ipose::render::Shading;
     use nalgebra::{Translation3, UnitQuaternion};
-    let models = half_turn_block_models();
+    let models = turned_block_models(178.5);
     let block = find_model(&models, "block").unwrap();
     let turn = loss_symmetries(block).unwrap()[1];
     let k = ipose::base::camera::Intrinsics {

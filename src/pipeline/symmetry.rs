@@ -74,8 +74,8 @@ pub fn colour_agreement(
     Some(total / 3.0)
 }
 
-/// The symmetric variant of `pose` whose colours agree best with the image on `pixels`
-/// ([`colour_agreement`]), for an object with discrete symmetries only (`models_info`'s
+/// The symmetric variant `pose·S⁻¹` (S one of the object's symmetries) whose colours agree
+/// best with the image on `pixels` ([`colour_agreement`]), for an object with discrete symmetries only (`models_info`'s
 /// `symmetries_discrete`; a continuous symmetry leaves the pose as it is, as does an
 /// asymmetric object). The pose is kept unless a variant agrees better by more than
 /// `min_margin`, or when the colours cannot be scored. Returns the pose and whether it was
@@ -99,7 +99,10 @@ pub fn turn_by_colour(
     };
     let mut best = (own + min_margin, None);
     for s in syms.iter().skip(1) {
-        let turned = pose * s;
+        // A network trained on the target S⁻¹·x of variant S poses P·S; its turn back is
+        // P·S·S⁻¹ (BOP's fitted symmetries are not exactly involutory: LM-O's glue turns by
+        // 178.5°, so P·S·S would be 3° off).
+        let turned = pose * s.inverse();
         if let Some(a) = colour_agreement(renderer, model, &turned, frame, pixels) {
             if a > best.0 {
                 best = (a, Some(turned));
