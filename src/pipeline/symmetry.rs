@@ -1,8 +1,8 @@
 //! Which of a symmetric object's poses the image shows. A pose `P` and its turn `P·S` by a
 //! symmetry `S` of the object have the same silhouette and the same depth, so neither stage 3's
 //! reprojection inliers nor its depth scoring can tell them apart; the object's colours can,
-//! where they are not symmetric themselves (a label on one side of the glue, the eggbox's
-//! printed corner). The 2D projection error (BOP's `proj`, the paper's metric) and real
+//! where they are not symmetric themselves (the label on one side of LM-O's glue). The 2D
+//! projection error (BOP's `proj`, the paper's metric) and real
 //! annotations do tell them apart.
 //!
 //! [`turn_by_colour`] is stage 3's last step when `Pipeline::colour_turns` is on.
@@ -75,9 +75,9 @@ pub fn colour_agreement(
 }
 
 /// The symmetric variant `pose·S⁻¹` (S one of the object's symmetries) whose colours agree
-/// best with the image on `pixels` ([`colour_agreement`]), for an object with discrete symmetries only (`models_info`'s
-/// `symmetries_discrete`; a continuous symmetry leaves the pose as it is, as does an
-/// asymmetric object). The pose is kept unless a variant agrees better by more than
+/// best with the image on `pixels` ([`colour_agreement`]), for an object with discrete
+/// symmetries only (`models_info`'s `symmetries_discrete`; a continuous symmetry leaves the
+/// pose as it is, as does an asymmetric object). The pose is kept unless a variant agrees better by more than
 /// `min_margin`, or when the colours cannot be scored. Returns the pose and whether it was
 /// turned.
 pub fn turn_by_colour(
