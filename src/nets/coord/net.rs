@@ -26,8 +26,8 @@ const DECODER: (usize, usize, usize) = (4, 2, 1);
 pub const OUT_CHANNELS: usize = 3;
 /// The output channel of the visible-mask logit, when the network has one.
 pub const VISIBLE_CHANNEL: usize = 3;
-/// Symmetric targets a symmetry head tells apart: the identity and one symmetry (a 180°
-/// turn, as LM-O's eggbox and glue).
+/// Symmetric targets a symmetry head tells apart: the identity and one symmetry (a half
+/// turn, as LM-O's eggbox and glue have; BOP's are fitted, the glue's is 178.5°).
 pub const SYMMETRY_HEAD_VARIANTS: usize = 2;
 
 /// What a layer of the coordinate network is.
@@ -74,7 +74,7 @@ pub struct CoordNetConfig {
     /// `[train] visible_weight`). A checkpoint sidecar written before this key existed
     /// lacks it: its network has no such channel, whatever the default for new configs.
     pub visible_mask: bool,
-    /// For an object with exactly one symmetry besides the identity (a 180° turn): a last
+    /// For an object with exactly one symmetry besides the identity (a half turn): a last
     /// output channel, the logit that the crop shows the object turned by its symmetry
     /// relative to the coordinates predicted (trained with a binary cross-entropy on the mask's
     /// pixels against the symmetric target the loss's minimum chose, weighted by
@@ -502,8 +502,8 @@ pub fn symmetry_bce(
     let q = a.clamp(0.0, delta)?;
     let hub = (&q * (a - (&q * 0.5)?)?)?;
     let m = mask.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
-    let per = (hub * &m)?.sum((2, 3, 4))?.to_vec2::<f32>()?; // [N, K]
-                                                             // The identity wins a tie, as in the loss.
+    // Per-sample losses [N, K]; the identity wins a tie, as in the loss.
+    let per = (hub * &m)?.sum((2, 3, 4))?.to_vec2::<f32>()?;
     let chose: Vec<f32> = per.iter().map(|r| (r[1] < r[0]) as u8 as f32).collect();
     let t = Tensor::from_vec(chose, (n, 1, 1, 1), pred.device())?.broadcast_as((n, 1, s, s2))?;
     let z = pred.narrow(1, channel, 1)?;
