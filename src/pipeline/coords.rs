@@ -13,13 +13,10 @@ use crate::base::pose::Pose;
 use crate::data::bop::Frame;
 use crate::nets::coord::crops::{make_input, CropWindow};
 use crate::nets::coord::data::loss_symmetries;
+use crate::nets::coord::net::symmetry_says_turned;
 
 /// A pixel is kept when the visible-mask logit is at least this (probability ≥ 0.5).
 pub const VISIBLE_LOGIT_MIN: f32 = 0.0;
-/// The coordinates of a crop are turned by the object's symmetry when the mean of the
-/// symmetry head's logits over the kept pixels is above this (0: the head's mean says the turn
-/// is likelier than not).
-pub const SYMMETRY_LOGIT_MIN: f64 = 0.0;
 
 /// The symmetry a symmetry head's logit refers to: the second of the loss's targets (the
 /// first is the identity).
@@ -137,7 +134,7 @@ impl Pipeline<'_> {
             }
             // The symmetry head says the crop shows the object turned by its symmetry
             // relative to the coordinates: the ground truth's frame is that turn of them.
-            if let Some(s) = turn.filter(|_| logit_sum > SYMMETRY_LOGIT_MIN * res.len() as f64) {
+            if let Some(s) = turn.filter(|_| symmetry_says_turned(logit_sum, res.len())) {
                 for (_, _, p) in res.iter_mut() {
                     *p = s * *p;
                 }

@@ -18,7 +18,7 @@ use crate::data::bop::BopDataset;
 use crate::nets::coord::config::{CoordConfig, INLIER_MM, MAX_LOSS_SYMMETRIES};
 use crate::nets::coord::crops::MIN_VISIBLE_PIXELS;
 use crate::nets::coord::crops::{gt_coordinates, make_input, make_target, CoordNorm, CropWindow};
-use crate::nets::coord::net::SYMMETRY_HEAD_VARIANTS;
+use crate::nets::coord::net::{symmetry_says_turned, SYMMETRY_HEAD_VARIANTS};
 use crate::nets::coord::stream::Generator;
 use crate::render::Renderer;
 
@@ -257,8 +257,8 @@ pub fn inlier_rate(
 
 /// Symmetric variant hits of predictions `[B,O,S,S]` for an object with
 /// [`SYMMETRY_HEAD_VARIANTS`] targets: a crop is a hit when its coordinates, turned by the
-/// symmetry where the symmetry head (channel `symmetry`; none: never turned) says so (mean
-/// logit over the mask > 0, as stage 2 decides), are nearer (masked L1) the identity target
+/// symmetry where the symmetry head (channel `symmetry`; none: never turned) says so over the
+/// mask ([`symmetry_says_turned`], as stage 2 decides), are nearer (masked L1) the identity target
 /// than the symmetric one, i.e. name the ground truth's variant. Returns (hits, crops with a
 /// mask pixel); `None` for another number of targets.
 pub fn variant_hits(
@@ -292,8 +292,10 @@ pub fn variant_hits(
                 .sum()
         };
         let nearer_turned = dist(1) < dist(0);
-        let turned = symmetry
-            .is_some_and(|c| on.iter().map(|&o| pb[c * plane + o] as f64).sum::<f64>() > 0.0);
+        let turned = symmetry.is_some_and(|c| {
+            let sum = on.iter().map(|&o| pb[c * plane + o] as f64).sum::<f64>();
+            symmetry_says_turned(sum, on.len())
+        });
         hits += (nearer_turned == turned) as usize;
         tot += 1;
     }

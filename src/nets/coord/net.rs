@@ -29,6 +29,16 @@ pub const VISIBLE_CHANNEL: usize = 3;
 /// Symmetric targets a symmetry head tells apart: the identity and one symmetry (a half
 /// turn, as LM-O's eggbox and glue have; BOP's are fitted, the glue's is 178.5°).
 pub const SYMMETRY_HEAD_VARIANTS: usize = 2;
+/// A crop shows the object turned by its symmetry relative to the predicted coordinates when
+/// the mean of the symmetry head's logits over its pixels is above this (0: the turn is
+/// likelier than not).
+pub const SYMMETRY_LOGIT_MIN: f64 = 0.0;
+
+/// The symmetry head's decision for a crop from the sum of its logits over `n` pixels
+/// (stage 2 and the training's validation decide alike).
+pub fn symmetry_says_turned(logit_sum: f64, n: usize) -> bool {
+    n > 0 && logit_sum > SYMMETRY_LOGIT_MIN * n as f64
+}
 
 /// What a layer of the coordinate network is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -454,6 +464,16 @@ pub fn build(cfg: &CoordNetConfig, in_ch: usize, vm: &VarMap) -> Result<CoordNet
 /// symmetric variants, K ≥ 1), `mask [N,1,S,S]` (1 inside the object).
 /// Huber(a) = q·(a − q/2) with q = min(a, δ).
 pub fn masked_huber(pred: &Tensor, targets: &Tensor, mask: &Tensor, delta: f64) -> Result<Tensor> {
+    let c = targets.dim(2)?;
+    let per = per_target_huber(pred, targets, mask, delta)?; // [N, K]
+    let cnt = (mask.sum((1, 2, 3))? * c as f64)?.clamp(1.0, f64::INFINITY)?; // [N]
+    let best = per.min(1)?; // [N]
+    (best / cnt)?.mean_all()
+}
+
+/// The masked Huber sum of each sample against each of its symmetric targets, `[N, K]` (the
+/// terms [`masked_huber`] takes the minimum of).
+fn per_target_huber(pred: &Tensor, targets: &Tensor, mask: &Tensor, delta: f64) -> Result<Tensor> {
     let (n, kk, c, s, s2) = targets.dims5()?;
     let pred = pred.narrow(1, 0, c)?;
     let p = pred.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
@@ -461,10 +481,13 @@ pub fn masked_huber(pred: &Tensor, targets: &Tensor, mask: &Tensor, delta: f64) 
     let q = a.clamp(0.0, delta)?;
     let hub = (&q * (a - (&q * 0.5)?)?)?;
     let m = mask.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
-    let per = (hub * &m)?.sum((2, 3, 4))?; // [N, K]
-    let cnt = (mask.sum((1, 2, 3))? * c as f64)?.clamp(1.0, f64::INFINITY)?; // [N]
-    let best = per.min(1)?; // [N]
-    (best / cnt)?.mean_all()
+    (hub * &m)?.sum((2, 3, 4))
+}
+
+/// `log(1 + e^z)`, written stably as `max(z, 0) + log(1 + e^−|z|)`: the binary cross-entropy
+/// of logits `z` against targets `t` is `softplus(z) − t·z`.
+fn softplus(z: &Tensor) -> Result<Tensor> {
+    z.relu()? + (z.abs()?.neg()?.exp()? + 1.0)?.log()?
 }
 
 /// The visible-mask loss: binary cross-entropy of the logits `pred[:, VISIBLE_CHANNEL]` against
@@ -474,9 +497,7 @@ pub fn masked_bce(pred: &Tensor, fg: &Tensor) -> Result<Tensor> {
     let z = pred.narrow(1, VISIBLE_CHANNEL, 1)?;
     let w = fg.ge(0.0)?.to_dtype(DType::F32)?;
     let t = fg.clamp(0.0, 1.0)?;
-    // log(1 + e^z) − t·z, written stably as max(z, 0) − t·z + log(1 + e^−|z|).
-    let sp = (z.relu()? + (z.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    let l = ((sp - (&t * &z)?)? * &w)?.sum((1, 2, 3))?;
+    let l = ((softplus(&z)? - (&t * &z)?)? * &w)?.sum((1, 2, 3))?;
     let cnt = w.sum((1, 2, 3))?.clamp(1.0, f64::INFINITY)?;
     (l / cnt)?.mean_all()
 }
@@ -492,23 +513,16 @@ pub fn symmetry_bce(
     delta: f64,
     channel: usize,
 ) -> Result<Tensor> {
-    let (n, kk, c, s, s2) = targets.dims5()?;
+    let (n, kk, _, s, s2) = targets.dims5()?;
     if kk != SYMMETRY_HEAD_VARIANTS {
         candle_core::bail!("a symmetry head needs {SYMMETRY_HEAD_VARIANTS} targets, got {kk}");
     }
-    let coords = pred.narrow(1, 0, c)?.detach();
-    let p = coords.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
-    let a = (p - targets)?.abs()?;
-    let q = a.clamp(0.0, delta)?;
-    let hub = (&q * (a - (&q * 0.5)?)?)?;
-    let m = mask.unsqueeze(1)?.broadcast_as((n, kk, c, s, s2))?;
-    // Per-sample losses [N, K]; the identity wins a tie, as in the loss.
-    let per = (hub * &m)?.sum((2, 3, 4))?.to_vec2::<f32>()?;
+    // The variant the minimum chose per sample; the identity wins a tie, as in the loss.
+    let per = per_target_huber(&pred.detach(), targets, mask, delta)?.to_vec2::<f32>()?;
     let chose: Vec<f32> = per.iter().map(|r| (r[1] < r[0]) as u8 as f32).collect();
     let t = Tensor::from_vec(chose, (n, 1, 1, 1), pred.device())?.broadcast_as((n, 1, s, s2))?;
     let z = pred.narrow(1, channel, 1)?;
-    let sp = (z.relu()? + (z.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    let l = ((sp - (&t * &z)?)? * mask)?.sum((1, 2, 3))?;
+    let l = ((softplus(&z)? - (&t * &z)?)? * mask)?.sum((1, 2, 3))?;
     let cnt = mask.sum((1, 2, 3))?.clamp(1.0, f64::INFINITY)?;
     (l / cnt)?.mean_all()
 }

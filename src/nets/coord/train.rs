@@ -8,7 +8,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use candle_core::Module;
+use candle_core::{Module, Tensor};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -229,41 +229,48 @@ impl CoordTrainer {
     }
 
     fn variant_accuracy_on(&self, set: &[CoordSample]) -> Result<Option<f64>> {
-        if set.is_empty() || self.k != SYMMETRY_HEAD_VARIANTS {
+        if self.k != SYMMETRY_HEAD_VARIANTS {
             return Ok(None);
         }
-        self.sync()?;
-        let (c, s) = (self.net.in_ch, self.meta.config.net.input_size);
         let ch = self.meta.config.net.symmetry_channel();
-        let (mut hits, mut tot) = (0, 0);
-        for chunk in set.chunks(16) {
-            let samples: Vec<&CoordSample> = chunk.iter().collect();
-            let (x, _, _) = batch_tensors(&samples, c, self.k, s)?;
-            let pred = self.net.forward(&x)?;
-            if let Some((h, t)) = variant_hits(&pred, &samples, self.k, s, ch)? {
-                hits += h;
-                tot += t;
-            }
-        }
-        Ok((tot > 0).then(|| hits as f64 / tot as f64))
+        let s = self.meta.config.net.input_size;
+        let sums = self.sum_over(set, |pred, samples| {
+            Ok(variant_hits(pred, samples, self.k, s, ch)?.unwrap_or((0, 0)))
+        })?;
+        Ok(sums
+            .filter(|&(_, tot)| tot > 0)
+            .map(|(h, tot)| h as f64 / tot as f64))
     }
 
     fn inlier_rate_on(&self, set: &[CoordSample]) -> Result<Option<f64>> {
+        let s = self.meta.config.net.input_size;
+        let sums = self.sum_over(set, |pred, samples| {
+            inlier_rate(pred, samples, &self.meta.norm, self.k, s)
+        })?;
+        Ok(sums.map(|(inl, tot)| inl as f64 / tot.max(1) as f64))
+    }
+
+    /// The sums of `count`'s (hits, total) over `set`'s crops, put through the network 16 at a
+    /// time; `None` for no crops.
+    fn sum_over(
+        &self,
+        set: &[CoordSample],
+        count: impl Fn(&Tensor, &[&CoordSample]) -> Result<(usize, usize)>,
+    ) -> Result<Option<(usize, usize)>> {
         if set.is_empty() {
             return Ok(None);
         }
         self.sync()?;
         let (c, s) = (self.net.in_ch, self.meta.config.net.input_size);
-        let (mut inl, mut tot) = (0, 0);
+        let (mut hits, mut tot) = (0, 0);
         for chunk in set.chunks(16) {
             let samples: Vec<&CoordSample> = chunk.iter().collect();
             let (x, _, _) = batch_tensors(&samples, c, self.k, s)?;
-            let pred = self.net.forward(&x)?;
-            let (a, b) = inlier_rate(&pred, &samples, &self.meta.norm, self.k, s)?;
-            inl += a;
-            tot += b;
+            let (h, t) = count(&self.net.forward(&x)?, &samples)?;
+            hits += h;
+            tot += t;
         }
-        Ok(Some(inl as f64 / tot.max(1) as f64))
+        Ok(Some((hits, tot)))
     }
 
     /// Writes weights, optimiser state and sidecar (each atomically).

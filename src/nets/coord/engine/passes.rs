@@ -470,9 +470,9 @@ pub(super) fn huber_grad(
                         dyi[o] = 0.0;
                         continue;
                     }
-                    let (z, t) = (yi[o], f.min(1.0));
-                    bce += (z.max(0.0) - t * z + (-z.abs()).exp().ln_1p()) as f64;
-                    dyi[o] = (1.0 / (1.0 + (-z).exp()) - t) * scale;
+                    let (l, g) = bce_and_grad(yi[o], f.min(1.0));
+                    bce += l as f64;
+                    dyi[o] = g * scale;
                 }
                 loss += weight * bce / cnt;
             }
@@ -485,9 +485,9 @@ pub(super) fn huber_grad(
                 let mut bce = 0f64;
                 for (p, &m) in mask.iter().enumerate() {
                     let o = p * oc + ch;
-                    let z = yi[o];
-                    bce += (m * (z.max(0.0) - t * z + (-z.abs()).exp().ln_1p())) as f64;
-                    dyi[o] = m * (1.0 / (1.0 + (-z).exp()) - t) * scale;
+                    let (l, g) = bce_and_grad(yi[o], t);
+                    bce += (m * l) as f64;
+                    dyi[o] = m * g * scale;
                 }
                 loss += weight * bce / cnt;
             }
@@ -495,6 +495,15 @@ pub(super) fn huber_grad(
         })
         .collect();
     per.iter().sum::<f64>() / n as f64
+}
+
+/// Binary cross-entropy of logit `z` against target `t` (written stably as
+/// `max(z, 0) − t·z + log(1 + e^−|z|)`) and its derivative `σ(z) − t`.
+fn bce_and_grad(z: f32, t: f32) -> (f32, f32) {
+    (
+        z.max(0.0) - t * z + (-z.abs()).exp().ln_1p(),
+        1.0 / (1.0 + (-z).exp()) - t,
+    )
 }
 
 /// The output layout and loss weights of the heads beside the coordinates.
