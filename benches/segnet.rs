@@ -89,6 +89,18 @@ fn main() {
         },
         "2–8 distractors, 70% photo-textured, display tone 1/2.2–1",
     );
+    // The same with the photos decoded in every image (`photo_gamma`: one power per image, a
+    // table per photo value for the background, a power per texel of the patches).
+    stream(
+        &SegNetConfig::default(),
+        ipose::nets::seg::stream::SegStreamConfig {
+            distractors: [2, 8],
+            distractor_photo_prob: 0.7,
+            photo_gamma: [1.0, 2.2],
+            ..Default::default()
+        },
+        "2–8 distractors, 70% photo-textured, photos decoded by 1–2.2",
+    );
 }
 
 /// Training and inference speed of one network layout.

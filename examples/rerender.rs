@@ -5,11 +5,13 @@
 //! tells whether it fails on the objects' appearance or on the rest.
 //!
 //! ```text
-//! cargo run --release --example rerender -- DATASET OUT_DIR AMBIENT INTENSITY [GAMMA]
+//! cargo run --release --example rerender -- DATASET OUT_DIR AMBIENT INTENSITY [GAMMA [PHOTO_GAMMA]]
 //! ```
 //!
 //! `GAMMA` (default 1): the shaded colours are raised to this power before they are written
-//! (1/2.2 ≈ 0.4545 is a display encoding of linear radiance). Writes
+//! (1/2.2 ≈ 0.4545 is a display encoding of linear radiance). `PHOTO_GAMMA` (default 1): the
+//! dataset's image is first raised to this power (2.2 decodes the photo as the decoding at
+//! inference would, while the objects stay as written). Writes
 //! `OUT_DIR/test/SCENE/rgb/IMAGE.png` (the rest of the BOP tree is the dataset's: link it
 //! beside) and prints, per object, the mean colour (0–255) of its visible pixels in the
 //! dataset's images and in the re-rendered ones.
@@ -28,7 +30,7 @@ use ipose::util::save_png_atomic;
 fn main() -> Result<()> {
     let a: Vec<String> = std::env::args().collect();
     if a.len() < 5 {
-        bail!("usage: rerender DATASET OUT_DIR AMBIENT INTENSITY [GAMMA]");
+        bail!("usage: rerender DATASET OUT_DIR AMBIENT INTENSITY [GAMMA [PHOTO_GAMMA]]");
     }
     let ds = BopDataset::open(Path::new(&a[1]), "test")?;
     let out = Path::new(&a[2]);
@@ -36,6 +38,10 @@ fn main() -> Result<()> {
     let intensity: f32 = a[4].parse().context("INTENSITY")?;
     let gamma: f32 = match a.get(5) {
         Some(g) => g.parse().context("GAMMA")?,
+        None => 1.0,
+    };
+    let photo_gamma: f32 = match a.get(6) {
+        Some(g) => g.parse().context("PHOTO_GAMMA")?,
         None => 1.0,
     };
     let models = ds.models()?;
@@ -67,6 +73,12 @@ fn main() -> Result<()> {
             r.render(&items, &frame.k, &RenderOptions::default());
             let o = r.output(&items, &frame.k, &shading);
             let mut rgb = frame.rgb.clone();
+            if photo_gamma != 1.0 {
+                for p in rgb.pixels_mut() {
+                    p.0 =
+                        p.0.map(|v| ((v as f32 / 255.0).powf(photo_gamma) * 255.0).round() as u8);
+                }
+            }
             for y in 0..o.height {
                 for x in 0..o.width {
                     let i = (y * o.width + x) as usize;

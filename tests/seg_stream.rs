@@ -337,6 +337,92 @@ fn shadows_darken_the_same_scene_and_change_no_mask() {
 }
 
 #[test]
+fn decoding_the_photos_darkens_the_background_and_leaves_the_targets() {
+    // Without photos every background is procedural, and nothing is decoded.
+    if ipose::util::shared_or_skip("backgrounds").is_none() {
+        return;
+    }
+    // One power for every image, so both streams draw the same scenes (a range draws γ).
+    let cfg = |g: f32| SegStreamConfig {
+        photo_gamma: [g, g],
+        distractors: [0, 0],
+        // The contrast is about the image's mean, which the background moves.
+        appearance: ipose::data::appearance::AppearanceConfig {
+            contrast: [1.0, 1.0],
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let as_is = generator_cfg(17, false, cfg(1.0));
+    let decoded = generator_cfg(17, false, cfg(2.2));
+    let l = |x: [u8; 3]| x.iter().map(|&v| v as f64).sum::<f64>() / 3.0;
+    let (mut darker, mut n_bg, mut moved, mut n_obj) = (0.0, 0usize, 0usize, 0usize);
+    let dump = std::env::var("IPOSE_DUMP").ok();
+    for i in 0..6 {
+        let a = as_is.inspect(i, false).unwrap();
+        let b = decoded.inspect(i, false).unwrap();
+        if let Some(d) = &dump {
+            std::fs::create_dir_all(d).unwrap();
+            a.rgb.save(format!("{d}/photo_as_is_{i}.png")).unwrap();
+            b.rgb.save(format!("{d}/photo_decoded_{i}.png")).unwrap();
+        }
+        assert_eq!(a.labels, b.labels, "image {i}");
+        for (ta, tb) in a.sample.targets.iter().zip(&b.sample.targets) {
+            assert_eq!((ta.class, &ta.mask), (tb.class, &tb.mask));
+        }
+        let w = a.rgb.width() as usize;
+        let h = a.labels.len() / w;
+        // The label of every pixel within `r` of (x, y), if they all share one.
+        let uniform = |j: usize, r: i64| {
+            let (x, y) = ((j % w) as i64, (j / w) as i64);
+            let first = a.labels[j];
+            (-r..=r).all(|dy| {
+                (-r..=r).all(|dx| {
+                    let (xx, yy) = (x + dx, y + dy);
+                    xx < 0
+                        || yy < 0
+                        || xx as usize >= w
+                        || yy as usize >= h
+                        || a.labels[yy as usize * w + xx as usize] == first
+                })
+            })
+        };
+        for (j, (p, q)) in a.rgb.pixels().zip(b.rgb.pixels()).enumerate() {
+            // Pixels two or more pixels inside an object, or from every object (the
+            // camera's blur and JPEG mix the two at an edge).
+            if !uniform(j, 2) {
+                continue;
+            }
+            if a.labels[j].is_some() {
+                moved += ((l(q.0) - l(p.0)).abs() > 8.0) as usize;
+                n_obj += 1;
+            } else {
+                darker += l(p.0) - l(q.0);
+                n_bg += 1;
+            }
+        }
+    }
+    let darker = darker / n_bg as f64;
+    eprintln!(
+        "{n_bg} background pixels darker by {darker:.1} levels on average; {moved} of {n_obj} object pixels moved by > 8"
+    );
+    assert!(n_obj > 1000 && n_bg > 10_000, "{n_obj} {n_bg}");
+    assert!(
+        darker > 20.0,
+        "background darkened by {darker:.1} levels only"
+    );
+    assert!(
+        (moved as f64) < 0.01 * n_obj as f64,
+        "{moved} of {n_obj} object pixels changed"
+    );
+    let bad = SegStreamConfig {
+        photo_gamma: [1.0, 9.0],
+        ..Default::default()
+    };
+    assert!(bad.validate().unwrap_err().contains("photo_gamma"));
+}
+
+#[test]
 fn a_display_tone_lifts_the_rendered_pixels_and_leaves_the_photo() {
     // One power for every image, so both streams draw the same scenes (a range draws γ).
     let cfg = |g: f32| SegStreamConfig {

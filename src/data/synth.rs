@@ -202,6 +202,11 @@ pub struct Backgrounds {
 }
 
 impl Backgrounds {
+    /// Whether there are photos (otherwise every sample is a procedural texture).
+    pub fn has_photos(&self) -> bool {
+        !self.photos.is_empty()
+    }
+
     /// Loads every .jpg/.png in `dir` (errors name the bad file), or none for procedural.
     pub fn load(dir: Option<&Path>) -> Result<Self> {
         let mut photos = Vec::new();

@@ -177,12 +177,73 @@ pub fn toned(c: [f32; 3], tone: Option<&ShadeTone>) -> [f32; 3] {
 /// `stream.shade_gamma` must lie within [`MIN_SHADE_GAMMA`, `MAX_SHADE_GAMMA`]; the error
 /// names the key.
 pub fn check_shade_gamma(range: [f32; 2]) -> Result<(), String> {
+    check_power("shade_gamma", range)
+}
+
+/// A power range of the stream (`shade_gamma`, `photo_gamma`) must lie within
+/// [`MIN_SHADE_GAMMA`, `MAX_SHADE_GAMMA`]; the error names the key.
+pub fn check_power(key: &str, range: [f32; 2]) -> Result<(), String> {
     check_range(
-        "shade_gamma",
+        key,
         [range[0] as f64, range[1] as f64],
         MIN_SHADE_GAMMA,
         MAX_SHADE_GAMMA,
     )
+}
+
+/// The decoding of a photo's display values: each value `v` (0–1) of a background photo
+/// becomes `v^γ`, one γ per image drawn log-uniformly from a range. A camera encodes the
+/// light it measures for display (≈ `v^(1/2.2)`); ipose's renderer writes linear light, and
+/// a colour network run on images decoded at inference (`[train] infer_gamma`) sees every
+/// photo decoded with the objects. Training with the photos decoded in some images (the
+/// background, a photo-textured table, photo-textured distractors) shows it the photos
+/// both ways, so that the decoding at inference no longer meets backgrounds darker and
+/// harsher than any it trained on. The rendered shading is left as it is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PhotoTone {
+    pub gamma: f32,
+    /// `v^γ` of each 8-bit value `v / 255`.
+    table: [f32; 256],
+}
+
+impl PhotoTone {
+    /// γ drawn log-uniformly from `range`; `None` (and nothing drawn) for `[1, 1]`, the
+    /// photos as they are, and no draw for any other single value.
+    pub fn random(range: [f32; 2], rng: &mut StdRng) -> Option<Self> {
+        if range == [1.0, 1.0] {
+            return None;
+        }
+        Some(Self::new(log_uniform_power(range, rng)))
+    }
+
+    /// The decoding by the power `gamma` (> 0).
+    pub fn new(gamma: f32) -> Self {
+        Self {
+            gamma,
+            table: std::array::from_fn(|v| (v as f32 / 255.0).powf(gamma)),
+        }
+    }
+
+    /// An 8-bit photo value, decoded (0–1).
+    #[inline]
+    pub fn byte(&self, v: u8) -> f32 {
+        self.table[v as usize]
+    }
+
+    /// A photo value in [0, 1], decoded.
+    #[inline]
+    pub fn value(&self, v: f32) -> f32 {
+        v.clamp(0.0, 1.0).powf(self.gamma)
+    }
+}
+
+/// An 8-bit photo value as 0–1, through `tone` where there is one.
+#[inline]
+pub fn photo_value(v: u8, tone: Option<&PhotoTone>) -> f32 {
+    match tone {
+        Some(t) => t.byte(v),
+        None => v as f32 / 255.0,
+    }
 }
 
 /// Random lighting of a sample seen through world-to-camera `w2c` (world +z up): ambient

@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::appearance::{AppearanceConfig, DepthSensorConfig};
 use crate::nets::common::look::{
-    check_range, check_shade_gamma, check_view, LightRanges, DEFAULT_ALBEDO_JITTER,
+    check_power, check_range, check_shade_gamma, check_view, LightRanges, DEFAULT_ALBEDO_JITTER,
 };
 
 use super::MAX_SENSOR_DEPTH_MM;
@@ -67,6 +67,13 @@ pub struct SegStreamConfig {
     /// (`look::ShadeTone`). A camera, and a renderer that writes sRGB, encode the light for
     /// display (≈ 1/2.2); ipose's renderer writes it as it is (1). `[1, 1]` draws nothing.
     pub shade_gamma: [f32; 2],
+    /// The decoding of the photos (the background, a photo-textured table, the photo
+    /// patches of distractors): each image's photo values raised to a power drawn
+    /// log-uniformly from this range (`look::PhotoTone`). A photo is encoded for display
+    /// while ipose renders linear light; a network whose input is decoded at inference
+    /// (`[train] infer_gamma`) sees the photo decoded too, so training shows it both ways.
+    /// `[1, 1]` draws nothing.
+    pub photo_gamma: [f32; 2],
     pub appearance: AppearanceConfig,
     /// Depth images (for a network with depth input): the share of images where what lies
     /// beyond the objects and the table has a depth (a floor below the table, a wall behind
@@ -113,6 +120,7 @@ impl Default for SegStreamConfig {
             albedo_gamma: SEG_ALBEDO_GAMMA,
             shadow_prob: 0.0,
             shade_gamma: [1.0, 1.0],
+            photo_gamma: [1.0, 1.0],
             appearance: AppearanceConfig::default(),
             far_depth_prob: 0.5,
             floor_drop_mm: [0.0, 900.0],
@@ -134,6 +142,7 @@ impl SegStreamConfig {
         )?;
         self.light_ranges().validate()?;
         check_shade_gamma(self.shade_gamma)?;
+        check_power("photo_gamma", self.photo_gamma)?;
         self.appearance.validate()?;
         check_range("focal_jitter", self.focal_jitter, 0.2, 5.0)?;
         if self.objects[0] == 0 || self.objects[0] > self.objects[1] || self.objects[1] > 32 {

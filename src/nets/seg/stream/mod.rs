@@ -26,6 +26,10 @@
 //! directional light's map of the objects, soft-edged by a filter of random width) on the
 //! table and on the objects; the ambient term fills them.
 //!
+//! With `photo_gamma` the photos an image takes (its background, a photo-textured table, the
+//! distractors' photo patches) are decoded by a power drawn per image
+//! ([`crate::nets::common::look::PhotoTone`]), as the decoding at inference decodes them.
+//!
 //! Sample `i` depends only on the seed and `i`.
 
 use std::f64::consts::{FRAC_PI_4, TAU};
@@ -42,7 +46,7 @@ use crate::base::pose::{look_at, random_rotation, Pose};
 use crate::data::appearance::{augment, depth_sensor, DepthSensorConfig};
 use crate::data::synth::{footprint_radius, Backgrounds};
 use crate::nets::common::look::{
-    random_lighting, toned, LightRanges, Material, ShadeTone, MAX_LIGHTS,
+    photo_value, random_lighting, toned, LightRanges, Material, PhotoTone, ShadeTone, MAX_LIGHTS,
 };
 use crate::nets::common::stream::{sub_rng, SampleSource};
 use crate::nets::seg::loss::{SegSample, SegTarget};
@@ -298,6 +302,9 @@ impl SegGenerator {
             )
         }));
         let pasted = rng.random::<f64>() < cfg.paste_prob;
+        // The decoding of this image's photos (none, and nothing drawn, when off).
+        let photo_tone = PhotoTone::random(cfg.photo_gamma, rng);
+        let photo_tone = photo_tone.as_ref();
         let (placed, w2c) = if pasted {
             self.pasted(&picks, &k, rng)
         } else {
@@ -310,10 +317,17 @@ impl SegGenerator {
                 .map(|(s, _, p)| (w2c.inverse() * p).translation.vector.xy().norm() + s.radius)
                 .fold(0.0, f64::max);
             let half = [0; 2].map(|_| spread * rng.random_range(1.2..4.0) + 100.0);
+            // (texture, whether it is a photo's)
             let tex = if rng.random::<bool>() {
-                self.backgrounds.sample(TABLE_TEXTURE, TABLE_TEXTURE, rng)
+                (
+                    self.backgrounds.sample(TABLE_TEXTURE, TABLE_TEXTURE, rng),
+                    self.backgrounds.has_photos(),
+                )
             } else {
-                crate::data::synth::procedural_texture(TABLE_TEXTURE, TABLE_TEXTURE, rng)
+                (
+                    crate::data::synth::procedural_texture(TABLE_TEXTURE, TABLE_TEXTURE, rng),
+                    false,
+                )
             };
             // Texture pixels per mm, and a brightness towards a white table.
             let per_mm = TABLE_TEXTURE as f64 / (rng.random_range(0.5..2.0) * half[0].max(half[1]));
@@ -333,7 +347,11 @@ impl SegGenerator {
                     .then(|| {
                         let side =
                             rng.random_range(DISTRACTOR_PATCH_PX[0]..=DISTRACTOR_PATCH_PX[1]);
-                        let patch = self.backgrounds.sample_patch(DISTRACTOR_TEXTURE, side, rng);
+                        let mut patch =
+                            self.backgrounds.sample_patch(DISTRACTOR_TEXTURE, side, rng);
+                        if let Some(t) = photo_tone.filter(|_| self.backgrounds.has_photos()) {
+                            patch.iter_mut().for_each(|c| *c = c.map(|v| t.value(v)));
+                        }
                         let span = 2.0
                             * s.radius.max(1.0)
                             * rng.random_range(DISTRACTOR_PATCH_SPAN[0]..=DISTRACTOR_PATCH_SPAN[1]);
@@ -443,7 +461,11 @@ impl SegGenerator {
         };
         // The camera's (or another renderer's) tone curve of what is rendered, one per image.
         let tone = ShadeTone::random(cfg.shade_gamma, rng);
-        let mut buf: Vec<[f32; 3]> = bg.pixels().map(|p| p.0.map(|v| v as f32 / 255.0)).collect();
+        let bg_tone = photo_tone.filter(|_| self.backgrounds.has_photos());
+        let mut buf: Vec<[f32; 3]> = bg
+            .pixels()
+            .map(|p| p.0.map(|v| photo_value(v, bg_tone)))
+            .collect();
         let c2w = w2c.inverse();
         let up_cam = w2c.rotation * Vector3::z();
         // Clean depth (mm) and albedo luminance of what each pixel shows (depth only).
@@ -452,7 +474,7 @@ impl SegGenerator {
         let luminance = |a: [f32; 3]| 0.299 * a[0] + 0.587 * a[1] + 0.114 * a[2];
         for y in 0..h as u32 {
             for x in 0..w as u32 {
-                if let Some((half, tex, per_mm, lift)) = &table {
+                if let Some((half, (tex, tex_photo), per_mm, lift)) = &table {
                     if labels[y as usize * w + x as usize].is_none() {
                         let dir = c2w.rotation * k.ray(x as f64, y as f64);
                         let cam = c2w.translation.vector;
@@ -466,7 +488,8 @@ impl SegGenerator {
                                 let c = tex
                                     .get_pixel(u.min(tex.width() - 1), v.min(tex.height() - 1))
                                     .0;
-                                let alb = c.map(|v| v as f32 / 255.0 * (1.0 - lift) + lift);
+                                let decode = photo_tone.filter(|_| *tex_photo);
+                                let alb = c.map(|v| photo_value(v, decode) * (1.0 - lift) + lift);
                                 let sp = crate::render::SurfacePoint {
                                     item: 0,
                                     albedo: alb,
