@@ -34,6 +34,26 @@ fn main() {
         "segnet input decoding (v^2.2) of a 640×480 image: median {:.2} ms",
         median(&t)
     );
+    // The colour part of the network input at scale 1.5 (384×288) of that image, without and
+    // with the decoded planes (`[net] rgb_decoded`: a `powf` per value).
+    for decoded in [false, true] {
+        let net = SegNetConfig {
+            rgb_decoded: decoded,
+            ..Default::default()
+        };
+        let t = time_ms(2, 20, || {
+            let _ = ipose::nets::seg::config::colour_input(&net, &photo, 384, 288);
+        });
+        println!(
+            "segnet colour input at 384×288 of a 640×480 image{}: median {:.2} ms",
+            if decoded {
+                " with the decoded planes"
+            } else {
+                ""
+            },
+            median(&t)
+        );
+    }
     // Refining one detection's mask by the image's colours (`infer_refine`): a 60-px disc and
     // a 120-px one, 4 px too large, on a textured 640×480 image (the default parameters, two
     // passes).
@@ -100,6 +120,21 @@ fn main() {
             ..Default::default()
         },
         "2–8 distractors, 70% photo-textured, photos decoded by 1–2.2",
+    );
+    // The rendered scene display-encoded and the decoded planes in each input (`[net]
+    // rgb_decoded`, with `shade_gamma = [0.4545, 0.4545]`).
+    stream(
+        &SegNetConfig {
+            rgb_decoded: true,
+            ..Default::default()
+        },
+        ipose::nets::seg::stream::SegStreamConfig {
+            distractors: [2, 8],
+            distractor_photo_prob: 0.7,
+            shade_gamma: [0.4545, 0.4545],
+            ..Default::default()
+        },
+        "2–8 distractors, 70% photo-textured, display-encoded, with the decoded planes",
     );
 }
 
@@ -218,7 +253,7 @@ fn stream(cfg: &SegNetConfig, stream_cfg: ipose::nets::seg::stream::SegStreamCon
             seed: 0,
             depth: false,
             reliefs: Vec::new(),
-            contrast: false,
+            colour: cfg.colour_planes(),
         })
         .unwrap();
     let mut i = 0;

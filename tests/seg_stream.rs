@@ -9,7 +9,7 @@ use ipose::base::camera::Intrinsics;
 use ipose::data::builtin::builtin_models;
 use ipose::data::synth::Backgrounds;
 use ipose::nets::seg::net::SegNetConfig;
-use ipose::nets::seg::stream::{SegGenerator, SegGeneratorSpec, SegStreamConfig};
+use ipose::nets::seg::stream::{SegGenerator, SegGeneratorSpec, SegInspection, SegStreamConfig};
 use ipose::render::{RenderItem, RenderOptions, Renderer};
 
 fn generator(workers_seed: u64) -> SegGenerator {
@@ -41,7 +41,7 @@ fn generator_cfg(workers_seed: u64, depth: bool, cfg: SegStreamConfig) -> SegGen
             ..Default::default()
         }
         .reliefs(),
-        contrast: false,
+        colour: Default::default(),
     })
     .unwrap()
 }
@@ -285,6 +285,35 @@ fn stream_depth_is_the_drawn_surface_and_the_planes_follow_it() {
     );
 }
 
+/// Images `0..n` of two streams that draw the same scenes and colour them differently, each
+/// pair checked to have the same labels and the same targets (class and mask); written to
+/// `$IPOSE_DUMP` as `{tag}_{i}.png` when it is set.
+fn same_scenes(
+    a: &SegGenerator,
+    b: &SegGenerator,
+    n: u64,
+    tags: [&str; 2],
+) -> Vec<(SegInspection, SegInspection)> {
+    let dump = std::env::var("IPOSE_DUMP").ok();
+    (0..n)
+        .map(|i| {
+            let x = a.inspect(i, false).unwrap();
+            let y = b.inspect(i, false).unwrap();
+            if let Some(d) = &dump {
+                std::fs::create_dir_all(d).unwrap();
+                x.rgb.save(format!("{d}/{}_{i}.png", tags[0])).unwrap();
+                y.rgb.save(format!("{d}/{}_{i}.png", tags[1])).unwrap();
+            }
+            assert_eq!(x.labels, y.labels, "image {i}");
+            assert_eq!(x.sample.targets.len(), y.sample.targets.len(), "image {i}");
+            for (tx, ty) in x.sample.targets.iter().zip(&y.sample.targets) {
+                assert_eq!((tx.class, &tx.mask), (ty.class, &ty.mask), "image {i}");
+            }
+            (x, y)
+        })
+        .collect()
+}
+
 /// `shadow_prob`: an image drawn with shadows is the same image drawn without them (a
 /// vanishing `shadow_prob` makes the same random draws) up to darker pixels where the
 /// lights are blocked — the same targets and masks, many pixels darker, almost none brighter
@@ -300,21 +329,7 @@ fn shadows_darken_the_same_scene_and_change_no_mask() {
     let lit = generator_cfg(11, false, cfg(1e-12));
     let shadowed = generator_cfg(11, false, cfg(1.0));
     let (mut darker, mut brighter, mut total) = (0usize, 0usize, 0usize);
-    let dump = std::env::var("IPOSE_DUMP").ok();
-    for i in 0..6 {
-        let a = lit.inspect(i, false).unwrap();
-        let b = shadowed.inspect(i, false).unwrap();
-        if let Some(d) = &dump {
-            std::fs::create_dir_all(d).unwrap();
-            a.rgb.save(format!("{d}/shadow_off_{i}.png")).unwrap();
-            b.rgb.save(format!("{d}/shadow_on_{i}.png")).unwrap();
-        }
-        assert_eq!(a.labels, b.labels, "image {i}");
-        assert_eq!(a.sample.targets.len(), b.sample.targets.len());
-        for (ta, tb) in a.sample.targets.iter().zip(&b.sample.targets) {
-            assert_eq!(ta.mask, tb.mask);
-            assert_eq!(ta.class, tb.class);
-        }
+    for (a, b) in same_scenes(&lit, &shadowed, 6, ["shadow_off", "shadow_on"]) {
         for (p, q) in a.rgb.pixels().zip(b.rgb.pixels()) {
             let l = |x: [u8; 3]| x.iter().map(|&v| v as i32).sum::<i32>();
             let d = l(q.0) - l(p.0);
@@ -357,19 +372,7 @@ fn decoding_the_photos_darkens_the_background_and_leaves_the_targets() {
     let decoded = generator_cfg(17, false, cfg(2.2));
     let l = |x: [u8; 3]| x.iter().map(|&v| v as f64).sum::<f64>() / 3.0;
     let (mut darker, mut n_bg, mut moved, mut n_obj) = (0.0, 0usize, 0usize, 0usize);
-    let dump = std::env::var("IPOSE_DUMP").ok();
-    for i in 0..6 {
-        let a = as_is.inspect(i, false).unwrap();
-        let b = decoded.inspect(i, false).unwrap();
-        if let Some(d) = &dump {
-            std::fs::create_dir_all(d).unwrap();
-            a.rgb.save(format!("{d}/photo_as_is_{i}.png")).unwrap();
-            b.rgb.save(format!("{d}/photo_decoded_{i}.png")).unwrap();
-        }
-        assert_eq!(a.labels, b.labels, "image {i}");
-        for (ta, tb) in a.sample.targets.iter().zip(&b.sample.targets) {
-            assert_eq!((ta.class, &ta.mask), (tb.class, &tb.mask));
-        }
+    for (a, b) in same_scenes(&as_is, &decoded, 6, ["photo_as_is", "photo_decoded"]) {
         let w = a.rgb.width() as usize;
         let h = a.labels.len() / w;
         // The label of every pixel within `r` of (x, y), if they all share one.
@@ -434,19 +437,7 @@ fn a_display_tone_lifts_the_rendered_pixels_and_leaves_the_photo() {
     let encoded = generator_cfg(13, false, cfg(1.0 / 2.2));
     let l = |x: [u8; 3]| x.iter().map(|&v| v as f64).sum::<f64>() / 3.0;
     let (mut lift, mut n_obj, mut moved, mut n_bg) = (0.0, 0usize, 0usize, 0usize);
-    let dump = std::env::var("IPOSE_DUMP").ok();
-    for i in 0..6 {
-        let a = linear.inspect(i, false).unwrap();
-        let b = encoded.inspect(i, false).unwrap();
-        if let Some(d) = &dump {
-            std::fs::create_dir_all(d).unwrap();
-            a.rgb.save(format!("{d}/tone_linear_{i}.png")).unwrap();
-            b.rgb.save(format!("{d}/tone_display_{i}.png")).unwrap();
-        }
-        assert_eq!(a.labels, b.labels, "image {i}");
-        for (ta, tb) in a.sample.targets.iter().zip(&b.sample.targets) {
-            assert_eq!((ta.class, &ta.mask), (tb.class, &tb.mask));
-        }
+    for (a, b) in same_scenes(&linear, &encoded, 6, ["tone_linear", "tone_display"]) {
         let w = a.rgb.width() as usize;
         for (j, (p, q)) in a.rgb.pixels().zip(b.rgb.pixels()).enumerate() {
             // Pixels of objects, and photo pixels two or more pixels from any object (the

@@ -168,7 +168,7 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         seed: 5,
         depth: false,
         reliefs: Vec::new(),
-        contrast: false,
+        colour: Default::default(),
     })
     .unwrap();
     let test = BopDataset::open(&root, "test").unwrap();
@@ -328,12 +328,12 @@ fn stream_trainer_with(
     models: &[ipose::base::object::ObjectModel],
     net: SegNetConfig,
 ) -> SegTrainer {
-    let (width, height, depth, reliefs, contrast) = (
+    let (width, height, depth, reliefs, colour) = (
         net.input_width,
         net.input_height,
         net.depth,
         net.reliefs(),
-        net.rgb_contrast,
+        net.colour_planes(),
     );
     let cfg = SegConfig {
         net,
@@ -360,7 +360,7 @@ fn stream_trainer_with(
         seed: 11,
         depth,
         reliefs,
-        contrast,
+        colour,
     })
     .unwrap();
     SegTrainer::new(
@@ -742,40 +742,124 @@ fn the_contrast_planes_ignore_the_lights_gain_and_offset_and_commute_with_mirror
     }
 }
 
-/// Steps of the contrast-plane network's run.
-const CONTRAST_STEPS: usize = 120;
+/// Steps of the runs of the networks with more colour planes.
+const COLOUR_PLANE_STEPS: usize = 120;
 
-#[test]
-fn a_network_with_the_contrast_planes_trains_on_the_stream_and_reloads() {
+/// A network with more colour planes (`net`, `key` on) takes them in its first layer, trains on
+/// the stream, reloads the same, and an older sidecar without the key has none.
+fn trains_and_reloads_with_colour_planes(
+    net: SegNetConfig,
+    key: &str,
+    off: fn(&SegNetConfig) -> bool,
+) {
     let models = builtin_models();
-    let dir = std::env::temp_dir().join(format!("ipose-seg-contrast-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("ipose-seg-{key}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let net = SegNetConfig {
-        rgb_contrast: true,
-        ..tiny_net()
-    };
-    assert_eq!(net.in_channels(), 6);
+    let channels = net.in_channels();
+    assert!(channels > 3, "{key}: {channels}");
     let mut tr = stream_trainer_with(&models, net.clone());
-    tr.meta.total_steps = CONTRAST_STEPS as u64;
+    tr.meta.total_steps = COLOUR_PLANE_STEPS as u64;
     let enc1 = tr.varmap.data().lock().unwrap()["enc1.weight"]
         .as_tensor()
         .dims()
         .to_vec();
-    assert_eq!(enc1[1], 6, "{enc1:?}");
-    let losses: Vec<f64> = (0..CONTRAST_STEPS)
+    assert_eq!(enc1[1], channels, "{key}: {enc1:?}");
+    let losses: Vec<f64> = (0..COLOUR_PLANE_STEPS)
         .map(|_| tr.step().unwrap().total)
         .collect();
-    assert_loss_drops("rgb_contrast: loss", &losses);
+    assert_loss_drops(&format!("{key}: loss"), &losses);
     assert_eq!(tr.meta.config.net, net);
     assert_reloads_the_same(&mut tr, &dir, Modality::Rgb, None);
-    // An older sidecar, without the key, has no contrast planes.
     let old: ipose::nets::seg::config::SegCheckpointMeta = serde_json::from_str(
         r#"{"obj_ids": [1], "names": ["ape"], "step": 10, "seed": 0, "history": [],
             "config": {"net": {}, "train": {}, "stream": {}}}"#,
     )
     .unwrap();
-    assert!(!old.config.net.rgb_contrast);
+    assert!(off(&old.config.net), "{key}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_network_with_the_contrast_planes_trains_on_the_stream_and_reloads() {
+    let net = SegNetConfig {
+        rgb_contrast: true,
+        ..tiny_net()
+    };
+    assert_eq!(net.in_channels(), 6);
+    trains_and_reloads_with_colour_planes(net, "rgb_contrast", |n| !n.rgb_contrast);
+}
+
+#[test]
+fn a_network_with_the_decoded_planes_trains_on_the_stream_and_reloads() {
+    let net = SegNetConfig {
+        rgb_decoded: true,
+        ..tiny_net()
+    };
+    assert_eq!(net.in_channels(), 6);
+    trains_and_reloads_with_colour_planes(net, "rgb_decoded", |n| !n.rgb_decoded);
+}
+
+/// The decoded planes (`[net] rgb_decoded`): after the colour and its contrast planes, each
+/// value `v` as `v^2.2`, computed from the image as it is — so the darkest levels stay apart,
+/// where the image decoded to 8 bits (`--seg-gamma 2.2`) merges them — and mirrored with it.
+#[test]
+fn the_decoded_planes_are_the_colour_in_linear_light_and_keep_the_darks_apart() {
+    use ipose::nets::seg::config::net_input;
+    use ipose::nets::seg::input::{INPUT_MEAN, INPUT_STD};
+    use ipose::nets::seg::predict::decode_image;
+    // Every level 0..=31 once per row, the three channels apart.
+    let (w, h) = (32usize, 4usize);
+    let img = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+        image::Rgb([x as u8, (x + 8 * y) as u8, 200 - x as u8])
+    });
+    let net = SegNetConfig {
+        rgb_contrast: true,
+        rgb_decoded: true,
+        ..tiny_net()
+    };
+    assert_eq!(net.in_channels(), 9);
+    let x = net_input(&net, &img, None, w, h).unwrap();
+    assert_eq!(x.len(), 9 * w * h);
+    let plane = w * h;
+    let level = |u: f32| u * INPUT_STD + INPUT_MEAN;
+    for c in 0..3 {
+        for i in 0..plane {
+            let v = level(x[c * plane + i]);
+            let d = level(x[(6 + c) * plane + i]);
+            assert!(
+                (d - v.powf(2.2)).abs() < 1e-5,
+                "plane {c}, pixel {i}: {d} vs {v}^2.2"
+            );
+        }
+    }
+    // The red channel's 32 darkest levels (row 0): distinct in the planes, 3 levels once
+    // decoded to 8 bits.
+    let distinct = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v.dedup();
+        v.len()
+    };
+    let planes = distinct((0..w).map(|i| x[6 * plane + i]).collect());
+    let bytes = distinct(
+        decode_image(&img, 2.2)
+            .pixels()
+            .take(w)
+            .map(|p| p.0[0] as f32)
+            .collect(),
+    );
+    eprintln!("levels 0–31: {planes} distinct in the decoded planes, {bytes} decoded to 8 bits");
+    assert_eq!(planes, w);
+    assert!(bytes < w / 4, "{bytes}");
+    // Mirroring before or after.
+    let m = net_input(&net, &image::imageops::flip_horizontal(&img), None, w, h).unwrap();
+    for c in 6..9 {
+        for y in 0..h {
+            for i in 0..w {
+                let (a, b) = (x[(c * h + y) * w + i], m[(c * h + y) * w + w - 1 - i]);
+                assert!((a - b).abs() < 1e-6, "plane {c} ({i}, {y})");
+            }
+        }
+    }
 }
 
 /// MixStyle: with every λ = 1 the identity; with λ = 0 and the batch swapped each image keeps
@@ -931,7 +1015,7 @@ fn roi_class_accuracy(tr: &SegTrainer, models: &[ipose::base::object::ObjectMode
         seed: 1234,
         depth: false,
         reliefs: Vec::new(),
-        contrast: false,
+        colour: Default::default(),
     })
     .unwrap();
     let (w, h) = (cfg.net.input_width, cfg.net.input_height);

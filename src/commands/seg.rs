@@ -197,7 +197,7 @@ pub fn train(args: &TrainSegArgs) -> Result<SegTrainReport> {
                 seed: args.seed,
                 depth: cfg.net.depth,
                 reliefs: cfg.net.reliefs(),
-                contrast: cfg.net.rgb_contrast,
+                colour: cfg.net.colour_planes(),
             },
         )?;
         tr = tr.with_stream(gen);

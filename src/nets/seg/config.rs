@@ -231,12 +231,10 @@ pub fn image_input(rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
 }
 
 /// The colour part of the network input of a full-resolution image, resized to `w × h`:
-/// [`image_input`], then with `[net] rgb_contrast` its contrast planes.
+/// [`image_input`], then the planes of [`SegNetConfig::colour_planes`] (contrast, decoded).
 pub fn colour_input(net: &SegNetConfig, rgb: &RgbImage, w: usize, h: usize) -> Vec<f32> {
     let mut x = image_input(rgb, w, h);
-    if net.rgb_contrast {
-        crate::nets::seg::input::push_contrast_planes(&mut x, w, h);
-    }
+    net.colour_planes().push(&mut x, w, h);
     x
 }
 
@@ -292,7 +290,7 @@ pub struct SegCheckpointMeta {
 }
 
 /// Reads a sidecar's config, where a missing `net.depth_relief` (`depth_relief_wide`,
-/// `mask_fine`) means off (see
+/// `mask_fine`, `rgb_contrast`, `rgb_decoded`) means off (see
 /// [`SegCheckpointMeta::config`]).
 fn sidecar_config<'de, D: serde::Deserializer<'de>>(
     d: D,
@@ -304,6 +302,7 @@ fn sidecar_config<'de, D: serde::Deserializer<'de>>(
             "depth_relief_wide",
             "mask_fine",
             "rgb_contrast",
+            "rgb_decoded",
         ],
     )
 }

@@ -1,5 +1,5 @@
 //! The segmentation network's input: the normalised image, its local-contrast planes
-//! (`[net] rgb_contrast`) and the depth planes (depth, its local relief) of an RGB-D network.
+//! (`[net] rgb_contrast`), its decoded planes (`[net] rgb_decoded`) and the depth planes (depth, its local relief) of an RGB-D network.
 
 /// Image normalisation of the network input: `(v / 255 − MEAN) / STD` per channel.
 pub const INPUT_MEAN: f32 = 0.5;
@@ -77,10 +77,56 @@ pub fn contrast_planes(rgb: &[f32], w: usize, h: usize) -> Vec<f32> {
     out
 }
 
-/// Appends the [`contrast_planes`] of the colour planes `x` begins with (`[3, h, w]`).
-pub fn push_contrast_planes(x: &mut Vec<f32>, w: usize, h: usize) {
-    let c = contrast_planes(x, w, h);
-    x.extend(c);
+/// Planes the decoded colour adds (`[net] rgb_decoded`): one per channel.
+pub const DECODED_PLANES: usize = 3;
+/// Exponent of the decoded planes: every colour value `v` (0–1) becomes `v^DECODE_GAMMA`, sRGB's
+/// 2.2 (a camera's display encoding undone: linear light, as ipose's renderer shades).
+pub const DECODE_GAMMA: f32 = 2.2;
+
+/// The decoded colour of a normalised colour input (`[3, h, w]` as [`normalise_image`] makes
+/// it): per channel and pixel the value `v` (0–1) raised to [`DECODE_GAMMA`], normalised as the
+/// colour is. Computed in floating point from the image as it is, so the darks keep every level
+/// the 8-bit image has (an image decoded to 8 bits first would merge the 20 darkest levels into
+/// two). Pointwise, so mirror-equivariant.
+pub fn decoded_planes(rgb: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let n = DECODED_PLANES * w * h;
+    assert!(rgb.len() >= n, "decoded_planes: needs [3, h, w]");
+    rgb[..n]
+        .iter()
+        .map(|&x| {
+            let v = (x * INPUT_STD + INPUT_MEAN).clamp(0.0, 1.0);
+            (v.powf(DECODE_GAMMA) - INPUT_MEAN) / INPUT_STD
+        })
+        .collect()
+}
+
+/// The planes a network takes after the colour, in channel order: the local contrast
+/// (`[net] rgb_contrast`), then the decoded colour (`[net] rgb_decoded`); both are computed
+/// from the colour planes the input begins with.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ColourPlanes {
+    pub contrast: bool,
+    pub decoded: bool,
+}
+
+impl ColourPlanes {
+    /// Channels of the colour part of the input: RGB and the planes these add.
+    pub fn channels(&self) -> usize {
+        3 + if self.contrast { CONTRAST_PLANES } else { 0 }
+            + if self.decoded { DECODED_PLANES } else { 0 }
+    }
+
+    /// Appends the planes to `x`, which begins with the normalised colour (`[3, h, w]`).
+    pub fn push(&self, x: &mut Vec<f32>, w: usize, h: usize) {
+        let mut more = Vec::new();
+        if self.contrast {
+            more.extend(contrast_planes(x, w, h));
+        }
+        if self.decoded {
+            more.extend(decoded_planes(x, w, h));
+        }
+        x.extend(more);
+    }
 }
 
 /// Input planes a depth image adds: the depth relative to the image's median, and whether a

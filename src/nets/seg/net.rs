@@ -14,7 +14,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use super::input::{Relief, DEPTH_PLANES, RELIEF, RELIEF_WIDE};
+use super::input::{ColourPlanes, Relief, DEPTH_PLANES, RELIEF, RELIEF_WIDE};
 use crate::nets::common::ops;
 use crate::nets::common::roi::{roi_align_batch, RoiBox};
 
@@ -67,6 +67,15 @@ pub struct SegNetConfig {
     /// [`crate::nets::seg::input::contrast_planes`]), which a change of lighting or exposure
     /// leaves as it is. Off by default; a sidecar that lacks the key has none.
     pub rgb_contrast: bool,
+    /// Three more input planes after the colour (and its contrast planes): the colour decoded,
+    /// each value `v` → `v^2.2` (see [`crate::nets::seg::input::decoded_planes`]), so that the
+    /// network sees an image both as a camera encodes it and as linear light. Trained with the
+    /// rendered scene display-encoded (`[stream] shade_gamma = [0.4545, 0.4545]`) and
+    /// the photos as they are, the colour planes then look like a camera's image and the
+    /// decoded ones like the linear renders; at inference the image goes in as it is
+    /// (`infer_gamma = 1`) and nothing is re-quantised. Off by default; a sidecar that lacks
+    /// the key has none.
+    pub rgb_decoded: bool,
     /// The mask head also sees the stride-4 backbone features (`channels[1]` wide, RoIAligned
     /// beside the fused stride-8 ones), so that the outline of a small object is drawn from
     /// twice as many feature cells. Off by default: it lifts mask mAP and recall of the
@@ -100,6 +109,7 @@ impl Default for SegNetConfig {
             depth_relief: true,
             depth_relief_wide: false,
             rgb_contrast: false,
+            rgb_decoded: false,
             mask_fine: false,
             roi_classifier: false,
             roi_classifier_hidden: 256,
@@ -161,7 +171,8 @@ impl SegNetConfig {
         (self.input_width / STRIDE, self.input_height / STRIDE)
     }
 
-    /// Input channels: RGB, with `rgb_contrast` its three contrast planes, and with `depth`
+    /// Input channels: RGB, with `rgb_contrast` its three contrast planes, with `rgb_decoded`
+    /// its three decoded planes, and with `depth`
     /// the two depth planes and one per relief plane ([`Self::reliefs`]).
     pub fn in_channels(&self) -> usize {
         self.colour_channels()
@@ -172,13 +183,17 @@ impl SegNetConfig {
             }
     }
 
-    /// Channels of the colour part of the input: RGB, and its contrast planes with
-    /// `rgb_contrast`.
+    /// Channels of the colour part of the input: RGB, and the planes of
+    /// [`Self::colour_planes`].
     pub fn colour_channels(&self) -> usize {
-        3 + if self.rgb_contrast {
-            crate::nets::seg::input::CONTRAST_PLANES
-        } else {
-            0
+        self.colour_planes().channels()
+    }
+
+    /// The planes after the colour: `rgb_contrast`, `rgb_decoded`.
+    pub fn colour_planes(&self) -> ColourPlanes {
+        ColourPlanes {
+            contrast: self.rgb_contrast,
+            decoded: self.rgb_decoded,
         }
     }
 

@@ -126,8 +126,8 @@ pub struct SegGeneratorSpec<'a> {
     pub depth: bool,
     /// With `depth`: the relief planes to add ([`crate::nets::seg::net::SegNetConfig::reliefs`]).
     pub reliefs: Vec<crate::nets::seg::input::Relief>,
-    /// Add the colour's contrast planes (`[net] rgb_contrast`).
-    pub contrast: bool,
+    /// The planes to add after the colour ([`crate::nets::seg::net::SegNetConfig::colour_planes`]).
+    pub colour: crate::nets::seg::input::ColourPlanes,
 }
 
 /// The segmentation stream's generator.
@@ -145,7 +145,7 @@ pub struct SegGenerator {
     pub seed: u64,
     depth: bool,
     reliefs: Vec<crate::nets::seg::input::Relief>,
-    contrast: bool,
+    colour: crate::nets::seg::input::ColourPlanes,
 }
 
 /// An object drawn in an image.
@@ -248,7 +248,7 @@ impl SegGenerator {
             seed: spec.seed,
             depth: spec.depth,
             reliefs: spec.reliefs,
-            contrast: spec.contrast,
+            colour: spec.colour,
         })
     }
 
@@ -530,9 +530,7 @@ impl SegGenerator {
         let scale = (self.full_width as f32 / w as f32).max(1.0);
         let rgb = augment(&mut buf, w, h, scale, &cfg.appearance, rng);
         let mut input = crate::nets::seg::input::normalise_image(&rgb);
-        if self.contrast {
-            crate::nets::seg::input::push_contrast_planes(&mut input, w, h);
-        }
+        self.colour.push(&mut input, w, h);
         let depth = if self.depth {
             if rng.random::<f64>() < cfg.far_depth_prob {
                 self.far_depth(&mut depth, &k, &w2c, pasted, rng);
