@@ -72,13 +72,11 @@ fn main() -> Result<()> {
             };
             r.render(&items, &frame.k, &RenderOptions::default());
             let o = r.output(&items, &frame.k, &shading);
-            let mut rgb = frame.rgb.clone();
-            if photo_gamma != 1.0 {
-                for p in rgb.pixels_mut() {
-                    p.0 =
-                        p.0.map(|v| ((v as f32 / 255.0).powf(photo_gamma) * 255.0).round() as u8);
-                }
-            }
+            let mut rgb = if photo_gamma != 1.0 {
+                ipose::nets::seg::predict::decode_image(&frame.rgb, photo_gamma)
+            } else {
+                frame.rgb.clone()
+            };
             for y in 0..o.height {
                 for x in 0..o.width {
                     let i = (y * o.width + x) as usize;

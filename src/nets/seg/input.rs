@@ -1,5 +1,6 @@
 //! The segmentation network's input: the normalised image, its local-contrast planes
-//! (`[net] rgb_contrast`), its decoded planes (`[net] rgb_decoded`) and the depth planes (depth, its local relief) of an RGB-D network.
+//! (`[net] rgb_contrast`), its decoded planes (`[net] rgb_decoded`) and the depth planes
+//! (depth, its local relief) of an RGB-D network.
 
 /// Image normalisation of the network input: `(v / 255 − MEAN) / STD` per channel.
 pub const INPUT_MEAN: f32 = 0.5;
@@ -86,7 +87,7 @@ pub const DECODE_GAMMA: f32 = 2.2;
 /// The decoded colour of a normalised colour input (`[3, h, w]` as [`normalise_image`] makes
 /// it): per channel and pixel the value `v` (0–1) raised to [`DECODE_GAMMA`], normalised as the
 /// colour is. Computed in floating point from the image as it is, so the darks keep every level
-/// the 8-bit image has (an image decoded to 8 bits first would merge the 20 darkest levels into
+/// the 8-bit image has (an image decoded to 8 bits first would merge the 25 darkest levels into
 /// two). Pointwise, so mirror-equivariant.
 pub fn decoded_planes(rgb: &[f32], w: usize, h: usize) -> Vec<f32> {
     let n = DECODED_PLANES * w * h;

@@ -302,8 +302,10 @@ impl SegGenerator {
             )
         }));
         let pasted = rng.random::<f64>() < cfg.paste_prob;
-        // The decoding of this image's photos (none, and nothing drawn, when off).
-        let photo_tone = PhotoTone::random(cfg.photo_gamma, rng);
+        // The decoding of this image's photos (none, and nothing drawn, when off; none to
+        // apply without photos).
+        let photo_tone =
+            PhotoTone::random(cfg.photo_gamma, rng).filter(|_| self.backgrounds.has_photos());
         let photo_tone = photo_tone.as_ref();
         let (placed, w2c) = if pasted {
             self.pasted(&picks, &k, rng)
@@ -349,7 +351,7 @@ impl SegGenerator {
                             rng.random_range(DISTRACTOR_PATCH_PX[0]..=DISTRACTOR_PATCH_PX[1]);
                         let mut patch =
                             self.backgrounds.sample_patch(DISTRACTOR_TEXTURE, side, rng);
-                        if let Some(t) = photo_tone.filter(|_| self.backgrounds.has_photos()) {
+                        if let Some(t) = photo_tone {
                             patch.iter_mut().for_each(|c| *c = c.map(|v| t.value(v)));
                         }
                         let span = 2.0
@@ -461,10 +463,9 @@ impl SegGenerator {
         };
         // The camera's (or another renderer's) tone curve of what is rendered, one per image.
         let tone = ShadeTone::random(cfg.shade_gamma, rng);
-        let bg_tone = photo_tone.filter(|_| self.backgrounds.has_photos());
         let mut buf: Vec<[f32; 3]> = bg
             .pixels()
-            .map(|p| p.0.map(|v| photo_value(v, bg_tone)))
+            .map(|p| p.0.map(|v| photo_value(v, photo_tone)))
             .collect();
         let c2w = w2c.inverse();
         let up_cam = w2c.rotation * Vector3::z();
