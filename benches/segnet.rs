@@ -136,6 +136,17 @@ fn main() {
         },
         "2–8 distractors, 70% photo-textured, display-encoded, with the decoded planes",
     );
+    // The recipe's clutter picked among 64 random shapes as well (`distractor_shapes`).
+    stream(
+        &SegNetConfig::default(),
+        ipose::nets::seg::stream::SegStreamConfig {
+            distractors: [2, 8],
+            distractor_photo_prob: 0.7,
+            distractor_shapes: 64,
+            ..Default::default()
+        },
+        "2–8 distractors among 12 + 64 random shapes, 70% photo-textured",
+    );
 }
 
 /// Training and inference speed of one network layout.

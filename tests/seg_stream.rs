@@ -21,6 +21,15 @@ fn generator_with(workers_seed: u64, depth: bool) -> SegGenerator {
 }
 
 fn generator_cfg(workers_seed: u64, depth: bool, cfg: SegStreamConfig) -> SegGenerator {
+    generator_distractors(workers_seed, depth, cfg, builtin_models())
+}
+
+fn generator_distractors(
+    workers_seed: u64,
+    depth: bool,
+    cfg: SegStreamConfig,
+    distractors: Vec<ipose::base::object::ObjectModel>,
+) -> SegGenerator {
     let models = ipose::data::lmo::models().unwrap();
     let bg = ipose::util::shared_or_skip("backgrounds")
         .map(|p| Backgrounds::load(Some(&p)).unwrap())
@@ -31,7 +40,7 @@ fn generator_cfg(workers_seed: u64, depth: bool, cfg: SegStreamConfig) -> SegGen
         height: 192,
         k: Intrinsics::linemod(),
         models: &models,
-        distractors: builtin_models(),
+        distractors,
         backgrounds: bg,
         seed: workers_seed,
         depth,
@@ -73,6 +82,120 @@ fn distractor_texture(g: &SegGenerator, n: u64) -> (f64, usize) {
         }
     }
     (sum / pairs.max(1) as f64, pairs)
+}
+
+/// Random shapes (`data::builtin::random_shape`) are real meshes that differ in size and form
+/// (from sharp-ridged to box-like: the share of its bounding box a shape fills), and the same
+/// seed gives the same shapes.
+#[test]
+fn random_shapes_differ_in_size_and_form_and_repeat_with_the_seed() {
+    use rand::SeedableRng;
+    let shapes = |seed| {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        (0..32)
+            .map(|_| ipose::data::builtin::random_shape(&mut rng))
+            .collect::<Vec<_>>()
+    };
+    let a = shapes(3);
+    let (mut diag, mut fill) = (Vec::new(), Vec::new());
+    for m in &a {
+        let (mut mn, mut mx) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for v in &m.vertices {
+            for c in 0..3 {
+                mn[c] = mn[c].min(v[c]);
+                mx[c] = mx[c].max(v[c]);
+            }
+        }
+        let ext: Vec<f64> = (0..3).map(|c| mx[c] - mn[c]).collect();
+        // Signed volume of the closed mesh: positive when its faces point outwards.
+        let vol: f64 = m
+            .faces
+            .iter()
+            .map(|f| {
+                let [p, q, r] = f.map(|i| m.vertices[i as usize].coords);
+                p.dot(&q.cross(&r)) / 6.0
+            })
+            .sum();
+        assert!(vol > 0.0, "a random shape's faces point inwards");
+        assert!(
+            ext.iter().all(|&e| (10.0..=600.0).contains(&e)),
+            "extents {ext:?} mm"
+        );
+        diag.push(ext.iter().map(|e| e * e).sum::<f64>().sqrt());
+        fill.push(vol / (ext[0] * ext[1] * ext[2]));
+    }
+    let range = |v: &[f64]| {
+        (
+            v.iter().cloned().fold(f64::INFINITY, f64::min),
+            v.iter().cloned().fold(0.0, f64::max),
+        )
+    };
+    let (d_lo, d_hi) = range(&diag);
+    let (f_lo, f_hi) = range(&fill);
+    println!("32 random shapes: diagonal {d_lo:.0}–{d_hi:.0} mm, box fill {f_lo:.2}–{f_hi:.2}");
+    assert!(d_hi > 2.5 * d_lo, "sizes {d_lo:.0}–{d_hi:.0} mm");
+    // An ellipsoid fills 0.52 of its box, an octahedron 0.17, a box 1.
+    assert!(f_lo < 0.4 && f_hi > 0.7, "box fill {f_lo:.2}–{f_hi:.2}");
+    let b = shapes(3);
+    assert!(a.iter().zip(&b).all(|(x, y)| x.vertices == y.vertices));
+    assert!(shapes(4)[0].vertices != a[0].vertices);
+}
+
+/// `distractor_shapes = N` adds N random shapes to the distractors: with no built-in
+/// distractor left (all four are targets, say) the stream still draws clutter, and with
+/// neither it draws none.
+#[test]
+fn random_distractor_shapes_are_drawn_where_no_built_in_one_is_left() {
+    let cfg = |n| SegStreamConfig {
+        distractors: [3, 3],
+        distractor_shapes: n,
+        ..Default::default()
+    };
+    let drawn = |g: &SegGenerator| {
+        let (mut objects, mut pixels) = (0, 0);
+        for i in 0..6 {
+            let x = g.inspect(i, false).unwrap();
+            for o in x.objects.iter().filter(|o| o.class.is_none()) {
+                objects += 1;
+                pixels += o.pixels;
+            }
+        }
+        (objects, pixels)
+    };
+    let none = generator_distractors(2, false, cfg(0), Vec::new());
+    assert_eq!(none.distractor_shapes(), 0);
+    assert_eq!(drawn(&none), (0, 0));
+    let random = generator_distractors(2, false, cfg(16), Vec::new());
+    assert_eq!(random.distractor_shapes(), 16);
+    if let Ok(d) = std::env::var("IPOSE_DUMP") {
+        let g = generator_distractors(2, false, cfg(16), builtin_models());
+        for i in 0..4 {
+            g.inspect(i, false)
+                .unwrap()
+                .rgb
+                .save(format!("{d}/random_distractors_{i}.png"))
+                .unwrap();
+        }
+    }
+    let (objects, pixels) = drawn(&random);
+    println!("6 images, 16 random shapes: {objects} distractors, {pixels} pixels of them");
+    assert!(
+        objects >= 12,
+        "{objects} distractors placed in 6 images of 3"
+    );
+    assert!(pixels > 500, "{pixels} distractor pixels in 6 images");
+    // With the built-in ones: their 4 × 3 variants, then the random shapes.
+    assert_eq!(
+        generator_cfg(2, false, cfg(16)).distractor_shapes(),
+        12 + 16
+    );
+    assert!(SegStreamConfig {
+        distractor_shapes: 5000,
+        ..Default::default()
+    }
+    .validate()
+    .unwrap_err()
+    .contains("distractor_shapes"));
 }
 
 /// `distractor_photo_prob = 1`: the distractors wear photo patches, so neighbouring pixels on

@@ -258,7 +258,67 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
         assert_eq!(d.mask_pixels, d.mask.iter().filter(|&&v| v).count());
         assert!(d.class < ids.len());
     }
+    // Split by size (`infer_split_px`): every detection is one of its responsible scale's,
+    // with the same box.
+    let at = |tr: &mut SegTrainer, scales: Vec<f32>, split: f32| {
+        tr.meta.config.train.infer_scales = scales;
+        tr.meta.config.train.infer_split_px = split;
+        tr.predict(&frame.rgb, None).unwrap()
+    };
+    let (one, one_half) = (at(&mut tr, vec![1.0], 0.0), at(&mut tr, vec![1.5], 0.0));
+    let ratios = [1.0, 1.5].map(|s| {
+        ipose::nets::seg::predict::scaled_input_size(&tr.meta.config.net, s).0 as f32 / fw as f32
+    });
+    // The split at the median detection's size at scale 1.5, so both scales have a share.
+    let box_size = |d: &ipose::base::detection::Instance| {
+        let [x0, y0, x1, y1] = d.bbox;
+        ((x1 - x0) * (y1 - y0)).sqrt()
+    };
+    let mut sizes: Vec<f32> = one.iter().chain(&one_half).map(box_size).collect();
+    sizes.sort_by(f32::total_cmp);
+    let split_px = sizes[sizes.len() / 2] * ratios[1];
+    let split = at(&mut tr, vec![1.0, 1.5], split_px);
+    let mut from = [0; 2];
+    for d in &split {
+        let size = box_size(d);
+        let si = ipose::nets::seg::predict::responsible_scale(size, &ratios, split_px);
+        let own = if si == 0 { &one } else { &one_half };
+        assert!(
+            own.iter().any(|o| o.bbox == d.bbox && o.class == d.class),
+            "a {size:.0}-pixel detection not among scale {si}'s"
+        );
+        from[si] += 1;
+    }
+    eprintln!(
+        "split at {split_px:.1} network pixels: {} detections from scale 1, {} from 1.5 (of {} \
+         and {})",
+        from[0],
+        from[1],
+        one.len(),
+        one_half.len()
+    );
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// Each object size has one responsible inference scale: the one that gives it the most
+/// network pixels without exceeding the split, else the smallest.
+#[test]
+fn each_object_size_is_taken_from_one_scale() {
+    use ipose::nets::seg::predict::responsible_scale;
+    // Scales 1, 1.5 and 2 of a 256-wide network on a 640-wide image, in any order.
+    let ratios = [0.4, 0.8, 0.6];
+    assert_eq!(responsible_scale(50.0, &ratios, 64.0), 1); // 40 px at 0.8
+    assert_eq!(responsible_scale(100.0, &ratios, 64.0), 2); // 80 at 0.8, 60 at 0.6
+    assert_eq!(responsible_scale(150.0, &ratios, 64.0), 0); // 90 at 0.6, 60 at 0.4
+    assert_eq!(responsible_scale(400.0, &ratios, 64.0), 0); // too large everywhere: smallest
+    assert_eq!(responsible_scale(80.0, &[0.6], 10.0), 0);
+    let mut t = ipose::nets::seg::config::SegTrainConfig {
+        infer_split_px: -1.0,
+        ..Default::default()
+    };
+    assert!(t.validate().unwrap_err().contains("infer_split_px"));
+    t.infer_split_px = f32::NAN;
+    assert!(t.validate().is_err());
 }
 
 /// Training steps of the tiny run.

@@ -36,6 +36,11 @@ pub struct EvalArgs {
     /// above 1 help with small, distant objects); default: the checkpoint's `infer_scales`.
     #[arg(long, value_delimiter = ',')]
     pub seg_scales: Vec<f32>,
+    /// With several `--seg-scales`, take each object from one scale only: the largest at
+    /// which its box spans at most this many network pixels (the smallest for larger ones;
+    /// 0: every scale's detections merged by NMS); default: the checkpoint's `infer_split_px`.
+    #[arg(long)]
+    pub seg_split_px: Option<f32>,
     /// Re-label the detections with the segmentation network's RoI classifier (`true` or
     /// `false`); default: the checkpoint's `roi_rescore`. Networks without one ignore it.
     #[arg(long)]
@@ -190,6 +195,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     if !args.seg_scales.is_empty() {
         pipe.seg_scales = Some(args.seg_scales.clone());
     }
+    pipe.seg_split_px = args.seg_split_px;
     pipe.seg_rescore = args.seg_rescore;
     pipe.seg_flip = args.seg_flip;
     pipe.seg_gamma = args.seg_gamma;

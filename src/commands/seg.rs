@@ -86,6 +86,11 @@ pub struct SegmentArgs {
     /// distant objects); default: the checkpoint's `infer_scales`.
     #[arg(long, value_delimiter = ',')]
     pub scales: Vec<f32>,
+    /// With several scales, take each object from one scale only: the largest at which its
+    /// box spans at most this many network pixels (0: all merged by NMS); default: the
+    /// checkpoint's `infer_split_px`.
+    #[arg(long)]
+    pub split_px: Option<f32>,
     /// Test-time flipping (`true` or `false`: also run on the mirrored image and average the
     /// two views); default: the checkpoint's `infer_flip`.
     #[arg(long)]
@@ -293,6 +298,9 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     let mut p = SegPredictor::load(checkpoints, modality)?;
     if !args.scales.is_empty() {
         p.set_scales(&args.scales)?;
+    }
+    if let Some(m) = args.split_px {
+        p.set_split_px(m)?;
     }
     if let Some(on) = args.flip {
         p.set_flip(on);

@@ -14,7 +14,7 @@ const LAT_RINGS: usize = 50;
 /// Vertices per ring.
 const LON_SEGMENTS: usize = 64;
 
-struct Shape {
+struct Shape<'a> {
     name: &'static str,
     /// Semi-axes (mm).
     axes: [f64; 3],
@@ -25,12 +25,12 @@ struct Shape {
     /// z offset per mm² of x (bends the object).
     bend: f64,
     /// (direction, amplitude mm, angular width).
-    bumps: &'static [([f64; 3], f64, f64)],
+    bumps: &'a [([f64; 3], f64, f64)],
     /// Base hue and hue spread of the colour pattern.
     hue: (f32, f32),
 }
 
-const SHAPES: [Shape; 4] = [
+const SHAPES: [Shape<'static>; 4] = [
     Shape {
         name: "pebble",
         axes: [38.0, 28.0, 24.0],
@@ -117,6 +117,57 @@ pub fn builtin_model_detailed(name: &str, rings: usize, segments: usize) -> Opti
         build(s, rings.max(3), segments.max(3)),
         None,
     ))
+}
+
+/// Latitude rings of a random shape's mesh (clutter seen at network resolution needs no more).
+const RANDOM_LAT_RINGS: usize = 24;
+/// Vertices per ring of a random shape's mesh.
+const RANDOM_LON_SEGMENTS: usize = 32;
+/// Range of a random shape's semi-axes (mm), drawn log-uniformly and independently: from a
+/// cap to a shoebox, the sizes of what stands on a desk.
+pub const RANDOM_SHAPE_AXES_MM: [f64; 2] = [12.0, 120.0];
+/// Range of a random shape's superellipsoid exponent, log-uniform: 1.2 is nearly an
+/// octahedron (sharp ridges), 2 an ellipsoid, 12 a box with rounded edges.
+const RANDOM_SHAPE_EXPONENT: [f64; 2] = [1.2, 12.0];
+/// Most bumps (or dents) on a random shape.
+const RANDOM_SHAPE_BUMPS: usize = 4;
+
+/// A random shape, for clutter: a superellipsoid with semi-axes from
+/// [`RANDOM_SHAPE_AXES_MM`], an exponent from sharp-ridged through ellipsoid to box-like, a taper, a bend and
+/// up to [`RANDOM_SHAPE_BUMPS`] bumps or dents, centred on its bounding box, in mm, with the
+/// built-in shapes' colour pattern (a stream recolours it). Deterministic in `rng`.
+pub fn random_shape(rng: &mut impl rand::Rng) -> Mesh {
+    let axes = [0; 3].map(|_| log_uniform(rng, RANDOM_SHAPE_AXES_MM));
+    let exponent = log_uniform(rng, RANDOM_SHAPE_EXPONENT);
+    let mean_axis = (axes[0] + axes[1] + axes[2]) / 3.0;
+    let n_bumps = rng.random_range(0..=RANDOM_SHAPE_BUMPS);
+    let bumps: Vec<([f64; 3], f64, f64)> = (0..n_bumps)
+        .map(|_| {
+            let dir = [0; 3].map(|_| rng.random_range(-1.0..1.0f64));
+            let dir = if dir.iter().map(|v| v * v).sum::<f64>() < 1e-6 {
+                [0.0, 0.0, 1.0]
+            } else {
+                dir
+            };
+            let amp = rng.random_range(-0.35..0.35) * mean_axis;
+            (dir, amp, rng.random_range(0.2..0.5))
+        })
+        .collect();
+    let shape = Shape {
+        name: "random",
+        axes,
+        exponent,
+        taper: rng.random_range(0.0..0.7),
+        // z offset per mm² of x: up to 40% of the x semi-axis at its end.
+        bend: rng.random_range(-0.4..0.4) / axes[0],
+        bumps: &bumps,
+        hue: (rng.random::<f32>(), rng.random_range(0.0..0.3)),
+    };
+    build(&shape, RANDOM_LAT_RINGS, RANDOM_LON_SEGMENTS)
+}
+
+fn log_uniform<R: rand::Rng + ?Sized>(rng: &mut R, [lo, hi]: [f64; 2]) -> f64 {
+    (lo.ln() + rng.random::<f64>() * (hi / lo).ln()).exp()
 }
 
 fn hsv(h: f32, s: f32, v: f32) -> [f32; 3] {

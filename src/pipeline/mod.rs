@@ -95,6 +95,9 @@ pub struct Pipeline<'a> {
     pub checkpoints: PathBuf,
     /// Inference scales of the segmentation network instead of its checkpoint's.
     pub seg_scales: Option<Vec<f32>>,
+    /// The segmentation network's split of the objects between its scales by size
+    /// (`infer_split_px`, network pixels; 0 off), instead of its checkpoint's setting.
+    pub seg_split_px: Option<f32>,
     /// Whether the segmentation network's RoI classifier re-labels its detections, instead
     /// of its checkpoint's setting.
     pub seg_rescore: Option<bool>,
@@ -148,6 +151,7 @@ impl<'a> Pipeline<'a> {
             detection_log: None,
             checkpoints: checkpoints.to_path_buf(),
             seg_scales: None,
+            seg_split_px: None,
             seg_rescore: None,
             seg_flip: None,
             seg_gamma: None,
@@ -200,6 +204,9 @@ impl<'a> Pipeline<'a> {
             let mut p = SegPredictor::load(&self.checkpoints, modality)?;
             if let Some(s) = &self.seg_scales {
                 p.set_scales(s)?;
+            }
+            if let Some(m) = self.seg_split_px {
+                p.set_split_px(m)?;
             }
             if let Some(on) = self.seg_rescore {
                 p.set_roi_rescore(on);

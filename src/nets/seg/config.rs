@@ -15,6 +15,8 @@ use crate::nets::seg::stream::SegStreamConfig;
 
 /// Most inference scales a config may list.
 pub const MAX_INFER_SCALES: usize = 4;
+/// Largest `infer_split_px` (network pixels).
+pub const MAX_INFER_SPLIT_PX: f32 = 4096.0;
 /// Smallest and largest inference scale.
 pub const MIN_INFER_SCALE: f32 = 0.25;
 pub const MAX_INFER_SCALE: f32 = 4.0;
@@ -44,6 +46,13 @@ pub struct SegTrainConfig {
     /// Inference scales: the image is run at the training input size times each, and the
     /// detections are merged by NMS. Scales above 1 give small objects more pixels.
     pub infer_scales: Vec<f32>,
+    /// With several inference scales, each object is taken from one of them only: the
+    /// largest at which its box (√ of its area) spans at most this many network pixels, or
+    /// the smallest scale when it spans more at every one (`predict::responsible_scale`;
+    /// SNIP's valid ranges). A large object run at a large scale outgrows the centre
+    /// heatmap's reach, while a small one run at a small scale has too few pixels. 0: every
+    /// scale's detections merged by NMS alone. A sidecar without the key reads as 0.
+    pub infer_split_px: f32,
     /// Test-time flipping: each scale also runs on the image mirrored left-right, and the
     /// two views' heatmaps, box sizes, centre offsets and mask logits are averaged (twice
     /// the inference time). A sidecar without the key (an older checkpoint) flips too.
@@ -156,6 +165,13 @@ impl SegTrainConfig {
                 self.infer_scales
             ));
         }
+        if !(0.0..=MAX_INFER_SPLIT_PX).contains(&self.infer_split_px) {
+            return Err(format!(
+                "train.infer_split_px = {}: needs 0 (off) ≤ value ≤ {MAX_INFER_SPLIT_PX} \
+                 network pixels",
+                self.infer_split_px
+            ));
+        }
         if !(self.mixstyle_alpha > 0.0 && self.mixstyle_alpha.is_finite()) {
             return Err(format!(
                 "train.mixstyle_alpha = {}: needs a positive number",
@@ -186,6 +202,7 @@ impl Default for SegTrainConfig {
             nms_iou: 0.5,
             max_detections: 20,
             infer_scales: vec![1.0],
+            infer_split_px: 0.0,
             infer_flip: true,
             infer_gamma: 1.0,
             infer_refine: false,

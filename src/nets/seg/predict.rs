@@ -42,8 +42,13 @@ pub fn predict_decoded(
     let rgb = decoded.as_ref().unwrap_or(rgb);
     let t = &cfg.train;
     let scales = &t.infer_scales;
+    // Network pixels per image pixel at each scale.
+    let ratios: Vec<f32> = scales
+        .iter()
+        .map(|&s| scaled_input_size(&cfg.net, s).0 as f32 / rgb.width().max(1) as f32)
+        .collect();
     let mut all = Vec::new();
-    for &s in scales {
+    for (si, &s) in scales.iter().enumerate() {
         let (w, h) = scaled_input_size(&cfg.net, s);
         let c = cfg.net.in_channels();
         let x = Tensor::from_vec(
@@ -57,7 +62,7 @@ pub fn predict_decoded(
         } else {
             None
         };
-        all.extend(detect_flipped(
+        let found = detect_flipped(
             net,
             &out,
             mirrored.as_ref(),
@@ -65,7 +70,16 @@ pub fn predict_decoded(
             rgb.width(),
             rgb.height(),
             &t.detect_params(),
-        )?);
+        )?;
+        if scales.len() > 1 && t.infer_split_px > 0.0 {
+            all.extend(found.into_iter().filter(|d| {
+                let [x0, y0, x1, y1] = d.bbox;
+                let size = ((x1 - x0).max(0.0) * (y1 - y0).max(0.0)).sqrt();
+                responsible_scale(size, &ratios, t.infer_split_px) == si
+            }));
+        } else {
+            all.extend(found);
+        }
     }
     let mut found = if scales.len() == 1 {
         all
@@ -81,6 +95,23 @@ pub fn predict_decoded(
         refine_instances(image, &mut found, &RefineParams::default());
     }
     Ok(found)
+}
+
+/// The inference scale responsible for an object `size` image pixels across (√ of its box
+/// area) under `[train] infer_split_px = max_px`: of the scales at which it spans at most
+/// `max_px` network pixels, the one that gives it the most; when it spans more at every
+/// scale, the smallest. `ratios[i]` is scale `i`'s network pixels per image pixel (any
+/// order, at least one). Every size has exactly one responsible scale, so a detection is
+/// kept from one scale and dropped from the others.
+pub fn responsible_scale(size: f32, ratios: &[f32], max_px: f32) -> usize {
+    let by = |a: &(usize, &f32), b: &(usize, &f32)| a.1.total_cmp(b.1);
+    ratios
+        .iter()
+        .enumerate()
+        .filter(|(_, &r)| size * r <= max_px)
+        .max_by(by)
+        .or_else(|| ratios.iter().enumerate().min_by(by))
+        .map_or(0, |(i, _)| i)
 }
 
 /// The image with every colour value `v` (0–1) raised to `gamma` (`SegTrainConfig::infer_gamma`:
@@ -152,6 +183,18 @@ impl SegPredictor {
         t.infer_scales = scales.to_vec();
         t.validate()
             .map_err(|e| anyhow::anyhow!("segmentation scales: {e}"))?;
+        self.meta.config.train = t;
+        Ok(())
+    }
+
+    /// Takes each object from one inference scale only ([`responsible_scale`], the
+    /// checkpoint's `infer_split_px` otherwise; 0: all scales merged by NMS); an error names
+    /// the allowed range.
+    pub fn set_split_px(&mut self, max_px: f32) -> Result<()> {
+        let mut t = self.meta.config.train.clone();
+        t.infer_split_px = max_px;
+        t.validate()
+            .map_err(|e| anyhow::anyhow!("segmentation scale split: {e}"))?;
         self.meta.config.train = t;
         Ok(())
     }

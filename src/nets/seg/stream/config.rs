@@ -12,6 +12,8 @@ use super::MAX_SENSOR_DEPTH_MM;
 /// Default albedo power range of the segmentation stream: from sRGB-encoded (≈ 1/2.2) to
 /// sRGB-decoded (2.2) colours, the two ways renderers and cameras commonly differ.
 pub const SEG_ALBEDO_GAMMA: [f32; 2] = [0.4545, 2.2];
+/// Most random distractor shapes (`distractor_shapes`; each is a mesh held in memory).
+pub const MAX_DISTRACTOR_SHAPES: usize = 1024;
 /// Settings of the segmentation stream (`[stream]` of `configs/segnet.toml`). Lengths in mm,
 /// angles in degrees.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -33,6 +35,11 @@ pub struct SegStreamConfig {
     /// the shape's dominant normal axis, at a random scale) instead of one flat colour:
     /// clutter as real scenes have it, textured like the backgrounds the targets stand on.
     pub distractor_photo_prob: f64,
+    /// Random shapes added to the distractors (`data::builtin::random_shape`: superellipsoids
+    /// from sharp-ridged to box-like, tapered, bent, bumped, 24–240 mm across), drawn once
+    /// from the seed; the distractors of an image are picked among them and the built-in
+    /// shapes' variants alike. 0: the built-in shapes only. Real clutter is not four shapes.
+    pub distractor_shapes: usize,
     /// Share of pasted (objects over a photo) images; the rest are tabletop scenes.
     pub paste_prob: f64,
     /// Share of tabletop images where one object gets object-centric occluders.
@@ -103,6 +110,7 @@ impl Default for SegStreamConfig {
             objects: [1, 8],
             distractors: [0, 3],
             distractor_photo_prob: 0.0,
+            distractor_shapes: 0,
             paste_prob: 0.3,
             occlusion_prob: 0.5,
             distance_mm: [350.0, 1500.0],
@@ -155,6 +163,12 @@ impl SegStreamConfig {
             return Err(format!(
                 "stream.distractors = {:?}: needs min ≤ max ≤ 32",
                 self.distractors
+            ));
+        }
+        if self.distractor_shapes > MAX_DISTRACTOR_SHAPES {
+            return Err(format!(
+                "stream.distractor_shapes = {}: needs at most {MAX_DISTRACTOR_SHAPES}",
+                self.distractor_shapes
             ));
         }
         for (name, p) in [

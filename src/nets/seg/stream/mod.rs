@@ -83,6 +83,8 @@ const DISTRACTOR_PATCH_PX: [f64; 2] = [40.0, 320.0];
 const DISTRACTOR_PATCH_SPAN: [f64; 2] = [0.3, 1.5];
 /// Distractor shapes made from the built-in objects not among the targets.
 const DISTRACTOR_VARIANTS: usize = 3;
+/// Seed domain of the random distractor shapes (`distractor_shapes`).
+const RANDOM_SHAPE_SALT: u64 = 0x5A9_E5ED;
 /// Depth beyond this (mm) is out of the sensor's range: missing.
 pub(super) const MAX_SENSOR_DEPTH_MM: f64 = 5000.0;
 
@@ -235,6 +237,18 @@ impl SegGenerator {
                 distractors.push(Shape::of(&om, SEG_STREAM_FACES));
             }
         }
+        // Random shapes (from their own seed domain, so the built-in variants above are the
+        // same with or without them), one flat colour each as above.
+        let mut rng = StdRng::seed_from_u64(spec.seed ^ RANDOM_SHAPE_SALT);
+        for _ in 0..spec.cfg.distractor_shapes {
+            let mut mesh = crate::data::builtin::random_shape(&mut rng);
+            let c = [0; 3].map(|_| rng.random_range(0.05..0.95f32));
+            for col in &mut mesh.colors {
+                *col = c;
+            }
+            let om = ObjectModel::new(0, "distractor", mesh, None);
+            distractors.push(Shape::of(&om, SEG_STREAM_FACES));
+        }
         Ok(Self {
             lights: spec.cfg.light_ranges(),
             cfg: spec.cfg,
@@ -250,6 +264,12 @@ impl SegGenerator {
             reliefs: spec.reliefs,
             colour: spec.colour,
         })
+    }
+
+    /// Number of distractor shapes an image's distractors are picked from (the built-in
+    /// shapes' variants and the random shapes).
+    pub fn distractor_shapes(&self) -> usize {
+        self.distractors.len()
     }
 
     /// Training image `i`.
