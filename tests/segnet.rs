@@ -300,6 +300,47 @@ fn tiny_segmentation_training_run_learns_and_finds_objects_in_unseen_images() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
+/// An ensemble's merge: what several networks find together is one detection scored by their
+/// mean, what one alone finds counts for its share, other classes are kept apart.
+#[test]
+fn an_ensemble_merges_what_the_networks_agree_on_and_averages_their_scores() {
+    use ipose::base::detection::Instance;
+    use ipose::nets::seg::predict::merge_ensemble;
+    let det = |class, score, bbox| Instance {
+        class,
+        score,
+        bbox,
+        mask: Vec::new(),
+        mask_pixels: 0,
+        class_scores: Vec::new(),
+        mask_probs: Vec::new(),
+    };
+    let a = vec![
+        det(0, 0.8, [10.0, 10.0, 50.0, 50.0]),
+        det(1, 0.6, [100.0, 100.0, 140.0, 130.0]),
+    ];
+    let b = vec![
+        det(0, 0.4, [12.0, 11.0, 52.0, 49.0]), // the same object as a's first
+        det(2, 0.5, [12.0, 11.0, 52.0, 49.0]), // the same place, another class
+        det(1, 0.9, [300.0, 10.0, 340.0, 60.0]),
+    ];
+    let c = vec![det(0, 0.6, [11.0, 9.0, 49.0, 51.0])];
+    let m = merge_ensemble(vec![a, b, c], 0.5, 20);
+    let got: Vec<(usize, f32, f32)> = m.iter().map(|d| (d.class, d.score, d.bbox[0])).collect();
+    println!("{got:?}");
+    assert_eq!(m.len(), 4, "{got:?}");
+    // Class 0 found by all three: a's box (the best), the mean score.
+    assert_eq!((m[0].class, m[0].bbox[0]), (0, 10.0));
+    assert!((m[0].score - 0.6).abs() < 1e-6);
+    // The rest found by one network each: a third of their scores, best first.
+    let rest: Vec<(usize, f32)> = m[1..].iter().map(|d| (d.class, d.score)).collect();
+    for (got, want) in rest.iter().zip([(1, 0.3), (1, 0.2), (2, 0.5 / 3.0)]) {
+        assert_eq!(got.0, want.0, "{rest:?}");
+        assert!((got.1 - want.1).abs() < 1e-6, "{rest:?}");
+    }
+    assert_eq!(merge_ensemble(vec![m.clone()], 0.5, 2).len(), 2);
+}
+
 /// Each object size has one responsible inference scale: the one that gives it the most
 /// network pixels without exceeding the split, else the smallest.
 #[test]

@@ -41,6 +41,12 @@ pub struct EvalArgs {
     /// 0: every scale's detections merged by NMS); default: the checkpoint's `infer_split_px`.
     #[arg(long)]
     pub seg_split_px: Option<f32>,
+    /// Checkpoint folders of further segmentation networks (comma-separated: runs of other
+    /// seeds or recipes, of the same objects) whose detections are merged with those of
+    /// `--checkpoints`' network: per-class NMS, each kept detection scored by the networks'
+    /// mean score (an ensemble; one network's inference time each).
+    #[arg(long, value_delimiter = ',')]
+    pub seg_ensemble: Vec<PathBuf>,
     /// Re-label the detections with the segmentation network's RoI classifier (`true` or
     /// `false`); default: the checkpoint's `roi_rescore`. Networks without one ignore it.
     #[arg(long)]
@@ -196,6 +202,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         pipe.seg_scales = Some(args.seg_scales.clone());
     }
     pipe.seg_split_px = args.seg_split_px;
+    pipe.seg_ensemble = args.seg_ensemble.clone();
     pipe.seg_rescore = args.seg_rescore;
     pipe.seg_flip = args.seg_flip;
     pipe.seg_gamma = args.seg_gamma;

@@ -24,7 +24,7 @@ pub use symmetry::colour_agreement;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 
@@ -98,6 +98,9 @@ pub struct Pipeline<'a> {
     /// The segmentation network's split of the objects between its scales by size
     /// (`infer_split_px`, network pixels; 0 off), instead of its checkpoint's setting.
     pub seg_split_px: Option<f32>,
+    /// Checkpoint folders of further segmentation networks whose detections are merged with
+    /// the pipeline's own (`SegPredictor::add_member`: an ensemble); empty: one network.
+    pub seg_ensemble: Vec<PathBuf>,
     /// Whether the segmentation network's RoI classifier re-labels its detections, instead
     /// of its checkpoint's setting.
     pub seg_rescore: Option<bool>,
@@ -152,6 +155,7 @@ impl<'a> Pipeline<'a> {
             checkpoints: checkpoints.to_path_buf(),
             seg_scales: None,
             seg_split_px: None,
+            seg_ensemble: Vec::new(),
             seg_rescore: None,
             seg_flip: None,
             seg_gamma: None,
@@ -202,6 +206,12 @@ impl<'a> Pipeline<'a> {
     pub fn segnet(&mut self, modality: Modality) -> Result<&SegPredictor> {
         if !self.segnets.contains_key(&modality) {
             let mut p = SegPredictor::load(&self.checkpoints, modality)?;
+            for dir in &self.seg_ensemble {
+                let m = SegPredictor::load(dir, modality)
+                    .with_context(|| format!("ensemble member {}", dir.display()))?;
+                p.add_member(m)
+                    .with_context(|| format!("ensemble member {}", dir.display()))?;
+            }
             if let Some(s) = &self.seg_scales {
                 p.set_scales(s)?;
             }

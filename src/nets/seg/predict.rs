@@ -97,6 +97,52 @@ pub fn predict_decoded(
     Ok(found)
 }
 
+/// Merges the detections of several networks on one image (an ensemble): per-class NMS at
+/// box IoU `nms_iou` over all of them, and each kept detection scored by the mean over the
+/// networks of their best same-class detection overlapping it by more than `nms_iou` (0 for
+/// a network without one: the networks' probabilities averaged, so that what one network
+/// alone finds counts for less than what all find); its box, class and mask are the
+/// best-scored detection's. Best first, at most `max_detections`.
+pub fn merge_ensemble(
+    lists: Vec<Vec<Instance>>,
+    nms_iou: f32,
+    max_detections: usize,
+) -> Vec<Instance> {
+    let n = lists.len().max(1) as f32;
+    let all: Vec<(usize, Instance)> = lists
+        .into_iter()
+        .enumerate()
+        .flat_map(|(m, l)| l.into_iter().map(move |d| (m, d)))
+        .collect();
+    let boxes: Vec<[f32; 4]> = all.iter().map(|(_, d)| d.bbox).collect();
+    let scores: Vec<f32> = all.iter().map(|(_, d)| d.score).collect();
+    let classes: Vec<usize> = all.iter().map(|(_, d)| d.class).collect();
+    let keep = crate::nets::common::roi::nms(&boxes, &scores, &classes, nms_iou);
+    let mut merged: Vec<Instance> = keep
+        .into_iter()
+        .map(|i| {
+            let mut best: Vec<f32> = Vec::new();
+            for (j, (m, d)) in all.iter().enumerate() {
+                if j == i
+                    || (d.class == classes[i]
+                        && crate::nets::common::roi::iou_xyxy(&boxes[j], &boxes[i]) > nms_iou)
+                {
+                    if best.len() <= *m {
+                        best.resize(m + 1, 0.0);
+                    }
+                    best[*m] = best[*m].max(d.score);
+                }
+            }
+            let mut d = all[i].1.clone();
+            d.score = best.iter().sum::<f32>() / n;
+            d
+        })
+        .collect();
+    merged.sort_by(|a, b| b.score.total_cmp(&a.score));
+    merged.truncate(max_detections);
+    merged
+}
+
 /// The inference scale responsible for an object `size` image pixels across (√ of its box
 /// area) under `[train] infer_split_px = max_px`: of the scales at which it spans at most
 /// `max_px` network pixels, the one that gives it the most; when it spans more at every
@@ -140,6 +186,9 @@ pub struct SegPredictor {
     pub meta: SegCheckpointMeta,
     pub net: SegNet,
     _vm: candle_nn::VarMap,
+    /// Further networks of the same objects and input whose detections are merged with this
+    /// one's ([`merge_ensemble`]); empty: this network alone.
+    members: Vec<SegPredictor>,
 }
 
 impl SegPredictor {
@@ -165,11 +214,52 @@ impl SegPredictor {
             )
         })?;
         let net = build(&meta.config.net, meta.obj_ids.len(), &vm)?;
-        Ok(Self { meta, net, _vm: vm })
+        Ok(Self {
+            meta,
+            net,
+            _vm: vm,
+            members: Vec::new(),
+        })
     }
-    /// Detections in a full-resolution image; `depth` as for [`predict`].
+    /// Detections in a full-resolution image; `depth` as for [`predict`]. With ensemble
+    /// members ([`SegPredictor::add_member`]), every network's detections merged
+    /// ([`merge_ensemble`]).
     pub fn predict(&self, rgb: &RgbImage, depth: Option<&[f32]>) -> Result<Vec<Instance>> {
-        predict(&self.net, &self.meta.config, rgb, depth)
+        let own = predict(&self.net, &self.meta.config, rgb, depth)?;
+        if self.members.is_empty() {
+            return Ok(own);
+        }
+        let mut lists = vec![own];
+        for m in &self.members {
+            lists.push(m.predict(rgb, depth)?);
+        }
+        let t = &self.meta.config.train;
+        Ok(merge_ensemble(lists, t.nms_iou, t.max_detections))
+    }
+
+    /// Adds a network whose detections are merged with this one's (an ensemble of runs of
+    /// other seeds or recipes); it must detect the same objects, in the same order, from the
+    /// same input (colour, or colour and depth). The inference settings set after this
+    /// apply to every member.
+    pub fn add_member(&mut self, other: SegPredictor) -> Result<()> {
+        if other.meta.obj_ids != self.meta.obj_ids {
+            anyhow::bail!(
+                "ensemble member detects objects {:?}, this network {:?}: train both on the \
+                 same models",
+                other.meta.obj_ids,
+                self.meta.obj_ids
+            );
+        }
+        if other.takes_depth() != self.takes_depth() {
+            anyhow::bail!("ensemble member and network differ in depth input");
+        }
+        self.members.push(other);
+        Ok(())
+    }
+
+    /// Number of networks whose detections are merged (1 without members).
+    pub fn networks(&self) -> usize {
+        1 + self.members.len()
     }
 
     /// Whether the network takes depth (then it serves RGB-D only).
@@ -184,7 +274,9 @@ impl SegPredictor {
         t.validate()
             .map_err(|e| anyhow::anyhow!("segmentation scales: {e}"))?;
         self.meta.config.train = t;
-        Ok(())
+        self.members
+            .iter_mut()
+            .try_for_each(|m| m.set_scales(scales))
     }
 
     /// Takes each object from one inference scale only ([`responsible_scale`], the
@@ -196,24 +288,29 @@ impl SegPredictor {
         t.validate()
             .map_err(|e| anyhow::anyhow!("segmentation scale split: {e}"))?;
         self.meta.config.train = t;
-        Ok(())
+        self.members
+            .iter_mut()
+            .try_for_each(|m| m.set_split_px(max_px))
     }
 
     /// Turns the RoI classifier's re-labelling at inference on or off (the checkpoint's
     /// `roi_rescore` otherwise); off gives the heatmap's own classes and scores.
     pub fn set_roi_rescore(&mut self, on: bool) {
         self.meta.config.train.roi_rescore = on;
+        self.members.iter_mut().for_each(|m| m.set_roi_rescore(on));
     }
 
     /// Turns test-time flipping on or off (the checkpoint's `infer_flip` otherwise).
     pub fn set_flip(&mut self, on: bool) {
         self.meta.config.train.infer_flip = on;
+        self.members.iter_mut().for_each(|m| m.set_flip(on));
     }
 
     /// Turns the masks' refinement by the image's colours on or off (the checkpoint's
     /// `infer_refine` otherwise).
     pub fn set_refine(&mut self, on: bool) {
         self.meta.config.train.infer_refine = on;
+        self.members.iter_mut().for_each(|m| m.set_refine(on));
     }
 
     /// Decodes the images by this power instead of the checkpoint's `infer_gamma` (1: as
@@ -224,6 +321,6 @@ impl SegPredictor {
         t.validate()
             .map_err(|e| anyhow::anyhow!("segmentation input decoding: {e}"))?;
         self.meta.config.train = t;
-        Ok(())
+        self.members.iter_mut().try_for_each(|m| m.set_gamma(gamma))
     }
 }
