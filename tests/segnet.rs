@@ -418,10 +418,19 @@ fn assert_reloads_the_same(
     let img = ramp_image();
     tr.meta.config.train.score_threshold = 0.0;
     p.meta.config.train.score_threshold = 0.0;
-    assert_same_detections(
-        &tr.predict(&img, depth).unwrap(),
-        &p.predict(&img, depth).unwrap(),
-    );
+    let alone = p.predict(&img, depth).unwrap();
+    assert_same_detections(&tr.predict(&img, depth).unwrap(), &alone);
+    // An ensemble of the network with itself finds what it finds alone, scored the same;
+    // a member of other objects is refused, naming them.
+    let mut twin = ipose::nets::seg::predict::SegPredictor::load(dir, modality).unwrap();
+    twin.meta.config.train.score_threshold = 0.0;
+    let mut stranger = ipose::nets::seg::predict::SegPredictor::load(dir, modality).unwrap();
+    stranger.meta.obj_ids.push(999);
+    p.add_member(twin).unwrap();
+    assert_eq!(p.networks(), 2);
+    assert_same_detections(&alone, &p.predict(&img, depth).unwrap());
+    let e = p.add_member(stranger).unwrap_err().to_string();
+    assert!(e.contains("999"), "{e}");
 }
 
 /// A tiny trainer on the stream alone with this network.
