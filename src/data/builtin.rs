@@ -133,9 +133,10 @@ const RANDOM_SHAPE_EXPONENT: [f64; 2] = [1.2, 12.0];
 const RANDOM_SHAPE_BUMPS: usize = 4;
 
 /// A random shape, for clutter: a superellipsoid with semi-axes from
-/// [`RANDOM_SHAPE_AXES_MM`], an exponent from sharp-ridged through ellipsoid to box-like, a taper, a bend and
-/// up to [`RANDOM_SHAPE_BUMPS`] bumps or dents, centred on its bounding box, in mm, with the
-/// built-in shapes' colour pattern (a stream recolours it). Deterministic in `rng`.
+/// [`RANDOM_SHAPE_AXES_MM`], an exponent from sharp-ridged through ellipsoid to box-like, a
+/// taper, a bend and up to [`RANDOM_SHAPE_BUMPS`] bumps or dents, centred on its bounding box,
+/// in mm, with the built-in shapes' colour pattern (a stream recolours it). Deterministic in
+/// `rng`.
 pub fn random_shape(rng: &mut impl rand::Rng) -> Mesh {
     let axes = [0; 3].map(|_| log_uniform(rng, RANDOM_SHAPE_AXES_MM));
     let exponent = log_uniform(rng, RANDOM_SHAPE_EXPONENT);

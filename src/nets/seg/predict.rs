@@ -9,7 +9,9 @@ use candle_core::{Device, Tensor};
 use image::RgbImage;
 
 use crate::base::modality::Modality;
-use crate::nets::seg::config::{net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig};
+use crate::nets::seg::config::{
+    net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig, SegTrainConfig,
+};
 use crate::nets::seg::decode::{detect_flipped, Instance};
 use crate::nets::seg::net::{build, init_varmap, mirror_w, SegNet, SegNetConfig, DEEP_STRIDE};
 use crate::nets::seg::refine::{refine_instances, RefineParams};
@@ -108,7 +110,7 @@ pub fn merge_ensemble(
     nms_iou: f32,
     max_detections: usize,
 ) -> Vec<Instance> {
-    let n = lists.len().max(1) as f32;
+    let networks = lists.len();
     let all: Vec<(usize, Instance)> = lists
         .into_iter()
         .enumerate()
@@ -121,20 +123,18 @@ pub fn merge_ensemble(
     let mut merged: Vec<Instance> = keep
         .into_iter()
         .map(|i| {
-            let mut best: Vec<f32> = Vec::new();
+            // Each network's best detection of this object (0: none).
+            let mut best = vec![0.0f32; networks];
             for (j, (m, d)) in all.iter().enumerate() {
                 if j == i
                     || (d.class == classes[i]
                         && crate::nets::common::roi::iou_xyxy(&boxes[j], &boxes[i]) > nms_iou)
                 {
-                    if best.len() <= *m {
-                        best.resize(m + 1, 0.0);
-                    }
                     best[*m] = best[*m].max(d.score);
                 }
             }
             let mut d = all[i].1.clone();
-            d.score = best.iter().sum::<f32>() / n;
+            d.score = best.iter().sum::<f32>() / networks.max(1) as f32;
             d
         })
         .collect();
@@ -269,58 +269,53 @@ impl SegPredictor {
 
     /// Runs inference at these scales instead of the checkpoint's `infer_scales`.
     pub fn set_scales(&mut self, scales: &[f32]) -> Result<()> {
-        let mut t = self.meta.config.train.clone();
-        t.infer_scales = scales.to_vec();
-        t.validate()
-            .map_err(|e| anyhow::anyhow!("segmentation scales: {e}"))?;
-        self.meta.config.train = t;
-        self.members
-            .iter_mut()
-            .try_for_each(|m| m.set_scales(scales))
+        self.set_checked("segmentation scales", |t| t.infer_scales = scales.to_vec())
     }
 
     /// Takes each object from one inference scale only ([`responsible_scale`], the
     /// checkpoint's `infer_split_px` otherwise; 0: all scales merged by NMS); an error names
     /// the allowed range.
     pub fn set_split_px(&mut self, max_px: f32) -> Result<()> {
-        let mut t = self.meta.config.train.clone();
-        t.infer_split_px = max_px;
-        t.validate()
-            .map_err(|e| anyhow::anyhow!("segmentation scale split: {e}"))?;
-        self.meta.config.train = t;
-        self.members
-            .iter_mut()
-            .try_for_each(|m| m.set_split_px(max_px))
+        self.set_checked("segmentation scale split", |t| t.infer_split_px = max_px)
     }
 
     /// Turns the RoI classifier's re-labelling at inference on or off (the checkpoint's
     /// `roi_rescore` otherwise); off gives the heatmap's own classes and scores.
     pub fn set_roi_rescore(&mut self, on: bool) {
-        self.meta.config.train.roi_rescore = on;
-        self.members.iter_mut().for_each(|m| m.set_roi_rescore(on));
+        self.for_all(&|t| t.roi_rescore = on);
     }
 
     /// Turns test-time flipping on or off (the checkpoint's `infer_flip` otherwise).
     pub fn set_flip(&mut self, on: bool) {
-        self.meta.config.train.infer_flip = on;
-        self.members.iter_mut().for_each(|m| m.set_flip(on));
+        self.for_all(&|t| t.infer_flip = on);
     }
 
     /// Turns the masks' refinement by the image's colours on or off (the checkpoint's
     /// `infer_refine` otherwise).
     pub fn set_refine(&mut self, on: bool) {
-        self.meta.config.train.infer_refine = on;
-        self.members.iter_mut().for_each(|m| m.set_refine(on));
+        self.for_all(&|t| t.infer_refine = on);
     }
 
     /// Decodes the images by this power instead of the checkpoint's `infer_gamma` (1: as
     /// they are; 2.2: a camera's images); an error names the allowed range.
     pub fn set_gamma(&mut self, gamma: f32) -> Result<()> {
+        self.set_checked("segmentation input decoding", |t| t.infer_gamma = gamma)
+    }
+
+    /// Applies `f` to the inference settings of this network and of every ensemble member.
+    fn for_all(&mut self, f: &impl Fn(&mut SegTrainConfig)) {
+        f(&mut self.meta.config.train);
+        self.members.iter_mut().for_each(|m| m.for_all(f));
+    }
+
+    /// [`Self::for_all`] for a setting that must pass [`SegTrainConfig::validate`] (each
+    /// setting is checked on its own, so what passes for this network passes for its
+    /// members); on an error, prefixed by `what`, nothing changes.
+    fn set_checked(&mut self, what: &str, f: impl Fn(&mut SegTrainConfig)) -> Result<()> {
         let mut t = self.meta.config.train.clone();
-        t.infer_gamma = gamma;
-        t.validate()
-            .map_err(|e| anyhow::anyhow!("segmentation input decoding: {e}"))?;
-        self.meta.config.train = t;
-        self.members.iter_mut().try_for_each(|m| m.set_gamma(gamma))
+        f(&mut t);
+        t.validate().map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
+        self.for_all(&f);
+        Ok(())
     }
 }

@@ -172,6 +172,15 @@ pub struct SegInspection {
     pub depth: Option<Vec<f32>>,
 }
 
+/// A distractor shape of `mesh` in one flat `colour`.
+fn flat_distractor(mut mesh: Mesh, colour: [f32; 3]) -> Shape {
+    mesh.colors.iter_mut().for_each(|c| *c = colour);
+    Shape::of(
+        &ObjectModel::new(0, "distractor", mesh, None),
+        SEG_STREAM_FACES,
+    )
+}
+
 /// The texel of a photo-textured distractor at a surface point: the model-frame point
 /// projected along its normal's dominant axis (tri-planar), wrapped on the
 /// [`DISTRACTOR_TEXTURE`]² patch at `per_mm` texels per mm.
@@ -230,24 +239,16 @@ impl SegGenerator {
                     v.y *= s[1];
                     v.z *= s[2];
                 }
-                for col in &mut mesh.colors {
-                    *col = c;
-                }
-                let om = ObjectModel::new(0, "distractor", mesh, None);
-                distractors.push(Shape::of(&om, SEG_STREAM_FACES));
+                distractors.push(flat_distractor(mesh, c));
             }
         }
         // Random shapes (from their own seed domain, so the built-in variants above are the
         // same with or without them), one flat colour each as above.
         let mut rng = StdRng::seed_from_u64(spec.seed ^ RANDOM_SHAPE_SALT);
         for _ in 0..spec.cfg.distractor_shapes {
-            let mut mesh = crate::data::builtin::random_shape(&mut rng);
+            let mesh = crate::data::builtin::random_shape(&mut rng);
             let c = [0; 3].map(|_| rng.random_range(0.05..0.95f32));
-            for col in &mut mesh.colors {
-                *col = c;
-            }
-            let om = ObjectModel::new(0, "distractor", mesh, None);
-            distractors.push(Shape::of(&om, SEG_STREAM_FACES));
+            distractors.push(flat_distractor(mesh, c));
         }
         Ok(Self {
             lights: spec.cfg.light_ranges(),
