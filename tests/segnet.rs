@@ -1655,3 +1655,176 @@ fn mask_refinement_at_inference_redraws_the_networks_masks_and_nothing_else() {
     let old: SegTrainConfig = serde_json::from_str("{}").unwrap();
     assert!(!old.infer_refine);
 }
+
+/// The saved weights of the RGB set in `dir`, by name.
+fn saved_weights(path: &std::path::Path) -> std::collections::HashMap<String, Tensor> {
+    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
+}
+
+/// The largest difference between two weight maps of the same tensors.
+fn weights_gap(
+    a: &std::collections::HashMap<String, Tensor>,
+    b: &std::collections::HashMap<String, Tensor>,
+) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .map(|(k, x)| {
+            (x - &b[k])
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        })
+        .fold(0f32, f32::max)
+}
+
+/// Weight averaging (`average_from`): a run writes its late snapshots, its saved network is
+/// their mean (computed here from the files), its training is that of a run without it (the
+/// last snapshot is the plain run's network, byte for byte), a resume continues from the raw
+/// weights (and says so when they are missing), any window can be averaged after the run,
+/// and a fraction out of range is refused naming the key.
+#[test]
+fn weight_averaging_makes_the_network_the_mean_of_its_late_snapshots_and_trains_as_without() {
+    use ipose::nets::common::average::{list_snapshots, snapshot_path};
+    use ipose::nets::common::budget::Budget;
+    use ipose::nets::seg::run::run;
+    let models = builtin_models();
+    let dir = std::env::temp_dir().join(format!("ipose-seg-average-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (avg, plain) = (dir.join("avg"), dir.join("plain"));
+    let mut a = stream_trainer(&models, false);
+    (
+        a.meta.config.train.average_from,
+        a.meta.config.train.average_every,
+    ) = (0.5, 2);
+    // A stale snapshot of an earlier run in the folder must not be averaged in.
+    std::fs::create_dir_all(a.snapshot_dir(&avg)).unwrap();
+    std::fs::write(snapshot_path(&a.snapshot_dir(&avg), 5), b"stale").unwrap();
+    let ra = run(&mut a, Budget::Steps(8), &avg, &mut |_| {}).unwrap();
+    let mut b = stream_trainer(&models, false);
+    let rb = run(&mut b, Budget::Steps(8), &plain, &mut |_| {}).unwrap();
+    assert_eq!(rb.averaged, None);
+    let info = ra.averaged.expect("an averaged network");
+    assert_eq!((info.from_step, info.to_step, info.snapshots), (4, 8, 3));
+    let snaps = list_snapshots(&a.snapshot_dir(&avg)).unwrap();
+    assert_eq!(
+        snaps.iter().map(|(s, _)| *s).collect::<Vec<_>>(),
+        vec![4, 6, 8]
+    );
+    assert_eq!(
+        std::fs::read(&snaps[2].1).unwrap(),
+        std::fs::read(plain.join("segnet_rgb.safetensors")).unwrap(),
+        "averaging changed the training"
+    );
+    // The saved network is the mean of the three snapshots.
+    let loaded: Vec<_> = snaps.iter().map(|(_, p)| saved_weights(p)).collect();
+    let mean: std::collections::HashMap<String, Tensor> = loaded[0]
+        .keys()
+        .map(|k| {
+            let s = ((&loaded[0][k] + &loaded[1][k]).unwrap() + &loaded[2][k]).unwrap();
+            (k.clone(), (s / 3.0).unwrap())
+        })
+        .collect();
+    let saved = saved_weights(&avg.join("segnet_rgb.safetensors"));
+    assert!(weights_gap(&saved, &mean) < 1e-6);
+    let moved = weights_gap(&saved, &loaded[2]);
+    assert!(moved > 1e-4, "the mean is the last weights ({moved})");
+    // The predictor loads the averaged network; the sidecar says what it is.
+    let p = ipose::nets::seg::predict::SegPredictor::load(&avg, Modality::Rgb).unwrap();
+    assert_eq!(p.meta.averaged, Some(info));
+    // A resume continues from the raw weights …
+    let mut c = stream_trainer(&models, false);
+    c.meta.config.train.average_from = 0.5;
+    c.resume(&avg).unwrap();
+    let raw = ipose::nets::common::checkpoint::varmap_bytes(&c.varmap).unwrap();
+    assert_eq!(raw, std::fs::read(&snaps[2].1).unwrap());
+    // … and is refused, naming the file, without them.
+    let kept = dir.join("kept.safetensors");
+    std::fs::rename(&snaps[2].1, &kept).unwrap();
+    let e = format!(
+        "{:#}",
+        stream_trainer(&models, false).resume(&avg).unwrap_err()
+    );
+    assert!(e.contains("step_00000008"), "{e}");
+    std::fs::rename(&kept, &snaps[2].1).unwrap();
+    // Any window after the run: one step is its raw weights, the run's window its network.
+    use ipose::nets::seg::train::write_averaged_set;
+    let one = dir.join("one");
+    let w = write_averaged_set(&avg, false, 8, 8, &one).unwrap();
+    assert_eq!((w.from_step, w.to_step, w.snapshots), (8, 8, 1));
+    let one_w = saved_weights(&one.join("segnet_rgb.safetensors"));
+    assert!(weights_gap(&one_w, &loaded[2]) == 0.0);
+    let again = dir.join("again");
+    write_averaged_set(&avg, false, 0, 100, &again).unwrap();
+    assert!(
+        weights_gap(
+            &saved_weights(&again.join("segnet_rgb.safetensors")),
+            &saved
+        ) < 1e-6
+    );
+    let e = write_averaged_set(&avg, false, 9, 100, &dir.join("none")).unwrap_err();
+    assert!(e.to_string().contains("no snapshots"), "{e}");
+    // A fraction out of range is refused.
+    let bad = SegTrainConfig {
+        average_from: 1.0,
+        ..Default::default()
+    };
+    assert!(bad.validate().unwrap_err().contains("average_from"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// With `infer_mask_box` each detection's box is its mask's tight box, and everything else
+/// is what the network gives without it; `Pipeline::seg_mask_box` (what `eval --seg-mask-box`
+/// sets) reaches the loaded network, and an older sidecar without the key reads as off.
+#[test]
+fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
+    use ipose::base::detection::mask_box;
+    use ipose::nets::seg::predict::predict;
+    // The tight box on a hand-made mask: pixels (2..=4, 1..=2) of a 6 × 4 mask.
+    let mut m = vec![false; 24];
+    for (x, y) in [(2, 1), (4, 2), (3, 2)] {
+        m[y * 6 + x] = true;
+    }
+    assert_eq!(mask_box(&m, 6), Some([2.0, 1.0, 5.0, 3.0]));
+    assert_eq!(mask_box(&[false; 24], 6), None);
+    let models = builtin_models();
+    let (tr, img) = tiny_trained(&models);
+    let cfg_at = |on: bool| {
+        let mut c = tr.meta.config.clone();
+        (c.train.score_threshold, c.train.infer_mask_box) = (0.0, on);
+        c
+    };
+    let with = predict(&tr.net, &cfg_at(true), &img, None).unwrap();
+    let without = predict(&tr.net, &cfg_at(false), &img, None).unwrap();
+    assert!(with.len() >= 3, "{} detections", with.len());
+    assert_eq!(with.len(), without.len());
+    let mut moved = 0;
+    for (x, y) in with.iter().zip(&without) {
+        assert_eq!((x.class, x.score), (y.class, y.score));
+        assert_eq!(x.mask, y.mask);
+        let tight = mask_box(&x.mask, img.width() as usize).unwrap_or(y.bbox);
+        assert_eq!(x.bbox, tight);
+        moved += (x.bbox != y.bbox) as usize;
+    }
+    assert!(moved > 0, "no box changed");
+    let dir = std::env::temp_dir().join(format!("ipose-seg-maskbox-{}", std::process::id()));
+    tr.save(&dir).unwrap();
+    assert!(
+        !loaded_train_config(&models, &dir, &|_| {})
+            .unwrap()
+            .infer_mask_box
+    );
+    assert!(
+        loaded_train_config(&models, &dir, &|p| p.seg_mask_box = Some(true))
+            .unwrap()
+            .infer_mask_box
+    );
+    std::fs::remove_dir_all(&dir).ok();
+    let old: SegTrainConfig = serde_json::from_str("{}").unwrap();
+    assert!(!old.infer_mask_box);
+}

@@ -93,6 +93,20 @@ pub fn average_precision_by(
     ap
 }
 
+/// `[x0, y0, x1, y1]` (pixel edges) of the pixels set in a row-major mask `w` wide: its
+/// tight box, as BOP's files give a mask's `bbox`; `None` for an empty mask.
+pub fn mask_box(mask: &[bool], w: usize) -> Option<[f32; 4]> {
+    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+    for (i, _) in mask.iter().enumerate().filter(|(_, &b)| b) {
+        let (x, y) = (i % w.max(1), i / w.max(1));
+        x0 = x0.min(x);
+        y0 = y0.min(y);
+        x1 = x1.max(x);
+        y1 = y1.max(y);
+    }
+    (x0 != usize::MAX).then(|| [x0 as f32, y0 as f32, x1 as f32 + 1.0, y1 as f32 + 1.0])
+}
+
 /// One detected instance at full image resolution.
 #[derive(Debug, Clone, Serialize)]
 pub struct Instance {

@@ -66,6 +66,11 @@ pub struct EvalArgs {
     /// edges); default: the checkpoint's `infer_refine`. Not applied to `--seg detections`.
     #[arg(long)]
     pub seg_refine: Option<bool>,
+    /// Give each of the segmentation network's detections its mask's tight box (`true`, as
+    /// the detections files give it) or the box the network regressed (`false`); default:
+    /// the checkpoint's `infer_mask_box`. Not applied to `--seg detections`.
+    #[arg(long)]
+    pub seg_mask_box: Option<bool>,
     /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
     /// the symmetric variant whose rendered colours agree best with the image (`true` or
     /// `false`): the variants share silhouette and depth, only the colours tell them apart.
@@ -207,6 +212,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     pipe.seg_flip = args.seg_flip;
     pipe.seg_gamma = args.seg_gamma;
     pipe.seg_refine = args.seg_refine;
+    pipe.seg_mask_box = args.seg_mask_box;
     pipe.colour_turns = args.symmetry_colours;
     if args.seg == SegSource::Net {
         pipe.class_verification = ClassVerification::from_flag(

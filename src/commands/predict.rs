@@ -88,6 +88,10 @@ pub struct PredictArgs {
     /// edges); default: the checkpoint's `infer_refine`. Not applied to `--detections`.
     #[arg(long)]
     pub seg_refine: Option<bool>,
+    /// Give each detection its mask's tight box (`true`) or the box the network regressed
+    /// (`false`); default: the checkpoint's `infer_mask_box`. Not applied to `--detections`.
+    #[arg(long)]
+    pub seg_mask_box: Option<bool>,
     /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
     /// the symmetric variant whose rendered colours agree best with the photo (`true` or
     /// `false`): the variants share silhouette and depth, only the colours tell them apart.
@@ -419,6 +423,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         verify_classes: args.verify_classes,
         seg_gamma: args.seg_gamma,
         seg_refine: args.seg_refine,
+        seg_mask_box: args.seg_mask_box,
         symmetry_colours: args.symmetry_colours,
     };
     let stage1 = match &args.detections {

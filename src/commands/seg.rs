@@ -104,6 +104,10 @@ pub struct SegmentArgs {
     /// band around its outline); default: the checkpoint's `infer_refine`.
     #[arg(long)]
     pub refine: Option<bool>,
+    /// Give each detection its mask's tight box (`true`) or the box the network regressed
+    /// (`false`); default: the checkpoint's `infer_mask_box`.
+    #[arg(long)]
+    pub mask_box: Option<bool>,
     /// Depth image (16-bit PNG, the size of `--image`) for a network trained with depth
     /// (`[net] depth = true`).
     #[arg(long, requires = "depth_scale")]
@@ -310,6 +314,9 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     }
     if let Some(on) = args.refine {
         p.set_refine(on);
+    }
+    if let Some(on) = args.mask_box {
+        p.set_mask_box(on);
     }
     let depth = match (&args.depth, args.depth_scale) {
         (Some(d), Some(scale)) => {

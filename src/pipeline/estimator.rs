@@ -93,6 +93,8 @@ pub struct EstimatorOptions {
     /// The segmentation network's mask refinement by colour (`infer_refine`); `None`: the
     /// checkpoint's.
     pub seg_refine: Option<bool>,
+    /// The detections' boxes from their masks (`infer_mask_box`); `None`: the checkpoint's.
+    pub seg_mask_box: Option<bool>,
     /// Stage 3's turn of a symmetric object's pose by its colours ([`Pipeline::colour_turns`]).
     pub symmetry_colours: bool,
 }
@@ -107,6 +109,7 @@ impl Default for EstimatorOptions {
             verify_classes: None,
             seg_gamma: None,
             seg_refine: None,
+            seg_mask_box: None,
             symmetry_colours: true,
         }
     }
@@ -190,6 +193,7 @@ impl<'a> Estimator<'a> {
         let mut pipe = Pipeline::new(models, checkpoints);
         pipe.seg_gamma = opts.seg_gamma;
         pipe.seg_refine = opts.seg_refine;
+        pipe.seg_mask_box = opts.seg_mask_box;
         pipe.colour_turns = opts.symmetry_colours;
         let seg = match stage1 {
             Stage1::Network => SegSource::Net,

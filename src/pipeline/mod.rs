@@ -113,6 +113,9 @@ pub struct Pipeline<'a> {
     /// The segmentation network's mask refinement by colour (`infer_refine`), instead of its
     /// checkpoint's setting.
     pub seg_refine: Option<bool>,
+    /// The detections' boxes from their masks (`infer_mask_box`), instead of the
+    /// checkpoint's setting.
+    pub seg_mask_box: Option<bool>,
     /// Stage 3's last step for an object with discrete symmetries: the pose turned to the
     /// symmetric variant whose rendered colours agree best with the image
     /// ([`symmetry::turn_by_colour`]). On by default.
@@ -160,6 +163,7 @@ impl<'a> Pipeline<'a> {
             seg_flip: None,
             seg_gamma: None,
             seg_refine: None,
+            seg_mask_box: None,
             colour_turns: true,
             class_verification: None,
             verified_counts: Default::default(),
@@ -229,6 +233,9 @@ impl<'a> Pipeline<'a> {
             }
             if let Some(on) = self.seg_refine {
                 p.set_refine(on);
+            }
+            if let Some(on) = self.seg_mask_box {
+                p.set_mask_box(on);
             }
             self.segnets.insert(modality, p);
         }

@@ -1,8 +1,9 @@
-//! What both networks use: custom ops, the optimiser, RoIAlign,
+//! What both networks use: custom ops, the optimiser, weight averaging, RoIAlign,
 //! schedules, budgets, checkpoint sets, the model-set manifest, the worker-queue sample
 //! stream and the streams' random lighting and materials.
 
 pub mod adam;
+pub mod average;
 pub mod budget;
 pub mod checkpoint;
 pub mod look;

@@ -73,6 +73,10 @@ pub struct SegTrainConfig {
     /// blur. Boxes, classes and scores stay the network's. Applies where `infer_gamma`
     /// does; a sidecar without the key reads as off.
     pub infer_refine: bool,
+    /// Each detection's box becomes its (refined) mask's tight box, as the detections files
+    /// ipose writes and BOP's give it, instead of the box the network regressed. A sidecar
+    /// without the key reads as off.
+    pub infer_mask_box: bool,
     pub mask_weight: f64,
     pub reg_weight: f64,
     /// Weight of the RoI classifier's loss (`net.roi_classifier`).
@@ -92,6 +96,15 @@ pub struct SegTrainConfig {
     pub warmup_steps: u64,
     /// The cosine schedule ends at `lr × min_lr_factor`.
     pub min_lr_factor: f64,
+    /// Weight averaging (SWA; [`crate::nets::common::average`]): from this fraction of the
+    /// run's steps on, the weights are written as a snapshot every `average_every` steps
+    /// (into the checkpoint's `STEM.snapshots/`), and at the end of the run the network
+    /// becomes the uniform mean of those snapshots and the final weights. The raw final
+    /// weights stay there as the last snapshot, which `--resume` continues from. 0: off.
+    /// Under a time budget the fraction is of the steps the budget is estimated to allow.
+    pub average_from: f64,
+    /// Steps between two snapshots when `average_from` is on.
+    pub average_every: u64,
 }
 
 impl SegTrainConfig {
@@ -124,6 +137,7 @@ impl SegTrainConfig {
             ("pool_size", self.pool_size as u64),
             ("val_every", self.val_every),
             ("save_every", self.save_every),
+            ("average_every", self.average_every),
             ("max_detections", self.max_detections as u64),
         ] {
             if v == 0 {
@@ -144,6 +158,12 @@ impl SegTrainConfig {
             if !(0.0..=1.0).contains(&v) {
                 return Err(format!("train.{k} = {v}: needs 0 ≤ value ≤ 1"));
             }
+        }
+        if !(0.0..1.0).contains(&self.average_from) {
+            return Err(format!(
+                "train.average_from = {}: needs 0 (off) ≤ value < 1 (a fraction of the run)",
+                self.average_from
+            ));
         }
         if !(MIN_INFER_GAMMA..=MAX_INFER_GAMMA).contains(&self.infer_gamma) {
             return Err(format!(
@@ -206,6 +226,7 @@ impl Default for SegTrainConfig {
             infer_flip: true,
             infer_gamma: 1.0,
             infer_refine: false,
+            infer_mask_box: false,
             mask_weight: 1.0,
             reg_weight: 1.0,
             cls_weight: 1.0,
@@ -215,6 +236,8 @@ impl Default for SegTrainConfig {
             mixstyle_alpha: 0.1,
             warmup_steps: 100,
             min_lr_factor: 0.05,
+            average_from: 0.0,
+            average_every: 200,
         }
     }
 }
@@ -304,6 +327,10 @@ pub struct SegCheckpointMeta {
     /// latest estimate). 0 in sidecars of earlier ipose: then `train.steps`.
     #[serde(default)]
     pub total_steps: u64,
+    /// Set when the weights are a mean of snapshots (`train.average_from`); the raw weights
+    /// of `step` are then its last snapshot.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub averaged: Option<crate::nets::common::average::Averaged>,
 }
 
 /// Reads a sidecar's config, where a missing `net.depth_relief` (`depth_relief_wide`,

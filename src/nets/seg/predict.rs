@@ -18,7 +18,8 @@ use crate::nets::seg::refine::{refine_instances, RefineParams};
 
 /// Runs the network on one full-resolution image at each of the config's inference scales
 /// and merges the detections (per-class NMS on the full-resolution boxes); with
-/// `infer_refine`, the masks are then re-drawn by the image's colours. `depth` (mm, row-major
+/// `infer_refine`, the masks are then re-drawn by the image's colours, and with
+/// `infer_mask_box` each box becomes its mask's. `depth` (mm, row-major
 /// at the image's size, 0 = missing) is needed by a network with depth input and ignored by
 /// the others.
 pub fn predict(
@@ -95,6 +96,14 @@ pub fn predict_decoded(
     };
     if t.infer_refine {
         refine_instances(image, &mut found, &RefineParams::default());
+    }
+    if t.infer_mask_box {
+        let w = image.width() as usize;
+        for d in &mut found {
+            if let Some(b) = crate::base::detection::mask_box(&d.mask, w) {
+                d.bbox = b;
+            }
+        }
     }
     Ok(found)
 }
@@ -294,6 +303,12 @@ impl SegPredictor {
     /// `infer_refine` otherwise).
     pub fn set_refine(&mut self, on: bool) {
         self.for_all(&|t| t.infer_refine = on);
+    }
+
+    /// Gives each detection its mask's tight box instead of the regressed one, or not (the
+    /// checkpoint's `infer_mask_box` otherwise).
+    pub fn set_mask_box(&mut self, on: bool) {
+        self.for_all(&|t| t.infer_mask_box = on);
     }
 
     /// Decodes the images by this power instead of the checkpoint's `infer_gamma` (1: as

@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::Result;
 use serde::Serialize;
 
+use crate::nets::common::average::Averaged;
 use crate::nets::common::budget::{Budget, BudgetClock, StopReason};
 use crate::nets::seg::train::{SegLosses, SegMetrics, SegTrainer};
 
@@ -43,13 +44,16 @@ pub struct SegTrainReport {
     pub stopped_by: StopReason,
     /// Said when a time budget ended before its time (at the `--steps` cap).
     pub note: Option<String>,
+    /// The snapshots the network is the mean of (`train.average_from`).
+    pub averaged: Option<Averaged>,
 }
 
 /// Trains `tr` until the budget is spent, validating every `val_every` steps and at the end,
 /// saving every `save_every` steps and at the end (into `checkpoints`). Under a time budget
 /// the learning-rate schedule spans the steps the budget is estimated to allow (re-estimated
 /// every [`BUDGET_PROBE_STEPS`](crate::nets::common::budget::BUDGET_PROBE_STEPS) steps, at most the `--steps` cap), so that a cosine decay ends
-/// when the time does.
+/// when the time does. With `average_from`, snapshots are written from that fraction of the
+/// run on and the network becomes their mean at the end, before the last validation.
 pub fn run(
     tr: &mut SegTrainer,
     budget: Budget,
@@ -58,10 +62,22 @@ pub fn run(
 ) -> Result<SegTrainReport> {
     let t0 = Instant::now();
     let start = tr.meta.step;
-    let (val_every, save_every, bs) = {
+    let (val_every, save_every, bs, avg_from, avg_every) = {
         let t = &tr.meta.config.train;
-        (t.val_every.max(1), t.save_every.max(1), t.batch_size)
+        (
+            t.val_every.max(1),
+            t.save_every.max(1),
+            t.batch_size,
+            t.average_from,
+            t.average_every.max(1),
+        )
     };
+    let averaging = avg_from > 0.0;
+    if averaging && start == 0 {
+        crate::nets::common::average::clear_snapshots(&tr.snapshot_dir(checkpoints))?;
+    }
+    // The first step averaged in a run that ends at `end`.
+    let avg_start = |end: u64| (avg_from * end as f64).ceil() as u64;
     let mut clock = BudgetClock::new(budget, start);
     let mut p = SegProgress {
         step: start,
@@ -84,6 +100,11 @@ pub fn run(
         (stopped_by, p.total) = clock.advance(s, t0.elapsed().as_secs_f64());
         let last = stopped_by.is_some();
         p.step = s;
+        if averaging && last {
+            tr.average_snapshots(checkpoints, avg_start(s))?;
+        } else if averaging && s % avg_every == 0 && s >= avg_start(p.total) {
+            tr.write_snapshot(checkpoints)?;
+        }
         let m = if s % val_every == 0 || last {
             let o = tr.validate_ood()?;
             if let Some(o) = &o {
@@ -118,6 +139,11 @@ pub fn run(
         }
     }
     if tr.meta.step == start {
+        // Nothing trained (a finished run resumed): an averaged network is averaged again
+        // from the raw weights its resume loaded.
+        if averaging && start > 0 {
+            tr.average_snapshots(checkpoints, avg_start(start))?;
+        }
         tr.save(checkpoints)?;
     }
     let secs = t0.elapsed().as_secs_f64();
@@ -133,5 +159,6 @@ pub fn run(
         checkpoint: tr.paths(checkpoints).0.display().to_string(),
         stopped_by,
         note: clock.early_end_note(stopped_by, tr.meta.step, secs),
+        averaged: tr.meta.averaged,
     })
 }

@@ -18,6 +18,7 @@ use crate::data::bop::BopDataset;
 use crate::data::synth::procedural_texture;
 pub use crate::eval::detection::{ap50, SegMetrics, SegVal, RECALL_MIN_VISIB};
 use crate::nets::common::adam::{Adam, AdamParams};
+use crate::nets::common::average::{self, Averaged};
 use crate::nets::common::stream::{worker_count, Stream};
 use crate::nets::seg::config::{
     colour_input, legacy_seg_paths, net_input, seg_paths, sidecar_takes_depth, SegCheckpointMeta,
@@ -258,6 +259,41 @@ pub fn val_images(
     Ok(out)
 }
 
+/// Writes into `out` a copy of the segmentation checkpoint set in `dir` (depth input
+/// `depth`) whose weights are the uniform mean of its run's snapshots of steps `from_step`
+/// to `to_step` (`train.average_from`'s averaging, for any window after the run); the
+/// optimiser state and the sidecar are the set's, the sidecar recording the window. The copy
+/// is for inference: it has no snapshots of its own to resume from.
+pub fn write_averaged_set(
+    dir: &Path,
+    depth: bool,
+    from_step: u64,
+    to_step: u64,
+    out: &Path,
+) -> Result<Averaged> {
+    use crate::nets::common::checkpoint::{self, CheckpointSet, StopAfter};
+    let paths = seg_paths(dir, depth);
+    let mut meta: SegCheckpointMeta = checkpoint::open_set(&paths, |m: &SegCheckpointMeta| m.step)?;
+    let (files, info) = average::window(&average::snapshot_dir(&paths.0), from_step, to_step)?;
+    let mean = average::mean_of(&files)?;
+    // The layout check: the mean must fit the network the sidecar describes.
+    let vm = init_varmap(&meta.config.net, meta.obj_ids.len(), 0)?;
+    average::set_weights(&vm, &mean)?;
+    let weights = checkpoint::varmap_bytes(&vm)?;
+    let optim =
+        std::fs::read(&paths.2).with_context(|| format!("reading {}", paths.2.display()))?;
+    meta.averaged = Some(info);
+    let sidecar = serde_json::to_string_pretty(&meta)?.into_bytes();
+    let set = CheckpointSet::new(&seg_paths(out, depth));
+    checkpoint::write_set(
+        &set,
+        &[weights, optim, sidecar],
+        meta.step,
+        StopAfter::Never,
+    )?;
+    Ok(info)
+}
+
 pub struct SegTrainer {
     pub meta: SegCheckpointMeta,
     pub varmap: candle_nn::VarMap,
@@ -301,6 +337,7 @@ impl SegTrainer {
             history: Vec::new(),
             history_ood: Vec::new(),
             total_steps,
+            averaged: None,
         };
         Ok(Self {
             meta,
@@ -462,6 +499,30 @@ impl SegTrainer {
         (old.0.exists() && sidecar_takes_depth(&old.1) == self.meta.config.net.depth).then_some(old)
     }
 
+    /// The folder of this trainer's weight snapshots beside its set in `dir`.
+    pub fn snapshot_dir(&self, dir: &Path) -> PathBuf {
+        average::snapshot_dir(&self.paths(dir).0)
+    }
+
+    /// Writes the current weights as the snapshot of the current step.
+    pub fn write_snapshot(&self, dir: &Path) -> Result<PathBuf> {
+        average::write_snapshot(&self.varmap, &self.snapshot_dir(dir), self.meta.step)
+    }
+
+    /// Replaces the weights by the uniform mean of the snapshots from `from_step` to the
+    /// current step, the current weights written as the last snapshot first.
+    pub fn average_snapshots(&mut self, dir: &Path, from_step: u64) -> Result<Averaged> {
+        let sd = self.snapshot_dir(dir);
+        if !average::snapshot_path(&sd, self.meta.step).exists() {
+            self.write_snapshot(dir)?;
+        }
+        let (paths, info) = average::window(&sd, from_step, self.meta.step)?;
+        let mean = average::mean_of(&paths)?;
+        average::set_weights(&self.varmap, &mean)?;
+        self.meta.averaged = Some(info);
+        Ok(info)
+    }
+
     pub fn save(&self, dir: &Path) -> Result<()> {
         crate::nets::common::checkpoint::save(
             &self.paths(dir),
@@ -489,7 +550,25 @@ impl SegTrainer {
                 j.display()
             );
         }
-        crate::nets::common::checkpoint::load_weights(&mut self.varmap, &w)?;
+        // An averaged network's raw weights, which the optimiser state belongs to, are its
+        // run's last snapshot.
+        let raw = match meta.averaged {
+            Some(_) => {
+                let p = average::snapshot_path(&self.snapshot_dir(dir), meta.step);
+                if !p.exists() {
+                    bail!(
+                        "{}: the weights are averaged (train.average_from) and the raw weights \
+                         of step {} to resume from are missing ({})",
+                        j.display(),
+                        meta.step,
+                        p.display()
+                    );
+                }
+                p
+            }
+            None => w,
+        };
+        crate::nets::common::checkpoint::load_weights(&mut self.varmap, &raw)?;
         self.adam.load(&o)?;
         self.meta.step = meta.step;
         self.meta.history = meta.history;

@@ -791,13 +791,5 @@ fn log_uniform(rng: &mut StdRng, [lo, hi]: [f64; 2]) -> f64 {
 
 /// `[x0, y0, x1, y1]` (pixel edges) of a non-empty row-major mask `w` wide.
 fn mask_box(mask: &[bool], w: usize) -> [f32; 4] {
-    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
-    for (i, _) in mask.iter().enumerate().filter(|(_, &b)| b) {
-        let (x, y) = (i % w, i / w);
-        x0 = x0.min(x);
-        y0 = y0.min(y);
-        x1 = x1.max(x);
-        y1 = y1.max(y);
-    }
-    [x0 as f32, y0 as f32, x1 as f32 + 1.0, y1 as f32 + 1.0]
+    crate::base::detection::mask_box(mask, w).unwrap_or([0.0; 4])
 }
