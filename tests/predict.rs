@@ -588,6 +588,55 @@ fn predict_runs_the_segmentation_network_over_a_folder_of_frames() {
     }
     let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(summary["images"].as_array().unwrap().len(), 2);
+
+    // `--seg-ensemble`: the network merged with itself poses what it poses alone (the same
+    // objects, detection scores, boxes and poses); a member folder without a network is
+    // refused, naming it.
+    let run = |ensemble: &Path, out: &Path| {
+        ipose()
+            .arg("predict")
+            .arg("--image")
+            .arg(scene.join("rgb"))
+            .arg("--depth")
+            .arg(scene.join("depth"))
+            .arg("--camera")
+            .arg(s.data.join("camera.json"))
+            .arg("--checkpoints")
+            .arg(&s.ck)
+            .arg("--seg-ensemble")
+            .arg(ensemble)
+            .args(["--min-score", "0", "--stages", "ransac", "--out"])
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let twin_out = s.dir.join("predict-folder-twin");
+    let o = run(&s.ck, &twin_out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let twin: ipose::commands::predict::PosesFile =
+        serde_json::from_str(&std::fs::read_to_string(twin_out.join("poses.json")).unwrap())
+            .unwrap();
+    let key = |f: &ipose::commands::predict::PosesFile| {
+        f.images
+            .iter()
+            .map(|i| {
+                i.objects
+                    .iter()
+                    .map(|o| (o.obj_id, o.detection_score, o.bbox_xyxy, o.r, o.t))
+                    .collect::<Vec<_>>()
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(key(&file), key(&twin));
+    let missing = s.dir.join("no-such-model-folder");
+    let o = run(&missing, &s.dir.join("predict-folder-missing"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("ensemble member")
+            && err.contains("no-such-model-folder"),
+        "{err}"
+    );
 }
 
 #[test]

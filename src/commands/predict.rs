@@ -92,6 +92,13 @@ pub struct PredictArgs {
     /// (`false`); default: the checkpoint's `infer_mask_box`. Not applied to `--detections`.
     #[arg(long)]
     pub seg_mask_box: Option<bool>,
+    /// Checkpoint folders of further segmentation networks of the same objects (comma-
+    /// separated: runs of other seeds or recipes) whose detections are merged with those of
+    /// `--checkpoints`' network: per-class NMS, each kept detection scored by the networks'
+    /// mean score (an ensemble; one network's segmentation time each). Not applied to
+    /// `--detections`.
+    #[arg(long, value_delimiter = ',')]
+    pub seg_ensemble: Vec<PathBuf>,
     /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
     /// the symmetric variant whose rendered colours agree best with the photo (`true` or
     /// `false`): the variants share silhouette and depth, only the colours tell them apart.
@@ -424,6 +431,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         seg_gamma: args.seg_gamma,
         seg_refine: args.seg_refine,
         seg_mask_box: args.seg_mask_box,
+        seg_ensemble: args.seg_ensemble.clone(),
         symmetry_colours: args.symmetry_colours,
     };
     let stage1 = match &args.detections {

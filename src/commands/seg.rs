@@ -108,6 +108,11 @@ pub struct SegmentArgs {
     /// (`false`); default: the checkpoint's `infer_mask_box`.
     #[arg(long)]
     pub mask_box: Option<bool>,
+    /// Checkpoint folders of further segmentation networks of the same objects
+    /// (comma-separated) whose detections are merged with those of `--checkpoints`' network
+    /// (an ensemble: per-class NMS, each kept detection scored by the networks' mean score).
+    #[arg(long, value_delimiter = ',')]
+    pub ensemble: Vec<PathBuf>,
     /// Depth image (16-bit PNG, the size of `--image`) for a network trained with depth
     /// (`[net] depth = true`).
     #[arg(long, requires = "depth_scale")]
@@ -300,6 +305,12 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
         Modality::Rgb
     };
     let mut p = SegPredictor::load(checkpoints, modality)?;
+    for dir in &args.ensemble {
+        let m = SegPredictor::load(dir, modality)
+            .with_context(|| format!("ensemble member {}", dir.display()))?;
+        p.add_member(m)
+            .with_context(|| format!("ensemble member {}", dir.display()))?;
+    }
     if !args.scales.is_empty() {
         p.set_scales(&args.scales)?;
     }

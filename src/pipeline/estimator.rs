@@ -25,7 +25,7 @@
 //! eval` adds the ground-truth sources and the scoring around the same calls
 //! ([`Pipeline::pose_instance`]).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{anyhow, bail, Result};
@@ -95,6 +95,10 @@ pub struct EstimatorOptions {
     pub seg_refine: Option<bool>,
     /// The detections' boxes from their masks (`infer_mask_box`); `None`: the checkpoint's.
     pub seg_mask_box: Option<bool>,
+    /// Checkpoint folders of further segmentation networks of the same objects whose
+    /// detections are merged with the model folder's own ([`Pipeline::seg_ensemble`]); empty:
+    /// one network.
+    pub seg_ensemble: Vec<PathBuf>,
     /// Stage 3's turn of a symmetric object's pose by its colours ([`Pipeline::colour_turns`]).
     pub symmetry_colours: bool,
 }
@@ -110,6 +114,7 @@ impl Default for EstimatorOptions {
             seg_gamma: None,
             seg_refine: None,
             seg_mask_box: None,
+            seg_ensemble: Vec::new(),
             symmetry_colours: true,
         }
     }
@@ -194,6 +199,7 @@ impl<'a> Estimator<'a> {
         pipe.seg_gamma = opts.seg_gamma;
         pipe.seg_refine = opts.seg_refine;
         pipe.seg_mask_box = opts.seg_mask_box;
+        pipe.seg_ensemble = opts.seg_ensemble.clone();
         pipe.colour_turns = opts.symmetry_colours;
         let seg = match stage1 {
             Stage1::Network => SegSource::Net,
