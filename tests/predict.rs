@@ -556,21 +556,28 @@ fn predict_names_what_is_wrong() {
 fn predict_runs_the_segmentation_network_over_a_folder_of_frames() {
     let s = setup();
     let scene = s.data.join("test/000000");
+    // `predict` over the scene's frames, with `--seg-ensemble` where a member folder is given.
+    let run = |ensemble: Option<&Path>, out: &Path| {
+        let mut c = ipose();
+        c.arg("predict")
+            .arg("--image")
+            .arg(scene.join("rgb"))
+            .arg("--depth")
+            .arg(scene.join("depth"))
+            .arg("--camera")
+            .arg(s.data.join("camera.json"))
+            .arg("--checkpoints")
+            .arg(&s.ck);
+        if let Some(e) = ensemble {
+            c.arg("--seg-ensemble").arg(e);
+        }
+        c.args(["--min-score", "0", "--stages", "ransac", "--out"])
+            .arg(out)
+            .output()
+            .unwrap()
+    };
     let out = s.dir.join("predict-folder");
-    let o = ipose()
-        .arg("predict")
-        .arg("--image")
-        .arg(scene.join("rgb"))
-        .arg("--depth")
-        .arg(scene.join("depth"))
-        .arg("--camera")
-        .arg(s.data.join("camera.json"))
-        .arg("--checkpoints")
-        .arg(&s.ck)
-        .args(["--min-score", "0", "--stages", "ransac", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = run(None, &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let file: ipose::commands::predict::PosesFile =
         serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
@@ -592,26 +599,8 @@ fn predict_runs_the_segmentation_network_over_a_folder_of_frames() {
     // `--seg-ensemble`: the network merged with itself poses what it poses alone (the same
     // objects, detection scores, boxes and poses); a member folder without a network is
     // refused, naming it.
-    let run = |ensemble: &Path, out: &Path| {
-        ipose()
-            .arg("predict")
-            .arg("--image")
-            .arg(scene.join("rgb"))
-            .arg("--depth")
-            .arg(scene.join("depth"))
-            .arg("--camera")
-            .arg(s.data.join("camera.json"))
-            .arg("--checkpoints")
-            .arg(&s.ck)
-            .arg("--seg-ensemble")
-            .arg(ensemble)
-            .args(["--min-score", "0", "--stages", "ransac", "--out"])
-            .arg(out)
-            .output()
-            .unwrap()
-    };
     let twin_out = s.dir.join("predict-folder-twin");
-    let o = run(&s.ck, &twin_out);
+    let o = run(Some(&s.ck), &twin_out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let twin: ipose::commands::predict::PosesFile =
         serde_json::from_str(&std::fs::read_to_string(twin_out.join("poses.json")).unwrap())
@@ -629,7 +618,7 @@ fn predict_runs_the_segmentation_network_over_a_folder_of_frames() {
     };
     assert_eq!(key(&file), key(&twin));
     let missing = s.dir.join("no-such-model-folder");
-    let o = run(&missing, &s.dir.join("predict-folder-missing"));
+    let o = run(Some(&missing), &s.dir.join("predict-folder-missing"));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success()

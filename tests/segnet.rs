@@ -1471,6 +1471,31 @@ fn loaded_train_config(
     Ok(pipe.segnet(Modality::Rgb)?.meta.config.train.clone())
 }
 
+/// An inference switch that is off in `tr`'s config: the network saved from `tr` loads with
+/// it off, the pipeline override `set` (what an `eval`/`predict` flag sets) turns it on for
+/// the loaded network, and an older sidecar without the key reads as off.
+fn an_override_reaches_the_saved_network(
+    models: &[ipose::base::object::ObjectModel],
+    tr: &SegTrainer,
+    tag: &str,
+    set: &dyn Fn(&mut ipose::pipeline::Pipeline),
+    get: fn(&SegTrainConfig) -> bool,
+) {
+    let dir = std::env::temp_dir().join(format!("ipose-seg-{tag}-{}", std::process::id()));
+    tr.save(&dir).unwrap();
+    assert!(
+        !get(&loaded_train_config(models, &dir, &|_| {}).unwrap()),
+        "{tag} on as saved"
+    );
+    assert!(
+        get(&loaded_train_config(models, &dir, set).unwrap()),
+        "{tag} not overridden"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+    let old: SegTrainConfig = serde_json::from_str("{}").unwrap();
+    assert!(!get(&old), "{tag} on in an older sidecar");
+}
+
 /// The input decoding (`infer_gamma`): the network run with it on an image detects exactly
 /// what it detects, without it, on that image decoded beforehand, and not what it detects on
 /// the image as it is (so the decoding is applied, once); the levels follow `v^γ`; an older
@@ -1639,21 +1664,13 @@ fn mask_refinement_at_inference_redraws_the_networks_masks_and_nothing_else() {
         .filter(|(x, y)| x.mask != y.mask)
         .count();
     assert!(changed > 0, "the refinement changed no mask");
-    let dir = std::env::temp_dir().join(format!("ipose-seg-refine-{}", std::process::id()));
-    tr.save(&dir).unwrap();
-    assert!(
-        !loaded_train_config(&models, &dir, &|_| {})
-            .unwrap()
-            .infer_refine
+    an_override_reaches_the_saved_network(
+        &models,
+        &tr,
+        "refine",
+        &|p| p.seg_refine = Some(true),
+        |c| c.infer_refine,
     );
-    assert!(
-        loaded_train_config(&models, &dir, &|p| p.seg_refine = Some(true))
-            .unwrap()
-            .infer_refine
-    );
-    std::fs::remove_dir_all(&dir).ok();
-    let old: SegTrainConfig = serde_json::from_str("{}").unwrap();
-    assert!(!old.infer_refine);
 }
 
 /// The saved weights of the RGB set in `dir`, by name.
@@ -1812,19 +1829,11 @@ fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
         moved += (x.bbox != y.bbox) as usize;
     }
     assert!(moved > 0, "no box changed");
-    let dir = std::env::temp_dir().join(format!("ipose-seg-maskbox-{}", std::process::id()));
-    tr.save(&dir).unwrap();
-    assert!(
-        !loaded_train_config(&models, &dir, &|_| {})
-            .unwrap()
-            .infer_mask_box
+    an_override_reaches_the_saved_network(
+        &models,
+        &tr,
+        "maskbox",
+        &|p| p.seg_mask_box = Some(true),
+        |c| c.infer_mask_box,
     );
-    assert!(
-        loaded_train_config(&models, &dir, &|p| p.seg_mask_box = Some(true))
-            .unwrap()
-            .infer_mask_box
-    );
-    std::fs::remove_dir_all(&dir).ok();
-    let old: SegTrainConfig = serde_json::from_str("{}").unwrap();
-    assert!(!old.infer_mask_box);
 }
