@@ -74,6 +74,16 @@ fn main() {
             2.0 * r,
             median(&t)
         );
+        // Its agreement with the image (`infer_refine_score`): the IoU of the two masks.
+        let refined = ipose::nets::seg::refine::refine_mask(&photo, &mask, &p);
+        let t = time_ms(2, 50, || {
+            let _ = ipose::nets::seg::refine::mask_agreement(&mask.data, &refined.data);
+        });
+        println!(
+            "segnet mask agreement (IoU before/after refinement) of a {}-px detection: median {:.3} ms",
+            2.0 * r,
+            median(&t)
+        );
     }
     stream(&SegNetConfig::default(), Default::default(), "the defaults");
     // The RGB recipe's cluttered stream (configs/recipes/segnet_rgb_30min.toml).

@@ -1837,3 +1837,65 @@ fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
         |c| c.infer_mask_box,
     );
 }
+
+/// With `infer_refine_score` each refined detection's score is its score without the key
+/// times its mask's agreement with the image (the IoU of the mask before and after the
+/// refinement), the detections re-sorted by it, everything else unchanged; at least one score
+/// falls; without the refinement the key does nothing; `Pipeline::seg_refine_score` (what
+/// `eval --seg-refine-score` sets) reaches the loaded network, and an older sidecar without
+/// the key reads as off.
+#[test]
+fn the_refinement_score_is_each_masks_agreement_with_the_image_and_nothing_else_changes() {
+    use ipose::nets::seg::predict::predict;
+    use ipose::nets::seg::refine::mask_agreement;
+    // The IoU of two hand-made masks: 2 pixels shared of 4 set in either.
+    let a = [true, true, true, false, false];
+    let b = [false, true, true, true, false];
+    assert!((mask_agreement(&a, &b) - 0.5).abs() < 1e-6);
+    assert_eq!(mask_agreement(&a, &a), 1.0);
+    assert_eq!(mask_agreement(&[false; 5], &[false; 5]), 1.0);
+    let models = builtin_models();
+    let (tr, img) = tiny_trained(&models);
+    let cfg_at = |refine: bool, score: bool| {
+        let mut c = tr.meta.config.clone();
+        c.train.score_threshold = 0.0;
+        (c.train.infer_refine, c.train.infer_refine_score) = (refine, score);
+        c
+    };
+    let with = predict(&tr.net, &cfg_at(true, true), &img, None).unwrap();
+    let refined = predict(&tr.net, &cfg_at(true, false), &img, None).unwrap();
+    let raw = predict(&tr.net, &cfg_at(false, false), &img, None).unwrap();
+    assert!(with.len() >= 3, "{} detections", with.len());
+    assert_eq!(with.len(), refined.len());
+    assert!(with.windows(2).all(|p| p[0].score >= p[1].score));
+    let mut lowered = 0;
+    for x in &with {
+        // The same detection without the key: its class and box (unique per detection).
+        let i = refined
+            .iter()
+            .position(|y| (y.class, y.bbox) == (x.class, x.bbox))
+            .expect("a detection of its own");
+        let (y, r) = (&refined[i], &raw[i]);
+        assert_eq!(x.mask, y.mask);
+        let want = y.score * mask_agreement(&r.mask, &y.mask);
+        assert!(
+            (x.score - want).abs() <= 1e-6 * y.score,
+            "{} ≠ {want}",
+            x.score
+        );
+        lowered += (x.score < y.score) as usize;
+    }
+    assert!(lowered > 0, "no score changed");
+    let off = predict(&tr.net, &cfg_at(false, true), &img, None).unwrap();
+    assert_eq!(off.len(), raw.len());
+    for (x, y) in off.iter().zip(&raw) {
+        assert_eq!((x.class, x.score, x.bbox), (y.class, y.score, y.bbox));
+    }
+    an_override_reaches_the_saved_network(
+        &models,
+        &tr,
+        "refinescore",
+        &|p| p.seg_refine_score = Some(true),
+        |c| c.infer_refine_score,
+    );
+}

@@ -71,6 +71,12 @@ pub struct EvalArgs {
     /// the checkpoint's `infer_mask_box`. Not applied to `--seg detections`.
     #[arg(long)]
     pub seg_mask_box: Option<bool>,
+    /// Multiply each of the segmentation network's scores by its mask's agreement with the
+    /// image's colours (`true`; the IoU of the mask before and after the refinement) or not
+    /// (`false`); default: the checkpoint's `infer_refine_score`. Needs the refinement; not
+    /// applied to `--seg detections`.
+    #[arg(long)]
+    pub seg_refine_score: Option<bool>,
     /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
     /// the symmetric variant whose rendered colours agree best with the image (`true` or
     /// `false`): the variants share silhouette and depth, only the colours tell them apart.
@@ -213,6 +219,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     pipe.seg_gamma = args.seg_gamma;
     pipe.seg_refine = args.seg_refine;
     pipe.seg_mask_box = args.seg_mask_box;
+    pipe.seg_refine_score = args.seg_refine_score;
     pipe.colour_turns = args.symmetry_colours;
     if args.seg == SegSource::Net {
         pipe.class_verification = ClassVerification::from_flag(

@@ -92,6 +92,12 @@ pub struct PredictArgs {
     /// (`false`); default: the checkpoint's `infer_mask_box`. Not applied to `--detections`.
     #[arg(long)]
     pub seg_mask_box: Option<bool>,
+    /// Multiply each detection's score by its mask's agreement with the photo's colours
+    /// (`true`; the IoU of the mask before and after the refinement) or not (`false`);
+    /// default: the checkpoint's `infer_refine_score`. Needs the refinement; not applied to
+    /// `--detections`.
+    #[arg(long)]
+    pub seg_refine_score: Option<bool>,
     /// Checkpoint folders of further segmentation networks of the same objects (comma-
     /// separated: runs of other seeds or recipes) whose detections are merged with those of
     /// `--checkpoints`' network: per-class NMS, each kept detection scored by the networks'
@@ -431,6 +437,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         seg_gamma: args.seg_gamma,
         seg_refine: args.seg_refine,
         seg_mask_box: args.seg_mask_box,
+        seg_refine_score: args.seg_refine_score,
         seg_ensemble: args.seg_ensemble.clone(),
         symmetry_colours: args.symmetry_colours,
     };

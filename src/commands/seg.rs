@@ -108,6 +108,11 @@ pub struct SegmentArgs {
     /// (`false`); default: the checkpoint's `infer_mask_box`.
     #[arg(long)]
     pub mask_box: Option<bool>,
+    /// Multiply each detection's score by its mask's agreement with the image's colours
+    /// (`true`; the IoU of the mask before and after the refinement) or not (`false`);
+    /// default: the checkpoint's `infer_refine_score`. Needs the refinement.
+    #[arg(long)]
+    pub refine_score: Option<bool>,
     /// Checkpoint folders of further segmentation networks of the same objects
     /// (comma-separated) whose detections are merged with those of `--checkpoints`' network
     /// (an ensemble: per-class NMS, each kept detection scored by the networks' mean score).
@@ -328,6 +333,9 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     }
     if let Some(on) = args.mask_box {
         p.set_mask_box(on);
+    }
+    if let Some(on) = args.refine_score {
+        p.set_refine_score(on);
     }
     let depth = match (&args.depth, args.depth_scale) {
         (Some(d), Some(scale)) => {

@@ -95,6 +95,9 @@ pub struct EstimatorOptions {
     pub seg_refine: Option<bool>,
     /// The detections' boxes from their masks (`infer_mask_box`); `None`: the checkpoint's.
     pub seg_mask_box: Option<bool>,
+    /// Each score times its mask's agreement with the image's colours
+    /// (`infer_refine_score`); `None`: the checkpoint's.
+    pub seg_refine_score: Option<bool>,
     /// Checkpoint folders of further segmentation networks of the same objects whose
     /// detections are merged with the model folder's own ([`Pipeline::seg_ensemble`]); empty:
     /// one network.
@@ -114,6 +117,7 @@ impl Default for EstimatorOptions {
             seg_gamma: None,
             seg_refine: None,
             seg_mask_box: None,
+            seg_refine_score: None,
             seg_ensemble: Vec::new(),
             symmetry_colours: true,
         }
@@ -199,6 +203,7 @@ impl<'a> Estimator<'a> {
         pipe.seg_gamma = opts.seg_gamma;
         pipe.seg_refine = opts.seg_refine;
         pipe.seg_mask_box = opts.seg_mask_box;
+        pipe.seg_refine_score = opts.seg_refine_score;
         pipe.seg_ensemble = opts.seg_ensemble.clone();
         pipe.colour_turns = opts.symmetry_colours;
         let seg = match stage1 {

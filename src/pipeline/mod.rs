@@ -116,6 +116,9 @@ pub struct Pipeline<'a> {
     /// The detections' boxes from their masks (`infer_mask_box`), instead of the
     /// checkpoint's setting.
     pub seg_mask_box: Option<bool>,
+    /// Each score times its mask's agreement with the image's colours
+    /// (`infer_refine_score`), instead of the checkpoint's setting.
+    pub seg_refine_score: Option<bool>,
     /// Stage 3's last step for an object with discrete symmetries: the pose turned to the
     /// symmetric variant whose rendered colours agree best with the image
     /// ([`symmetry::turn_by_colour`]). On by default.
@@ -164,6 +167,7 @@ impl<'a> Pipeline<'a> {
             seg_gamma: None,
             seg_refine: None,
             seg_mask_box: None,
+            seg_refine_score: None,
             colour_turns: true,
             class_verification: None,
             verified_counts: Default::default(),
@@ -236,6 +240,9 @@ impl<'a> Pipeline<'a> {
             }
             if let Some(on) = self.seg_mask_box {
                 p.set_mask_box(on);
+            }
+            if let Some(on) = self.seg_refine_score {
+                p.set_refine_score(on);
             }
             self.segnets.insert(modality, p);
         }

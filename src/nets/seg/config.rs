@@ -73,6 +73,13 @@ pub struct SegTrainConfig {
     /// blur. Boxes, classes and scores stay the network's. Applies where `infer_gamma`
     /// does; a sidecar without the key reads as off.
     pub infer_refine: bool,
+    /// With `infer_refine`, each detection's score is multiplied by its mask's agreement with
+    /// the image's colours: the IoU of the mask before and after the refinement
+    /// ([`crate::nets::seg::refine::mask_agreement`]), so that a detection whose outline no
+    /// colour edge supports (most are on the background) ranks lower. Classes, boxes and
+    /// masks are unchanged; without `infer_refine` it does nothing. A sidecar without the key
+    /// reads as off.
+    pub infer_refine_score: bool,
     /// Each detection's box becomes its (refined) mask's tight box, as the detections files
     /// ipose writes and BOP's give it, instead of the box the network regressed. A sidecar
     /// without the key reads as off.
@@ -226,6 +233,7 @@ impl Default for SegTrainConfig {
             infer_flip: true,
             infer_gamma: 1.0,
             infer_refine: false,
+            infer_refine_score: false,
             infer_mask_box: false,
             mask_weight: 1.0,
             reg_weight: 1.0,

@@ -18,8 +18,10 @@ use crate::nets::seg::refine::{refine_instances, RefineParams};
 
 /// Runs the network on one full-resolution image at each of the config's inference scales
 /// and merges the detections (per-class NMS on the full-resolution boxes); with
-/// `infer_refine`, the masks are then re-drawn by the image's colours, and with
-/// `infer_mask_box` each box becomes its mask's. `depth` (mm, row-major
+/// `infer_refine`, the masks are then re-drawn by the image's colours (with
+/// `infer_refine_score` each score multiplied by its mask's agreement with them,
+/// [`crate::nets::seg::refine::mask_agreement`]), and with `infer_mask_box` each box becomes
+/// its mask's. `depth` (mm, row-major
 /// at the image's size, 0 = missing) is needed by a network with depth input and ignored by
 /// the others.
 pub fn predict(
@@ -95,7 +97,13 @@ pub fn predict_decoded(
         keep.into_iter().filter_map(|i| slots[i].take()).collect()
     };
     if t.infer_refine {
-        refine_instances(image, &mut found, &RefineParams::default());
+        let agreement = refine_instances(image, &mut found, &RefineParams::default());
+        if t.infer_refine_score {
+            for (d, a) in found.iter_mut().zip(agreement) {
+                d.score *= a;
+            }
+            found.sort_by(|a, b| b.score.total_cmp(&a.score));
+        }
     }
     if t.infer_mask_box {
         let w = image.width() as usize;
@@ -303,6 +311,13 @@ impl SegPredictor {
     /// `infer_refine` otherwise).
     pub fn set_refine(&mut self, on: bool) {
         self.for_all(&|t| t.infer_refine = on);
+    }
+
+    /// Multiplies each detection's score by its mask's agreement with the image's colours
+    /// (the IoU of the mask before and after the refinement), or not (the checkpoint's
+    /// `infer_refine_score` otherwise); without the refinement it does nothing.
+    pub fn set_refine_score(&mut self, on: bool) {
+        self.for_all(&|t| t.infer_refine_score = on);
     }
 
     /// Gives each detection its mask's tight box instead of the regressed one, or not (the

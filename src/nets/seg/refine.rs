@@ -237,25 +237,49 @@ pub fn refine_mask(rgb: &RgbImage, mask: &Mask, params: &RefineParams) -> Mask {
 
 /// Every instance's mask (at the image's size) re-drawn by [`refine_mask`], its pixel count
 /// updated; the boxes, classes and scores stay the detector's. A pass that would leave a mask
-/// empty keeps it as it was.
-pub fn refine_instances(rgb: &RgbImage, instances: &mut [Instance], params: &RefineParams) {
+/// empty keeps it as it was. Returns each instance's [`mask_agreement`] (1 for a mask it could
+/// not refine: a mask not at the image's size, or one the passes would have emptied).
+pub fn refine_instances(
+    rgb: &RgbImage,
+    instances: &mut [Instance],
+    params: &RefineParams,
+) -> Vec<f32> {
     let (w, h) = rgb.dimensions();
-    for d in instances.iter_mut() {
-        if d.mask.len() != (w * h) as usize {
-            continue;
-        }
-        let m = Mask {
-            width: w,
-            height: h,
-            data: std::mem::take(&mut d.mask),
-        };
-        let r = refine_mask(rgb, &m, params);
-        let n = r.count();
-        if n > 0 {
-            d.mask = r.data;
-            d.mask_pixels = n;
-        } else {
-            d.mask = m.data;
-        }
+    instances
+        .iter_mut()
+        .map(|d| {
+            if d.mask.len() != (w * h) as usize {
+                return 1.0;
+            }
+            let m = Mask {
+                width: w,
+                height: h,
+                data: std::mem::take(&mut d.mask),
+            };
+            let r = refine_mask(rgb, &m, params);
+            let n = r.count();
+            if n > 0 {
+                let a = mask_agreement(&m.data, &r.data);
+                d.mask = r.data;
+                d.mask_pixels = n;
+                a
+            } else {
+                d.mask = m.data;
+                1.0
+            }
+        })
+        .collect()
+}
+
+/// How well a mask agrees with the image's colours: the IoU of the mask as the network gave
+/// it (`before`) and as [`refine_mask`] re-drew it (`after`), in 0–1 (1: the outline already
+/// lay on the image's colour edges and nothing moved; two empty masks: 1). A detection on
+/// textured background, whose outline no colour edge supports, moves far and scores low
+/// (`[train] infer_refine_score`, docs/stage1.md, *The mask's agreement with the image*).
+pub fn mask_agreement(before: &[bool], after: &[bool]) -> f32 {
+    if before.iter().chain(after).any(|&p| p) {
+        crate::base::mask::iou(before, after) as f32
+    } else {
+        1.0
     }
 }
