@@ -1546,10 +1546,10 @@ fn the_input_decoding_is_what_the_network_sees_and_older_sidecars_leave_images_a
         |set: &dyn Fn(&mut ipose::pipeline::Pipeline)| loaded_train_config(&models, &dir, set);
     assert_eq!(loaded(&|_| {}).unwrap().infer_gamma, 1.0);
     assert_eq!(
-        loaded(&|p| p.seg_gamma = Some(2.2)).unwrap().infer_gamma,
+        loaded(&|p| p.seg.gamma = Some(2.2)).unwrap().infer_gamma,
         2.2
     );
-    let e = loaded(&|p| p.seg_gamma = Some(9.0))
+    let e = loaded(&|p| p.seg.gamma = Some(9.0))
         .unwrap_err()
         .to_string();
     assert!(e.contains("infer_gamma"), "{e}");
@@ -1668,7 +1668,7 @@ fn mask_refinement_at_inference_redraws_the_networks_masks_and_nothing_else() {
         &models,
         &tr,
         "refine",
-        &|p| p.seg_refine = Some(true),
+        &|p| p.seg.refine = Some(true),
         |c| c.infer_refine,
     );
 }
@@ -1833,7 +1833,7 @@ fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
         &models,
         &tr,
         "maskbox",
-        &|p| p.seg_mask_box = Some(true),
+        &|p| p.seg.mask_box = Some(true),
         |c| c.infer_mask_box,
     );
 }
@@ -1841,7 +1841,7 @@ fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
 /// With `infer_refine_score` each refined detection's score is its score without the key
 /// times its mask's agreement with the image (the IoU of the mask before and after the
 /// refinement), the detections re-sorted by it, everything else unchanged; at least one score
-/// falls; without the refinement the key does nothing; `Pipeline::seg_refine_score` (what
+/// falls; without the refinement the key does nothing; `Pipeline::seg`'s `refine_score` (what
 /// `eval --seg-refine-score` sets) reaches the loaded network, and an older sidecar without
 /// the key reads as off.
 #[test]
@@ -1895,7 +1895,7 @@ fn the_refinement_score_is_each_masks_agreement_with_the_image_and_nothing_else_
         &models,
         &tr,
         "refinescore",
-        &|p| p.seg_refine_score = Some(true),
+        &|p| p.seg.refine_score = Some(true),
         |c| c.infer_refine_score,
     );
 }

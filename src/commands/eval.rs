@@ -13,7 +13,7 @@ use crate::eval::bop_results::{write_csv, BopResult};
 use crate::eval::draw::{bar_chart, box3d, outline};
 use crate::eval::runner::{summarize, EvalOptions, Record, Summary};
 use crate::pipeline::verified::ClassVerification;
-use crate::pipeline::{CoordSource, Pipeline, SegSource, Stages, Variant};
+use crate::pipeline::{CoordSource, Pipeline, SegOverrides, SegSource, Stages, Variant};
 use crate::render::Renderer;
 use crate::util::save_png_atomic;
 
@@ -209,17 +209,17 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     let models = ds.models()?;
     let (objects, selection) = scored_objects(&ds, &models, &args.objects)?;
     let mut pipe = Pipeline::new(&models, &args.checkpoints);
-    if !args.seg_scales.is_empty() {
-        pipe.seg_scales = Some(args.seg_scales.clone());
-    }
-    pipe.seg_split_px = args.seg_split_px;
-    pipe.seg_ensemble = args.seg_ensemble.clone();
-    pipe.seg_rescore = args.seg_rescore;
-    pipe.seg_flip = args.seg_flip;
-    pipe.seg_gamma = args.seg_gamma;
-    pipe.seg_refine = args.seg_refine;
-    pipe.seg_mask_box = args.seg_mask_box;
-    pipe.seg_refine_score = args.seg_refine_score;
+    pipe.seg = SegOverrides {
+        scales: (!args.seg_scales.is_empty()).then(|| args.seg_scales.clone()),
+        split_px: args.seg_split_px,
+        roi_rescore: args.seg_rescore,
+        flip: args.seg_flip,
+        gamma: args.seg_gamma,
+        refine: args.seg_refine,
+        refine_score: args.seg_refine_score,
+        mask_box: args.seg_mask_box,
+        ensemble: args.seg_ensemble.clone(),
+    };
     pipe.colour_turns = args.symmetry_colours;
     if args.seg == SegSource::Net {
         pipe.class_verification = ClassVerification::from_flag(

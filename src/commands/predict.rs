@@ -20,7 +20,7 @@ use crate::nets::common::model_set::ModelSet;
 use crate::pipeline::estimator::{
     Estimator, EstimatorOptions, ImagePoses, Stage1, DEFAULT_MIN_SCORE,
 };
-use crate::pipeline::Stages;
+use crate::pipeline::{SegOverrides, Stages};
 use crate::util::save_png_atomic;
 
 /// The arguments of `ipose predict`.
@@ -434,11 +434,14 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         stages: args.stages,
         seed: args.seed,
         verify_classes: args.verify_classes,
-        seg_gamma: args.seg_gamma,
-        seg_refine: args.seg_refine,
-        seg_mask_box: args.seg_mask_box,
-        seg_refine_score: args.seg_refine_score,
-        seg_ensemble: args.seg_ensemble.clone(),
+        seg: SegOverrides {
+            gamma: args.seg_gamma,
+            refine: args.seg_refine,
+            refine_score: args.seg_refine_score,
+            mask_box: args.seg_mask_box,
+            ensemble: args.seg_ensemble.clone(),
+            ..Default::default()
+        },
         symmetry_colours: args.symmetry_colours,
     };
     let stage1 = match &args.detections {

@@ -9,7 +9,7 @@ use crate::base::modality::Modality;
 use crate::data::bop::{load_image, Mask};
 use crate::data::model_info::find_model;
 use crate::nets::seg::config::SegConfig;
-use crate::nets::seg::predict::SegPredictor;
+use crate::nets::seg::predict::{SegOverrides, SegPredictor};
 use crate::nets::seg::run::SegTrainReport;
 use crate::nets::seg::train::{prepare, SegTrainer};
 use crate::util::save_png_atomic;
@@ -309,34 +309,18 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     } else {
         Modality::Rgb
     };
-    let mut p = SegPredictor::load(checkpoints, modality)?;
-    for dir in &args.ensemble {
-        let m = SegPredictor::load(dir, modality)
-            .with_context(|| format!("ensemble member {}", dir.display()))?;
-        p.add_member(m)
-            .with_context(|| format!("ensemble member {}", dir.display()))?;
-    }
-    if !args.scales.is_empty() {
-        p.set_scales(&args.scales)?;
-    }
-    if let Some(m) = args.split_px {
-        p.set_split_px(m)?;
-    }
-    if let Some(on) = args.flip {
-        p.set_flip(on);
-    }
-    if let Some(g) = args.gamma {
-        p.set_gamma(g)?;
-    }
-    if let Some(on) = args.refine {
-        p.set_refine(on);
-    }
-    if let Some(on) = args.mask_box {
-        p.set_mask_box(on);
-    }
-    if let Some(on) = args.refine_score {
-        p.set_refine_score(on);
-    }
+    let o = SegOverrides {
+        scales: (!args.scales.is_empty()).then(|| args.scales.clone()),
+        split_px: args.split_px,
+        roi_rescore: None,
+        flip: args.flip,
+        gamma: args.gamma,
+        refine: args.refine,
+        refine_score: args.refine_score,
+        mask_box: args.mask_box,
+        ensemble: args.ensemble.clone(),
+    };
+    let p = SegPredictor::load_with(checkpoints, modality, &o)?;
     let depth = match (&args.depth, args.depth_scale) {
         (Some(d), Some(scale)) => {
             if !(scale.is_finite() && scale > 0.0) {

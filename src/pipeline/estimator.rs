@@ -25,14 +25,16 @@
 //! eval` adds the ground-truth sources and the scoring around the same calls
 //! ([`Pipeline::pose_instance`]).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{anyhow, bail, Result};
 use image::RgbImage;
 
 use super::verified::ClassVerification;
-use super::{detection_seed, InstanceTimes, Pipeline, SegSource, Stages, MIN_MASK_PIXELS};
+use super::{
+    detection_seed, InstanceTimes, Pipeline, SegOverrides, SegSource, Stages, MIN_MASK_PIXELS,
+};
 use crate::base::camera::Intrinsics;
 use crate::base::mask::Mask;
 use crate::base::modality::Modality;
@@ -87,21 +89,10 @@ pub struct EstimatorOptions {
     /// Candidate classes per detection of the verified stage 1 ([`super::verified`]) with
     /// the segmentation network; `None`: the modality's default, 0: off.
     pub verify_classes: Option<usize>,
-    /// The segmentation network's input decoding (`infer_gamma`: 1 the image as it is, 2.2
-    /// a camera's photo decoded to linear light); `None`: the checkpoint's.
-    pub seg_gamma: Option<f32>,
-    /// The segmentation network's mask refinement by colour (`infer_refine`); `None`: the
-    /// checkpoint's.
-    pub seg_refine: Option<bool>,
-    /// The detections' boxes from their masks (`infer_mask_box`); `None`: the checkpoint's.
-    pub seg_mask_box: Option<bool>,
-    /// Each score times its mask's agreement with the image's colours
-    /// (`infer_refine_score`); `None`: the checkpoint's.
-    pub seg_refine_score: Option<bool>,
-    /// Checkpoint folders of further segmentation networks of the same objects whose
-    /// detections are merged with the model folder's own ([`Pipeline::seg_ensemble`]); empty:
-    /// one network.
-    pub seg_ensemble: Vec<PathBuf>,
+    /// The segmentation network's inference settings instead of its checkpoint's (the input
+    /// decoding, the mask refinement, ...), and further networks merged with it
+    /// ([`Pipeline::seg`]); the default: the checkpoint's, one network.
+    pub seg: SegOverrides,
     /// Stage 3's turn of a symmetric object's pose by its colours ([`Pipeline::colour_turns`]).
     pub symmetry_colours: bool,
 }
@@ -114,11 +105,7 @@ impl Default for EstimatorOptions {
             stages: Stages::Refine,
             seed: 0,
             verify_classes: None,
-            seg_gamma: None,
-            seg_refine: None,
-            seg_mask_box: None,
-            seg_refine_score: None,
-            seg_ensemble: Vec::new(),
+            seg: SegOverrides::default(),
             symmetry_colours: true,
         }
     }
@@ -200,11 +187,7 @@ impl<'a> Estimator<'a> {
         stage1: Stage1,
     ) -> Result<Self> {
         let mut pipe = Pipeline::new(models, checkpoints);
-        pipe.seg_gamma = opts.seg_gamma;
-        pipe.seg_refine = opts.seg_refine;
-        pipe.seg_mask_box = opts.seg_mask_box;
-        pipe.seg_refine_score = opts.seg_refine_score;
-        pipe.seg_ensemble = opts.seg_ensemble.clone();
+        pipe.seg = opts.seg.clone();
         pipe.colour_turns = opts.symmetry_colours;
         let seg = match stage1 {
             Stage1::Network => SegSource::Net,

@@ -24,7 +24,7 @@ pub use symmetry::colour_agreement;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, Result};
 use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 
@@ -41,6 +41,7 @@ use crate::nets::coord::config::INLIER_MM;
 use crate::nets::coord::data::loss_symmetries;
 use crate::nets::coord::predict::CoordPredictor;
 use crate::nets::seg::decode::Instance;
+pub use crate::nets::seg::predict::SegOverrides;
 use crate::nets::seg::predict::SegPredictor;
 use crate::render::Renderer;
 
@@ -93,32 +94,9 @@ pub struct Pipeline<'a> {
     /// When set, every frame's detections (net or file) are recorded here in the BOP format.
     pub detection_log: Option<Vec<DetectionRecord>>,
     pub checkpoints: PathBuf,
-    /// Inference scales of the segmentation network instead of its checkpoint's.
-    pub seg_scales: Option<Vec<f32>>,
-    /// The segmentation network's split of the objects between its scales by size
-    /// (`infer_split_px`, network pixels; 0 off), instead of its checkpoint's setting.
-    pub seg_split_px: Option<f32>,
-    /// Checkpoint folders of further segmentation networks whose detections are merged with
-    /// the pipeline's own (`SegPredictor::add_member`: an ensemble); empty: one network.
-    pub seg_ensemble: Vec<PathBuf>,
-    /// Whether the segmentation network's RoI classifier re-labels its detections, instead
-    /// of its checkpoint's setting.
-    pub seg_rescore: Option<bool>,
-    /// Whether the segmentation network flips at test time, instead of its checkpoint's
-    /// setting.
-    pub seg_flip: Option<bool>,
-    /// The segmentation network's input decoding (`infer_gamma`: 1 the image as it is, 2.2
-    /// a camera's image decoded to linear light), instead of its checkpoint's setting.
-    pub seg_gamma: Option<f32>,
-    /// The segmentation network's mask refinement by colour (`infer_refine`), instead of its
-    /// checkpoint's setting.
-    pub seg_refine: Option<bool>,
-    /// The detections' boxes from their masks (`infer_mask_box`), instead of the
-    /// checkpoint's setting.
-    pub seg_mask_box: Option<bool>,
-    /// Each score times its mask's agreement with the image's colours
-    /// (`infer_refine_score`), instead of the checkpoint's setting.
-    pub seg_refine_score: Option<bool>,
+    /// The segmentation network's inference settings instead of its checkpoint's, and
+    /// further networks merged with it (an ensemble).
+    pub seg: SegOverrides,
     /// Stage 3's last step for an object with discrete symmetries: the pose turned to the
     /// symmetric variant whose rendered colours agree best with the image
     /// ([`symmetry::turn_by_colour`]). On by default.
@@ -159,15 +137,7 @@ impl<'a> Pipeline<'a> {
             external: None,
             detection_log: None,
             checkpoints: checkpoints.to_path_buf(),
-            seg_scales: None,
-            seg_split_px: None,
-            seg_ensemble: Vec::new(),
-            seg_rescore: None,
-            seg_flip: None,
-            seg_gamma: None,
-            seg_refine: None,
-            seg_mask_box: None,
-            seg_refine_score: None,
+            seg: SegOverrides::default(),
             colour_turns: true,
             class_verification: None,
             verified_counts: Default::default(),
@@ -213,37 +183,7 @@ impl<'a> Pipeline<'a> {
     /// with the pipeline's inference overrides.
     pub fn segnet(&mut self, modality: Modality) -> Result<&SegPredictor> {
         if !self.segnets.contains_key(&modality) {
-            let mut p = SegPredictor::load(&self.checkpoints, modality)?;
-            for dir in &self.seg_ensemble {
-                let m = SegPredictor::load(dir, modality)
-                    .with_context(|| format!("ensemble member {}", dir.display()))?;
-                p.add_member(m)
-                    .with_context(|| format!("ensemble member {}", dir.display()))?;
-            }
-            if let Some(s) = &self.seg_scales {
-                p.set_scales(s)?;
-            }
-            if let Some(m) = self.seg_split_px {
-                p.set_split_px(m)?;
-            }
-            if let Some(on) = self.seg_rescore {
-                p.set_roi_rescore(on);
-            }
-            if let Some(on) = self.seg_flip {
-                p.set_flip(on);
-            }
-            if let Some(g) = self.seg_gamma {
-                p.set_gamma(g)?;
-            }
-            if let Some(on) = self.seg_refine {
-                p.set_refine(on);
-            }
-            if let Some(on) = self.seg_mask_box {
-                p.set_mask_box(on);
-            }
-            if let Some(on) = self.seg_refine_score {
-                p.set_refine_score(on);
-            }
+            let p = SegPredictor::load_with(&self.checkpoints, modality, &self.seg)?;
             self.segnets.insert(modality, p);
         }
         Ok(&self.segnets[&modality])

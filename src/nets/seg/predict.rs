@@ -198,6 +198,35 @@ pub fn scaled_input_size(net: &SegNetConfig, s: f32) -> (usize, usize) {
     (r(net.input_width), r(net.input_height))
 }
 
+/// Inference settings that replace a checkpoint's (`None`: the checkpoint's own), and further
+/// networks merged with it: what `eval`, `predict` and `segment` flags and a
+/// [`crate::pipeline::Pipeline`] set ([`SegPredictor::load_with`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SegOverrides {
+    /// Inference scales (`infer_scales`).
+    pub scales: Option<Vec<f32>>,
+    /// Each object from one scale by its size (`infer_split_px`, network pixels; 0 off).
+    pub split_px: Option<f32>,
+    /// The RoI classifier's re-labelling (`roi_rescore`).
+    pub roi_rescore: Option<bool>,
+    /// Test-time flipping (`infer_flip`).
+    pub flip: Option<bool>,
+    /// The input decoding (`infer_gamma`: 1 the image as it is, 2.2 a camera's image decoded
+    /// to linear light).
+    pub gamma: Option<f32>,
+    /// The masks' refinement by the image's colours (`infer_refine`).
+    pub refine: Option<bool>,
+    /// Each score times its mask's agreement with the image's colours
+    /// (`infer_refine_score`).
+    pub refine_score: Option<bool>,
+    /// The detections' boxes from their masks (`infer_mask_box`).
+    pub mask_box: Option<bool>,
+    /// Checkpoint folders of further networks of the same objects whose detections are
+    /// merged with the network's ([`SegPredictor::add_member`]: an ensemble); empty: one
+    /// network.
+    pub ensemble: Vec<PathBuf>,
+}
+
 /// A trained segmentation network for inference.
 pub struct SegPredictor {
     pub meta: SegCheckpointMeta,
@@ -215,6 +244,43 @@ impl SegPredictor {
         let (paths, _) = seg_for(dir, modality)
             .ok_or_else(|| anyhow::anyhow!(seg_refusal(dir, modality).unwrap_or_default()))?;
         Self::load_set(paths)
+    }
+
+    /// [`Self::load`], with the ensemble members and the inference settings of `o` (the
+    /// settings apply to every member); an error names the member folder or the setting.
+    pub fn load_with(dir: &Path, modality: Modality, o: &SegOverrides) -> Result<Self> {
+        let mut p = Self::load(dir, modality)?;
+        for m in &o.ensemble {
+            let member = Self::load(m, modality)
+                .with_context(|| format!("ensemble member {}", m.display()))?;
+            p.add_member(member)
+                .with_context(|| format!("ensemble member {}", m.display()))?;
+        }
+        if let Some(s) = &o.scales {
+            p.set_scales(s)?;
+        }
+        if let Some(m) = o.split_px {
+            p.set_split_px(m)?;
+        }
+        if let Some(on) = o.roi_rescore {
+            p.set_roi_rescore(on);
+        }
+        if let Some(on) = o.flip {
+            p.set_flip(on);
+        }
+        if let Some(g) = o.gamma {
+            p.set_gamma(g)?;
+        }
+        if let Some(on) = o.refine {
+            p.set_refine(on);
+        }
+        if let Some(on) = o.mask_box {
+            p.set_mask_box(on);
+        }
+        if let Some(on) = o.refine_score {
+            p.set_refine_score(on);
+        }
+        Ok(p)
     }
 
     /// Loads one checkpoint set (weights, sidecar, optimiser state).
