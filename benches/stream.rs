@@ -40,6 +40,7 @@ fn generator(modality: Modality, cfg: &CoordConfig, name: &str) -> Option<(Gener
         modality,
         size: cfg.net.input_size,
         padding: cfg.train.crop_padding,
+        mask_plane: cfg.net.mask_plane,
         occlusion_prob: cfg.train.augment_prob,
         seed: 1,
         k: Default::default(),

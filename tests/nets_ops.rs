@@ -297,6 +297,7 @@ fn training_engine_matches_candle_autograd() {
         fc: 16,
         visible_mask,
         symmetry_head,
+        mask_plane: false,
     };
     for (cfg, in_ch, n, k) in [
         (small(false, false), 4, 2, 2),
@@ -307,6 +308,7 @@ fn training_engine_matches_candle_autograd() {
                 fc: 32,
                 visible_mask: false,
                 symmetry_head: false,
+                mask_plane: false,
             },
             3,
             3,

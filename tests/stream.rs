@@ -35,6 +35,7 @@ fn generator(
         modality,
         size: SIZE,
         padding: 0.15,
+        mask_plane: false,
         occlusion_prob: 0.6,
         seed,
         k: Default::default(),
@@ -233,7 +234,8 @@ fn tiny() -> CoordConfig {
 }
 
 fn trainer(cfg: &CoordConfig, models: &[ObjectModel], seed: u64) -> CoordTrainer {
-    let g = generator(models, "block", Modality::Rgb, cfg.stream.clone(), seed);
+    let mut g = generator(models, "block", Modality::Rgb, cfg.stream.clone(), seed);
+    g.mask_plane = cfg.net.mask_plane;
     let pools = stream_pools(Arc::new(g), cfg.train.val_size).unwrap();
     let model = find_model(models, "block").unwrap();
     CoordTrainer::new(cfg.clone(), model, Modality::Rgb, pools, seed).unwrap()
@@ -476,6 +478,82 @@ fn stage_two_drops_the_pixels_the_visible_mask_head_rejects() {
     assert_eq!(kept(Some(4.0)), Ok(pixels));
     let e = kept(Some(-4.0)).unwrap_err();
     assert!(e.contains("visible"), "{e}");
+}
+
+/// `[net] mask_plane`: the crop is kept whole and the mask is one more plane after the image's
+/// (after the depth in RGB-D), nothing else changes; a network with it learns on the stream,
+/// and stage 2 runs it from its checkpoint on every pixel of the mask.
+#[test]
+fn a_mask_plane_network_sees_the_whole_crop_beside_its_mask_and_learns() {
+    use ipose::nets::coord::crops::{make_input, CropWindow};
+    use ipose::pipeline::Pipeline;
+    let (mut frame, mask) = patterned_frame();
+    let (w, h) = (frame.rgb.width() as usize, frame.rgb.height() as usize);
+    frame.depth = Some((0..w * h).map(|i| 600.0 + (i % 97) as f32).collect());
+    let win = CropWindow::from_mask(&mask, 0.15).unwrap();
+    let (s, plane) = (SIZE, SIZE * SIZE);
+    for modality in [Modality::Rgb, Modality::Rgbd] {
+        let c = modality.channels();
+        let depth = frame.depth.as_deref();
+        let input = |m: Option<&ipose::base::mask::Mask>, p: bool| {
+            make_input(&frame.rgb, depth, m, &win, s, modality, 100.0, p)
+        };
+        let (cut, whole, window) = (
+            input(Some(&mask), false),
+            input(Some(&mask), true),
+            input(None, false),
+        );
+        assert_eq!((cut.len(), whole.len()), (c * plane, (c + 1) * plane));
+        let (mut inside, mut outside_seen) = (0, 0);
+        for o in 0..plane {
+            let v = whole[c * plane + o];
+            if v == 1.0 {
+                inside += 1;
+                // Inside the mask: the cut input's values, depth included.
+                for k in 0..c {
+                    assert_eq!(whole[k * plane + o], cut[k * plane + o]);
+                }
+            } else {
+                assert_eq!(v, 0.0, "mask plane value");
+                assert!((0..c).all(|k| cut[k * plane + o] == 0.0));
+                // Outside it: the image as the whole window shows it, not zeroed.
+                for k in 0..3 {
+                    assert_eq!(whole[k * plane + o], window[k * plane + o]);
+                }
+                outside_seen += (0..3).any(|k| whole[k * plane + o] != 0.0) as usize;
+            }
+        }
+        assert!(
+            inside > plane / 3 && outside_seen > 20,
+            "{inside} inside, {outside_seen} outside"
+        );
+        // Without a mask (the box ablation) the plane says the whole window.
+        let none = input(None, true);
+        assert!(none[c * plane..].iter().all(|&v| v == 1.0));
+    }
+
+    let models = builtin_models();
+    let block = find_model(&models, "block").unwrap();
+    let mut cfg = tiny();
+    cfg.net.mask_plane = true;
+    cfg.train.steps = 300;
+    let mut tr = trainer(&cfg, &models, 2);
+    let v0 = tr.validate().unwrap().unwrap();
+    let losses: Vec<f64> = (0..cfg.train.steps).map(|_| tr.step().unwrap()).collect();
+    let v1 = tr.validate().unwrap().unwrap();
+    let first = losses[..10].iter().sum::<f64>() / 10.0;
+    let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    eprintln!("mask plane: loss {first:.4} → {last:.4}, inlier rate {v0:.3} → {v1:.3}");
+    assert!(last < 0.6 * first, "loss {first:.4} → {last:.4}");
+    assert!(v1 > v0 + 0.1, "held-out inlier rate {v0:.3} → {v1:.3}");
+    let dir = std::env::temp_dir().join(format!("ipose-mask-plane-{}", std::process::id()));
+    tr.save(&dir).unwrap();
+    let mut pipe = Pipeline::new(&models, &dir);
+    let n = pipe
+        .correspondences(&frame, block.id, &mask, Modality::Rgb, true)
+        .map(|c| c.pixels.len());
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(n.unwrap(), mask.count());
 }
 
 /// The built-in block declared symmetric under a turn of `degrees` about its z axis (its bumps
@@ -724,6 +802,7 @@ fn dataset_crops_take_the_matched_detections_mask_and_box() {
             modality: Modality::Rgb,
             size: SIZE,
             padding: 0.15,
+            mask_plane: false,
             occlusion_prob: 0.0,
             seed: 8,
             k: Default::default(),

@@ -299,6 +299,7 @@ pub fn build_trainer(args: &TrainArgs, cfg: &CoordConfig) -> Result<CoordTrainer
             modality: args.modality,
             size: cfg.net.input_size,
             padding: cfg.train.crop_padding,
+            mask_plane: cfg.net.mask_plane,
             occlusion_prob,
             seed: args.seed,
             k,

@@ -76,8 +76,12 @@ impl Pipeline<'_> {
     ) -> Result<Vec<Vec<(u32, u32, Point3<f64>)>>> {
         let pred = self.predictor(model, modality)?;
         let size = pred.meta.config.net.input_size;
+        let (in_ch, mask_plane) = (
+            pred.meta.config.net.in_channels(modality),
+            pred.meta.config.net.mask_plane,
+        );
         let mut wins = Vec::with_capacity(masks.len());
-        let mut input = Vec::with_capacity(masks.len() * modality.channels() * size * size);
+        let mut input = Vec::with_capacity(masks.len() * in_ch * size * size);
         for mask in masks {
             let win = CropWindow::from_mask(mask, pred.meta.config.train.crop_padding)
                 .ok_or_else(|| anyhow!("empty mask"))?;
@@ -89,14 +93,11 @@ impl Pipeline<'_> {
                 size,
                 modality,
                 model.diameter(),
+                mask_plane,
             ));
             wins.push(win);
         }
-        let x = Tensor::from_vec(
-            input,
-            (masks.len(), modality.channels(), size, size),
-            &Device::Cpu,
-        )?;
+        let x = Tensor::from_vec(input, (masks.len(), in_ch, size, size), &Device::Cpu)?;
         let out = pred.predict(&x)?;
         let plane = size * size;
         let net_cfg = &pred.meta.config.net;

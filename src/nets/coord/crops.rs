@@ -109,7 +109,11 @@ fn bilinear(rgb: &RgbImage, x: f64, y: f64) -> [f32; 3] {
 
 /// Network input `[C, S, S]` (row-major). With `mask`, pixels outside it are zero (the
 /// instance-aware input of iPose); without, the whole window is kept (the `box` ablation).
+/// With `mask_plane` (`[net] mask_plane`) nothing is zeroed: the window is kept as it is and
+/// one more plane after the image's says which pixels the mask holds (1 inside, 0 outside;
+/// all 1 without a mask), so that the network sees the object's own outline beside the mask's.
 /// Depth (RGB-D) is `(d − median mask depth) / diameter`, clamped to ±1, 0 where missing.
+/// Pixels outside the image are 0 in every plane.
 #[allow(clippy::too_many_arguments)]
 pub fn make_input(
     rgb: &RgbImage,
@@ -119,8 +123,10 @@ pub fn make_input(
     size: usize,
     modality: Modality,
     diameter: f64,
+    mask_plane: bool,
 ) -> Vec<f32> {
-    let c = modality.channels();
+    let c_img = modality.channels();
+    let c = c_img + mask_plane as usize;
     let (w, h) = rgb.dimensions();
     let mut out = vec![0f32; c * size * size];
     let d_ref = match (modality, depth, mask) {
@@ -155,17 +161,18 @@ pub fn make_input(
                 continue;
             }
             let (xu, yu) = (xi as u32, yi as u32);
-            if let Some(m) = mask {
-                if !m.get(xu, yu) {
-                    continue;
-                }
+            let o = j * size + i;
+            let inside = mask.is_none_or(|m| m.get(xu, yu));
+            if mask_plane {
+                out[c_img * plane + o] = inside as u8 as f32;
+            } else if !inside {
+                continue;
             }
             let v = bilinear(rgb, x, y);
-            let o = j * size + i;
             for k in 0..3 {
                 out[k * plane + o] = (v[k] / 255.0 - RGB_MEAN) / RGB_STD;
             }
-            if c == 4 {
+            if modality == Modality::Rgbd {
                 if let (Some(d), Some(r)) = (depth, d_ref) {
                     let dv = d[(yu * w + xu) as usize];
                     if dv > 0.0 {

@@ -67,6 +67,8 @@ pub struct PoolSpec<'a> {
     pub modality: Modality,
     pub size: usize,
     pub padding: f64,
+    /// The input's mask as a plane, the crop not cut (`[net] mask_plane`).
+    pub mask_plane: bool,
     pub syms: &'a [Pose],
     pub norm: CoordNorm,
 }
@@ -90,6 +92,7 @@ impl<'a> PoolSpec<'a> {
             modality,
             size: cfg.net.input_size,
             padding: cfg.train.crop_padding,
+            mask_plane: cfg.net.mask_plane,
             syms,
             norm: CoordNorm::of(model),
         }
@@ -160,6 +163,7 @@ pub fn build_pool(
             spec.size,
             spec.modality,
             spec.model.diameter(),
+            spec.mask_plane,
         );
         let coords = gt_coordinates(spec.model, &inst.pose, &s.frame.k, &s.mask_visib, &mut r);
         let mut targets = Vec::with_capacity(spec.syms.len() * 3 * spec.size * spec.size);

@@ -95,6 +95,12 @@ pub struct CoordNetConfig {
     /// (and recorded as off in the checkpoint) for an object without exactly one symmetry.
     /// A sidecar without the key: off.
     pub symmetry_head: bool,
+    /// The crop as it is, with the input mask as one more input plane, instead of the pixels
+    /// outside the mask zeroed (`crops::make_input`): the network sees the object's own
+    /// outline in the image beside the mask's, for masks a detector gets wrong (a neighbour's
+    /// pixels, a part cut off). Off: iPose's instance-aware input. A sidecar without the key:
+    /// off.
+    pub mask_plane: bool,
 }
 
 impl Default for CoordNetConfig {
@@ -105,6 +111,7 @@ impl Default for CoordNetConfig {
             fc: 256,
             visible_mask: false,
             symmetry_head: false,
+            mask_plane: false,
         }
     }
 }
@@ -152,6 +159,11 @@ impl CoordNetConfig {
             ));
         }
         Ok(())
+    }
+
+    /// Input channels for `modality`: its image planes and, with `mask_plane`, the mask's.
+    pub fn in_channels(&self, modality: Modality) -> usize {
+        modality.channels() + self.mask_plane as usize
     }
 
     /// Output channels: X, Y, Z, the visible-mask logit when there is one, and the

@@ -24,9 +24,10 @@ impl CoordPredictor {
         let meta: CoordCheckpointMeta =
             crate::nets::common::checkpoint::open_set(&paths, |m: &CoordCheckpointMeta| m.step)?;
         let w = paths.0;
-        let mut vm = init_varmap(&meta.config.net, modality.channels(), 0)?;
+        let in_ch = meta.config.net.in_channels(modality);
+        let mut vm = init_varmap(&meta.config.net, in_ch, 0)?;
         crate::nets::common::checkpoint::load_weights(&mut vm, &w)?;
-        let net = build(&meta.config.net, modality.channels(), &vm)?;
+        let net = build(&meta.config.net, in_ch, &vm)?;
         Ok(Self {
             meta,
             net,

@@ -78,7 +78,7 @@ impl CoordTrainer {
         if pool.is_empty() && generator.is_none() {
             bail!("nothing to train on: neither a sample pool nor a stream");
         }
-        let in_ch = modality.channels();
+        let in_ch = cfg.net.in_channels(modality);
         let varmap = init_varmap(&cfg.net, in_ch, seed)?;
         let net = build(&cfg.net, in_ch, &varmap)?;
         let t = &cfg.train;

@@ -140,6 +140,8 @@ pub struct Generator {
     pub modality: Modality,
     pub size: usize,
     pub padding: f64,
+    /// The input's mask as a plane, the crop not cut (`[net] mask_plane`).
+    pub mask_plane: bool,
     /// Probability that a training sample gets object-centric occluders (0 = augmentation off).
     pub occlusion_prob: f64,
     pub seed: u64,
@@ -164,6 +166,8 @@ pub struct GeneratorSpec<'a> {
     pub modality: Modality,
     pub size: usize,
     pub padding: f64,
+    /// The input's mask as a plane, the crop not cut (`[net] mask_plane`).
+    pub mask_plane: bool,
     pub occlusion_prob: f64,
     pub seed: u64,
     pub k: Intrinsics,
@@ -226,6 +230,7 @@ impl Generator {
             modality: spec.modality,
             size: spec.size,
             padding: spec.padding,
+            mask_plane: spec.mask_plane,
             occlusion_prob: spec.occlusion_prob,
             seed: spec.seed,
             k: spec.k,
@@ -376,6 +381,7 @@ impl Generator {
             self.size,
             self.modality,
             self.models[self.target].diameter(),
+            self.mask_plane,
         );
         // Targets: each crop pixel takes its nearest view pixel (as `make_target` does).
         let s = self.size;
