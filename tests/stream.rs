@@ -241,17 +241,24 @@ fn trainer(cfg: &CoordConfig, models: &[ObjectModel], seed: u64) -> CoordTrainer
     CoordTrainer::new(cfg.clone(), model, Modality::Rgb, pools, seed).unwrap()
 }
 
+/// Trains `tr` for `steps`: the mean loss of its first and last 10 steps and the held-out
+/// inlier rate before and after.
+fn learn(tr: &mut CoordTrainer, steps: u64) -> (f64, f64, f64, f64) {
+    let v0 = tr.validate().unwrap().unwrap();
+    let losses: Vec<f64> = (0..steps).map(|_| tr.step().unwrap()).collect();
+    let v1 = tr.validate().unwrap().unwrap();
+    let first = losses[..10].iter().sum::<f64>() / 10.0;
+    let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    (first, last, v0, v1)
+}
+
 #[test]
 fn training_on_the_stream_learns_and_resumes_exactly() {
     ipose::util::tune_allocator();
     let models = builtin_models();
     let cfg = tiny();
     let mut tr = trainer(&cfg, &models, 1);
-    let v0 = tr.validate().unwrap().unwrap();
-    let losses: Vec<f64> = (0..cfg.train.steps).map(|_| tr.step().unwrap()).collect();
-    let v1 = tr.validate().unwrap().unwrap();
-    let first = losses[..10].iter().sum::<f64>() / 10.0;
-    let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    let (first, last, v0, v1) = learn(&mut tr, cfg.train.steps);
     eprintln!(
         "stream training: loss {first:.4} → {last:.4} ({:.2}×), inlier rate {v0:.3} → {v1:.3}",
         last / first
@@ -538,11 +545,7 @@ fn a_mask_plane_network_sees_the_whole_crop_beside_its_mask_and_learns() {
     cfg.net.mask_plane = true;
     cfg.train.steps = 300;
     let mut tr = trainer(&cfg, &models, 2);
-    let v0 = tr.validate().unwrap().unwrap();
-    let losses: Vec<f64> = (0..cfg.train.steps).map(|_| tr.step().unwrap()).collect();
-    let v1 = tr.validate().unwrap().unwrap();
-    let first = losses[..10].iter().sum::<f64>() / 10.0;
-    let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    let (first, last, v0, v1) = learn(&mut tr, cfg.train.steps);
     eprintln!("mask plane: loss {first:.4} → {last:.4}, inlier rate {v0:.3} → {v1:.3}");
     assert!(last < 0.6 * first, "loss {first:.4} → {last:.4}");
     assert!(v1 > v0 + 0.1, "held-out inlier rate {v0:.3} → {v1:.3}");

@@ -75,11 +75,8 @@ impl Pipeline<'_> {
         use_mask: bool,
     ) -> Result<Vec<Vec<(u32, u32, Point3<f64>)>>> {
         let pred = self.predictor(model, modality)?;
-        let size = pred.meta.config.net.input_size;
-        let (in_ch, mask_plane) = (
-            pred.meta.config.net.in_channels(modality),
-            pred.meta.config.net.mask_plane,
-        );
+        let net_cfg = &pred.meta.config.net;
+        let (size, in_ch) = (net_cfg.input_size, net_cfg.in_channels(modality));
         let mut wins = Vec::with_capacity(masks.len());
         let mut input = Vec::with_capacity(masks.len() * in_ch * size * size);
         for mask in masks {
@@ -93,14 +90,13 @@ impl Pipeline<'_> {
                 size,
                 modality,
                 model.diameter(),
-                mask_plane,
+                net_cfg.mask_plane,
             ));
             wins.push(win);
         }
         let x = Tensor::from_vec(input, (masks.len(), in_ch, size, size), &Device::Cpu)?;
         let out = pred.predict(&x)?;
         let plane = size * size;
-        let net_cfg = &pred.meta.config.net;
         let (oc, visible, symmetry) = (
             net_cfg.out_channels(),
             net_cfg.visible_channel(),
