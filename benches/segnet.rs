@@ -85,6 +85,34 @@ fn main() {
             median(&t)
         );
     }
+    // The soft suppression across classes (`infer_cross_class`) of 20 detections (the
+    // default cap) in a 640×480 image: 60-px squares on a 5 × 4 grid, each pair of neighbours
+    // overlapping by half and of alternating classes, so every pair's IoU is counted.
+    let found: Vec<ipose::base::detection::Instance> = (0..20)
+        .map(|i| {
+            let (x0, y0) = (40 + (i % 5) * 30, 40 + (i / 5) * 30);
+            let mut mask = vec![false; 640 * 480];
+            for y in y0..y0 + 60 {
+                for x in x0..x0 + 60 {
+                    mask[y * 640 + x] = true;
+                }
+            }
+            let bbox = [x0 as f32, y0 as f32, (x0 + 60) as f32, (y0 + 60) as f32];
+            ipose::base::detection::Instance::from_mask(i % 2, 1.0 - i as f32 * 0.01, bbox, mask)
+        })
+        .collect();
+    let t = time_ms(2, 50, || {
+        let mut f = found.clone();
+        ipose::nets::seg::predict::suppress_across_classes(
+            &mut f,
+            640,
+            ipose::nets::seg::predict::CROSS_CLASS_IOU,
+        );
+    });
+    println!(
+        "segnet suppression across classes of 20 overlapping detections in a 640×480 image (with their copy): median {:.2} ms",
+        median(&t)
+    );
     stream(&SegNetConfig::default(), Default::default(), "the defaults");
     // The RGB recipe's cluttered stream (configs/recipes/segnet_rgb_30min.toml).
     stream(

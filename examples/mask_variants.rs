@@ -10,8 +10,8 @@
 //! a detector's detections file (e.g. `eval --seg net`'s `detections.json`), the detection of
 //! each instance's object that overlaps its visible mask best (mask IoU ≥ 0.5, as the
 //! evaluation matches them) as it is (`det`), cut to the visible mask (`det_and_gt`: no pixel
-//! off the object), or joined with it (`det_or_gt`: no pixel of the object missing). Instances
-//! without such a detection, or whose variant has under 10 pixels, get no entry.
+//! off the object), joined with it (`det_or_gt`: no pixel of the object missing), or dilated
+//! / eroded by `RADIUS` pixels (`det_dilate` / `det_erode`). Instances without such a detection, or whose variant has under 10 pixels, get no entry.
 
 use std::path::Path;
 
@@ -64,9 +64,15 @@ fn main() -> Result<()> {
         Some(p) => Some(DetectionSet::load(Path::new(p))?),
         None => None,
     };
-    let needs_dets = matches!(mode, "det" | "det_and_gt" | "det_or_gt");
+    let needs_dets = matches!(
+        mode,
+        "det" | "det_and_gt" | "det_or_gt" | "det_dilate" | "det_erode"
+    );
     if !matches!(mode, "gt" | "dilate" | "erode") && !needs_dets {
-        bail!("MODE '{mode}': one of gt, dilate, erode, det, det_and_gt, det_or_gt");
+        bail!(
+            "MODE '{mode}': one of gt, dilate, erode, det, det_and_gt, det_or_gt, det_dilate, \
+             det_erode"
+        );
     }
     if needs_dets && dets.is_none() {
         bail!("MODE '{mode}' needs a detections file");
@@ -103,7 +109,11 @@ fn main() -> Result<()> {
                                 _ => *p,
                             };
                         }
-                        m
+                        match mode {
+                            "det_dilate" => morph(&m, r, true),
+                            "det_erode" => morph(&m, r, false),
+                            _ => m,
+                        }
                     }
                     _ => unreachable!("checked above"),
                 };

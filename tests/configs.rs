@@ -56,6 +56,7 @@ fn the_rgb_stage1_recipe_parses_to_a_colour_network_with_fine_masks_run_at_1_5()
     assert!(cfg.train.validate().is_ok());
     assert_eq!(cfg.train.infer_scales, vec![1.5]);
     assert!(cfg.train.infer_refine && cfg.train.infer_refine_score && cfg.train.infer_mask_box);
+    assert!(cfg.train.infer_cross_class);
     assert!(cfg.stream.validate().is_ok());
     assert_eq!(cfg.stream.distractors, [2, 8]);
     assert!(cfg.stream.distractor_photo_prob > 0.5);

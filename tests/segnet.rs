@@ -1838,6 +1838,88 @@ fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
     );
 }
 
+/// The soft suppression across classes (`infer_cross_class`): on hand-made detections of a
+/// 10×10 image, a detection whose mask overlaps a better one of another class by more than
+/// 0.5 is scored × (1 − IoU), while one of the same class and ones of other classes that
+/// overlap by 0.5 or less keep their scores; once lowered, it ranks below a detection it
+/// outscored before, which lowers it again and keeps its own score (soft-NMS's greedy order);
+/// nothing is dropped, best first afterwards. On
+/// a trained network the key changes scores only, never raises one; `eval
+/// --seg-cross-class` reaches the saved network, and an older sidecar reads as off.
+#[test]
+fn detections_of_one_object_as_two_classes_rank_the_weaker_class_lower_and_nothing_is_dropped() {
+    use ipose::base::detection::Instance;
+    use ipose::nets::seg::predict::{predict, suppress_across_classes, CROSS_CLASS_IOU};
+    let w = 10usize;
+    // A filled rectangle [x0, x1) × [y0, y1) as a detection.
+    let det = |class: usize, score: f32, (x0, y0, x1, y1): (usize, usize, usize, usize)| {
+        let mut mask = vec![false; w * w];
+        for y in y0..y1 {
+            for x in x0..x1 {
+                mask[y * w + x] = true;
+            }
+        }
+        let bbox = [x0 as f32, y0 as f32, x1 as f32, y1 as f32];
+        Instance::from_mask(class, score, bbox, mask)
+    };
+    let mut found = vec![
+        // The best: 16 pixels.
+        det(0, 0.9, (0, 0, 4, 4)),
+        // Another class on it: IoU 12/16 = 0.75.
+        det(1, 0.8, (0, 0, 4, 3)),
+        // Its own class on it (0.75; per-class NMS's business), 0.5 or less with the others.
+        det(0, 0.7, (0, 1, 4, 4)),
+        // Another class beside it: IoU 8/24 = 0.33.
+        det(2, 0.6, (2, 0, 6, 4)),
+        // 0.5 with the best, 8/12 = 0.67 with the second once that is lowered.
+        det(2, 0.5, (0, 0, 4, 2)),
+        // Alone.
+        det(3, 0.4, (6, 6, 10, 10)),
+    ];
+    suppress_across_classes(&mut found, w, CROSS_CLASS_IOU);
+    let scores: Vec<(usize, f32)> = found.iter().map(|d| (d.class, d.score)).collect();
+    let lowered = 0.8 * (1.0 - 0.75) * (1.0 - 8.0 / 12.0);
+    let want = [
+        (0, 0.9),
+        (0, 0.7),
+        (2, 0.6),
+        (2, 0.5),
+        (3, 0.4),
+        (1, lowered),
+    ];
+    assert_eq!(scores.len(), want.len(), "{scores:?}");
+    for ((c, s), (wc, ws)) in scores.iter().zip(want) {
+        assert!(*c == wc && (s - ws).abs() < 1e-6, "{scores:?} ≠ {want:?}");
+    }
+    let models = builtin_models();
+    let (tr, img) = tiny_trained(&models);
+    let cfg_at = |on: bool| {
+        let mut c = tr.meta.config.clone();
+        (c.train.score_threshold, c.train.infer_cross_class) = (0.0, on);
+        c
+    };
+    let with = predict(&tr.net, &cfg_at(true), &img, None).unwrap();
+    let without = predict(&tr.net, &cfg_at(false), &img, None).unwrap();
+    assert!(without.len() >= 3, "{} detections", without.len());
+    assert_eq!(with.len(), without.len());
+    assert!(with.windows(2).all(|p| p[0].score >= p[1].score));
+    for x in &with {
+        let y = without
+            .iter()
+            .find(|y| (y.class, y.bbox) == (x.class, x.bbox))
+            .expect("a detection of its own");
+        assert_eq!(x.mask, y.mask);
+        assert!(x.score <= y.score, "{} > {}", x.score, y.score);
+    }
+    an_override_reaches_the_saved_network(
+        &models,
+        &tr,
+        "crossclass",
+        &|p| p.seg.cross_class = Some(true),
+        |c| c.infer_cross_class,
+    );
+}
+
 /// With `infer_refine_score` each refined detection's score is its score without the key
 /// times its mask's agreement with the image (the IoU of the mask before and after the
 /// refinement), the detections re-sorted by it, everything else unchanged; at least one score

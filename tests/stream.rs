@@ -29,13 +29,25 @@ fn generator(
     cfg: StreamConfig,
     seed: u64,
 ) -> Generator {
+    generator_with(models, name, modality, cfg, seed, false)
+}
+
+/// [`generator`], with the mask as an input plane or not (`[net] mask_plane`).
+fn generator_with(
+    models: &[ObjectModel],
+    name: &str,
+    modality: Modality,
+    cfg: StreamConfig,
+    seed: u64,
+    mask_plane: bool,
+) -> Generator {
     let target = find_model(models, name).unwrap();
     Generator::new(GeneratorSpec {
         cfg,
         modality,
         size: SIZE,
         padding: 0.15,
-        mask_plane: false,
+        mask_plane,
         occlusion_prob: 0.6,
         seed,
         k: Default::default(),
@@ -557,6 +569,68 @@ fn a_mask_plane_network_sees_the_whole_crop_beside_its_mask_and_learns() {
         .map(|c| c.pixels.len());
     let _ = std::fs::remove_dir_all(&dir);
     assert_eq!(n.unwrap(), mask.count());
+}
+
+/// `[stream] loss_whole_object` (with `[net] mask_plane`): the same samples (inputs bit for
+/// bit, the stream's draws unchanged), with the loss on every visible pixel of the target in
+/// the crop: the input mask's pixels on the object as before, and the object's pixels the input
+/// mask misses (a cut mask), whose targets are the object's coordinates; the key without the
+/// plane is refused, naming both.
+#[test]
+fn the_whole_object_loss_adds_the_objects_pixels_the_input_mask_misses_and_nothing_else() {
+    let models = builtin_models();
+    let plane_generator = |whole: bool| {
+        let cfg = StreamConfig {
+            mask_cut_prob: 1.0,
+            loss_whole_object: whole,
+            ..Default::default()
+        };
+        generator_with(&models, "block", Modality::Rgb, cfg, 11, true)
+    };
+    let (cut, whole) = (plane_generator(false), plane_generator(true));
+    let plane = SIZE * SIZE;
+    let (mut kept, mut added) = (0usize, 0usize);
+    for i in 0..30 {
+        let (a, b) = (cut.sample(i).unwrap(), whole.sample(i).unwrap());
+        assert_eq!(bits(&a.input), bits(&b.input), "sample {i}: inputs differ");
+        for p in 0..plane {
+            let in_mask = a.input[3 * plane + p] == 1.0;
+            let (la, lb) = (a.mask[p] > 0.5, b.mask[p] > 0.5);
+            // Without the key the loss stays inside the input mask.
+            assert!(
+                !la || in_mask,
+                "sample {i}, pixel {p}: loss outside the input mask"
+            );
+            if la {
+                assert!(lb, "sample {i}, pixel {p}: a loss pixel lost");
+                kept += 1;
+                for c in 0..3 {
+                    assert_eq!(a.targets[c * plane + p], b.targets[c * plane + p]);
+                }
+            } else if lb {
+                // Added: the object outside the input mask, with a target on the model's box.
+                assert!(
+                    !in_mask,
+                    "sample {i}, pixel {p}: added inside the input mask"
+                );
+                assert!((0..3).all(|c| (-0.01..=1.01).contains(&b.targets[c * plane + p])));
+                added += 1;
+            }
+        }
+    }
+    assert!(
+        added * 20 > kept,
+        "{added} object pixels added outside the input masks against {kept} kept"
+    );
+    let mut cfg = tiny();
+    cfg.stream.loss_whole_object = true;
+    let e = cfg.validate().unwrap_err();
+    assert!(
+        e.contains("loss_whole_object") && e.contains("mask_plane"),
+        "{e}"
+    );
+    cfg.net.mask_plane = true;
+    assert!(cfg.validate().is_ok());
 }
 
 /// The built-in block declared symmetric under a turn of `degrees` about its z axis (its bumps

@@ -107,6 +107,36 @@ pub fn mask_box(mask: &[bool], w: usize) -> Option<[f32; 4]> {
     (x0 != usize::MAX).then(|| [x0 as f32, y0 as f32, x1 as f32 + 1.0, y1 as f32 + 1.0])
 }
 
+/// The IoU of two row-major masks of one image (`width` pixels wide), counted within the union
+/// of their boxes `[x0, y0, x1, y1]` (image pixels, clamped to the image): the masks' IoU when
+/// every set pixel lies in its box, as a mask's tight box ([`mask_box`]) holds it.
+pub fn mask_iou_within(a: &[bool], ba: &[f32; 4], b: &[bool], bb: &[f32; 4], width: usize) -> f64 {
+    let height = a.len().min(b.len()) / width.max(1);
+    let clamp = |v: f32, hi: usize| (v.max(0.0) as usize).min(hi);
+    let (x0, x1) = (
+        clamp(ba[0].min(bb[0]).floor(), width),
+        clamp(ba[2].max(bb[2]).ceil(), width),
+    );
+    let (y0, y1) = (
+        clamp(ba[1].min(bb[1]).floor(), height),
+        clamp(ba[3].max(bb[3]).ceil(), height),
+    );
+    let (mut inter, mut union) = (0usize, 0usize);
+    for y in y0..y1 {
+        let row = y * width;
+        for x in x0..x1 {
+            let (p, q) = (a[row + x], b[row + x]);
+            inter += (p && q) as usize;
+            union += (p || q) as usize;
+        }
+    }
+    if union == 0 {
+        0.0
+    } else {
+        inter as f64 / union as f64
+    }
+}
+
 /// One detected instance at full image resolution.
 #[derive(Debug, Clone, Serialize)]
 pub struct Instance {

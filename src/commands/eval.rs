@@ -77,6 +77,12 @@ pub struct EvalArgs {
     /// applied to `--seg detections`.
     #[arg(long)]
     pub seg_refine_score: Option<bool>,
+    /// Score down each of the segmentation network's detections whose mask overlaps a
+    /// better-scored one of another class (`true`; by `1 − IoU` above an IoU of 0.5) or not
+    /// (`false`); default: the checkpoint's `infer_cross_class`. Not applied to `--seg
+    /// detections`.
+    #[arg(long)]
+    pub seg_cross_class: Option<bool>,
     /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
     /// the symmetric variant whose rendered colours agree best with the image (`true` or
     /// `false`): the variants share silhouette and depth, only the colours tell them apart.
@@ -218,6 +224,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         refine: args.seg_refine,
         refine_score: args.seg_refine_score,
         mask_box: args.seg_mask_box,
+        cross_class: args.seg_cross_class,
         ensemble: args.seg_ensemble.clone(),
     };
     pipe.colour_turns = args.symmetry_colours;

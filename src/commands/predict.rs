@@ -98,6 +98,11 @@ pub struct PredictArgs {
     /// `--detections`.
     #[arg(long)]
     pub seg_refine_score: Option<bool>,
+    /// Score down each detection whose mask overlaps a better-scored one of another class
+    /// (`true`; by `1 − IoU` above an IoU of 0.5) or not (`false`); default: the
+    /// checkpoint's `infer_cross_class`. Not applied to `--detections`.
+    #[arg(long)]
+    pub seg_cross_class: Option<bool>,
     /// Checkpoint folders of further segmentation networks of the same objects (comma-
     /// separated: runs of other seeds or recipes) whose detections are merged with those of
     /// `--checkpoints`' network: per-class NMS, each kept detection scored by the networks'
@@ -439,6 +444,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
             refine: args.seg_refine,
             refine_score: args.seg_refine_score,
             mask_box: args.seg_mask_box,
+            cross_class: args.seg_cross_class,
             ensemble: args.seg_ensemble.clone(),
             ..Default::default()
         },

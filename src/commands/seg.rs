@@ -113,6 +113,11 @@ pub struct SegmentArgs {
     /// default: the checkpoint's `infer_refine_score`. Needs the refinement.
     #[arg(long)]
     pub refine_score: Option<bool>,
+    /// Score down each detection whose mask overlaps a better-scored one of another class
+    /// (`true`; by `1 − IoU` above an IoU of 0.5) or not (`false`); default: the
+    /// checkpoint's `infer_cross_class`.
+    #[arg(long)]
+    pub cross_class: Option<bool>,
     /// Checkpoint folders of further segmentation networks of the same objects
     /// (comma-separated) whose detections are merged with those of `--checkpoints`' network
     /// (an ensemble: per-class NMS, each kept detection scored by the networks' mean score).
@@ -318,6 +323,7 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
         refine: args.refine,
         refine_score: args.refine_score,
         mask_box: args.mask_box,
+        cross_class: args.cross_class,
         ensemble: args.ensemble.clone(),
     };
     let p = SegPredictor::load_with(checkpoints, modality, &o)?;

@@ -126,26 +126,7 @@ pub fn candidate_classes(
 
 /// Mask IoU of two detections of one image (compared within their boxes' union).
 fn detection_iou(a: &Instance, b: &Instance, width: u32) -> f64 {
-    let (x0, y0) = (a.bbox[0].min(b.bbox[0]), a.bbox[1].min(b.bbox[1]));
-    let (x1, y1) = (a.bbox[2].max(b.bbox[2]), a.bbox[3].max(b.bbox[3]));
-    let height = (a.mask.len() / width.max(1) as usize) as u32;
-    let clamp = |v: f32, hi: u32| (v.max(0.0) as u32).min(hi);
-    let (x0, x1) = (clamp(x0.floor(), width), clamp(x1.ceil(), width));
-    let (y0, y1) = (clamp(y0.floor(), height), clamp(y1.ceil(), height));
-    let (mut inter, mut union) = (0usize, 0usize);
-    for y in y0..y1 {
-        for x in x0..x1 {
-            let i = (y * width + x) as usize;
-            let (p, q) = (a.mask[i], b.mask[i]);
-            inter += (p && q) as usize;
-            union += (p || q) as usize;
-        }
-    }
-    if union == 0 {
-        0.0
-    } else {
-        inter as f64 / union as f64
-    }
+    crate::base::detection::mask_iou_within(&a.mask, &a.bbox, &b.mask, &b.bbox, width as usize)
 }
 
 impl Pipeline<'_> {

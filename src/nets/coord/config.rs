@@ -171,6 +171,13 @@ impl CoordConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         self.net.validate()?;
         self.train.validate()?;
+        if self.stream.loss_whole_object && !self.net.mask_plane {
+            return Err(
+                "stream.loss_whole_object = true needs net.mask_plane = true (without \
+                 the plane the crop's pixels outside the input mask are zero)"
+                    .into(),
+            );
+        }
         self.stream.validate()
     }
 }

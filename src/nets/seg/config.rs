@@ -84,6 +84,13 @@ pub struct SegTrainConfig {
     /// ipose writes and BOP's give it, instead of the box the network regressed. A sidecar
     /// without the key reads as off.
     pub infer_mask_box: bool,
+    /// Soft suppression across classes at inference
+    /// ([`crate::nets::seg::predict::suppress_across_classes`]): after the per-class NMS and
+    /// the scores above, a detection whose mask overlaps a better-scored one of another class
+    /// by an IoU above 0.5 has its score multiplied by `1 − IoU`, so that one object detected
+    /// as two classes ranks the weaker class's detection below that class's right ones.
+    /// Nothing is dropped. A sidecar without the key reads as off.
+    pub infer_cross_class: bool,
     pub mask_weight: f64,
     pub reg_weight: f64,
     /// Weight of the RoI classifier's loss (`net.roi_classifier`).
@@ -235,6 +242,7 @@ impl Default for SegTrainConfig {
             infer_refine: false,
             infer_refine_score: false,
             infer_mask_box: false,
+            infer_cross_class: false,
             mask_weight: 1.0,
             reg_weight: 1.0,
             cls_weight: 1.0,

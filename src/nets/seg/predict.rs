@@ -8,6 +8,7 @@ use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use image::RgbImage;
 
+use crate::base::detection::mask_iou_within;
 use crate::base::modality::Modality;
 use crate::nets::seg::config::{
     net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig, SegTrainConfig,
@@ -21,7 +22,8 @@ use crate::nets::seg::refine::{refine_instances, RefineParams};
 /// `infer_refine`, the masks are then re-drawn by the image's colours (with
 /// `infer_refine_score` each score multiplied by its mask's agreement with them,
 /// [`crate::nets::seg::refine::mask_agreement`]), and with `infer_mask_box` each box becomes
-/// its mask's. `depth` (mm, row-major
+/// its mask's; with `infer_cross_class` a detection that overlaps a better one of another
+/// class is scored down ([`suppress_across_classes`]). `depth` (mm, row-major
 /// at the image's size, 0 = missing) is needed by a network with depth input and ignored by
 /// the others.
 pub fn predict(
@@ -113,7 +115,56 @@ pub fn predict_decoded(
             }
         }
     }
+    if t.infer_cross_class {
+        suppress_across_classes(&mut found, image.width() as usize, CROSS_CLASS_IOU);
+    }
     Ok(found)
+}
+
+/// Mask IoU above which [`suppress_across_classes`] lowers a detection's score: the IoU at
+/// which the evaluation takes a detection for an instance
+/// ([`crate::base::detection::MATCH_IOU`]), so that two detections that would both claim one
+/// instance are the ones that compete.
+pub const CROSS_CLASS_IOU: f32 = crate::base::detection::MATCH_IOU as f32;
+
+/// Soft suppression across classes (`[train] infer_cross_class`): the per-class NMS lets one
+/// object be detected as two classes, and the weaker detection is a false positive of its
+/// class that may outrank that class's right detections. Greedily from the best score (as
+/// soft-NMS), each detection of another class whose mask overlaps a kept one's by an IoU
+/// above `iou` has its score multiplied by `1 − IoU`; nothing is dropped and classes, boxes
+/// and masks stay, so that the recall is unchanged. Best first afterwards. `width`: the
+/// masks' image width (row-major masks of one image).
+pub fn suppress_across_classes(found: &mut [Instance], width: usize, iou: f32) {
+    let boxes: Vec<Option<[f32; 4]>> = found
+        .iter()
+        .map(|d| crate::base::detection::mask_box(&d.mask, width))
+        .collect();
+    let n = found.len();
+    let mut done = vec![false; n];
+    for _ in 0..n {
+        let Some(i) = (0..n)
+            .filter(|&k| !done[k])
+            .max_by(|&a, &b| found[a].score.total_cmp(&found[b].score).then(b.cmp(&a)))
+        else {
+            break;
+        };
+        done[i] = true;
+        let Some(bi) = boxes[i] else { continue };
+        for j in 0..n {
+            if done[j] || found[j].class == found[i].class {
+                continue;
+            }
+            let Some(bj) = boxes[j] else { continue };
+            if bi[2] <= bj[0] || bj[2] <= bi[0] || bi[3] <= bj[1] || bj[3] <= bi[1] {
+                continue;
+            }
+            let o = mask_iou_within(&found[i].mask, &bi, &found[j].mask, &bj, width) as f32;
+            if o > iou {
+                found[j].score *= 1.0 - o;
+            }
+        }
+    }
+    found.sort_by(|a, b| b.score.total_cmp(&a.score));
 }
 
 /// Merges the detections of several networks on one image (an ensemble): per-class NMS at
@@ -221,6 +272,8 @@ pub struct SegOverrides {
     pub refine_score: Option<bool>,
     /// The detections' boxes from their masks (`infer_mask_box`).
     pub mask_box: Option<bool>,
+    /// Soft suppression across classes (`infer_cross_class`).
+    pub cross_class: Option<bool>,
     /// Checkpoint folders of further networks of the same objects whose detections are
     /// merged with the network's ([`SegPredictor::add_member`]: an ensemble); empty: one
     /// network.
@@ -279,6 +332,9 @@ impl SegPredictor {
         }
         if let Some(on) = o.refine_score {
             p.set_refine_score(on);
+        }
+        if let Some(on) = o.cross_class {
+            p.set_cross_class(on);
         }
         Ok(p)
     }
@@ -390,6 +446,12 @@ impl SegPredictor {
     /// checkpoint's `infer_mask_box` otherwise).
     pub fn set_mask_box(&mut self, on: bool) {
         self.for_all(&|t| t.infer_mask_box = on);
+    }
+
+    /// Lowers the scores of detections that overlap a better one of another class, or not
+    /// (the checkpoint's `infer_cross_class` otherwise; [`suppress_across_classes`]).
+    pub fn set_cross_class(&mut self, on: bool) {
+        self.for_all(&|t| t.infer_cross_class = on);
     }
 
     /// Decodes the images by this power instead of the checkpoint's `infer_gamma` (1: as

@@ -72,6 +72,11 @@ pub struct StreamConfig {
     /// Probability that the input mask is the filled box of the true one (a detector whose
     /// mask head failed, or a box-only detector).
     pub mask_box_prob: f64,
+    /// With `[net] mask_plane`: the loss on every visible pixel of the target in the crop,
+    /// not only on those the input mask holds, so that the coordinates of the object do not
+    /// depend on where a detector's mask drew its outline (`false`: the mask's pixels on the
+    /// object, iPose's loss).
+    pub loss_whole_object: bool,
     pub appearance: AppearanceConfig,
     pub depth_sensor: DepthSensorConfig,
 }
@@ -108,6 +113,7 @@ impl Default for StreamConfig {
             mask_neighbour_prob: DETECTOR_MASK_PROB,
             mask_cut_prob: DETECTOR_MASK_PROB,
             mask_box_prob: 0.05,
+            loss_whole_object: false,
             appearance: AppearanceConfig::default(),
             depth_sensor: DepthSensorConfig::default(),
         }

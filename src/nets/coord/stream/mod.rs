@@ -390,6 +390,9 @@ impl Generator {
         let mut visible = vec![false; plane];
         let mut fg = vec![-1f32; plane];
         let mut src = vec![usize::MAX; plane];
+        // The loss on every visible pixel of the target (`loss_whole_object`), or on those
+        // of the input mask.
+        let whole = cfg.loss_whole_object && self.mask_plane;
         for j in 0..s {
             for i in 0..s {
                 let (x, y) = win.to_image(i, j, s);
@@ -399,7 +402,7 @@ impl Generator {
                 if input_mask.data[o] {
                     fg[j * s + i] = truth.data[o] as u8 as f32;
                 }
-                if truth.data[o] && input_mask.data[o] {
+                if truth.data[o] && (input_mask.data[o] || whole) {
                     mask[j * s + i] = 1.0;
                     src[j * s + i] = o;
                 }
