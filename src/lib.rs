@@ -14,6 +14,10 @@
 //! Units everywhere: millimetres for lengths, pixels for image coordinates, OpenCV camera
 //! convention (`x_cam = R · x_model + t`, x right, y down, z forward).
 
+// `!(x > 0.0)` is this crate's way of saying "not positive, or NaN" in its input checks: the
+// negated comparison is the point, not a slip.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod base;
 pub mod commands;
 pub mod data;

@@ -1,7 +1,7 @@
 //! Training the coordinate network: the loss drops and the inlier rate rises on a tiny run,
 //! checkpoints round-trip bit-identically, and a resumed run repeats an uninterrupted one.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use candle_core::Module;
 use ipose::data::bop::BopDataset;
@@ -63,7 +63,7 @@ fn tiny_config() -> CoordConfig {
     }
 }
 
-fn trainer(root: &PathBuf, modality: Modality, cfg: &CoordConfig, seed: u64) -> CoordTrainer {
+fn trainer(root: &Path, modality: Modality, cfg: &CoordConfig, seed: u64) -> CoordTrainer {
     let ds = BopDataset::open(root, "train").unwrap();
     let models = ds.models().unwrap();
     let model = find_model(&models, "block").unwrap();

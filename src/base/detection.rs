@@ -104,7 +104,7 @@ pub fn mask_box(mask: &[bool], w: usize) -> Option<[f32; 4]> {
         x1 = x1.max(x);
         y1 = y1.max(y);
     }
-    (x0 != usize::MAX).then(|| [x0 as f32, y0 as f32, x1 as f32 + 1.0, y1 as f32 + 1.0])
+    (x0 != usize::MAX).then_some([x0 as f32, y0 as f32, x1 as f32 + 1.0, y1 as f32 + 1.0])
 }
 
 /// The IoU of two row-major masks of one image (`width` pixels wide), counted within the union
@@ -182,7 +182,7 @@ impl Instance {
             return Some((self.mask.clone(), self.mask_pixels));
         }
         let n = self.class_scores.len();
-        if n == 0 || class >= n || self.mask_probs.len() % n != 0 {
+        if n == 0 || class >= n || !self.mask_probs.len().is_multiple_of(n) {
             return None;
         }
         let mm = self.mask_probs.len() / n;

@@ -216,7 +216,9 @@ impl Mesh {
             (q.x as i32, q.y as i32, q.z as i32)
         };
         let mut map: HashMap<(i32, i32, i32), u32> = HashMap::new();
-        let mut acc: Vec<(Vector3<f64>, [f32; 3], Vector3<f64>, f64)> = Vec::new();
+        // Per cell: the sums of positions, colours and normals, and the vertex count.
+        type CellSums = (Vector3<f64>, [f32; 3], Vector3<f64>, f64);
+        let mut acc: Vec<CellSums> = Vec::new();
         let mut remap = vec![0u32; self.vertices.len()];
         for (i, v) in self.vertices.iter().enumerate() {
             let id = *map.entry(key(v)).or_insert_with(|| {

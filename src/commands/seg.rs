@@ -375,8 +375,8 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
             for x in 0..w {
                 if m.get(x, y) {
                     let px = overlay.get_pixel_mut(x, y);
-                    for k in 0..3 {
-                        px.0[k] = ((px.0[k] as u16 + c[k] as u16) / 2) as u8;
+                    for (p, &ck) in px.0.iter_mut().zip(c.iter()) {
+                        *p = ((*p as u16 + ck as u16) / 2) as u8;
                     }
                 }
             }

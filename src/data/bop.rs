@@ -208,7 +208,7 @@ impl BopScene {
                     format!("image {id}: no depth_scale, and the scene has depth images (depth PNG × depth_scale = mm is never assumed)"),
                 ));
             }
-            if !c.depth_scale.is_nan() && !(c.depth_scale.is_finite() && c.depth_scale > 0.0) {
+            if !c.depth_scale.is_nan() && (c.depth_scale.is_infinite() || c.depth_scale <= 0.0) {
                 return Err(BopError::invalid(
                     &cam_path,
                     format!("image {id}: depth_scale {} is not positive", c.depth_scale),

@@ -97,7 +97,7 @@ pub fn load_models_info(path: &Path) -> Result<BTreeMap<u32, ModelInfo>, MeshErr
 
 /// Parses `models_info.json` text (`path` names it in errors).
 pub fn parse_models_info(text: &str, path: &Path) -> Result<BTreeMap<u32, ModelInfo>, MeshError> {
-    let raw: BTreeMap<String, ModelInfo> = serde_json::from_str(&text)
+    let raw: BTreeMap<String, ModelInfo> = serde_json::from_str(text)
         .map_err(|e| MeshError::invalid(path, format!("models_info: {e}")))?;
     let mut out = BTreeMap::new();
     for (k, v) in raw {

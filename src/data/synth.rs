@@ -320,8 +320,8 @@ pub fn procedural_texture(w: u32, h: u32, rng: &mut StdRng) -> RgbImage {
             for wv in &waves {
                 let ((sx, cx), (sy, cy)) = (wv.cx[x], wv.cy[y]);
                 let t = (sx * cy + cx * sy) * 0.5 + 0.5;
-                for k in 0..3 {
-                    c[k] += 0.25 * t * wv.col[k];
+                for (ck, wk) in c.iter_mut().zip(wv.col) {
+                    *ck += 0.25 * t * wk;
                 }
             }
             *px = Rgb(c.map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8));

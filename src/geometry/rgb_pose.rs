@@ -167,7 +167,7 @@ pub fn estimate_rgb_pose(
             scored.push((c, *h));
         }
         // Stable sort: ties keep generation order (determinism).
-        scored.sort_by(|a, b| b.0.cmp(&a.0));
+        scored.sort_by_key(|a| std::cmp::Reverse(a.0));
         let keep = hyps.len().div_ceil(2);
         hyps.clear();
         for (_, h) in scored.iter().take(keep) {

@@ -66,6 +66,9 @@ pub struct Verification {
     pub score: f64,
 }
 
+/// Pixels `(x, y)` and their predicted object coordinates (mm, model frame), index by index.
+pub type PixelCoordinates<'a> = (&'a [(u32, u32)], &'a [Point3<f64>]);
+
 /// What was observed of one instance.
 pub struct VerifyInput<'a> {
     pub k: &'a Intrinsics,
@@ -73,7 +76,7 @@ pub struct VerifyInput<'a> {
     pub mask: &'a [(u32, u32)],
     /// Predicted object coordinates (mm, model frame) of pixels: the RGB reprojection, and
     /// with depth the coordinate agreement.
-    pub correspondences: Option<(&'a [(u32, u32)], &'a [Point3<f64>])>,
+    pub correspondences: Option<PixelCoordinates<'a>>,
     /// Depth (mm, row-major, 0 = missing) for the RGB-D agreement.
     pub depth: Option<&'a [f32]>,
 }

@@ -18,6 +18,10 @@ use crate::nets::coord::net::symmetry_says_turned;
 /// A pixel is kept when the visible-mask logit is at least this (probability ≥ 0.5).
 pub const VISIBLE_LOGIT_MIN: f32 = 0.0;
 
+/// A coordinate network's output for one mask: `(x, y, object coordinate in mm)` of each pixel
+/// it kept.
+pub type NetCoords = Vec<(u32, u32, Point3<f64>)>;
+
 /// The symmetry a symmetry head's logit refers to: the second of the loss's targets (the
 /// first is the identity).
 fn symmetry_turn(model: &ObjectModel) -> Result<Pose> {
@@ -58,7 +62,7 @@ impl Pipeline<'_> {
         frame: &Frame,
         mask: &Mask,
         use_mask: bool,
-    ) -> Result<Vec<(u32, u32, Point3<f64>)>> {
+    ) -> Result<NetCoords> {
         Ok(self
             .net_coords_batch(model, modality, frame, &[mask], use_mask)?
             .pop()
@@ -73,7 +77,7 @@ impl Pipeline<'_> {
         frame: &Frame,
         masks: &[&Mask],
         use_mask: bool,
-    ) -> Result<Vec<Vec<(u32, u32, Point3<f64>)>>> {
+    ) -> Result<Vec<NetCoords>> {
         let pred = self.predictor(model, modality)?;
         let net_cfg = &pred.meta.config.net;
         let (size, in_ch) = (net_cfg.input_size, net_cfg.in_channels(modality));

@@ -123,6 +123,9 @@ pub struct Pipeline<'a> {
 /// See [`Pipeline::detection_cache`].
 pub type DetectionCache = HashMap<(u32, u32, SegSource, Modality), Vec<(u32, Instance)>>;
 
+/// One instance for [`Pipeline::pose_many`]: object id, mask pixels, correspondences, seed.
+pub type PoseItem = (u32, Vec<(u32, u32)>, Correspondences, u64);
+
 /// See [`Pipeline::coordinate_override`].
 pub type CoordinateOverride<'a> =
     Box<dyn Fn(&ObjectModel, &Frame, &[(u32, u32)]) -> Vec<Option<Point3<f64>>> + 'a>;
@@ -243,7 +246,7 @@ impl<'a> Pipeline<'a> {
     pub fn pose_many(
         &mut self,
         frame: &Frame,
-        items: &[(u32, Vec<(u32, u32)>, Correspondences, u64)],
+        items: &[PoseItem],
         modality: Modality,
         stages: Stages,
     ) -> Vec<Result<(Pose, Verification, InstanceTimes)>> {

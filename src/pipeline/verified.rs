@@ -22,7 +22,7 @@
 
 use anyhow::Result;
 
-use super::{detection_seed, Correspondences, Pipeline, Stages, MIN_MASK_PIXELS};
+use super::{detection_seed, Pipeline, PoseItem, Stages, MIN_MASK_PIXELS};
 use crate::base::mask::Mask;
 use crate::base::modality::Modality;
 use crate::data::bop::Frame;
@@ -167,10 +167,13 @@ impl Pipeline<'_> {
         }
         // Stage 2 for every candidate (the networks use every core), then stage 3 and the
         // verification of all of them at once.
-        type Item = (u32, Vec<(u32, u32)>, Correspondences, u64);
+        // (detection, candidate rank, class index, mask, mask pixels).
+        type Candidate = (usize, usize, usize, Mask, usize);
+        // (detection, class index, mask data, mask pixels) of each posed candidate.
+        type Owner = (usize, usize, Vec<bool>, usize);
         // The candidates, grouped by object so that each object's crops go through its
         // network in one pass.
-        let mut cands: Vec<(usize, usize, usize, Mask, usize)> = Vec::new();
+        let mut cands: Vec<Candidate> = Vec::new();
         // The network's own masks are refined already where its `infer_refine` says so; the
         // masks of the other candidate classes are pasted here from the mask head's
         // probabilities, and refined alike (a detection without them offers its own mask).
@@ -205,13 +208,12 @@ impl Pipeline<'_> {
                 cands.push((i, j, k, m, n));
             }
         }
-        let mut items: Vec<Item> = Vec::new();
-        let mut owners: Vec<(usize, usize, Vec<bool>, usize)> = Vec::new();
+        let mut items: Vec<PoseItem> = Vec::new();
+        let mut owners: Vec<Owner> = Vec::new();
         let mut objects: Vec<u32> = cands.iter().map(|c| class_ids[c.2]).collect();
         objects.sort();
         objects.dedup();
-        let mut cands: Vec<Option<(usize, usize, usize, Mask, usize)>> =
-            cands.into_iter().map(Some).collect();
+        let mut cands: Vec<Option<Candidate>> = cands.into_iter().map(Some).collect();
         for obj_id in objects {
             let idx: Vec<usize> = (0..cands.len())
                 .filter(|&c| cands[c].as_ref().is_some_and(|c| class_ids[c.2] == obj_id))
@@ -254,8 +256,7 @@ impl Pipeline<'_> {
             }
         }
         let mut out: Vec<(u32, Instance)> = Vec::new();
-        let mut owners: Vec<Option<(usize, usize, Vec<bool>, usize)>> =
-            owners.into_iter().map(Some).collect();
+        let mut owners: Vec<Option<Owner>> = owners.into_iter().map(Some).collect();
         for (i, (_, mut d)) in dets.into_iter().enumerate() {
             let Some((score, c)) = best[i] else {
                 counts.dropped += 1;

@@ -150,12 +150,15 @@ pub(crate) fn moments_bytes(entries: &[(&str, &[f32], &[f32])], t: u64) -> anyho
     Ok(safetensors::serialize(map, None)?)
 }
 
+/// Adam's first and second moments `(m, v)` of each parameter, in the parameters' order.
+pub(crate) type Moments = Vec<(Vec<f32>, Vec<f32>)>;
+
 /// Reads the state written by [`moments_bytes`] for parameters `(NAME, number of values)`:
 /// their `(m, v)` in the same order and the step count; errors name the file and the entry.
 pub(crate) fn load_moments(
     path: &Path,
     params: &[(&str, usize)],
-) -> anyhow::Result<(Vec<(Vec<f32>, Vec<f32>)>, u64)> {
+) -> anyhow::Result<(Moments, u64)> {
     let map = candle_core::safetensors::load(path, &Device::Cpu)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let get = |key: String, len: usize| -> anyhow::Result<Vec<f32>> {

@@ -105,7 +105,7 @@ impl BudgetClock {
     /// end step every [`BUDGET_PROBE_STEPS`] steps under a time budget.
     pub fn after_step(&mut self, step: u64, spent_s: f64) {
         if let Budget::Minutes { minutes, cap } = self.budget {
-            if step > self.start && (step - self.start) % BUDGET_PROBE_STEPS == 0 {
+            if step > self.start && (step - self.start).is_multiple_of(BUDGET_PROBE_STEPS) {
                 let e = budget_end_step(self.start, step, spent_s, minutes).max(step);
                 self.end = cap.map_or(e, |c| e.min(c));
             }

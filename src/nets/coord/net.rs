@@ -131,13 +131,13 @@ impl CoordNetConfig {
                 self.channels.len()
             ));
         }
-        if self.input_size == 0 || self.input_size % 32 != 0 {
+        if self.input_size == 0 || !self.input_size.is_multiple_of(32) {
             return Err(format!(
                 "net.input_size must be a positive multiple of 32, got {}",
                 self.input_size
             ));
         }
-        if self.channels.iter().any(|&c| c == 0) || self.fc == 0 {
+        if self.channels.contains(&0) || self.fc == 0 {
             return Err("net.channels and net.fc must be positive".into());
         }
         if self.input_size > MAX_INPUT_SIZE

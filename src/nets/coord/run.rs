@@ -98,7 +98,7 @@ pub fn run(
         let end = stopped_by.is_some();
         last.step = s;
         let mut val = None;
-        if s % val_every == 0 || end {
+        if s.is_multiple_of(val_every) || end {
             val = tr.validate()?;
             last.val = val.or(last.val);
             if let Some(v) = tr.validate_occluded()? {
@@ -120,7 +120,7 @@ pub fn run(
             // The schedule's span is the run's real length.
             tr.meta.total_steps = s;
         }
-        if s % save_every == 0 || end {
+        if s.is_multiple_of(save_every) || end {
             tr.save(checkpoints)?;
         }
     }

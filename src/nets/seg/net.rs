@@ -122,11 +122,11 @@ pub const DEEP_STRIDE: usize = 16;
 
 impl SegNetConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if self.channels.len() != 4 || self.channels.iter().any(|&c| c == 0) {
+        if self.channels.len() != 4 || self.channels.contains(&0) {
             return Err("seg net.channels needs 4 positive widths".into());
         }
-        if self.input_width % DEEP_STRIDE != 0
-            || self.input_height % DEEP_STRIDE != 0
+        if !self.input_width.is_multiple_of(DEEP_STRIDE)
+            || !self.input_height.is_multiple_of(DEEP_STRIDE)
             || self.input_width == 0
             || self.input_height == 0
         {

@@ -102,10 +102,10 @@ pub fn run(
         p.step = s;
         if averaging && last {
             tr.average_snapshots(checkpoints, avg_start(s))?;
-        } else if averaging && s % avg_every == 0 && s >= avg_start(p.total) {
+        } else if averaging && s.is_multiple_of(avg_every) && s >= avg_start(p.total) {
             tr.write_snapshot(checkpoints)?;
         }
-        let m = if s % val_every == 0 || last {
+        let m = if s.is_multiple_of(val_every) || last {
             let o = tr.validate_ood()?;
             if let Some(o) = &o {
                 tr.meta.history_ood.push((
@@ -134,7 +134,7 @@ pub fn run(
         if last {
             tr.meta.total_steps = s;
         }
-        if s % save_every == 0 || last {
+        if s.is_multiple_of(save_every) || last {
             tr.save(checkpoints)?;
         }
     }

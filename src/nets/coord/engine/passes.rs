@@ -371,7 +371,7 @@ fn col2im(cols: &[f32], n: usize, g: &Geom, x: &mut [f32], mode: Col2Im) {
         (0..g.k)
             .filter_map(|k| {
                 let t = (i + g.p) as isize - k as isize;
-                (t >= 0 && t as usize % g.s == 0 && (t as usize / g.s) < grid)
+                (t >= 0 && (t as usize).is_multiple_of(g.s) && (t as usize / g.s) < grid)
                     .then(|| (t as usize / g.s, k))
             })
             .collect()

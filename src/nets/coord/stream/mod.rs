@@ -67,7 +67,7 @@ const COARSE_SIZE: usize = 32;
 /// Draws per sample before giving up (a draw fails when the target is hidden or off-image).
 const MAX_DRAWS: usize = 24;
 /// Seed domain of the held-out in-domain validation samples (never used in training).
-const VAL_DOMAIN: u64 = 0x5EED_0F_7A11_DA7E;
+const VAL_DOMAIN: u64 = 0x005E_ED0F_7A11_DA7E;
 
 /// What kind of sample to draw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
