@@ -1459,6 +1459,26 @@ fn tiny_trained(models: &[ipose::base::object::ObjectModel]) -> (SegTrainer, ima
     (tr, img)
 }
 
+/// What `tr`'s network detects on `img` (every score kept) with one inference switch on and off
+/// (`set` turns it): the pair the inference-setting tests compare.
+fn predict_on_and_off(
+    tr: &SegTrainer,
+    img: &image::RgbImage,
+    set: fn(&mut SegTrainConfig, bool),
+) -> (
+    Vec<ipose::base::detection::Instance>,
+    Vec<ipose::base::detection::Instance>,
+) {
+    use ipose::nets::seg::predict::predict;
+    let at = |on: bool| {
+        let mut c = tr.meta.config.clone();
+        c.train.score_threshold = 0.0;
+        set(&mut c.train, on);
+        predict(&tr.net, &c, img, None).unwrap()
+    };
+    (at(true), at(false))
+}
+
 /// The inference settings of the RGB segmentation network in `dir` as a pipeline loads it after
 /// `set` changed the pipeline's overrides (what `eval --seg-gamma`, `--seg-refine` set).
 fn loaded_train_config(
@@ -1638,17 +1658,10 @@ fn a_mask_too_large_is_redrawn_on_the_objects_edges_by_the_image_colours() {
 /// network, and an older sidecar without the key reads as off.
 #[test]
 fn mask_refinement_at_inference_redraws_the_networks_masks_and_nothing_else() {
-    use ipose::nets::seg::predict::predict;
     use ipose::nets::seg::refine::{refine_instances, RefineParams};
     let models = builtin_models();
     let (tr, img) = tiny_trained(&models);
-    let cfg_at = |on: bool| {
-        let mut c = tr.meta.config.clone();
-        (c.train.score_threshold, c.train.infer_refine) = (0.0, on);
-        c
-    };
-    let with = predict(&tr.net, &cfg_at(true), &img, None).unwrap();
-    let mut want = predict(&tr.net, &cfg_at(false), &img, None).unwrap();
+    let (with, mut want) = predict_on_and_off(&tr, &img, |t, on| t.infer_refine = on);
     let plain = want.clone();
     refine_instances(&img, &mut want, &RefineParams::default());
     assert!(with.len() >= 3, "{} detections", with.len());
@@ -1801,7 +1814,6 @@ fn weight_averaging_makes_the_network_the_mean_of_its_late_snapshots_and_trains_
 #[test]
 fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
     use ipose::base::detection::mask_box;
-    use ipose::nets::seg::predict::predict;
     // The tight box on a hand-made mask: pixels (2..=4, 1..=2) of a 6 × 4 mask.
     let mut m = vec![false; 24];
     for (x, y) in [(2, 1), (4, 2), (3, 2)] {
@@ -1811,13 +1823,7 @@ fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
     assert_eq!(mask_box(&[false; 24], 6), None);
     let models = builtin_models();
     let (tr, img) = tiny_trained(&models);
-    let cfg_at = |on: bool| {
-        let mut c = tr.meta.config.clone();
-        (c.train.score_threshold, c.train.infer_mask_box) = (0.0, on);
-        c
-    };
-    let with = predict(&tr.net, &cfg_at(true), &img, None).unwrap();
-    let without = predict(&tr.net, &cfg_at(false), &img, None).unwrap();
+    let (with, without) = predict_on_and_off(&tr, &img, |t, on| t.infer_mask_box = on);
     assert!(with.len() >= 3, "{} detections", with.len());
     assert_eq!(with.len(), without.len());
     let mut moved = 0;
@@ -1849,7 +1855,7 @@ fn the_mask_box_is_each_detections_box_and_nothing_else_changes() {
 #[test]
 fn detections_of_one_object_as_two_classes_rank_the_weaker_class_lower_and_nothing_is_dropped() {
     use ipose::base::detection::Instance;
-    use ipose::nets::seg::predict::{predict, suppress_across_classes, CROSS_CLASS_IOU};
+    use ipose::nets::seg::predict::{suppress_across_classes, CROSS_CLASS_IOU};
     let w = 10usize;
     // A filled rectangle [x0, x1) × [y0, y1) as a detection.
     let det = |class: usize, score: f32, (x0, y0, x1, y1): (usize, usize, usize, usize)| {
@@ -1893,13 +1899,7 @@ fn detections_of_one_object_as_two_classes_rank_the_weaker_class_lower_and_nothi
     }
     let models = builtin_models();
     let (tr, img) = tiny_trained(&models);
-    let cfg_at = |on: bool| {
-        let mut c = tr.meta.config.clone();
-        (c.train.score_threshold, c.train.infer_cross_class) = (0.0, on);
-        c
-    };
-    let with = predict(&tr.net, &cfg_at(true), &img, None).unwrap();
-    let without = predict(&tr.net, &cfg_at(false), &img, None).unwrap();
+    let (with, without) = predict_on_and_off(&tr, &img, |t, on| t.infer_cross_class = on);
     assert!(without.len() >= 3, "{} detections", without.len());
     assert_eq!(with.len(), without.len());
     assert!(with.windows(2).all(|p| p[0].score >= p[1].score));

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use image::RgbImage;
 
-use crate::base::detection::mask_iou_within;
+use crate::base::detection::{mask_box, mask_iou_within};
 use crate::base::modality::Modality;
 use crate::nets::seg::config::{
     net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig, SegTrainConfig,
@@ -110,7 +110,7 @@ pub fn predict_decoded(
     if t.infer_mask_box {
         let w = image.width() as usize;
         for d in &mut found {
-            if let Some(b) = crate::base::detection::mask_box(&d.mask, w) {
+            if let Some(b) = mask_box(&d.mask, w) {
                 d.bbox = b;
             }
         }
@@ -135,10 +135,7 @@ pub const CROSS_CLASS_IOU: f32 = crate::base::detection::MATCH_IOU as f32;
 /// and masks stay, so that the recall is unchanged. Best first afterwards. `width`: the
 /// masks' image width (row-major masks of one image).
 pub fn suppress_across_classes(found: &mut [Instance], width: usize, iou: f32) {
-    let boxes: Vec<Option<[f32; 4]>> = found
-        .iter()
-        .map(|d| crate::base::detection::mask_box(&d.mask, width))
-        .collect();
+    let boxes: Vec<Option<[f32; 4]>> = found.iter().map(|d| mask_box(&d.mask, width)).collect();
     let n = found.len();
     let mut done = vec![false; n];
     for _ in 0..n {
