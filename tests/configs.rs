@@ -129,7 +129,7 @@ fn zero_and_reversed_config_values_are_errors_naming_the_key() {
 }
 
 /// The RGB stage-2 recipe: its coordinate config mixes dataset crops (taking a detector's
-/// masks where detections are given) for 6000 steps, its scenes are a valid synthetic set of crowded
+/// masks where detections are given) for 12000 steps, its scenes are a valid synthetic set of crowded
 /// tabletops.
 #[test]
 fn the_rgb_stage2_scene_recipes_parse_to_valid_configs() {
@@ -140,9 +140,9 @@ fn the_rgb_stage2_scene_recipes_parse_to_valid_configs() {
     assert!(coord.validate().is_ok());
     assert!(coord.stream.dataset_ratio > 0.0 && coord.stream.detector_mask_prob > 0.0);
     assert!(coord.stream.dataset_cache >= 600);
-    // The recipe trains each network for the 6000 steps docs/stage2.md measured, not the
+    // The recipe trains each network for the 12000 steps docs/stage2.md measured, not the
     // default's 1000.
-    assert_eq!(coord.train.steps, 6000);
+    assert_eq!(coord.train.steps, 12000);
     let synth: ipose::data::synth::SynthConfig =
         toml::from_str(&read("synth_rgb_stage2_scenes.toml")).unwrap();
     assert!(synth.validate().is_ok());
