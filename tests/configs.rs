@@ -129,8 +129,8 @@ fn zero_and_reversed_config_values_are_errors_naming_the_key() {
 }
 
 /// The RGB stage-2 recipe: its coordinate config mixes dataset crops (taking a detector's
-/// masks where detections are given) for 12000 steps, its scenes are a valid synthetic set of crowded
-/// tabletops.
+/// masks where detections are given) for 12000 steps, its scenes are a valid synthetic set of
+/// crowded tabletops.
 #[test]
 fn the_rgb_stage2_scene_recipes_parse_to_valid_configs() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/recipes");
