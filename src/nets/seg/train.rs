@@ -294,6 +294,21 @@ pub fn write_averaged_set(
     Ok(info)
 }
 
+/// Tolerance of [`pool_images_before`]'s floor, so that a share that is a multiple of
+/// 1 / batch (0.25 at batch 4) gives the same count every step despite rounding.
+const POOL_SHARE_EPS: f64 = 1e-9;
+
+/// Pool images in the batches of steps `0 .. step` at `batch` images per step, `ratio` of them
+/// from the pool: ⌊step · batch · ratio⌋, so the pool's share of the images is `ratio` over the
+/// run whatever the batch size (0.1 at batch 4: one pool image in the batches of 2.5 steps),
+/// not rounded to a whole number per batch. `ratio` is clamped to [0, 1]. A multiple of
+/// 1 / batch gives the same count in every batch (0.25 at batch 4: one).
+pub fn pool_images_before(step: u64, batch: usize, ratio: f64) -> u64 {
+    let r = ratio.clamp(0.0, 1.0);
+    let n = (step as f64 * batch as f64 * r + POOL_SHARE_EPS).floor() as u64;
+    n.min(step * batch as u64)
+}
+
 pub struct SegTrainer {
     pub meta: SegCheckpointMeta,
     pub varmap: candle_nn::VarMap,
@@ -358,16 +373,14 @@ impl SegTrainer {
         self
     }
 
-    /// Stream images per batch: all of it without a pool, none without a stream.
-    fn stream_per_batch(&self) -> usize {
+    /// Pool images in the batches of steps `0 .. step`: none without a pool, all of them without
+    /// a stream, else the config's `dataset_ratio` of them (see [`pool_images_before`]).
+    fn pool_before(&self, step: u64) -> u64 {
         let b = self.meta.config.train.batch_size;
         match (&self.gen, self.pool.is_empty()) {
-            (None, _) => 0,
-            (Some(_), true) => b,
-            (Some(_), false) => {
-                let r = self.meta.config.stream.dataset_ratio;
-                ((b as f64 * (1.0 - r)).round() as usize).min(b)
-            }
+            (None, _) => step * b as u64,
+            (Some(_), true) => 0,
+            (Some(_), false) => pool_images_before(step, b, self.meta.config.stream.dataset_ratio),
         }
     }
 
@@ -377,20 +390,23 @@ impl SegTrainer {
         let mut rng =
             StdRng::seed_from_u64(self.meta.seed ^ t.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5E6);
         let b = self.meta.config.train.batch_size;
-        let ns = self.stream_per_batch();
+        // The pool's share of this step's batch, and where in the stream it starts.
+        let (p0, p1) = (self.pool_before(t), self.pool_before(t + 1));
+        let ns = b - (p1 - p0) as usize;
         let (w, h) = (
             self.meta.config.net.input_width,
             self.meta.config.net.input_height,
         );
-        // Stream images t·ns … t·ns + ns − 1, then pool images drawn by the step's generator.
+        // Stream images t·b − p0 … t·b − p0 + ns − 1 (every stream image once, in order), then
+        // pool images drawn by the step's generator.
         let mut samples: Vec<SegSample> = Vec::with_capacity(b);
         if ns > 0 {
-            let pos = t * ns as u64;
+            let pos = t * b as u64 - p0;
             if self.stream.as_ref().map(|s| s.position()) != Some(pos) {
                 let g = self
                     .gen
                     .clone()
-                    .expect("stream_per_batch > 0 needs a generator");
+                    .expect("stream images in a batch need a generator");
                 let workers = worker_count(self.meta.config.stream.workers);
                 self.stream = Some(Stream::start(g, pos, workers));
             }
@@ -578,5 +594,39 @@ impl SegTrainer {
         }
         self.stream = None;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::pool_images_before;
+
+    /// Pool images in the batch of each of the first `steps` steps.
+    fn per_step(steps: u64, batch: usize, ratio: f64) -> Vec<u64> {
+        (0..steps)
+            .map(|t| pool_images_before(t + 1, batch, ratio) - pool_images_before(t, batch, ratio))
+            .collect()
+    }
+
+    #[test]
+    fn a_multiple_of_one_over_the_batch_gives_the_same_count_every_step() {
+        assert!(per_step(1000, 4, 0.25).iter().all(|&n| n == 1));
+        assert!(per_step(1000, 4, 0.75).iter().all(|&n| n == 3));
+        assert!(per_step(1000, 4, 0.0).iter().all(|&n| n == 0));
+        assert!(per_step(1000, 4, 1.0).iter().all(|&n| n == 4));
+        assert!(per_step(1000, 10, 0.3).iter().all(|&n| n == 3));
+    }
+
+    #[test]
+    fn a_share_below_one_over_the_batch_is_kept_over_the_run() {
+        // 0.1 at batch 4 once rounded to no pool image at all.
+        let n = per_step(1000, 4, 0.1);
+        assert_eq!(n.iter().sum::<u64>(), 400);
+        assert!(n.iter().all(|&k| k <= 1));
+        // Never more than the batch, and a ratio out of range is clamped.
+        assert_eq!(pool_images_before(7, 4, 1.5), 28);
+        assert_eq!(pool_images_before(7, 4, -0.5), 0);
+        let third: u64 = per_step(999, 4, 1.0 / 3.0).iter().sum();
+        assert_eq!(third, 1332);
     }
 }

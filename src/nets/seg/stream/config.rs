@@ -25,7 +25,9 @@ pub struct SegStreamConfig {
     pub workers: usize,
     /// Images generated ahead of the trainer.
     pub queue: usize,
-    /// Share of each batch taken from the dataset's own images (when it has any).
+    /// Share of the training images taken from the dataset's own images (when it has any),
+    /// over the run: ⌊step · batch · ratio⌋ by any step (`nets::seg::train::pool_images_before`),
+    /// so a share below 1 / batch still gives some. In [0, 1].
     pub dataset_ratio: f64,
     /// Target objects per image (inclusive range).
     pub objects: [usize; 2],
