@@ -304,9 +304,9 @@ const POOL_SHARE_EPS: f64 = 1e-9;
 /// not rounded to a whole number per batch. `ratio` is clamped to [0, 1]. A multiple of
 /// 1 / batch gives the same count in every batch (0.25 at batch 4: one).
 pub fn pool_images_before(step: u64, batch: usize, ratio: f64) -> u64 {
+    // With r ≤ 1 the floor is at most step · batch: never more than the batches hold.
     let r = ratio.clamp(0.0, 1.0);
-    let n = (step as f64 * batch as f64 * r + POOL_SHARE_EPS).floor() as u64;
-    n.min(step * batch as u64)
+    (step as f64 * batch as f64 * r + POOL_SHARE_EPS).floor() as u64
 }
 
 pub struct SegTrainer {
