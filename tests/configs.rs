@@ -149,3 +149,27 @@ fn the_rgb_stage2_scene_recipes_parse_to_valid_configs() {
     assert_eq!(synth.scenes * synth.images_per_scene, 600);
     assert!(synth.objects_per_scene[1] >= 8);
 }
+
+/// The two selection splits of configs/splits/ parse and validate; `lamps` uses the second
+/// image formation and `ood` the default one.
+#[test]
+fn the_selection_split_configs_parse_to_two_looks() {
+    use ipose::data::synth::SynthConfig;
+    use ipose::data::synth_look::SynthLighting;
+    let read = |name: &str| -> SynthConfig {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("configs/splits")
+            .join(name);
+        let text = std::fs::read_to_string(&path).unwrap();
+        toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    };
+    let ood = read("ood.toml");
+    let lamps = read("lamps.toml");
+    assert!(ood.validate().is_ok() && lamps.validate().is_ok());
+    assert_eq!(ood.lighting, SynthLighting::Lambert);
+    assert_eq!(lamps.lighting, SynthLighting::Lamps);
+    assert!(lamps.jpeg_quality.is_some() && lamps.blur_sigma[1] > 0.0);
+    assert_eq!(ood.objects_per_scene, [8, 8]);
+    assert_eq!(lamps.objects_per_scene, [8, 8]);
+    assert_ne!(ood.seed, lamps.seed);
+}

@@ -12,6 +12,7 @@ pub mod model_info;
 pub mod models;
 pub mod ply;
 pub mod synth;
+pub mod synth_look;
 
 pub use crate::base::mesh::Mesh;
 pub use crate::base::object::{ModelInfo, ObjectModel};

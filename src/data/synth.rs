@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 use super::bop::{GtInfo, GtInstance, ImageRecord, Mask, SceneCamera, SceneWriter};
 use super::model_info::{save_models_info, ObjectModel};
 use super::ply::write_ply;
+use super::synth_look::{lamp_image, LampScene, SynthLamps, SynthLighting};
 use crate::base::camera::Intrinsics;
 use crate::base::pose::{look_at, Pose};
 use crate::render::{RenderItem, RenderOptions, Renderer, Shading};
@@ -50,6 +51,18 @@ pub struct SynthConfig {
     pub intensity: [f32; 2],
     /// Standard deviation of colour noise (0–255 scale).
     pub rgb_noise: f32,
+    /// The image formation: `"lambert"` (the default above: `ambient`, `intensity`) or
+    /// `"lamps"` (point lamps in linear light over a photo-textured table: `[lamps]`;
+    /// [`super::synth_look`]).
+    pub lighting: SynthLighting,
+    /// Settings of `lighting = "lamps"`.
+    pub lamps: SynthLamps,
+    /// Defocus: a Gaussian blur of the whole colour image with a sigma (pixels) drawn per
+    /// image; `[0, 0]` (the default) keeps it sharp.
+    pub blur_sigma: [f32; 2],
+    /// A JPEG round trip of every colour image at a quality drawn per image (1–100);
+    /// absent (the default): PNG as rendered.
+    pub jpeg_quality: Option<[u8; 2]>,
     pub seed: u64,
 }
 
@@ -70,6 +83,10 @@ impl Default for SynthConfig {
             ambient: [0.25, 0.5],
             intensity: [0.8, 1.2],
             rgb_noise: 2.0,
+            lighting: SynthLighting::Lambert,
+            lamps: SynthLamps::default(),
+            blur_sigma: [0.0, 0.0],
+            jpeg_quality: None,
             seed: 0,
         }
     }
@@ -84,6 +101,7 @@ impl SynthConfig {
             }
             Ok(())
         };
+        let ordered_f32 = |k: &str, r: [f32; 2]| ordered(k, r[0] as f64, r[1] as f64, 0.0);
         let [o0, o1] = self.objects_per_scene;
         ordered("objects_per_scene", o0 as f64, o1 as f64, 1.0)?;
         ordered(
@@ -96,18 +114,8 @@ impl SynthConfig {
             bail!("elevation_deg = {:?}: needs max < 90", self.elevation_deg);
         }
         ordered("distance_mm", self.distance_mm[0], self.distance_mm[1], 1.0)?;
-        ordered(
-            "ambient",
-            self.ambient[0] as f64,
-            self.ambient[1] as f64,
-            0.0,
-        )?;
-        ordered(
-            "intensity",
-            self.intensity[0] as f64,
-            self.intensity[1] as f64,
-            0.0,
-        )?;
+        ordered_f32("ambient", self.ambient)?;
+        ordered_f32("intensity", self.intensity)?;
         for (k, v) in [
             ("scenes", self.scenes as f64),
             ("images_per_scene", self.images_per_scene as f64),
@@ -128,6 +136,15 @@ impl SynthConfig {
             if !(v >= 0.0 && v.is_finite()) {
                 bail!("{k} = {v}: needs a value ≥ 0");
             }
+        }
+        ordered_f32("blur_sigma", self.blur_sigma)?;
+        if let Some([q0, q1]) = self.jpeg_quality {
+            if !(1 <= q0 && q0 <= q1 && q1 <= 100) {
+                bail!("jpeg_quality = [{q0}, {q1}]: needs 1 ≤ min ≤ max ≤ 100");
+            }
+        }
+        if self.lighting == SynthLighting::Lamps {
+            self.lamps.validate().map_err(anyhow::Error::msg)?;
         }
         Ok(())
     }
@@ -260,6 +277,14 @@ impl Backgrounds {
 }
 
 impl Backgrounds {
+    /// A random photo as it is (`None` without photos).
+    pub fn random_photo(&self, rng: &mut StdRng) -> Option<&RgbImage> {
+        if self.photos.is_empty() {
+            return None;
+        }
+        Some(&self.photos[rng.random_range(0..self.photos.len())])
+    }
+
     /// An `n × n` patch (display values 0–1) of a random square region of about `side`
     /// photo pixels (clamped to the photo), randomly flipped; a procedural texture when
     /// there are no photos.
@@ -426,6 +451,29 @@ pub fn render_image(
             }
         }
     }
+    if cfg.lighting == SynthLighting::Lamps {
+        // The objects' bounding sphere (world frame) for the lamps' shadow maps.
+        let mut lo = Vector3::repeat(f64::INFINITY);
+        let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+        for p in placements {
+            let t = p.world.translation.vector;
+            let r = models[p.model].info.diameter / 2.0;
+            lo = lo.inf(&t.add_scalar(-r));
+            hi = hi.sup(&t.add_scalar(r));
+        }
+        let scene = LampScene {
+            items: &items,
+            renderer: &r,
+            k,
+            w2c,
+            table_half_size_mm: cfg.table_half_size_mm,
+            centre: Point3::from((lo + hi) / 2.0),
+            radius: ((hi - lo) / 2.0).norm().max(1.0),
+            rgb_noise: cfg.rgb_noise,
+        };
+        rgb = lamp_image(&scene, backgrounds, &cfg.lamps, rng);
+    }
+    camera_effects(&mut rgb, cfg, rng);
     if cfg.depth_noise_mm > 0.0 {
         for d in depth.iter_mut().filter(|d| **d > 0.0) {
             *d = (*d + cfg.depth_noise_mm as f32 * noise(rng)).max(0.0);
@@ -504,6 +552,29 @@ pub fn render_image(
         info,
         masks,
         masks_visib,
+    }
+}
+
+/// The camera's defocus and JPEG round trip, as `cfg` asks (nothing drawn when both are off).
+fn camera_effects(rgb: &mut RgbImage, cfg: &SynthConfig, rng: &mut StdRng) {
+    let [s0, s1] = cfg.blur_sigma;
+    if s1 > 0.0 {
+        let sigma = rng.random_range(s0..=s1);
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        let mut buf: Vec<[f32; 3]> = rgb
+            .pixels()
+            .map(|p| p.0.map(|v| v as f32 / 255.0))
+            .collect();
+        super::appearance::gaussian_blur(&mut buf, w, h, sigma);
+        for (o, p) in rgb.pixels_mut().zip(&buf) {
+            *o = Rgb(p.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8));
+        }
+    }
+    if let Some([q0, q1]) = cfg.jpeg_quality {
+        let q = rng.random_range(q0..=q1);
+        if let Some(j) = super::appearance::jpeg_round_trip(rgb, q) {
+            *rgb = j;
+        }
     }
 }
 

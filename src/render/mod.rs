@@ -17,6 +17,7 @@ use crate::base::camera::Intrinsics;
 use crate::base::mesh::Mesh;
 use crate::base::pose::Pose;
 
+pub mod lamps;
 pub mod shade;
 pub mod shadow;
 pub use shade::{Light, Lighting, SurfacePoint};

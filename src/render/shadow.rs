@@ -56,10 +56,43 @@ impl ShadowMap {
         }
         let dist = SHADOW_DISTANCE_FACTOR * radius;
         let eye = centre + dir * dist;
+        let f = size as f64 / 2.0 * (dist - radius) / radius;
+        Some(Self::from_eye(items, &eye, centre, radius, f, size, filter))
+    }
+
+    /// The shadow map of a point lamp at camera-frame position `lamp` (mm): a perspective
+    /// view from the lamp itself, its `size`² texels covering the sphere of `radius` mm about
+    /// `centre`. `None` for an empty scene, a degenerate sphere or a lamp inside the sphere.
+    pub fn from_point(
+        items: &[RenderItem],
+        lamp: &Point3<f64>,
+        centre: &Point3<f64>,
+        radius: f64,
+        size: u32,
+        filter: u32,
+    ) -> Option<Self> {
+        let dist = (lamp - centre).norm();
+        if items.is_empty() || radius.is_nan() || radius <= 0.0 || size < 2 || dist <= radius {
+            return None;
+        }
+        // The sphere's silhouette has half-angle asin(r / d): tan = r / sqrt(d² − r²).
+        let f = size as f64 / 2.0 * (dist * dist - radius * radius).sqrt() / radius;
+        Some(Self::from_eye(items, lamp, centre, radius, f, size, filter))
+    }
+
+    /// The map seen from `eye` towards `centre` with focal length `f` (texels).
+    fn from_eye(
+        items: &[RenderItem],
+        eye: &Point3<f64>,
+        centre: &Point3<f64>,
+        radius: f64,
+        f: f64,
+        size: u32,
+        filter: u32,
+    ) -> Self {
         // Any up vector not along the light works; look_at falls back itself.
-        let to_light = look_at(&eye, centre, &Vector3::new(0.0, -1.0, 0.0));
+        let to_light = look_at(eye, centre, &Vector3::new(0.0, -1.0, 0.0));
         let half = size as f64 / 2.0;
-        let f = half * (dist - radius) / radius;
         let k = Intrinsics {
             fx: f,
             fy: f,
@@ -80,13 +113,13 @@ impl ShadowMap {
         r.render(&moved, &k, &RenderOptions::default());
         // A texel spans 2·radius/size mm at the scene's centre.
         let texel = 2.0 * radius / size as f64;
-        Some(Self {
+        Self {
             r,
             to_light,
             k,
             bias_mm: SHADOW_BIAS_TEXELS * texel + SHADOW_BIAS_MM,
             filter: filter as i64,
-        })
+        }
     }
 
     /// Share of the light that reaches camera-frame point `p`: 1 lit, 0 in full shadow, in
