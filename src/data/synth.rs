@@ -213,6 +213,39 @@ pub fn random_camera(cfg: &SynthConfig, rng: &mut StdRng) -> Pose {
     look_at(&eye, &target, &Vector3::z())
 }
 
+/// The table plane (world z = 0, a square of half size `half_size_mm` about the origin) as a
+/// camera's pixels meet it.
+pub struct TablePlane {
+    /// Camera-to-world rotation and the camera centre (world frame, mm).
+    c2w_r: nalgebra::Matrix3<f64>,
+    cam_centre: Vector3<f64>,
+    half_size_mm: f64,
+}
+
+impl TablePlane {
+    pub fn new(w2c: &Pose, half_size_mm: f64) -> Self {
+        let c2w = w2c.inverse();
+        Self {
+            c2w_r: c2w.rotation.to_rotation_matrix().into_inner(),
+            cam_centre: c2w.translation.vector,
+            half_size_mm,
+        }
+    }
+
+    /// Where pixel `(x, y)`'s ray meets the table: its depth along the optical axis (mm; the
+    /// ray has z = 1 in the camera frame) and the world point. `None` for a ray that misses
+    /// the table or points away from it.
+    pub fn hit(&self, k: &Intrinsics, x: u32, y: u32) -> Option<(f64, Vector3<f64>)> {
+        let dir_w = self.c2w_r * k.ray(x as f64, y as f64);
+        if dir_w.z >= -1e-9 {
+            return None;
+        }
+        let s = -self.cam_centre.z / dir_w.z;
+        let p = self.cam_centre + dir_w * s;
+        (p.x.abs() < self.half_size_mm && p.y.abs() < self.half_size_mm).then_some((s, p))
+    }
+}
+
 /// Background sources: photos or procedural textures.
 pub struct Backgrounds {
     photos: Vec<RgbImage>,
@@ -426,9 +459,7 @@ pub fn render_image(
     let mut rgb = backgrounds.sample(w, h, rng);
     let mut depth = vec![0.0f32; n];
     // Table plane (world z = 0) in camera coordinates: n·x = d.
-    let c2w = w2c.inverse();
-    let cam_center = c2w.translation.vector;
-    let c2w_r = c2w.rotation.to_rotation_matrix().into_inner();
+    let table = TablePlane::new(w2c, cfg.table_half_size_mm);
     for y in 0..h {
         for x in 0..w {
             let i = (y * w + x) as usize;
@@ -439,14 +470,8 @@ pub fn render_image(
                 rgb.put_pixel(x, y, Rgb(px));
                 depth[i] = out.depth[i];
             } else {
-                // Ray–table intersection (world frame).
-                let dir_w = c2w_r * k.ray(x as f64, y as f64);
-                if dir_w.z < -1e-9 {
-                    let s = -cam_center.z / dir_w.z;
-                    let p = cam_center + dir_w * s;
-                    if p.x.abs() < cfg.table_half_size_mm && p.y.abs() < cfg.table_half_size_mm {
-                        depth[i] = s as f32; // ray has z = 1 in camera frame: s is the depth
-                    }
+                if let Some((s, _)) = table.hit(k, x, y) {
+                    depth[i] = s as f32;
                 }
             }
         }
@@ -461,12 +486,14 @@ pub fn render_image(
             lo = lo.inf(&t.add_scalar(-r));
             hi = hi.sup(&t.add_scalar(r));
         }
+        // The Lambert colours above were drawn all the same (and are overwritten), so the
+        // lamps' draws follow the same ones in every image.
         let scene = LampScene {
             items: &items,
             renderer: &r,
             k,
             w2c,
-            table_half_size_mm: cfg.table_half_size_mm,
+            table: &table,
             centre: Point3::from((lo + hi) / 2.0),
             radius: ((hi - lo) / 2.0).norm().max(1.0),
             rgb_noise: cfg.rgb_noise,

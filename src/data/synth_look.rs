@@ -20,7 +20,9 @@ use rand::rngs::StdRng;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::synth::{noise, procedural_texture, Backgrounds};
+use std::borrow::Cow;
+
+use super::synth::{noise, procedural_texture, Backgrounds, TablePlane};
 use crate::base::camera::Intrinsics;
 use crate::base::pose::Pose;
 use crate::render::lamps::{Lamp, LampLighting};
@@ -110,18 +112,17 @@ impl SynthLamps {
         ordered("count", self.count[0] as f64, self.count[1] as f64, 1.0)?;
         ordered("height_mm", self.height_mm[0], self.height_mm[1], 1.0)?;
         ordered("offset_mm", self.offset_mm[0], self.offset_mm[1], 0.0)?;
-        let f = |r: [f32; 2]| (r[0] as f64, r[1] as f64);
-        let (a, b) = f(self.ambient_share);
-        ordered("ambient_share", a, b, 0.0)?;
-        if b >= 1.0 {
-            return Err(format!("lamps.ambient_share = [{a}, {b}]: needs max < 1"));
+        let ordered_f32 = |k: &str, r: [f32; 2], lo: f64| ordered(k, r[0] as f64, r[1] as f64, lo);
+        ordered_f32("ambient_share", self.ambient_share, 0.0)?;
+        if self.ambient_share[1] >= 1.0 {
+            return Err(format!(
+                "lamps.ambient_share = {:?}: needs max < 1",
+                self.ambient_share
+            ));
         }
-        let (a, b) = f(self.exposure);
-        ordered("exposure", a, b, 1e-3)?;
-        let (a, b) = f(self.specular);
-        ordered("specular", a, b, 0.0)?;
-        let (a, b) = f(self.shininess);
-        ordered("shininess", a, b, 1.0)?;
+        ordered_f32("exposure", self.exposure, 1e-3)?;
+        ordered_f32("specular", self.specular, 0.0)?;
+        ordered_f32("shininess", self.shininess, 1.0)?;
         ordered(
             "table_photo_mm",
             self.table_photo_mm[0],
@@ -139,8 +140,8 @@ impl SynthLamps {
 }
 
 /// A photo laid flat on the table: world (x, y) in mm → texture, bilinear, linear light.
-struct TablePhoto {
-    img: RgbImage,
+struct TablePhoto<'a> {
+    img: Cow<'a, RgbImage>,
     /// Texels per mm, rotation (cos, sin) and offset (texels) of the world → texel map.
     scale: f64,
     rot: (f64, f64),
@@ -149,17 +150,17 @@ struct TablePhoto {
     decode: [f32; 256],
 }
 
-impl TablePhoto {
+impl<'a> TablePhoto<'a> {
     fn new(
-        backgrounds: &Backgrounds,
+        backgrounds: &'a Backgrounds,
         span_mm: [f64; 2],
         decode: [f32; 256],
         rng: &mut StdRng,
     ) -> Self {
-        let img = backgrounds
-            .random_photo(rng)
-            .cloned()
-            .unwrap_or_else(|| procedural_texture(256, 256, rng));
+        let img = match backgrounds.random_photo(rng) {
+            Some(p) => Cow::Borrowed(p),
+            None => Cow::Owned(procedural_texture(256, 256, rng)),
+        };
         let span = rng.random_range(span_mm[0]..=span_mm[1]);
         let ang = rng.random_range(0.0..std::f64::consts::TAU);
         Self {
@@ -258,8 +259,8 @@ pub struct LampScene<'a> {
     pub renderer: &'a Renderer,
     pub k: &'a Intrinsics,
     pub w2c: &'a Pose,
-    /// Half size of the square table (mm).
-    pub table_half_size_mm: f64,
+    /// The table the objects stand on.
+    pub table: &'a TablePlane,
     /// Centre and radius (mm, world frame) of the objects' bounding sphere.
     pub centre: Point3<f64>,
     pub radius: f64,
@@ -310,36 +311,29 @@ pub fn lamp_image(
     } else {
         Vec::new()
     };
-    let visible = |p: &Point3<f64>| -> Vec<f32> {
-        shadows
-            .iter()
-            .map(|s| s.as_ref().map_or(1.0, |s| s.visibility(p)))
-            .collect()
+    // Each lamp's share at a point past the shadow casters (one buffer for every pixel).
+    let mut vis = vec![1.0f32; shadows.len()];
+    let visible = |vis: &mut Vec<f32>, p: &Point3<f64>| {
+        for (v, s) in vis.iter_mut().zip(&shadows) {
+            *v = s.as_ref().map_or(1.0, |s| s.visibility(p));
+        }
     };
     let encode = 1.0 / cfg.gamma;
-    let c2w = w2c.inverse();
-    let cam_centre = c2w.translation.vector;
-    let c2w_r = c2w.rotation.to_rotation_matrix().into_inner();
     let up = lighting.up;
     let mut img = RgbImage::new(w, h);
     for y in 0..h {
         for x in 0..w {
             let lin = if let Some(sp) = scene.renderer.surface_point(scene.items, k, x, y) {
                 let albedo = sp.albedo.map(|a| a.clamp(0.0, 1.0).powf(cfg.gamma));
-                Some(lighting.shade(&sp.position, &sp.normal, albedo, &visible(&sp.position)))
+                visible(&mut vis, &sp.position);
+                Some(lighting.shade(&sp.position, &sp.normal, albedo, &vis))
             } else {
-                // The table plane (world z = 0) where the ray meets it.
-                let dir_w = c2w_r * k.ray(x as f64, y as f64);
-                let s = -cam_centre.z / dir_w.z;
-                let hit = cam_centre + dir_w * s;
-                (dir_w.z < -1e-9
-                    && hit.x.abs() < scene.table_half_size_mm
-                    && hit.y.abs() < scene.table_half_size_mm)
-                    .then(|| {
-                        let p = Point3::from(k.ray(x as f64, y as f64) * s);
-                        let albedo = table.albedo(hit.x, hit.y);
-                        lighting.shade(&p, &up, albedo, &visible(&p))
-                    })
+                scene.table.hit(k, x, y).map(|(s, hit)| {
+                    let p = Point3::from(k.ray(x as f64, y as f64) * s);
+                    let albedo = table.albedo(hit.x, hit.y);
+                    visible(&mut vis, &p);
+                    lighting.shade(&p, &up, albedo, &vis)
+                })
             };
             let px = match lin {
                 Some(c) => c.map(|v| v.clamp(0.0, 1.0).powf(encode) * 255.0),

@@ -71,6 +71,18 @@ impl LampLighting {
         albedo: [f32; 3],
         visible: &[f32],
     ) -> [f32; 3] {
+        self.shade_with(p, n, albedo, visible, self.specular)
+    }
+
+    /// [`LampLighting::shade`] with specular reflectance `specular`.
+    fn shade_with(
+        &self,
+        p: &Point3<f64>,
+        n: &Vector3<f64>,
+        albedo: [f32; 3],
+        visible: &[f32],
+        specular: f32,
+    ) -> [f32; 3] {
         let view = (-p.coords).try_normalize(1e-9).unwrap_or(-Vector3::z());
         let n = if n.dot(&view) < 0.0 { -n } else { *n };
         let amb = self.ambient(&n);
@@ -82,9 +94,9 @@ impl LampLighting {
             if cos <= 0.0 || vis <= 0.0 {
                 continue;
             }
-            let spec = if self.specular > 0.0 {
+            let spec = if specular > 0.0 {
                 let h = (l + view).try_normalize(1e-9).unwrap_or(view);
-                self.specular * (n.dot(&h).max(0.0) as f32).powf(self.shininess)
+                specular * (n.dot(&h).max(0.0) as f32).powf(self.shininess)
             } else {
                 0.0
             };
@@ -98,16 +110,7 @@ impl LampLighting {
     /// Total irradiance (ambient and every lamp, unshadowed) on a surface at `p` facing
     /// `n`, averaged over the channels: what an exposure normalises.
     pub fn irradiance(&self, p: &Point3<f64>, n: &Vector3<f64>) -> f32 {
-        let white = self.shade(p, n, [1.0; 3], &[]);
-        let matte = if self.specular > 0.0 {
-            let s = Self {
-                specular: 0.0,
-                ..self.clone()
-            };
-            s.shade(p, n, [1.0; 3], &[])
-        } else {
-            white
-        };
+        let matte = self.shade_with(p, n, [1.0; 3], &[], 0.0);
         (matte[0] + matte[1] + matte[2]) / 3.0
     }
 }

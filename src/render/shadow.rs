@@ -25,7 +25,14 @@ pub const SHADOW_BIAS_TEXELS: f64 = 2.0;
 /// Constant part of the depth bias (mm).
 pub const SHADOW_BIAS_MM: f64 = 2.0;
 
-/// One directional light's shadow map.
+/// Whether a map of `items` over a sphere of `radius` mm in `size`² texels cannot be made: an
+/// empty scene, a sphere that is not one, or fewer than 2 texels a side.
+fn degenerate(items: &[RenderItem], radius: f64, size: u32) -> bool {
+    items.is_empty() || radius.is_nan() || radius <= 0.0 || size < 2
+}
+
+/// One light's shadow map: a directional light's ([`ShadowMap::new`]) or a point lamp's
+/// ([`ShadowMap::from_point`]).
 #[derive(Debug)]
 pub struct ShadowMap {
     r: Renderer,
@@ -51,7 +58,7 @@ impl ShadowMap {
         filter: u32,
     ) -> Option<Self> {
         let dir = dir.try_normalize(1e-9)?;
-        if items.is_empty() || radius.is_nan() || radius <= 0.0 || size < 2 {
+        if degenerate(items, radius, size) {
             return None;
         }
         let dist = SHADOW_DISTANCE_FACTOR * radius;
@@ -72,7 +79,7 @@ impl ShadowMap {
         filter: u32,
     ) -> Option<Self> {
         let dist = (lamp - centre).norm();
-        if items.is_empty() || radius.is_nan() || radius <= 0.0 || size < 2 || dist <= radius {
+        if degenerate(items, radius, size) || dist <= radius {
             return None;
         }
         // The sphere's silhouette has half-angle asin(r / d): tan = r / sqrt(d² − r²).
