@@ -474,6 +474,58 @@ fn shadows_darken_the_same_scene_and_change_no_mask() {
     assert!(bad.validate().unwrap_err().contains("shadow_prob"));
 }
 
+/// `appearance.grey_prob`: an image turned grey is the same image (a vanishing `grey_prob`
+/// makes the same random draws) with every pixel's Rec. 601 luma in its three channels —
+/// the same targets and masks — and a share of 1/2 turns some images grey and leaves others.
+#[test]
+fn grey_samples_are_the_same_scene_in_luma_and_change_no_mask() {
+    use ipose::data::appearance::AppearanceConfig;
+    let cfg = |p: f64| SegStreamConfig {
+        appearance: AppearanceConfig {
+            grey_prob: p,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let colour = generator_cfg(13, false, cfg(1e-12));
+    let grey = generator_cfg(13, false, cfg(1.0));
+    let luma =
+        |x: [u8; 3]| (0.299 * x[0] as f64 + 0.587 * x[1] as f64 + 0.114 * x[2] as f64).round();
+    let (mut coloured, mut off, mut total) = (0usize, 0usize, 0usize);
+    for (a, b) in same_scenes(&colour, &grey, 4, ["grey_off", "grey_on"]) {
+        for (p, q) in a.rgb.pixels().zip(b.rgb.pixels()) {
+            let spread = p.0.iter().max().unwrap() - p.0.iter().min().unwrap();
+            coloured += (spread > 20) as usize;
+            assert!(
+                q.0[0] == q.0[1] && q.0[1] == q.0[2],
+                "a grey pixel {:?}",
+                q.0
+            );
+            off += ((q.0[0] as f64 - luma(p.0)).abs() > 1.0) as usize;
+            total += 1;
+        }
+    }
+    eprintln!("of {total} pixels: {coloured} coloured before, {off} off their luma");
+    assert!(
+        coloured as f64 > 0.05 * total as f64,
+        "{coloured} of {total} coloured"
+    );
+    assert_eq!(
+        off, 0,
+        "{off} of {total} grey pixels are not the colour image's luma"
+    );
+    // A share of 1/2: of 12 images, some grey and some not.
+    let half = generator_cfg(13, false, cfg(0.5));
+    let greys = (0..12u64)
+        .filter(|&i| {
+            let x = half.inspect(i, false).unwrap();
+            x.rgb.pixels().all(|q| q.0[0] == q.0[1] && q.0[1] == q.0[2])
+        })
+        .count();
+    assert!((1..12).contains(&greys), "{greys} of 12 images grey");
+    assert!(cfg(1.5).validate().unwrap_err().contains("grey_prob"));
+}
+
 #[test]
 fn decoding_the_photos_darkens_the_background_and_leaves_the_targets() {
     // Without photos every background is procedural, and nothing is decoded.

@@ -38,6 +38,12 @@ pub struct AppearanceConfig {
     /// Probability and quality range of a JPEG round trip.
     pub jpeg_prob: f64,
     pub jpeg_quality: [u8; 2],
+    /// Share of the images turned to grey, as a monochrome camera gives them (every pixel's
+    /// Rec. 601 luma in all three channels, after everything else), so that a network must
+    /// also find the objects by their outlines and shading, which no light or camera moves
+    /// the way it moves colours. 0 draws nothing: the images are what they were without the
+    /// key.
+    pub grey_prob: f64,
 }
 
 impl Default for AppearanceConfig {
@@ -56,6 +62,7 @@ impl Default for AppearanceConfig {
             motion_len: [2.0, 5.0],
             jpeg_prob: 0.35,
             jpeg_quality: [35, 95],
+            grey_prob: 0.0,
         }
     }
 }
@@ -80,6 +87,7 @@ impl AppearanceConfig {
             ("blur_prob", self.blur_prob),
             ("motion_prob", self.motion_prob),
             ("jpeg_prob", self.jpeg_prob),
+            ("grey_prob", self.grey_prob),
         ] {
             if !(0.0..=1.0).contains(&p) {
                 return Err(format!("appearance.{name} = {p}: needs 0 ≤ p ≤ 1"));
@@ -111,6 +119,7 @@ impl AppearanceConfig {
             motion_len: [0.0, 0.0],
             jpeg_prob: 0.0,
             jpeg_quality: [90, 90],
+            grey_prob: 0.0,
         }
     }
 }
@@ -188,7 +197,23 @@ pub fn augment(
             out = j;
         }
     }
+    // Drawn last and only when asked for, so the draws above stay those of a config without it.
+    if cfg.grey_prob > 0.0 && rng.random::<f64>() < cfg.grey_prob {
+        to_grey(&mut out);
+    }
     out
+}
+
+/// Rec. 601 luma weights (R, G, B) of a grey image, in thousandths (they sum to 1000).
+const LUMA_601_PERMILLE: [u32; 3] = [299, 587, 114];
+
+/// Every pixel of `img` replaced by its Rec. 601 luma in all three channels, rounded.
+pub fn to_grey(img: &mut RgbImage) {
+    for p in img.pixels_mut() {
+        let y: u32 = (0..3).map(|c| LUMA_601_PERMILLE[c] * p[c] as u32).sum();
+        let y = ((y + 500) / 1000) as u8;
+        *p = Rgb([y; 3]);
+    }
 }
 
 /// Approximately standard-normal noise (Irwin–Hall of four uniforms, unit variance).
