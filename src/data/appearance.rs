@@ -162,7 +162,7 @@ pub fn augment(
     for p in img.iter_mut() {
         let mut c = [0, 1, 2].map(|k| p[k] * cast[k]);
         // Saturation and hue in YIQ (hue = rotation of the chroma plane).
-        let y = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2];
+        let y = luma_601(c);
         let i = 0.596 * c[0] - 0.274 * c[1] - 0.322 * c[2];
         let q = 0.211 * c[0] - 0.523 * c[1] + 0.312 * c[2];
         let (i, q) = ((i * hc - q * hs) * sat, (i * hs + q * hc) * sat);
@@ -204,10 +204,17 @@ pub fn augment(
     out
 }
 
-/// Rec. 601 luma weights (R, G, B) of a grey image, in thousandths (they sum to 1000).
+/// The Rec. 601 luma of an RGB colour (any scale; weights 0.299, 0.587, 0.114).
+#[inline]
+pub fn luma_601(c: [f32; 3]) -> f32 {
+    0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]
+}
+
+/// [`luma_601`]'s weights in thousandths (they sum to 1000), for exact 8-bit arithmetic.
 const LUMA_601_PERMILLE: [u32; 3] = [299, 587, 114];
 
-/// Every pixel of `img` replaced by its Rec. 601 luma in all three channels, rounded.
+/// Every pixel of `img` replaced by its Rec. 601 luma ([`luma_601`]) in all three channels,
+/// rounded.
 pub fn to_grey(img: &mut RgbImage) {
     for p in img.pixels_mut() {
         let y: u32 = (0..3).map(|c| LUMA_601_PERMILLE[c] * p[c] as u32).sum();

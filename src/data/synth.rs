@@ -458,7 +458,7 @@ pub fn render_image(
     let out = r.output(&items, k, &shading);
     let mut rgb = backgrounds.sample(w, h, rng);
     let mut depth = vec![0.0f32; n];
-    // Table plane (world z = 0) in camera coordinates: n·x = d.
+    // The table plane (world z = 0), where a pixel shows no object.
     let table = TablePlane::new(w2c, cfg.table_half_size_mm);
     for y in 0..h {
         for x in 0..w {

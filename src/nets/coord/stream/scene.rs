@@ -11,6 +11,7 @@ use super::{Generator, View, COARSE_SIZE};
 use crate::base::camera::Intrinsics;
 use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, Pose};
+use crate::data::appearance::luma_601;
 use crate::nets::common::look::{random_lighting, toned, Material, ShadeTone};
 use crate::nets::coord::crops::CropWindow;
 use crate::render::{Lighting, RenderItem, RenderOptions, Renderer};
@@ -201,7 +202,7 @@ impl Generator {
                     Some(sp) => {
                         let alb = materials[sp.item].albedo(sp.albedo);
                         view.rgb[i] = toned(lighting.shade(&sp, alb), tone.as_ref());
-                        view.lum[i] = 0.299 * alb[0] + 0.587 * alb[1] + 0.114 * alb[2];
+                        view.lum[i] = luma_601(alb);
                         view.depth[i] = sp.position.z as f32;
                         if sp.item != 0 {
                             view.others[i] = true;

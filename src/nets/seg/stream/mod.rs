@@ -43,7 +43,7 @@ use crate::base::camera::Intrinsics;
 use crate::base::mesh::Mesh;
 use crate::base::object::ObjectModel;
 use crate::base::pose::{look_at, random_rotation, Pose};
-use crate::data::appearance::{augment, depth_sensor, DepthSensorConfig};
+use crate::data::appearance::{augment, depth_sensor, luma_601, DepthSensorConfig};
 use crate::data::synth::{footprint_radius, Backgrounds};
 use crate::nets::common::look::{
     photo_value, random_lighting, toned, LightRanges, Material, PhotoTone, ShadeTone, MAX_LIGHTS,
@@ -493,7 +493,6 @@ impl SegGenerator {
         // Clean depth (mm) and albedo luminance of what each pixel shows (depth only).
         let mut depth = vec![0f32; if self.depth { np } else { 0 }];
         let mut lum = vec![1f32; depth.len()];
-        let luminance = |a: [f32; 3]| 0.299 * a[0] + 0.587 * a[1] + 0.114 * a[2];
         for y in 0..h as u32 {
             for x in 0..w as u32 {
                 if let Some((half, (tex, tex_photo), per_mm, lift)) = &table {
@@ -525,7 +524,7 @@ impl SegGenerator {
                                 if self.depth {
                                     let i = y as usize * w + x as usize;
                                     depth[i] = sp.position.z as f32;
-                                    lum[i] = luminance(alb);
+                                    lum[i] = luma_601(alb);
                                 }
                             }
                         }
@@ -543,7 +542,7 @@ impl SegGenerator {
                     if self.depth {
                         let i = y as usize * w + x as usize;
                         depth[i] = sp.position.z as f32;
-                        lum[i] = luminance(alb);
+                        lum[i] = luma_601(alb);
                     }
                 }
             }
