@@ -25,6 +25,9 @@ enum Command {
     Train(ipose::commands::train::TrainArgs),
     /// Train the instance segmentation network (stage 1).
     TrainSeg(ipose::commands::seg::TrainSegArgs),
+    /// Train the second look (stage 1, RGB): a crop classifier that decides each detection's
+    /// class again from its pixels at full resolution.
+    TrainCls(ipose::commands::cls::TrainClsArgs),
     /// Segment one image: a mask PNG per instance, an overlay PNG, instances as JSON.
     Segment(ipose::commands::seg::SegmentArgs),
     /// Poses for your own images (one, a folder, or a list of frames) with a trained model folder.
@@ -50,6 +53,10 @@ fn main() {
             }),
         Command::Train(args) => ipose::commands::train::run_cli(&args).map(print_json),
         Command::TrainSeg(args) => ipose::commands::seg::train(&args).and_then(|r| {
+            print_json(serde_json::to_value(r)?);
+            Ok(())
+        }),
+        Command::TrainCls(args) => ipose::commands::cls::train(&args).and_then(|r| {
             print_json(serde_json::to_value(r)?);
             Ok(())
         }),

@@ -23,6 +23,7 @@ fn shipped_configs_equal_the_defaults() {
     same_as_default::<ipose::data::synth::SynthConfig>("synth.toml");
     same_as_default::<ipose::nets::seg::config::SegConfig>("segnet.toml");
     same_as_default::<ipose::commands::ablate::AblateConfig>("ablate.toml");
+    same_as_default::<ipose::nets::cls::ClsConfig>("clsnet.toml");
 }
 
 /// A segmentation recipe of `configs/recipes/`, parsed.

@@ -52,6 +52,8 @@ val_images = 2
 val_every = 1000
 save_every = 1
 warmup_steps = 1
+score_threshold = 0.0
+max_detections = 4
 [stream]
 workers = 1
 "#;
@@ -137,8 +139,9 @@ fn train_set(dir: &Path, ck: &Path) {
         "nothing was skipped: {err}"
     );
     let set = ModelSet::load(ck).unwrap().unwrap();
-    // 4 objects × 2 modalities, and a segmentation network per modality, all complete.
-    assert_eq!(set.networks.len(), 10, "{set:?}");
+    // 4 objects × 2 modalities, a segmentation network per modality and the second look of
+    // the colour one, all complete.
+    assert_eq!(set.networks.len(), 11, "{set:?}");
     assert!(
         set.networks.iter().all(|e| e.complete && e.steps == 3),
         "{set:?}"
@@ -154,11 +157,14 @@ fn train_set(dir: &Path, ck: &Path) {
     assert!(
         ck.join("segnet_rgb.safetensors").exists() && ck.join("segnet_rgbd.safetensors").exists()
     );
+    let e = set.entry(NetKind::SecondLook, None, Modality::Rgb).unwrap();
+    assert_eq!(e.file, "clsnet_rgb.safetensors");
+    assert!(ck.join(&e.file).exists());
     // A third run has nothing to do.
     let out = train_cmd(dir, ck).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success());
-    assert_eq!(err.matches("complete, skipped").count(), 10, "{err}");
+    assert_eq!(err.matches("complete, skipped").count(), 11, "{err}");
 }
 
 /// The BOP detections of image `im`: each well-visible GT instance's visible mask, and two
@@ -780,4 +786,76 @@ fn the_verified_stage1_relabels_by_the_pose_and_drops_what_it_cannot_pose() {
             );
         }
     }
+}
+
+/// The second look (`clsnet_rgb.*`, trained by `ipose train --objects … --seg` with rgb) is
+/// used by default in colour and says so, changes the detections, stays out of RGB-D, and
+/// asking for it where it cannot act is an error.
+#[test]
+fn the_second_look_runs_by_default_in_colour_and_changes_the_detections() {
+    let s = setup();
+    let eval = |extra: &[&str], out: &str| {
+        let o = ipose()
+            .args(["eval", "--dataset"])
+            .arg(&s.data)
+            .args(["--coords", "gt", "--stages", "ransac", "--checkpoints"])
+            .arg(&s.ck)
+            .args(extra)
+            .arg("--out")
+            .arg(s.dir.join(out))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        (o.status.success(), err)
+    };
+    let metrics = |out: &str| -> serde_json::Value {
+        serde_json::from_str(
+            &std::fs::read_to_string(s.dir.join(out).join("metrics.json")).unwrap(),
+        )
+        .unwrap()
+    };
+    let dets =
+        |out: &str| std::fs::read_to_string(s.dir.join(out).join("detections.json")).unwrap();
+    let (ok, err) = eval(&["--modality", "rgb", "--seg", "net"], "look-on");
+    assert!(ok, "{err}");
+    assert!(err.contains("the second look"), "{err}");
+    assert_eq!(metrics("look-on")["second_look"], true);
+    let (ok, err) = eval(
+        &[
+            "--modality",
+            "rgb",
+            "--seg",
+            "net",
+            "--second-look",
+            "false",
+        ],
+        "look-off",
+    );
+    assert!(ok && !err.contains("the second look"), "{err}");
+    assert_eq!(metrics("look-off")["second_look"], false);
+    assert_ne!(
+        dets("look-on"),
+        dets("look-off"),
+        "the second look changed nothing"
+    );
+    let (ok, err) = eval(&["--modality", "rgbd", "--seg", "net"], "look-rgbd");
+    assert!(ok, "{err}");
+    assert_eq!(metrics("look-rgbd")["second_look"], false);
+    let (ok, err) = eval(
+        &["--modality", "rgb", "--seg", "gt", "--second-look", "true"],
+        "look-gt",
+    );
+    assert!(!ok && err.contains("--seg net"), "{err}");
+    let (ok, err) = eval(
+        &[
+            "--modality",
+            "rgb",
+            "--seg",
+            "net",
+            "--second-look-weight",
+            "1.5",
+        ],
+        "look-weight",
+    );
+    assert!(!ok && err.contains("--second-look-weight"), "{err}");
 }

@@ -95,6 +95,16 @@ pub struct EvalArgs {
     /// experimental, out of domain it lowers the detection AP (docs/stage1.md).
     #[arg(long)]
     pub verify_classes: Option<usize>,
+    /// The second look (`--seg net`, `true` or `false`): each detection's class decided again
+    /// by the crop classifier of `ipose train-cls` (`clsnet_rgb.*` in `--checkpoints`) from
+    /// its mask-cut pixels at full resolution, before the verified stage 1. Default: on with
+    /// `--modality rgb` when `--checkpoints` holds one (said on stderr), else off.
+    #[arg(long)]
+    pub second_look: Option<bool>,
+    /// The second look's weight `a` in a detection's score `detector^(1-a) · classifier^a`
+    /// (0–1); default: its checkpoint's `[infer] weight`.
+    #[arg(long)]
+    pub second_look_weight: Option<f32>,
     /// With `--verify-classes`: the detector's weight `a` in a candidate's score
     /// `verification^(1-a) · detector^a` (0 = the verification alone).
     #[arg(long, default_value_t = 0.0)]
@@ -228,6 +238,19 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         ensemble: args.seg_ensemble.clone(),
     };
     pipe.colour_turns = args.symmetry_colours;
+    pipe.second_look = crate::nets::cls::predict::second_look_wanted(
+        args.second_look,
+        args.seg == SegSource::Net,
+        args.modality,
+        &args.checkpoints,
+        args.quiet,
+    )?;
+    if let Some(w) = args.second_look_weight {
+        if !(0.0..=1.0).contains(&w) {
+            return Err(anyhow!("--second-look-weight {w}: needs 0 to 1"));
+        }
+        pipe.second_look_weight = Some(w);
+    }
     if args.seg == SegSource::Net {
         pipe.class_verification = ClassVerification::from_flag(
             args.verify_classes,
@@ -368,6 +391,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         "summary": s,
         "detection_ap50": detection_ap,
         "verified_stage1": pipe.class_verification.is_some().then_some(pipe.verified_counts),
+        "second_look": pipe.second_look,
         "pose_score": score,
         "instances": records,
         "returned_poses": returned,

@@ -1,6 +1,7 @@
 //! What the CLI runs: each subcommand is a function taking its own argument struct.
 
 pub mod ablate;
+pub mod cls;
 pub mod demo;
 pub mod eval;
 pub mod occlusion_map;

@@ -78,6 +78,12 @@ pub struct PredictArgs {
     /// it lowers the detection AP (docs/stage1.md).
     #[arg(long)]
     pub verify_classes: Option<usize>,
+    /// The second look (`true` or `false`): each detection's class decided again by the crop
+    /// classifier of `ipose train-cls` (`clsnet_rgb.*` in `--checkpoints`) from its mask-cut
+    /// pixels at full resolution. Default: on for colour photos when `--checkpoints` holds
+    /// one. Needs the network's masks: `true` with `--detections` is an error.
+    #[arg(long)]
+    pub second_look: Option<bool>,
     /// Decoding of the photos before the segmentation network: each colour value v (0–1)
     /// becomes v^G (2.2: a camera's display-encoded photo turned back into linear light, as
     /// ipose renders it; 1: as it is); default: the checkpoint's `infer_gamma`.
@@ -449,6 +455,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
             ..Default::default()
         },
         symmetry_colours: args.symmetry_colours,
+        second_look: args.second_look,
     };
     let stage1 = match &args.detections {
         Some(p) => Stage1::Detections(crate::data::detections::DetectionSet::load(p)?),

@@ -27,7 +27,7 @@ pub struct TrainArgs {
     pub object: String,
     /// A whole model set into one folder: `all` (every model) or names/ids, comma-separated;
     /// trains a network per object and modality in sequence (and with --seg the
-    /// segmentation networks), skips complete ones, resumes an interrupted one, and keeps
+    /// segmentation networks and the second look), skips complete ones, resumes an interrupted one, and keeps
     /// `model.json` in the folder.
     #[arg(long, value_delimiter = ',')]
     pub objects: Vec<String>,
@@ -46,7 +46,7 @@ pub struct TrainArgs {
     #[arg(long, requires = "objects")]
     pub minutes_per_net: Option<f64>,
     /// With --objects: also the segmentation network of each modality (RGB-D: `[net] depth
-    /// = true` on top of --seg-config).
+    /// = true` on top of --seg-config) and, with rgb, the second look (`ipose train-cls`).
     #[arg(long, requires = "objects")]
     pub seg: bool,
     /// With --seg: the segmentation networks' config (default: the built-in defaults).

@@ -1,6 +1,6 @@
 //! `ipose train --objects all|a,b,… --modality rgb,rgbd [--seg]`: trains a whole model set into
 //! one folder, in sequence — a coordinate network per object and modality, then (with `--seg`)
-//! a segmentation network per modality — and keeps its manifest (`model.json`) current after
+//! a segmentation network per modality and, for colour, the second look — and keeps its manifest (`model.json`) current after
 //! every network. A network the manifest marks complete is skipped; one that was interrupted
 //! (a checkpoint on disk, not complete) is resumed to the step count its run had planned.
 
@@ -320,6 +320,53 @@ pub fn run(args: &TrainArgs) -> Result<ModelSet> {
                 serde_json::json!({
                     "held_out": fmt(&r.validation),
                     "ood": fmt(&r.validation_ood),
+                }),
+            )?;
+        }
+    }
+    if args.seg && modalities.contains(&Modality::Rgb) && objects.len() >= 2 {
+        let (w, json, _) = crate::nets::cls::checkpoint_paths(&args.checkpoints);
+        let net = Net {
+            kind: NetKind::SecondLook,
+            object: None,
+            modality: Modality::Rgb,
+            file: file_name(&w),
+            label: "second look rgb".into(),
+        };
+        let sidecar = planned(&json, |m: &crate::nets::cls::ClsMeta| {
+            (m.step, m.total_steps)
+        });
+        if let Some((budget, resume)) =
+            net.next_run(&mut set, &args.checkpoints, per_net, sidecar, &say)?
+        {
+            if resume {
+                say("  the second look does not resume: trained again from the start".into());
+            }
+            let r = super::cls::train(&super::cls::TrainClsArgs {
+                models: args.models.clone(),
+                objects: objects.iter().map(|(_, n)| n.clone()).collect(),
+                steps: budget.cap(),
+                minutes: budget.minutes(),
+                backgrounds: args.backgrounds.clone(),
+                seed: args.seed,
+                checkpoints: args.checkpoints.clone(),
+                quiet: true,
+                ..Default::default()
+            })?;
+            say(format!(
+                "  {} steps in {:.0} s, held-out accuracy {:.1}%",
+                r.steps,
+                r.seconds,
+                100.0 * r.val_accuracy
+            ));
+            net.record(
+                &mut set,
+                &args.checkpoints,
+                r.steps,
+                r.seconds,
+                serde_json::json!({
+                    "accuracy": r.val_accuracy,
+                    "class_accuracy": r.val_class_accuracy,
                 }),
             )?;
         }

@@ -246,9 +246,10 @@ impl TablePlane {
     }
 }
 
-/// Background sources: photos or procedural textures.
+/// Background sources: photos or procedural textures. Clones share the photos.
+#[derive(Clone)]
 pub struct Backgrounds {
-    photos: Vec<RgbImage>,
+    photos: std::sync::Arc<Vec<RgbImage>>,
 }
 
 impl Backgrounds {
@@ -281,7 +282,9 @@ impl Backgrounds {
                 bail!("{}: no .jpg or .png backgrounds", d.display());
             }
         }
-        Ok(Self { photos })
+        Ok(Self {
+            photos: std::sync::Arc::new(photos),
+        })
     }
 
     pub fn is_procedural(&self) -> bool {

@@ -194,6 +194,15 @@ pub fn ablation(
             Modality::Rgbd => "ADD(-S) 10%",
             Modality::Rgb => "2D proj 5px",
         };
+        // The `net` rows of a colour pipeline as `eval` runs them: with the second look when
+        // the folder holds one.
+        pipe.second_look = crate::nets::cls::predict::second_look_wanted(
+            None,
+            v.seg == SegSource::Net,
+            v.modality,
+            checkpoints,
+            true,
+        )?;
         pipe.class_verification = if v.seg == SegSource::Net {
             crate::pipeline::verified::ClassVerification::from_flag(
                 cfg.verify_classes,

@@ -1,5 +1,8 @@
 //! Networks (candle), one folder per network and one for what they share:
 //!
+//! * [`cls`]: the second look (stage 1, RGB) — a crop classifier that decides each
+//!   detection's class again from its mask-cut pixels at full resolution, trained on the
+//!   coordinate networks' stream.
 //! * [`common`]: custom conv ops, Adam, RoIAlign, learning-rate schedules, time budgets,
 //!   checkpoint sets, model-set manifests and the worker-queue sample stream.
 //! * [`coord`]: the object-coordinate network (stage 2) — the net, crops and samples, its
@@ -9,6 +12,7 @@
 //!   decoding, its config and checkpoint paths, its stream of randomised images, the trainer
 //!   and its run, and the predictor (inference).
 
+pub mod cls;
 pub mod common;
 pub mod coord;
 pub mod seg;

@@ -95,6 +95,10 @@ pub struct EstimatorOptions {
     pub seg: SegOverrides,
     /// Stage 3's turn of a symmetric object's pose by its colours ([`Pipeline::colour_turns`]).
     pub symmetry_colours: bool,
+    /// The second look on the segmentation network's detections ([`Pipeline::second_look`]):
+    /// `None` on for a colour pipeline whose folder holds one
+    /// ([`crate::nets::cls::predict::second_look_wanted`]).
+    pub second_look: Option<bool>,
 }
 
 impl Default for EstimatorOptions {
@@ -107,6 +111,7 @@ impl Default for EstimatorOptions {
             verify_classes: None,
             seg: SegOverrides::default(),
             symmetry_colours: true,
+            second_look: None,
         }
     }
 }
@@ -228,6 +233,13 @@ impl<'a> Estimator<'a> {
             let m = pipe.model(id)?;
             pipe.predictor(m, modality)?;
         }
+        pipe.second_look = crate::nets::cls::predict::second_look_wanted(
+            opts.second_look,
+            seg == SegSource::Net,
+            modality,
+            checkpoints,
+            true,
+        )?;
         if seg == SegSource::Net {
             pipe.class_verification =
                 ClassVerification::from_flag(opts.verify_classes, Some(objects.clone()));

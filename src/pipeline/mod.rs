@@ -37,6 +37,7 @@ use crate::data::detections::{DetectionRecord, DetectionSet};
 use crate::geometry::rgb_pose::{estimate_rgb_pose, RgbPoseParams};
 use crate::geometry::rgbd_pose::{estimate_rgbd_pose, RgbdModel, RgbdObservation, RgbdPoseParams};
 use crate::geometry::verify::{verify_pose, Verification, VerifyInput, VerifyParams};
+use crate::nets::cls::predict::{relabel, ClsPredictor};
 use crate::nets::coord::config::INLIER_MM;
 use crate::nets::coord::data::loss_symmetries;
 use crate::nets::coord::predict::CoordPredictor;
@@ -104,6 +105,15 @@ pub struct Pipeline<'a> {
     /// The verified stage 1 ([`verified`]): the network's detections relabelled and
     /// rescored by stages 2 and 3; `None`: the detector's own classes and scores.
     pub class_verification: Option<verified::ClassVerification>,
+    /// The second look ([`crate::nets::cls`]): the network's detections decided again by a
+    /// crop classifier at full resolution (the checkpoint set `clsnet_rgb.*` in
+    /// [`Self::checkpoints`], loaded on first use), before the verified stage 1. Off by
+    /// default.
+    pub second_look: bool,
+    /// The second look's weight in a detection's score instead of its checkpoint's
+    /// (`[infer] weight`, 0–1).
+    pub second_look_weight: Option<f32>,
+    second_look_net: Option<ClsPredictor>,
     /// What the verified stage 1 did, summed over the frames since this was last taken.
     pub verified_counts: verified::VerifiedCounts,
     /// When set, each image's detections are kept here (by scene, image, source and
@@ -143,6 +153,9 @@ impl<'a> Pipeline<'a> {
             seg: SegOverrides::default(),
             colour_turns: true,
             class_verification: None,
+            second_look: false,
+            second_look_weight: None,
+            second_look_net: None,
             verified_counts: Default::default(),
             detection_cache: None,
             renderer: Renderer::new(),
@@ -563,7 +576,19 @@ impl Pipeline<'_> {
         let t0 = std::time::Instant::now();
         let dets = match seg {
             SegSource::Net => {
-                let dets = self.segment(frame, modality)?;
+                let mut dets = self.segment(frame, modality)?;
+                if self.second_look {
+                    let ids = self.segnet(modality)?.meta.obj_ids.clone();
+                    if self.second_look_net.is_none() {
+                        let mut p = ClsPredictor::load(&self.checkpoints)?;
+                        if let Some(w) = self.second_look_weight {
+                            p.set_weight(w)?;
+                        }
+                        self.second_look_net = Some(p);
+                    }
+                    let net = self.second_look_net.as_ref().expect("loaded above");
+                    dets = relabel(net, &frame.rgb, dets, &ids)?;
+                }
                 match self.class_verification.clone() {
                     Some(cv) => {
                         let ids = self.segnet(modality)?.meta.obj_ids.clone();

@@ -6,6 +6,7 @@ pub mod adam;
 pub mod average;
 pub mod budget;
 pub mod checkpoint;
+pub mod init;
 pub mod look;
 pub mod model_set;
 pub mod ops;

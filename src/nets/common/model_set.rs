@@ -22,6 +22,8 @@ pub enum NetKind {
     Coordinates,
     /// The segmentation network (stage 1) of all objects.
     Segmentation,
+    /// The second look of stage 1 in colour ([`crate::nets::cls`]) of all objects.
+    SecondLook,
 }
 
 /// One network of the set.

@@ -13,8 +13,8 @@ use crate::base::pose::Pose;
 use crate::render::Renderer;
 
 /// RGB normalisation: (v/255 − mean) / std.
-const RGB_MEAN: f32 = 0.5;
-const RGB_STD: f32 = 0.25;
+pub const RGB_MEAN: f32 = 0.5;
+pub const RGB_STD: f32 = 0.25;
 
 /// The square image region a crop samples: crop pixel (i, j) of an S×S crop samples the image
 /// at `(x0 + (i + 0.5)·side/S − 0.5, y0 + (j + 0.5)·side/S − 0.5)`.

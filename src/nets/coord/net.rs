@@ -6,10 +6,8 @@
 //! probabilities of Brachmann et al. 2014, GDR-Net's visible mask), so that the pixels of an
 //! input mask that are not the object can be dropped before the pose.
 
-use candle_core::{DType, Device, Module, Result, Tensor, Var};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::nets::common::ops;
@@ -311,26 +309,7 @@ impl CoordNetConfig {
 /// from `seed`; candle's CPU RNG cannot be seeded, so initialisation happens here.
 pub fn init_varmap(cfg: &CoordNetConfig, in_ch: usize, seed: u64) -> Result<VarMap> {
     cfg.validate().map_err(candle_core::Error::Msg)?;
-    let vm = VarMap::new();
-    let mut rng = StdRng::seed_from_u64(seed);
-    {
-        let mut data = vm.data().lock().unwrap();
-        for (name, shape, fan_in) in cfg.param_specs(in_ch) {
-            let n: usize = shape.iter().product();
-            let vals: Vec<f32> = if name.ends_with(".bias") {
-                vec![0.0; n]
-            } else {
-                let bound = (6.0 / fan_in.max(1) as f64).sqrt() as f32;
-                let scale = if name.starts_with("out.") { 0.1 } else { 1.0 };
-                (0..n)
-                    .map(|_| rng.random_range(-bound..bound) * scale)
-                    .collect()
-            };
-            let t = Tensor::from_vec(vals, shape.as_slice(), &Device::Cpu)?;
-            data.insert(name, Var::from_tensor(&t)?);
-        }
-    }
-    Ok(vm)
+    crate::nets::common::init::he_uniform_varmap(cfg.param_specs(in_ch), seed)
 }
 
 struct ConvLayer {

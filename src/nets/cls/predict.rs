@@ -1,0 +1,251 @@
+//! The second look at inference: the classifier loaded from its checkpoint, and the
+//! relabelling of a frame's detections ([`relabel`]).
+
+use std::path::Path;
+
+use anyhow::{anyhow, bail, Context, Result};
+use candle_core::{Device, Module, Tensor};
+use candle_nn::VarMap;
+use image::RgbImage;
+
+use super::net::{init_varmap, ClsNet};
+use super::train::{checkpoint_paths, ClsMeta, MODALITY};
+use crate::base::detection::Instance;
+use crate::base::detection::{mask_box, mask_iou_within};
+use crate::base::mask::Mask;
+use crate::nets::coord::crops::{make_input, CropWindow};
+
+/// Fewest mask pixels a detection is looked at again with (below, it keeps its class).
+pub const MIN_LOOK_PIXELS: usize = 16;
+/// Relabelling keeps at most this many detections per detection it was given.
+pub const MAX_PER_DETECTION: usize = 2;
+
+/// A trained second look.
+pub struct ClsPredictor {
+    pub meta: ClsMeta,
+    net: ClsNet,
+    _vm: VarMap,
+}
+
+impl ClsPredictor {
+    /// Loads the checkpoint set in `dir`; an error names the folder and the command that
+    /// trains it.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let paths = checkpoint_paths(dir);
+        if !paths.0.exists() {
+            bail!(
+                "no second look in {} ({} is missing): train it with `ipose train-cls --checkpoints {}`",
+                dir.display(),
+                paths.0.display(),
+                dir.display()
+            );
+        }
+        let meta: ClsMeta =
+            crate::nets::common::checkpoint::open_set(&paths, |m: &ClsMeta| m.step)?;
+        meta.config
+            .validate()
+            .map_err(|e| anyhow!("{}: {e}", paths.1.display()))?;
+        let classes = meta.obj_ids.len() + 1;
+        let mut vm = init_varmap(&meta.config.net, MODALITY.channels(), classes, 0)?;
+        crate::nets::common::checkpoint::load_weights(&mut vm, &paths.0).with_context(|| {
+            format!(
+                "{} does not fit its sidecar's network: train it again with `ipose train-cls`",
+                paths.0.display()
+            )
+        })?;
+        let net = ClsNet::from_varmap(&meta.config.net, MODALITY.channels(), classes, &vm)?;
+        Ok(Self { meta, net, _vm: vm })
+    }
+
+    /// Sets the classifier's weight `a` in a detection's score `s^(1−a) · p^a`
+    /// (`[infer] weight`); an error outside 0–1.
+    pub fn set_weight(&mut self, a: f32) -> Result<()> {
+        if !(0.0..=1.0).contains(&a) {
+            bail!("the second look's weight {a}: needs 0 to 1");
+        }
+        self.meta.config.infer.weight = a;
+        Ok(())
+    }
+
+    /// The class probabilities (objects, then background) of each mask's instance-aware
+    /// crop of `rgb`; `None` for a mask of fewer than [`MIN_LOOK_PIXELS`] pixels.
+    pub fn probabilities(&self, rgb: &RgbImage, masks: &[Mask]) -> Result<Vec<Option<Vec<f32>>>> {
+        let s = self.meta.config.net.input_size;
+        let pad = self.meta.config.train.crop_padding;
+        let mut x = Vec::new();
+        let mut which = Vec::new();
+        for (i, m) in masks.iter().enumerate() {
+            if m.count() < MIN_LOOK_PIXELS {
+                continue;
+            }
+            let Some(win) = CropWindow::from_mask(m, pad) else {
+                continue;
+            };
+            x.extend(make_input(
+                rgb,
+                None,
+                Some(m),
+                &win,
+                s,
+                MODALITY,
+                1.0,
+                false,
+            ));
+            which.push(i);
+        }
+        let mut out = vec![None; masks.len()];
+        if which.is_empty() {
+            return Ok(out);
+        }
+        let n = which.len();
+        let t = Tensor::from_vec(x, (n, MODALITY.channels(), s, s), &Device::Cpu)?;
+        let probs = candle_nn::ops::softmax(&self.net.forward(&t)?, 1)?.to_vec2::<f32>()?;
+        for (row, i) in probs.into_iter().zip(which) {
+            if row.iter().any(|v| !v.is_finite()) {
+                bail!("the second look gave non-finite class probabilities for detection {i}");
+            }
+            out[i] = Some(row);
+        }
+        Ok(out)
+    }
+}
+
+/// The detector's evidence that detection `d` is of class `k`: its score for its own class;
+/// for another, the centre heatmap's probability of `k` scaled as the score was scaled from
+/// the heatmap's probability of its own class (the mask's agreement, the suppression across
+/// classes); its score where the heatmap's probabilities are not kept.
+pub fn detector_score(d: &Instance, k: usize) -> f32 {
+    if k == d.class {
+        return d.score;
+    }
+    match (d.class_scores.get(k), d.class_scores.get(d.class)) {
+        (Some(&hk), Some(&own)) if own > 0.0 => hk * d.score / own,
+        _ => d.score,
+    }
+}
+
+/// Whether a command runs the second look: `asked` (`--second-look`), else on by default
+/// for a colour pipeline (`modality` RGB) of the segmentation network (`seg_net`) whose
+/// `checkpoints` hold one — said on stderr unless `quiet`. Asked for, it must load: an error
+/// says what is missing, or that the masks do not come from the segmentation network.
+pub fn second_look_wanted(
+    asked: Option<bool>,
+    seg_net: bool,
+    modality: crate::base::modality::Modality,
+    checkpoints: &Path,
+    quiet: bool,
+) -> Result<bool> {
+    match asked {
+        Some(false) => Ok(false),
+        Some(true) => {
+            if !seg_net {
+                bail!("--second-look decides the segmentation network's detections again: it needs the network's masks (--seg net, no --detections)");
+            }
+            ClsPredictor::load(checkpoints)?;
+            Ok(true)
+        }
+        None => {
+            let on = seg_net && modality == MODALITY && checkpoint_paths(checkpoints).0.exists();
+            if on {
+                ClsPredictor::load(checkpoints)?;
+                if !quiet {
+                    eprintln!(
+                        "the second look in {} decides the detections' classes again (--second-look false: the detector's own)",
+                        checkpoints.display()
+                    );
+                }
+            }
+            Ok(on)
+        }
+    }
+}
+
+/// A frame's detections (object id, instance; `seg_ids` maps an instance's class index to
+/// its object id) decided again by the second look ([`super`]): each becomes a detection of
+/// every object the classifier gives at least `min_class_prob` — and always of its likeliest
+/// object — scored `s^(1−a) · p^a`, with the mask head's mask of that class (its own where
+/// the head's probabilities are not kept); objects the segmentation network does not know
+/// are skipped. Then NMS within each object by mask IoU, best first, at most
+/// [`MAX_PER_DETECTION`] per detection given. A detection the classifier cannot look at
+/// (a tiny mask) is kept as it is.
+pub fn relabel(
+    pred: &ClsPredictor,
+    rgb: &RgbImage,
+    dets: Vec<(u32, Instance)>,
+    seg_ids: &[u32],
+) -> Result<Vec<(u32, Instance)>> {
+    let (w, h) = rgb.dimensions();
+    let masks: Vec<Mask> = dets
+        .iter()
+        .map(|(_, d)| Mask {
+            width: w,
+            height: h,
+            data: d.mask.clone(),
+        })
+        .collect();
+    if masks.iter().any(|m| m.data.len() != (w * h) as usize) {
+        bail!("the second look: a detection's mask is not of the image's size {w}×{h}");
+    }
+    let probs = pred.probabilities(rgb, &masks)?;
+    let inf = &pred.meta.config.infer;
+    let objects = pred.meta.obj_ids.len();
+    let limit = dets.len() * MAX_PER_DETECTION;
+    let mut out: Vec<(u32, Instance)> = Vec::new();
+    for ((id, d), p) in dets.into_iter().zip(probs) {
+        let Some(p) = p else {
+            out.push((id, d));
+            continue;
+        };
+        let best = super::train::argmax(&p[..objects]);
+        for (j, &pj) in p[..objects].iter().enumerate() {
+            if pj < inf.min_class_prob && j != best && pred.meta.obj_ids[j] != id {
+                continue;
+            }
+            let obj = pred.meta.obj_ids[j];
+            let Some(k) = seg_ids.iter().position(|&o| o == obj) else {
+                continue;
+            };
+            let Some((mask, n)) = d.mask_of(k, w, h) else {
+                continue;
+            };
+            if n == 0 {
+                continue;
+            }
+            let a = inf.weight;
+            let s = if inf.detector_per_class {
+                detector_score(&d, k)
+            } else {
+                d.score
+            };
+            let score = s.max(0.0).powf(1.0 - a) * pj.powf(a);
+            out.push((
+                obj,
+                Instance {
+                    class: k,
+                    score,
+                    bbox: d.bbox,
+                    mask,
+                    mask_pixels: n,
+                    class_scores: d.class_scores.clone(),
+                    mask_probs: d.mask_probs.clone(),
+                },
+            ));
+        }
+    }
+    out.sort_by(|a, b| b.1.score.total_cmp(&a.1.score));
+    // Boxes of the masks themselves, so that the IoU is counted where every pixel lies.
+    let mut kept: Vec<(u32, Instance, [f32; 4])> = Vec::new();
+    for (id, d) in out {
+        let Some(b) = mask_box(&d.mask, w as usize) else {
+            continue;
+        };
+        let dup = kept.iter().any(|(kid, k, kb)| {
+            *kid == id && mask_iou_within(&k.mask, kb, &d.mask, &b, w as usize) > inf.nms_iou
+        });
+        if !dup {
+            kept.push((id, d, b));
+        }
+    }
+    kept.truncate(limit);
+    Ok(kept.into_iter().map(|(id, d, _)| (id, d)).collect())
+}

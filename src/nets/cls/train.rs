@@ -1,0 +1,469 @@
+//! Training the second look: its stream of labelled crops, the trainer and its run.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{anyhow, bail, Context, Result};
+use candle_core::{Device, Module, Tensor};
+use candle_nn::VarMap;
+use rand::rngs::StdRng;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::config::ClsConfig;
+use super::net::{init_varmap, ClsNet};
+use crate::base::camera::Intrinsics;
+use crate::base::modality::Modality;
+use crate::base::object::ObjectModel;
+use crate::data::synth::Backgrounds;
+use crate::nets::common::adam::{named_vars, Adam, AdamParams};
+use crate::nets::common::budget::{Budget, BudgetClock, StopReason};
+use crate::nets::common::checkpoint;
+use crate::nets::common::schedule::{scheduled_lr, LrSchedule};
+use crate::nets::common::stream::{sub_rng, worker_count, SampleSource, Stream};
+use crate::nets::coord::crops::{RGB_MEAN, RGB_STD};
+use crate::nets::coord::data::loss_symmetries;
+use crate::nets::coord::stream::{Generator, GeneratorSpec};
+
+/// The second look reads colour only: the RGB-D detector meets its goals without it, and a
+/// depth plane would be normalised by the diameter of a class not yet decided.
+pub const MODALITY: Modality = Modality::Rgb;
+/// Seed domain of the training samples.
+const CLS_SALT: u64 = 0xC1A5_5EED;
+/// Seed domain of the held-out validation samples.
+const CLS_VAL_SALT: u64 = 0xC1A5_7A11;
+/// Each object's crop generator is seeded `seed ^ (object + 1) · this`.
+const OBJECT_SEED_MIX: u64 = 0xA076_1D64_78BD_642F;
+/// Side (photo pixels) of the region a background crop is cut from.
+const BACKGROUND_SIDE_PX: [f64; 2] = [32.0, 256.0];
+/// Ellipses in a background crop's blob mask.
+const BACKGROUND_BLOBS: [usize; 2] = [1, 3];
+/// A blob ellipse's semi-axes, as a fraction of the crop side.
+const BLOB_RADIUS: [f64; 2] = [0.12, 0.42];
+/// A blob ellipse's centre lies within ± this fraction of the crop side of its middle.
+const BLOB_SHIFT: f64 = 0.2;
+/// Steps whose losses make the report's first and last loss.
+const LOSS_WINDOW: usize = 50;
+/// Crops per forward pass of the validation.
+const VAL_CHUNK: usize = 64;
+
+/// The checkpoint set of the second look in `dir`: (weights, sidecar, optimiser state).
+pub fn checkpoint_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let base = format!("clsnet_{}", MODALITY.name());
+    (
+        dir.join(format!("{base}.safetensors")),
+        dir.join(format!("{base}.json")),
+        dir.join(format!("{base}.optim.safetensors")),
+    )
+}
+
+/// One labelled crop: `[3, S, S]` (normalised as the coordinate networks' input) and its
+/// class (an object's index, or the number of objects for background).
+#[derive(Debug, Clone)]
+pub struct ClsSample {
+    pub input: Vec<f32>,
+    pub label: u32,
+}
+
+/// The second look's stream: a crop of a random object from that object's coordinate
+/// generator, or a background crop. Sample `i` depends only on the seed and `i`.
+pub struct ClsSource {
+    gens: Vec<Generator>,
+    backgrounds: Backgrounds,
+    size: usize,
+    background_share: f64,
+    seed: u64,
+    queue: usize,
+}
+
+impl ClsSource {
+    /// One generator per model of `models` (in order: class `c` is `models[c]`), each drawing
+    /// its scenes among all of them, through camera `k`.
+    pub fn new(
+        cfg: &ClsConfig,
+        models: &[ObjectModel],
+        k: Intrinsics,
+        backgrounds: Backgrounds,
+        seed: u64,
+    ) -> Result<Self> {
+        cfg.validate().map_err(|e| anyhow!("config: {e}"))?;
+        if models.len() < 2 {
+            bail!(
+                "the second look tells objects apart: it needs at least 2 models, got {}",
+                models.len()
+            );
+        }
+        let gens = models
+            .iter()
+            .enumerate()
+            .map(|(c, m)| {
+                Generator::new(GeneratorSpec {
+                    cfg: cfg.stream.clone(),
+                    modality: MODALITY,
+                    size: cfg.net.input_size,
+                    padding: cfg.train.crop_padding,
+                    mask_plane: false,
+                    occlusion_prob: cfg.train.occlusion_prob,
+                    seed: seed ^ (c as u64 + 1).wrapping_mul(OBJECT_SEED_MIX),
+                    k,
+                    models,
+                    target: m,
+                    syms: loss_symmetries(m)?,
+                    backgrounds: backgrounds.clone(),
+                    dataset: None,
+                    detections: None,
+                })
+                .with_context(|| format!("the crop stream of '{}'", m.name))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            gens,
+            backgrounds,
+            size: cfg.net.input_size,
+            background_share: cfg.train.background_share,
+            seed,
+            queue: cfg.stream.queue,
+        })
+    }
+
+    /// Objects (the background class is this index).
+    pub fn objects(&self) -> usize {
+        self.gens.len()
+    }
+
+    /// Training sample `i`.
+    pub fn sample(&self, i: u64) -> Result<ClsSample> {
+        self.draw(i, false)
+    }
+
+    /// Held-out validation sample `i` (a seed domain training never draws from; the object
+    /// crops of odd `i` are occluded).
+    pub fn validation_sample(&self, i: u64) -> Result<ClsSample> {
+        self.draw(i, true)
+    }
+
+    fn draw(&self, i: u64, val: bool) -> Result<ClsSample> {
+        let mut rng = sub_rng(self.seed, i, if val { CLS_VAL_SALT } else { CLS_SALT });
+        if rng.random::<f64>() < self.background_share {
+            return Ok(self.background(&mut rng));
+        }
+        let c = rng.random_range(0..self.gens.len());
+        let s = if val {
+            self.gens[c].validation_sample(i, i % 2 == 1)?
+        } else {
+            self.gens[c].sample(i)?
+        };
+        Ok(ClsSample {
+            input: s.input,
+            label: c as u32,
+        })
+    }
+
+    /// A background crop: a photo patch (a procedural texture without photos) cut by a blob
+    /// of 1–3 random ellipses, as a detection on clutter is cut by its mask.
+    fn background(&self, rng: &mut StdRng) -> ClsSample {
+        let n = self.size;
+        let side = rng.random_range(BACKGROUND_SIDE_PX[0]..=BACKGROUND_SIDE_PX[1]);
+        let patch = self.backgrounds.sample_patch(n, side, rng);
+        let mask = blob_mask(n, rng);
+        let plane = n * n;
+        let mut input = vec![0f32; 3 * plane];
+        for (o, (&inside, px)) in mask.iter().zip(&patch).enumerate() {
+            if inside {
+                for k in 0..3 {
+                    input[k * plane + o] = (px[k] - RGB_MEAN) / RGB_STD;
+                }
+            }
+        }
+        ClsSample {
+            input,
+            label: self.gens.len() as u32,
+        }
+    }
+}
+
+/// An `n × n` mask: the union of 1–3 random ellipses around the middle (never empty: the
+/// middle pixel's ellipse is the first one's centre).
+pub fn blob_mask(n: usize, rng: &mut StdRng) -> Vec<bool> {
+    let mut m = vec![false; n * n];
+    let blobs = rng.random_range(BACKGROUND_BLOBS[0]..=BACKGROUND_BLOBS[1]);
+    let nf = n as f64;
+    for _ in 0..blobs {
+        let cx = nf * (0.5 + rng.random_range(-BLOB_SHIFT..=BLOB_SHIFT));
+        let cy = nf * (0.5 + rng.random_range(-BLOB_SHIFT..=BLOB_SHIFT));
+        let a = nf * rng.random_range(BLOB_RADIUS[0]..=BLOB_RADIUS[1]);
+        let b = nf * rng.random_range(BLOB_RADIUS[0]..=BLOB_RADIUS[1]);
+        let th = rng.random_range(0.0..std::f64::consts::PI);
+        let (s, c) = th.sin_cos();
+        for y in 0..n {
+            for x in 0..n {
+                let (dx, dy) = (x as f64 + 0.5 - cx, y as f64 + 0.5 - cy);
+                let (u, v) = (dx * c + dy * s, -dx * s + dy * c);
+                if (u / a).powi(2) + (v / b).powi(2) <= 1.0 {
+                    m[y * n + x] = true;
+                }
+            }
+        }
+    }
+    m
+}
+
+impl SampleSource for ClsSource {
+    type Sample = ClsSample;
+    fn make(&self, i: u64) -> Result<ClsSample> {
+        self.sample(i)
+    }
+    fn queue_len(&self) -> usize {
+        self.queue
+    }
+}
+
+/// The sidecar of a checkpoint: what the network is and how far it trained.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClsMeta {
+    pub config: ClsConfig,
+    /// The object of each class (the last class, background, has none).
+    pub obj_ids: Vec<u32>,
+    pub objects: Vec<String>,
+    pub seed: u64,
+    pub step: u64,
+    /// The schedule's span (the run's estimated end step).
+    pub total_steps: u64,
+    /// Share of the held-out crops classified right at the last validation.
+    pub val_accuracy: Option<f64>,
+    /// The same per class (objects, then background).
+    pub val_class_accuracy: Vec<Option<f64>>,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Serialize)]
+pub struct ClsReport {
+    pub steps: u64,
+    pub seconds: f64,
+    pub stop: StopReason,
+    /// Mean cross-entropy of the first and the last [`LOSS_WINDOW`] steps.
+    pub first_loss: f64,
+    pub last_loss: f64,
+    pub val_accuracy: f64,
+    pub val_class_accuracy: Vec<Option<f64>>,
+    pub objects: Vec<String>,
+    pub note: Option<String>,
+}
+
+/// Progress after a step.
+#[derive(Debug, Clone, Copy)]
+pub struct ClsProgress {
+    pub step: u64,
+    pub total: u64,
+    pub loss: f64,
+    pub val: Option<f64>,
+    pub seconds_left: Option<f64>,
+}
+
+/// The trainer: network, optimiser, stream and held-out crops.
+pub struct ClsTrainer {
+    pub meta: ClsMeta,
+    vm: VarMap,
+    net: ClsNet,
+    adam: Adam,
+    stream: Stream<ClsSource>,
+    val: Vec<ClsSample>,
+}
+
+impl ClsTrainer {
+    pub fn new(
+        cfg: &ClsConfig,
+        models: &[ObjectModel],
+        k: Intrinsics,
+        backgrounds: Backgrounds,
+        seed: u64,
+    ) -> Result<Self> {
+        let src = Arc::new(ClsSource::new(cfg, models, k, backgrounds, seed)?);
+        let classes = src.objects() + 1;
+        let in_ch = MODALITY.channels();
+        let vm = init_varmap(&cfg.net, in_ch, classes, seed)?;
+        let net = ClsNet::from_varmap(&cfg.net, in_ch, classes, &vm)?;
+        let t = &cfg.train;
+        let adam = Adam::new(
+            named_vars(&vm),
+            AdamParams {
+                lr: t.lr,
+                ..Default::default()
+            },
+        );
+        let val = (0..t.val_size as u64)
+            .map(|i| src.validation_sample(i))
+            .collect::<Result<Vec<_>>>()?;
+        let stream = Stream::start(src, 0, worker_count(cfg.stream.workers));
+        Ok(Self {
+            meta: ClsMeta {
+                config: cfg.clone(),
+                obj_ids: models.iter().map(|m| m.id).collect(),
+                objects: models.iter().map(|m| m.name.clone()).collect(),
+                seed,
+                step: 0,
+                total_steps: t.steps,
+                val_accuracy: None,
+                val_class_accuracy: Vec::new(),
+            },
+            vm,
+            net,
+            adam,
+            stream,
+            val,
+        })
+    }
+
+    /// Classes (objects plus background).
+    pub fn classes(&self) -> usize {
+        self.meta.obj_ids.len() + 1
+    }
+
+    /// One step on the next batch of the stream at the scheduled rate for a run of `total`
+    /// steps; the batch's mean cross-entropy.
+    pub fn step(&mut self, total: u64) -> Result<f64> {
+        let t = self.meta.config.train.clone();
+        let batch = (0..t.batch_size)
+            .map(|_| self.stream.take())
+            .collect::<Result<Vec<_>>>()?;
+        let (x, onehot) = self.batch(&batch, 1.0 / batch.len() as f32)?;
+        let logits = self.net.forward(&x)?;
+        let lsm = candle_nn::ops::log_softmax(&logits, 1)?;
+        let loss = (lsm * onehot)?.sum_all()?.neg()?;
+        let v = loss.to_scalar::<f32>()? as f64;
+        if !v.is_finite() {
+            bail!(
+                "the second look's loss is {v} at step {}: lower [train] lr",
+                self.meta.step
+            );
+        }
+        self.adam.params.lr = scheduled_lr(
+            t.lr,
+            LrSchedule::Cosine,
+            t.warmup_steps,
+            t.min_lr_factor,
+            self.meta.step,
+            total,
+        );
+        let grads = loss.backward()?;
+        self.adam.step(&grads)?;
+        self.meta.step += 1;
+        Ok(v)
+    }
+
+    /// `[N, 3, S, S]` inputs and `[N, classes]` one-hot rows scaled by `w`.
+    fn batch(&self, samples: &[ClsSample], w: f32) -> Result<(Tensor, Tensor)> {
+        let s = self.meta.config.net.input_size;
+        let c = self.classes();
+        let mut x = Vec::with_capacity(samples.len() * 3 * s * s);
+        let mut y = vec![0f32; samples.len() * c];
+        for (i, smp) in samples.iter().enumerate() {
+            x.extend_from_slice(&smp.input);
+            y[i * c + smp.label as usize] = w;
+        }
+        let n = samples.len();
+        Ok((
+            Tensor::from_vec(x, (n, MODALITY.channels(), s, s), &Device::Cpu)?,
+            Tensor::from_vec(y, (n, c), &Device::Cpu)?,
+        ))
+    }
+
+    /// Share of the held-out crops classified right, overall and per class (objects, then
+    /// background; `None` for a class without crops).
+    pub fn validate(&self) -> Result<(f64, Vec<Option<f64>>)> {
+        let c = self.classes();
+        let (mut right, mut seen) = (vec![0usize; c], vec![0usize; c]);
+        for chunk in self.val.chunks(VAL_CHUNK) {
+            let (x, _) = self.batch(chunk, 1.0)?;
+            let logits = self.net.forward(&x.detach())?.to_vec2::<f32>()?;
+            for (row, s) in logits.iter().zip(chunk) {
+                let best = argmax(row);
+                seen[s.label as usize] += 1;
+                right[s.label as usize] += (best == s.label as usize) as usize;
+            }
+        }
+        let acc = right.iter().sum::<usize>() as f64 / seen.iter().sum::<usize>().max(1) as f64;
+        let per = right
+            .iter()
+            .zip(&seen)
+            .map(|(&r, &n)| (n > 0).then(|| r as f64 / n as f64))
+            .collect();
+        Ok((acc, per))
+    }
+
+    /// Writes the checkpoint set into `dir` (atomically, [`checkpoint::save`]).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        checkpoint::save(
+            &checkpoint_paths(dir),
+            &self.vm,
+            &self.adam,
+            &self.meta,
+            self.meta.step,
+        )
+    }
+}
+
+/// Index of the largest value (the first of equals).
+pub fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+/// Trains until the budget is spent, validating every `val_every` steps and at the end, and
+/// saves the checkpoint set into `dir` after each validation.
+pub fn run(
+    tr: &mut ClsTrainer,
+    budget: Budget,
+    dir: &Path,
+    progress: &mut dyn FnMut(&ClsProgress),
+) -> Result<ClsReport> {
+    let t0 = Instant::now();
+    let mut clock = BudgetClock::new(budget, tr.meta.step);
+    let val_every = tr.meta.config.train.val_every;
+    let mut losses = Vec::new();
+    let mut val = None;
+    let stop = loop {
+        let loss = tr.step(clock.end_step().max(tr.meta.step + 1))?;
+        losses.push(loss);
+        let spent = t0.elapsed().as_secs_f64();
+        let (stop, total) = clock.advance(tr.meta.step, spent);
+        tr.meta.total_steps = total;
+        if stop.is_some() || tr.meta.step.is_multiple_of(val_every) {
+            let (acc, per) = tr.validate()?;
+            tr.meta.val_accuracy = Some(acc);
+            tr.meta.val_class_accuracy = per;
+            val = Some(acc);
+            tr.save(dir)?;
+        }
+        progress(&ClsProgress {
+            step: tr.meta.step,
+            total,
+            loss,
+            val,
+            seconds_left: clock.seconds_left(spent),
+        });
+        if let Some(s) = stop {
+            break s;
+        }
+    };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let w = LOSS_WINDOW.min(losses.len());
+    let seconds = t0.elapsed().as_secs_f64();
+    Ok(ClsReport {
+        steps: tr.meta.step,
+        seconds,
+        stop,
+        first_loss: mean(&losses[..w]),
+        last_loss: mean(&losses[losses.len() - w..]),
+        val_accuracy: tr.meta.val_accuracy.unwrap_or(0.0),
+        val_class_accuracy: tr.meta.val_class_accuracy.clone(),
+        objects: tr.meta.objects.clone(),
+        note: clock.early_end_note(stop, tr.meta.step, seconds),
+    })
+}
