@@ -71,6 +71,21 @@ fn main() {
             )
         })
         .collect();
+    let masks: Vec<ipose::base::mask::Mask> = dets
+        .iter()
+        .map(|(_, d)| ipose::base::mask::Mask {
+            width: 640,
+            height: 480,
+            data: d.mask.clone(),
+        })
+        .collect();
+    let t = time_ms(2, 20, || {
+        let _ = pred.probabilities(&photo, &masks).unwrap();
+    });
+    println!(
+        "second-look crops and network of 10 detections (60 px) in a 640×480 image: median {:.2} ms",
+        median(&t)
+    );
     let t = time_ms(2, 20, || {
         let _ = relabel(&pred, &photo, dets.clone(), &ids).unwrap();
     });

@@ -17,7 +17,8 @@ use crate::nets::coord::crops::{make_input, CropWindow};
 
 /// Fewest mask pixels a detection is looked at again with (below, it keeps its class).
 pub const MIN_LOOK_PIXELS: usize = 16;
-/// Relabelling keeps at most this many detections per detection it was given.
+/// Relabelling keeps at most this many detections of each detection it was given (its best
+/// scored candidates that NMS leaves).
 pub const MAX_PER_DETECTION: usize = 2;
 
 /// A trained second look.
@@ -189,11 +190,22 @@ pub fn relabel(
     let probs = pred.probabilities(rgb, &masks)?;
     let inf = &pred.meta.config.infer;
     let objects = pred.meta.obj_ids.len();
-    let limit = dets.len() * MAX_PER_DETECTION;
-    let mut out: Vec<(u32, Instance)> = Vec::new();
-    for ((id, d), p) in dets.into_iter().zip(probs) {
+    let n_dets = dets.len();
+    // Each candidate with the index of its detection and a box that holds every pixel of its mask (what the IoU below needs):
+    // the detection's own mask's tight box joined with its box, in which the mask head's masks
+    // of the other classes are pasted — one scan of the image per detection, not per candidate.
+    let mut out: Vec<(u32, Instance, [f32; 4], usize)> = Vec::new();
+    for (di, ((id, d), p)) in dets.into_iter().zip(probs).enumerate() {
+        let b = d.bbox;
+        let own = mask_box(&d.mask, w as usize).unwrap_or(b);
+        let holder = [
+            own[0].min(b[0].floor()),
+            own[1].min(b[1].floor()),
+            own[2].max(b[2].ceil()),
+            own[3].max(b[3].ceil()),
+        ];
         let Some(p) = p else {
-            out.push((id, d));
+            out.push((id, d, holder, di));
             continue;
         };
         let best = super::train::argmax(&p[..objects]);
@@ -229,23 +241,25 @@ pub fn relabel(
                     class_scores: d.class_scores.clone(),
                     mask_probs: d.mask_probs.clone(),
                 },
+                holder,
+                di,
             ));
         }
     }
     out.sort_by(|a, b| b.1.score.total_cmp(&a.1.score));
-    // Boxes of the masks themselves, so that the IoU is counted where every pixel lies.
     let mut kept: Vec<(u32, Instance, [f32; 4])> = Vec::new();
-    for (id, d) in out {
-        let Some(b) = mask_box(&d.mask, w as usize) else {
+    let mut per = vec![0usize; n_dets];
+    for (id, d, b, di) in out {
+        if per[di] >= MAX_PER_DETECTION {
             continue;
-        };
+        }
         let dup = kept.iter().any(|(kid, k, kb)| {
             *kid == id && mask_iou_within(&k.mask, kb, &d.mask, &b, w as usize) > inf.nms_iou
         });
         if !dup {
+            per[di] += 1;
             kept.push((id, d, b));
         }
     }
-    kept.truncate(limit);
     Ok(kept.into_iter().map(|(id, d, _)| (id, d)).collect())
 }
