@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use image::Rgb;
 
 use crate::base::modality::Modality;
@@ -238,7 +238,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         ensemble: args.seg_ensemble.clone(),
     };
     pipe.colour_turns = args.symmetry_colours;
-    pipe.second_look = crate::nets::cls::predict::second_look_wanted(
+    let mut look = crate::nets::cls::predict::second_look_wanted(
         args.second_look,
         args.seg == SegSource::Net,
         args.modality,
@@ -246,11 +246,13 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         args.quiet,
     )?;
     if let Some(w) = args.second_look_weight {
-        if !(0.0..=1.0).contains(&w) {
-            return Err(anyhow!("--second-look-weight {w}: needs 0 to 1"));
+        match &mut look {
+            Some(p) => p.set_weight(w),
+            None => crate::nets::cls::predict::check_weight(w),
         }
-        pipe.second_look_weight = Some(w);
+        .with_context(|| format!("--second-look-weight {w}"))?;
     }
+    pipe.second_look = look.map(std::sync::Arc::new);
     if args.seg == SegSource::Net {
         pipe.class_verification = ClassVerification::from_flag(
             args.verify_classes,
@@ -391,7 +393,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         "summary": s,
         "detection_ap50": detection_ap,
         "verified_stage1": pipe.class_verification.is_some().then_some(pipe.verified_counts),
-        "second_look": pipe.second_look,
+        "second_look": pipe.second_look.is_some(),
         "pose_score": score,
         "instances": records,
         "returned_poses": returned,

@@ -187,6 +187,17 @@ pub fn ablation(
             pipe.use_detections(crate::data::detections::DetectionSet::load(p)?);
         }
     }
+    // Loaded once for every `net` row of a colour pipeline.
+    let look = crate::nets::cls::predict::second_look_wanted(
+        None,
+        variants
+            .iter()
+            .any(|v| v.seg == SegSource::Net && v.modality == Modality::Rgb),
+        Modality::Rgb,
+        checkpoints,
+        true,
+    )?
+    .map(std::sync::Arc::new);
     let mut rows = Vec::new();
     let n_total = variants.len() * n_img;
     for (vi, v) in variants.iter().enumerate() {
@@ -196,13 +207,9 @@ pub fn ablation(
         };
         // The `net` rows of a colour pipeline as `eval` runs them: with the second look when
         // the folder holds one.
-        pipe.second_look = crate::nets::cls::predict::second_look_wanted(
-            None,
-            v.seg == SegSource::Net,
-            v.modality,
-            checkpoints,
-            true,
-        )?;
+        pipe.second_look = (v.seg == SegSource::Net && v.modality == Modality::Rgb)
+            .then(|| look.clone())
+            .flatten();
         pipe.class_verification = if v.seg == SegSource::Net {
             crate::pipeline::verified::ClassVerification::from_flag(
                 cfg.verify_classes,

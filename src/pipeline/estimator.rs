@@ -239,7 +239,8 @@ impl<'a> Estimator<'a> {
             modality,
             checkpoints,
             true,
-        )?;
+        )?
+        .map(std::sync::Arc::new);
         if seg == SegSource::Net {
             pipe.class_verification =
                 ClassVerification::from_flag(opts.verify_classes, Some(objects.clone()));

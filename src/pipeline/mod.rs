@@ -23,6 +23,7 @@ pub use symmetry::colour_agreement;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Result};
 use nalgebra::{Point2, Point3};
@@ -105,15 +106,11 @@ pub struct Pipeline<'a> {
     /// The verified stage 1 ([`verified`]): the network's detections relabelled and
     /// rescored by stages 2 and 3; `None`: the detector's own classes and scores.
     pub class_verification: Option<verified::ClassVerification>,
-    /// The second look ([`crate::nets::cls`]): the network's detections decided again by a
-    /// crop classifier at full resolution (the checkpoint set `clsnet_rgb.*` in
-    /// [`Self::checkpoints`], loaded on first use), before the verified stage 1. Off by
-    /// default.
-    pub second_look: bool,
-    /// The second look's weight in a detection's score instead of its checkpoint's
-    /// (`[infer] weight`, 0–1).
-    pub second_look_weight: Option<f32>,
-    second_look_net: Option<ClsPredictor>,
+    /// The second look ([`crate::nets::cls`]): the network's detections decided again by
+    /// this crop classifier at full resolution, before the verified stage 1
+    /// ([`crate::nets::cls::predict::second_look_wanted`] loads the one a command asks for).
+    /// `None` (the default): the detector's own classes.
+    pub second_look: Option<Arc<ClsPredictor>>,
     /// What the verified stage 1 did, summed over the frames since this was last taken.
     pub verified_counts: verified::VerifiedCounts,
     /// When set, each image's detections are kept here (by scene, image, source and
@@ -153,9 +150,7 @@ impl<'a> Pipeline<'a> {
             seg: SegOverrides::default(),
             colour_turns: true,
             class_verification: None,
-            second_look: false,
-            second_look_weight: None,
-            second_look_net: None,
+            second_look: None,
             verified_counts: Default::default(),
             detection_cache: None,
             renderer: Renderer::new(),
@@ -577,17 +572,9 @@ impl Pipeline<'_> {
         let dets = match seg {
             SegSource::Net => {
                 let mut dets = self.segment(frame, modality)?;
-                if self.second_look {
+                if let Some(look) = self.second_look.clone() {
                     let ids = self.segnet(modality)?.meta.obj_ids.clone();
-                    if self.second_look_net.is_none() {
-                        let mut p = ClsPredictor::load(&self.checkpoints)?;
-                        if let Some(w) = self.second_look_weight {
-                            p.set_weight(w)?;
-                        }
-                        self.second_look_net = Some(p);
-                    }
-                    let net = self.second_look_net.as_ref().expect("loaded above");
-                    dets = relabel(net, &frame.rgb, dets, &ids)?;
+                    dets = relabel(&look, &frame.rgb, dets, &ids)?;
                 }
                 match self.class_verification.clone() {
                     Some(cv) => {

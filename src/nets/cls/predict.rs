@@ -61,9 +61,7 @@ impl ClsPredictor {
     /// Sets the classifier's weight `a` in a detection's score `s^(1−a) · p^a`
     /// (`[infer] weight`); an error outside 0–1.
     pub fn set_weight(&mut self, a: f32) -> Result<()> {
-        if !(0.0..=1.0).contains(&a) {
-            bail!("the second look's weight {a}: needs 0 to 1");
-        }
+        check_weight(a)?;
         self.meta.config.infer.weight = a;
         Ok(())
     }
@@ -111,6 +109,14 @@ impl ClsPredictor {
     }
 }
 
+/// An error unless `a` is a weight of the second look (0–1).
+pub fn check_weight(a: f32) -> Result<()> {
+    if !(0.0..=1.0).contains(&a) {
+        bail!("the second look's weight {a}: needs 0 to 1");
+    }
+    Ok(())
+}
+
 /// The detector's evidence that detection `d` is of class `k`: its score for its own class;
 /// for another, the centre heatmap's probability of `k` scaled as the score was scaled from
 /// the heatmap's probability of its own class (the mask's agreement, the suppression across
@@ -125,8 +131,8 @@ pub fn detector_score(d: &Instance, k: usize) -> f32 {
     }
 }
 
-/// Whether a command runs the second look: `asked` (`--second-look`), else on by default
-/// for a colour pipeline (`modality` RGB) of the segmentation network (`seg_net`) whose
+/// The second look a command runs, loaded: `asked` (`--second-look`), else by default the
+/// one of a colour pipeline (`modality` RGB) of the segmentation network (`seg_net`) whose
 /// `checkpoints` hold one — said on stderr unless `quiet`. Asked for, it must load: an error
 /// says what is missing, or that the masks do not come from the segmentation network.
 pub fn second_look_wanted(
@@ -135,65 +141,71 @@ pub fn second_look_wanted(
     modality: crate::base::modality::Modality,
     checkpoints: &Path,
     quiet: bool,
-) -> Result<bool> {
+) -> Result<Option<ClsPredictor>> {
     match asked {
-        Some(false) => Ok(false),
+        Some(false) => Ok(None),
         Some(true) => {
             if !seg_net {
                 bail!("--second-look decides the segmentation network's detections again: it needs the network's masks (--seg net, no --detections)");
             }
-            ClsPredictor::load(checkpoints)?;
-            Ok(true)
+            ClsPredictor::load(checkpoints).map(Some)
         }
         None => {
-            let on = seg_net && modality == MODALITY && checkpoint_paths(checkpoints).0.exists();
-            if on {
-                ClsPredictor::load(checkpoints)?;
-                if !quiet {
-                    eprintln!(
-                        "the second look in {} decides the detections' classes again (--second-look false: the detector's own)",
-                        checkpoints.display()
-                    );
-                }
+            if !(seg_net && modality == MODALITY && checkpoint_paths(checkpoints).0.exists()) {
+                return Ok(None);
             }
-            Ok(on)
+            let p = ClsPredictor::load(checkpoints)?;
+            if !quiet {
+                eprintln!(
+                    "the second look in {} decides the detections' classes again (--second-look false: the detector's own)",
+                    checkpoints.display()
+                );
+            }
+            Ok(Some(p))
         }
     }
 }
 
 /// A frame's detections (object id, instance; `seg_ids` maps an instance's class index to
 /// its object id) decided again by the second look ([`super`]): each becomes a detection of
-/// every object the classifier gives at least `min_class_prob` — and always of its likeliest
-/// object — scored `s^(1−a) · p^a`, with the mask head's mask of that class (its own where
-/// the head's probabilities are not kept); objects the segmentation network does not know
-/// are skipped. Then NMS within each object by mask IoU, best first, at most
-/// [`MAX_PER_DETECTION`] per detection given. A detection the classifier cannot look at
+/// every object the classifier gives at least `min_class_prob`, of its likeliest object and
+/// of the class the detector gave it, scored `d^(1−a) · p^a` (`d` = [`detector_score`] where
+/// `detector_per_class`, else the detection's score), with the mask head's mask of that class
+/// (its own where the head's probabilities are not kept); objects the segmentation network
+/// does not know are skipped. Then NMS within each object by mask IoU, best first, at most
+/// [`MAX_PER_DETECTION`] of each detection given. A detection the classifier cannot look at
 /// (a tiny mask) is kept as it is.
 pub fn relabel(
     pred: &ClsPredictor,
     rgb: &RgbImage,
-    dets: Vec<(u32, Instance)>,
+    mut dets: Vec<(u32, Instance)>,
     seg_ids: &[u32],
 ) -> Result<Vec<(u32, Instance)>> {
     let (w, h) = rgb.dimensions();
+    if dets.iter().any(|(_, d)| d.mask.len() != (w * h) as usize) {
+        bail!("the second look: a detection's mask is not of the image's size {w}×{h}");
+    }
+    // The crops read the masks: lent to them and given back, not copied.
     let masks: Vec<Mask> = dets
-        .iter()
+        .iter_mut()
         .map(|(_, d)| Mask {
             width: w,
             height: h,
-            data: d.mask.clone(),
+            data: std::mem::take(&mut d.mask),
         })
         .collect();
-    if masks.iter().any(|m| m.data.len() != (w * h) as usize) {
-        bail!("the second look: a detection's mask is not of the image's size {w}×{h}");
+    let probs = pred.probabilities(rgb, &masks);
+    for ((_, d), m) in dets.iter_mut().zip(masks) {
+        d.mask = m.data;
     }
-    let probs = pred.probabilities(rgb, &masks)?;
+    let probs = probs?;
     let inf = &pred.meta.config.infer;
     let objects = pred.meta.obj_ids.len();
     let n_dets = dets.len();
-    // Each candidate with the index of its detection and a box that holds every pixel of its mask (what the IoU below needs):
-    // the detection's own mask's tight box joined with its box, in which the mask head's masks
-    // of the other classes are pasted — one scan of the image per detection, not per candidate.
+    // Each candidate with a box that holds every pixel of its mask (what the IoU below needs)
+    // and the index of its detection: the detection's own mask's tight box joined with its
+    // box, in which the mask head's masks of the other classes are pasted — one scan of the
+    // image per detection, not per candidate.
     let mut out: Vec<(u32, Instance, [f32; 4], usize)> = Vec::new();
     for (di, ((id, d), p)) in dets.into_iter().zip(probs).enumerate() {
         let b = d.bbox;
@@ -210,10 +222,10 @@ pub fn relabel(
         };
         let best = super::train::argmax(&p[..objects]);
         for (j, &pj) in p[..objects].iter().enumerate() {
-            if pj < inf.min_class_prob && j != best && pred.meta.obj_ids[j] != id {
+            let obj = pred.meta.obj_ids[j];
+            if pj < inf.min_class_prob && j != best && obj != id {
                 continue;
             }
-            let obj = pred.meta.obj_ids[j];
             let Some(k) = seg_ids.iter().position(|&o| o == obj) else {
                 continue;
             };

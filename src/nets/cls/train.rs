@@ -323,12 +323,26 @@ impl ClsTrainer {
     /// One step on the next batch of the stream at the scheduled rate for a run of `total`
     /// steps; the batch's mean cross-entropy.
     pub fn step(&mut self, total: u64) -> Result<f64> {
-        let t = self.meta.config.train.clone();
+        let t = &self.meta.config.train;
+        let lr = scheduled_lr(
+            t.lr,
+            LrSchedule::Cosine,
+            t.warmup_steps,
+            t.min_lr_factor,
+            self.meta.step,
+            total,
+        );
         let batch = (0..t.batch_size)
             .map(|_| self.stream.take())
             .collect::<Result<Vec<_>>>()?;
-        let (x, onehot) = self.batch(&batch, 1.0 / batch.len() as f32)?;
-        let logits = self.net.forward(&x)?;
+        let c = self.classes();
+        let w = 1.0 / batch.len() as f32;
+        let mut onehot = vec![0f32; batch.len() * c];
+        for (i, smp) in batch.iter().enumerate() {
+            onehot[i * c + smp.label as usize] = w;
+        }
+        let onehot = Tensor::from_vec(onehot, (batch.len(), c), &Device::Cpu)?;
+        let logits = self.net.forward(&self.inputs(&batch)?)?;
         let lsm = candle_nn::ops::log_softmax(&logits, 1)?;
         let loss = (lsm * onehot)?.sum_all()?.neg()?;
         let v = loss.to_scalar::<f32>()? as f64;
@@ -338,35 +352,25 @@ impl ClsTrainer {
                 self.meta.step
             );
         }
-        self.adam.params.lr = scheduled_lr(
-            t.lr,
-            LrSchedule::Cosine,
-            t.warmup_steps,
-            t.min_lr_factor,
-            self.meta.step,
-            total,
-        );
+        self.adam.params.lr = lr;
         let grads = loss.backward()?;
         self.adam.step(&grads)?;
         self.meta.step += 1;
         Ok(v)
     }
 
-    /// `[N, 3, S, S]` inputs and `[N, classes]` one-hot rows scaled by `w`.
-    fn batch(&self, samples: &[ClsSample], w: f32) -> Result<(Tensor, Tensor)> {
+    /// The crops of `samples` as one `[N, 3, S, S]` input.
+    fn inputs(&self, samples: &[ClsSample]) -> Result<Tensor> {
         let s = self.meta.config.net.input_size;
-        let c = self.classes();
         let mut x = Vec::with_capacity(samples.len() * 3 * s * s);
-        let mut y = vec![0f32; samples.len() * c];
-        for (i, smp) in samples.iter().enumerate() {
+        for smp in samples {
             x.extend_from_slice(&smp.input);
-            y[i * c + smp.label as usize] = w;
         }
-        let n = samples.len();
-        Ok((
-            Tensor::from_vec(x, (n, MODALITY.channels(), s, s), &Device::Cpu)?,
-            Tensor::from_vec(y, (n, c), &Device::Cpu)?,
-        ))
+        Ok(Tensor::from_vec(
+            x,
+            (samples.len(), MODALITY.channels(), s, s),
+            &Device::Cpu,
+        )?)
     }
 
     /// Share of the held-out crops classified right, overall and per class (objects, then
@@ -375,8 +379,7 @@ impl ClsTrainer {
         let c = self.classes();
         let (mut right, mut seen) = (vec![0usize; c], vec![0usize; c]);
         for chunk in self.val.chunks(VAL_CHUNK) {
-            let (x, _) = self.batch(chunk, 1.0)?;
-            let logits = self.net.forward(&x.detach())?.to_vec2::<f32>()?;
+            let logits = self.net.forward(&self.inputs(chunk)?)?.to_vec2::<f32>()?;
             for (row, s) in logits.iter().zip(chunk) {
                 let best = argmax(row);
                 seen[s.label as usize] += 1;
