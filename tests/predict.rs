@@ -859,3 +859,88 @@ fn the_second_look_runs_by_default_in_colour_and_changes_the_detections() {
     );
     assert!(!ok && err.contains("--second-look-weight"), "{err}");
 }
+
+/// `ipose train-cls --dataset` without a detections file has the colour segmentation network
+/// of its folder detect the dataset's images: the detections it writes are those `eval --seg
+/// net` gives (apart from the timing), the second look trains on what they mine and records
+/// it; a folder without that network is an error naming what is missing.
+#[test]
+fn train_cls_mines_the_segmentation_networks_own_detections() {
+    let s = setup();
+    let ck = s.dir.join("mine-ck");
+    let _ = std::fs::remove_dir_all(&ck);
+    std::fs::create_dir_all(&ck).unwrap();
+    for e in std::fs::read_dir(&s.ck).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        if name.starts_with("segnet_rgb.") {
+            std::fs::copy(&p, ck.join(&name)).unwrap();
+        }
+    }
+    let train = |dir: &Path| {
+        ipose()
+            .args(["train-cls", "--dataset"])
+            .arg(&s.data)
+            .args(["--split", "test", "--steps", "3", "--checkpoints"])
+            .arg(dir)
+            .output()
+            .unwrap()
+    };
+    let o = train(&ck);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("hard negatives"), "{err}");
+    let o = ipose()
+        .args(["eval", "--dataset"])
+        .arg(&s.data)
+        .args([
+            "--modality",
+            "rgb",
+            "--seg",
+            "net",
+            "--second-look",
+            "false",
+        ])
+        .args(["--coords", "gt", "--stages", "ransac", "--checkpoints"])
+        .arg(&ck)
+        .arg("--out")
+        .arg(s.dir.join("mine-eval"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let records = |p: PathBuf| -> Vec<serde_json::Value> {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                let mut r = r.clone();
+                r.as_object_mut().unwrap().remove("time");
+                r
+            })
+            .collect()
+    };
+    let mined = records(ck.join("clsnet_rgb.mined_detections.json"));
+    let evald = records(s.dir.join("mine-eval").join("detections.json"));
+    assert!(!mined.is_empty());
+    assert_eq!(
+        mined, evald,
+        "train-cls detected otherwise than eval --seg net"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ck.join("clsnet_rgb.json")).unwrap())
+            .unwrap();
+    assert_eq!(meta["mined"]["detections_seen"], mined.len());
+
+    let empty = s.dir.join("mine-empty");
+    let _ = std::fs::remove_dir_all(&empty);
+    let o = train(&empty);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("segmentation network")
+            && err.contains("--dataset-detections"),
+        "{err}"
+    );
+}

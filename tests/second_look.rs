@@ -250,3 +250,282 @@ fn the_detectors_evidence_for_each_class_is_its_heatmap_scaled_as_its_score() {
     assert!((detector_score(&d, 1) - 0.075).abs() < 1e-6);
     assert_eq!(detector_score(&d, 5), 0.6, "a class the heatmap lacks");
 }
+
+/// A tiny BOP dataset of the built-in objects and a detector's detections of it: for each
+/// image, each instance's visible mask (on an object: never a negative), a square half on an
+/// object and half off it (not background either), and squares in the four corners that lie
+/// off every object (the hard negatives), scored 0.2 + 0.1 per corner.
+fn mined_dataset(name: &str) -> (PathBuf, PathBuf, usize) {
+    use ipose::base::mask::Mask;
+    use ipose::data::bop::BopDataset;
+    use ipose::data::detections::{write_detections, DetectionRecord};
+    use ipose::data::synth::{generate, SynthConfig};
+    let root = scratch(name);
+    let cfg = SynthConfig {
+        scenes: 1,
+        images_per_scene: 3,
+        objects_per_scene: [2, 2],
+        seed: 5,
+        ..Default::default()
+    };
+    let models = builtin_models();
+    generate(
+        &root,
+        "train",
+        &models,
+        &Backgrounds::load(None).unwrap(),
+        &cfg,
+        &|_, _| {},
+    )
+    .unwrap();
+    let ds = BopDataset::open(&root, "train").unwrap();
+    let s = &ds.scenes[0];
+    let mut recs = Vec::new();
+    let (mut off, mut halves) = (0, 0);
+    for (&im, gts) in &s.gt {
+        let objects: Vec<Mask> = (0..gts.len())
+            .map(|g| s.load_mask(im, g, true).unwrap())
+            .collect();
+        let (w, h) = (objects[0].width, objects[0].height);
+        for (g, m) in objects.iter().enumerate() {
+            if m.count() == 0 {
+                continue;
+            }
+            recs.push(DetectionRecord::new(
+                s.scene_id,
+                im,
+                gts[g].obj_id,
+                0.9,
+                m,
+                -1.0,
+            ));
+            // Half on the object: a square straddling its box's right edge.
+            let [x, y, bw, bh] = m.bbox();
+            let side = bw.min(bh).max(8);
+            let mut half = Mask::new(w, h);
+            half.fill_rect(
+                x + bw - side / 2,
+                y + bh / 2 - side / 2,
+                x + bw + side / 2,
+                y + bh / 2 + side / 2,
+            );
+            if ipose::nets::cls::mined::on_object_share(&half, &objects) > 0.3 {
+                halves += 1;
+                recs.push(DetectionRecord::new(
+                    s.scene_id,
+                    im,
+                    gts[g].obj_id,
+                    0.95,
+                    &half,
+                    -1.0,
+                ));
+            }
+        }
+        for (c, (x, y)) in [
+            (4, 4),
+            (w as i64 - 44, 4),
+            (4, h as i64 - 44),
+            (w as i64 - 44, h as i64 - 44),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let mut sq = Mask::new(w, h);
+            sq.fill_rect(x, y, x + 40, y + 40);
+            if ipose::nets::cls::mined::on_object_share(&sq, &objects) == 0.0 {
+                off += 1;
+            }
+            recs.push(DetectionRecord::new(
+                s.scene_id,
+                im,
+                gts[0].obj_id,
+                0.2 + 0.1 * c as f64,
+                &sq,
+                -1.0,
+            ));
+        }
+    }
+    assert!(halves >= 2, "only {halves} detections half on an object");
+    let dets = root.join("detections.json");
+    write_detections(&dets, &recs).unwrap();
+    (root, dets, off)
+}
+
+/// Hard negatives: exactly the detections off every annotated object are mined, the
+/// best-scored first, each cut as inference cuts it; the background class then draws them
+/// (mirrored or not) for `mined_share` of its samples, a run records them in its sidecar, and
+/// `ipose train-cls --dataset --dataset-detections` trains with them. A detections file of
+/// other images is an error naming it.
+#[test]
+fn the_second_look_learns_the_detectors_false_positives_as_background() {
+    use ipose::commands::cls::{train as train_cls, TrainClsArgs};
+    use ipose::data::bop::BopDataset;
+    use ipose::data::detections::{write_detections, DetectionRecord, DetectionSet};
+    use ipose::nets::cls::mined::mine_detections;
+    use ipose::nets::cls::predict::look_input;
+    use ipose::nets::cls::train::mirror;
+    use ipose::nets::cls::ClsSource;
+    let (root, dets_path, off) = mined_dataset("mined");
+    assert!(off >= 4, "only {off} corner squares lie off the objects");
+    let ds = BopDataset::open(&root, "train").unwrap();
+    let dets = DetectionSet::load(&dets_path).unwrap();
+    let cfg = tiny();
+    let models = objects();
+    let ids: Vec<u32> = models.iter().map(|m| m.id).collect();
+    let m = mine_detections(&ds, &dets, &ids, cfg.net.input_size, cfg.train.crop_padding).unwrap();
+    let total: usize = dets.by_image.values().map(|v| v.len()).sum();
+    assert_eq!(m.detections, total);
+    assert_eq!(
+        m.on_background, off,
+        "mined {} of {off} off-object squares",
+        m.on_background
+    );
+    assert_eq!(m.negatives.len(), off);
+    // The best-scored first: the last corner's square of some image (0.5), as inference cuts it.
+    let s = &ds.scenes[0];
+    let (&im, _) = s.gt.iter().next().unwrap();
+    let frame = s.load_frame(im).unwrap();
+    let last = dets
+        .image(s.scene_id, im, 640, 480)
+        .unwrap()
+        .into_iter()
+        .last()
+        .unwrap();
+    assert!((last.score - 0.5).abs() < 1e-9);
+    let want = look_input(
+        &frame.rgb,
+        &last.mask,
+        cfg.net.input_size,
+        cfg.train.crop_padding,
+    )
+    .unwrap();
+    assert!(
+        m.negatives.iter().take(3).any(|c| *c == want),
+        "the hardest negatives come first"
+    );
+
+    // Every instance of the three objects, detected by its visible mask, is a positive of its
+    // object; the other objects' instances are none.
+    let mut want_pos = 0;
+    for (&im, gts) in &s.gt {
+        let frame = s.load_frame(im).unwrap();
+        for (g, gt) in gts.iter().enumerate() {
+            let mask = s.load_mask(im, g, true).unwrap();
+            let Some(x) = look_input(
+                &frame.rgb,
+                &mask,
+                cfg.net.input_size,
+                cfg.train.crop_padding,
+            ) else {
+                continue;
+            };
+            match ids.iter().position(|&i| i == gt.obj_id) {
+                Some(c) => {
+                    want_pos += 1;
+                    assert!(
+                        m.positives.iter().any(|(p, l)| *p == x && *l == c as u32),
+                        "instance {g} of image {im} is no positive of its object"
+                    );
+                }
+                None => assert!(!m.positives.iter().any(|(p, _)| *p == x)),
+            }
+        }
+    }
+    assert!(
+        want_pos >= 1 && m.positives.len() >= want_pos,
+        "{} positives, {want_pos} instances",
+        m.positives.len()
+    );
+
+    // The background class draws them: with mined_share 1 every background sample is one;
+    // with mined_positive_share 1 every object sample is a positive.
+    let mut c = cfg.clone();
+    c.train.background_share = 0.5;
+    c.train.mined_share = 1.0;
+    c.train.mined_positive_share = 1.0;
+    let source = || {
+        ClsSource::new(
+            &c,
+            &models,
+            Intrinsics::linemod(),
+            Backgrounds::load(None).unwrap(),
+            3,
+        )
+        .unwrap()
+    };
+    let src = source()
+        .with_negatives(m.negatives.clone())
+        .unwrap()
+        .with_positives(m.positives.clone())
+        .unwrap();
+    let n = c.net.input_size;
+    let (mut bg, mut mirrored) = (0, 0);
+    for i in 0..40 {
+        let smp = src.sample(i).unwrap();
+        if smp.label as usize != models.len() {
+            assert!(
+                m.positives
+                    .iter()
+                    .any(|(p, l)| *p == smp.input && *l == smp.label),
+                "object sample {i} is no mined positive"
+            );
+        } else {
+            bg += 1;
+            let plain = m.negatives.contains(&smp.input);
+            let flip = m.negatives.iter().any(|x| mirror(x, n) == smp.input);
+            assert!(plain || flip, "background sample {i} is no mined crop");
+            mirrored += (flip && !plain) as usize;
+        }
+    }
+    assert!(
+        bg >= 8 && mirrored >= 1,
+        "{bg} background samples, {mirrored} mirrored"
+    );
+    let e = source().with_negatives(vec![vec![0.0; 5]]).err().unwrap();
+    assert!(format!("{e:#}").contains("mined negative 0"), "{e:#}");
+    let e = source()
+        .with_positives(vec![(vec![0.0; 3 * n * n], 3)])
+        .err()
+        .unwrap();
+    assert!(format!("{e:#}").contains("mined positive 0"), "{e:#}");
+
+    // The command: mines, trains, records them.
+    let ck = scratch("mined-ck");
+    let cfg_path = ck.join("tiny.toml");
+    std::fs::write(&cfg_path, toml::to_string(&cfg).unwrap()).unwrap();
+    let mut args = TrainClsArgs {
+        models: None,
+        objects: vec!["block".into(), "bottle".into(), "horn".into()],
+        config: Some(cfg_path),
+        steps: Some(20),
+        dataset: Some(root.clone()),
+        dataset_detections: Some(dets_path.clone()),
+        checkpoints: ck.clone(),
+        quiet: true,
+        ..Default::default()
+    };
+    let rep = train_cls(&args).unwrap();
+    assert_eq!(rep.steps, 20);
+    let pred = ClsPredictor::load(&ck).unwrap();
+    let info = pred.meta.mined.expect("the sidecar records the negatives");
+    assert_eq!(
+        (info.negatives, info.on_background, info.detections_seen),
+        (off, off, total)
+    );
+    assert_eq!(info.positives, m.positives.len());
+
+    // Detections of images the dataset does not have.
+    let other = root.join("other.json");
+    let mut mask = ipose::base::mask::Mask::new(640, 480);
+    mask.fill_rect(0, 0, 30, 30);
+    write_detections(&other, &[DetectionRecord::new(77, 0, 1, 0.5, &mask, -1.0)]).unwrap();
+    args.dataset_detections = Some(other);
+    let e = train_cls(&args).expect_err("detections of other images");
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("other.json") && msg.contains("this dataset"),
+        "{msg}"
+    );
+    let _ = std::fs::remove_dir_all(&root);
+    let _ = std::fs::remove_dir_all(&ck);
+}

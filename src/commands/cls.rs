@@ -1,17 +1,22 @@
 //! `ipose train-cls`: trains the second look ([`crate::nets::cls`]). Parsing and printing
 //! only.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context, Result};
 
 use crate::base::camera::Intrinsics;
+use crate::base::mask::Mask;
+use crate::data::bop::BopDataset;
+use crate::data::detections::{write_detections, DetectionRecord, DetectionSet};
 use crate::data::model_info::find_model;
 use crate::data::models::load_models;
 use crate::data::synth::Backgrounds;
-use crate::nets::cls::train::{run as cls_run, ClsReport, ClsTrainer};
+use crate::nets::cls::mined::{mine_detections, MinedCrops};
+use crate::nets::cls::train::{run as cls_run, ClsReport, ClsTrainer, MinedInfo, MODALITY};
 use crate::nets::cls::ClsConfig;
 use crate::nets::common::budget::Budget;
+use crate::nets::seg::predict::SegPredictor;
 
 /// The arguments of `ipose train-cls`.
 #[derive(Debug, Clone, clap::Args)]
@@ -38,6 +43,21 @@ pub struct TrainClsArgs {
     /// textures).
     #[arg(long)]
     pub backgrounds: Option<PathBuf>,
+    /// Training images (BOP dataset, never a validation set, e.g. the crowded scenes of
+    /// `configs/recipes/synth_rgb_stage2_scenes.toml`) that the colour segmentation network in
+    /// --checkpoints detects: the detections (almost) off every annotated object become
+    /// background crops (`[train] mined_share` of them), those that match an instance become
+    /// crops of its object cut by the detector's mask (`[train] mined_positive_share` of the
+    /// object crops). The detections are written to `clsnet_rgb.mined_detections.json`.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    #[arg(long, default_value = "train")]
+    pub split: String,
+    /// With --dataset: its detections read from this file (BOP detections JSON, e.g. the
+    /// `detections.json` of `ipose eval --dataset D --split S --seg net --second-look false`)
+    /// instead of detected by the network in --checkpoints.
+    #[arg(long, requires = "dataset")]
+    pub dataset_detections: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Folder the checkpoint set (`clsnet_rgb.*`) is written to: the segmentation
@@ -57,6 +77,9 @@ impl Default for TrainClsArgs {
             steps: None,
             minutes: None,
             backgrounds: None,
+            dataset: None,
+            split: "train".into(),
+            dataset_detections: None,
             seed: 0,
             checkpoints: PathBuf::from("checkpoints"),
             quiet: false,
@@ -86,7 +109,18 @@ pub fn train(args: &TrainClsArgs) -> Result<ClsReport> {
             .collect::<Result<Vec<_>>>()?
     };
     let backgrounds = Backgrounds::load(args.backgrounds.as_deref())?;
-    let mut tr = ClsTrainer::new(&cfg, &models, Intrinsics::default(), backgrounds, args.seed)?;
+    let mined = match &args.dataset {
+        Some(root) => Some(mine(args, &cfg, &models, root)?),
+        None => None,
+    };
+    let mut tr = ClsTrainer::with_negatives(
+        &cfg,
+        &models,
+        Intrinsics::default(),
+        backgrounds,
+        args.seed,
+        mined,
+    )?;
     let budget =
         Budget::from_args(args.steps, args.minutes, cfg.train.steps).map_err(|e| anyhow!(e))?;
     let pb =
@@ -108,4 +142,111 @@ pub fn train(args: &TrainClsArgs) -> Result<ClsReport> {
         eprintln!("note: {n}");
     }
     Ok(report)
+}
+
+/// The hard negatives of `--dataset` and `--dataset-detections`, said on stderr unless
+/// quiet.
+fn mine(
+    args: &TrainClsArgs,
+    cfg: &ClsConfig,
+    models: &[crate::base::object::ObjectModel],
+    root: &Path,
+) -> Result<(MinedCrops, MinedInfo)> {
+    let ds = super::open_dataset(root, &args.split, args.quiet)?;
+    let file = match &args.dataset_detections {
+        Some(f) => f.clone(),
+        None => detect_dataset(&ds, &args.checkpoints, args.quiet)?,
+    };
+    let file = file.as_path();
+    let dets = DetectionSet::load(file)?;
+    let ids: Vec<u32> = models.iter().map(|m| m.id).collect();
+    let mut m = mine_detections(&ds, &dets, &ids, cfg.net.input_size, cfg.train.crop_padding)?;
+    if cfg.train.mined_positive_share == 0.0 {
+        // Not drawn: not held.
+        m.positives.clear();
+    }
+    if m.negatives.is_empty() && !args.quiet {
+        eprintln!(
+            "note: none of the {} detections in {} lies off the annotated objects of {}: the background class keeps its photo patches alone",
+            m.detections,
+            file.display(),
+            root.display()
+        );
+    }
+    if !args.quiet {
+        eprintln!(
+            "hard negatives: {} of {} detections in {} lie on the background; {} kept; {} positives (detections matching an instance) drawn",
+            m.on_background,
+            m.detections,
+            file.display(),
+            m.negatives.len(),
+            m.positives.len()
+        );
+    }
+    let info = MinedInfo {
+        dataset: format!("{} ({})", root.display(), args.split),
+        detections: file.display().to_string(),
+        detections_seen: m.detections,
+        on_background: m.on_background,
+        negatives: m.negatives.len(),
+        positives: m.positives.len(),
+    };
+    Ok((m, info))
+}
+
+/// Where `train-cls --dataset` writes the colour segmentation network's detections of it.
+pub fn mined_detections_path(checkpoints: &Path) -> PathBuf {
+    checkpoints.join(format!("clsnet_{}.mined_detections.json", MODALITY.name()))
+}
+
+/// Every image of `ds` detected by the colour segmentation network in `checkpoints` (its own
+/// inference settings, as `eval --seg net` and `predict` run it), written as a BOP detections
+/// file ([`mined_detections_path`]); an error names what is missing.
+fn detect_dataset(ds: &BopDataset, checkpoints: &Path, quiet: bool) -> Result<PathBuf> {
+    let seg = SegPredictor::load(checkpoints, MODALITY).with_context(|| {
+        format!(
+            "train-cls --dataset {}: its images are detected by the colour segmentation network of {} (train it first, or give --dataset-detections)",
+            ds.root.display(),
+            checkpoints.display()
+        )
+    })?;
+    let images = ds.images();
+    let pb = super::synth::progress_bar(images.len(), "detecting", quiet);
+    let mut recs = Vec::new();
+    for &(si, im_id) in &images {
+        let s = &ds.scenes[si];
+        let frame = s.load_frame(im_id).with_context(|| {
+            format!(
+                "scene {} image {im_id} of {}",
+                s.scene_id,
+                ds.root.display()
+            )
+        })?;
+        let t0 = std::time::Instant::now();
+        let found = seg.predict(&frame.rgb, None)?;
+        let secs = t0.elapsed().as_secs_f64();
+        let (w, h) = frame.rgb.dimensions();
+        for d in found {
+            let m = Mask {
+                width: w,
+                height: h,
+                data: d.mask,
+            };
+            recs.push(DetectionRecord::new(
+                s.scene_id,
+                im_id,
+                seg.meta.obj_ids[d.class],
+                d.score as f64,
+                &m,
+                secs,
+            ));
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    std::fs::create_dir_all(checkpoints)
+        .with_context(|| format!("creating {}", checkpoints.display()))?;
+    let path = mined_detections_path(checkpoints);
+    write_detections(&path, &recs)?;
+    Ok(path)
 }

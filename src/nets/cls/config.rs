@@ -61,6 +61,13 @@ pub struct ClsTrainConfig {
     pub occlusion_prob: f64,
     /// Share of samples of the background class (photo patches cut by random blob masks).
     pub background_share: f64,
+    /// With the detector's own detections of training images (`train-cls --dataset`,
+    /// [`super::mined`]): the share of the background samples drawn from those on the
+    /// background.
+    pub mined_share: f64,
+    /// With them: the share of the object samples drawn from those that match an instance,
+    /// cut by the detector's mask and labelled with the instance's object.
+    pub mined_positive_share: f64,
     /// Held-out crops the validation classifies (half of them occluded).
     pub val_size: usize,
     pub val_every: u64,
@@ -77,6 +84,8 @@ impl Default for ClsTrainConfig {
             crop_padding: 0.15,
             occlusion_prob: 0.6,
             background_share: 0.15,
+            mined_share: 0.5,
+            mined_positive_share: 0.25,
             val_size: 256,
             val_every: 500,
         }
@@ -151,6 +160,8 @@ impl ClsConfig {
             ("train.min_lr_factor", t.min_lr_factor),
             ("train.occlusion_prob", t.occlusion_prob),
             ("train.background_share", t.background_share),
+            ("train.mined_share", t.mined_share),
+            ("train.mined_positive_share", t.mined_positive_share),
         ] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(format!("{k} = {v}: needs 0 to 1"));

@@ -16,12 +16,17 @@
 //! background class on photo patches cut by random blob masks. So it learns from the same
 //! renders that transfer to real photos for stage 2.
 //!
+//! With `train-cls --dataset` ([`mined`]) it also learns from the segmentation network's own
+//! detections of training images: those on the background as background, those of an object
+//! as that object, cut by the detector's masks.
+//!
 //! At inference ([`predict::relabel`]) every detection becomes a detection of each class the
 //! classifier gives at least `min_class_prob`, scored `s^(1−a) · p^a` (`s` the detector's
 //! score, `p` the classifier's probability, `a` = `weight`), with the mask head's mask of
 //! that class; then NMS within each class by mask IoU.
 
 pub mod config;
+pub mod mined;
 pub mod net;
 pub mod predict;
 pub mod train;

@@ -74,23 +74,10 @@ impl ClsPredictor {
         let mut x = Vec::new();
         let mut which = Vec::new();
         for (i, m) in masks.iter().enumerate() {
-            if m.count() < MIN_LOOK_PIXELS {
-                continue;
+            if let Some(input) = look_input(rgb, m, s, pad) {
+                x.extend(input);
+                which.push(i);
             }
-            let Some(win) = CropWindow::from_mask(m, pad) else {
-                continue;
-            };
-            x.extend(make_input(
-                rgb,
-                None,
-                Some(m),
-                &win,
-                s,
-                MODALITY,
-                1.0,
-                false,
-            ));
-            which.push(i);
         }
         let mut out = vec![None; masks.len()];
         if which.is_empty() {
@@ -107,6 +94,27 @@ impl ClsPredictor {
         }
         Ok(out)
     }
+}
+
+/// The second look's input for the detection of mask `mask` in `rgb`: the instance-aware
+/// crop of the coordinate networks (the mask's tight box made square and enlarged by
+/// `padding`, resized to `size` × `size`, the pixels outside the mask zeroed), `[3, S, S]`;
+/// `None` for a mask of fewer than [`MIN_LOOK_PIXELS`] pixels.
+pub fn look_input(rgb: &RgbImage, mask: &Mask, size: usize, padding: f64) -> Option<Vec<f32>> {
+    if mask.count() < MIN_LOOK_PIXELS {
+        return None;
+    }
+    let win = CropWindow::from_mask(mask, padding)?;
+    Some(make_input(
+        rgb,
+        None,
+        Some(mask),
+        &win,
+        size,
+        MODALITY,
+        1.0,
+        false,
+    ))
 }
 
 /// An error unless `a` is a weight of the second look (0–1).

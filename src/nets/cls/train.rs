@@ -12,6 +12,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::config::ClsConfig;
+use super::mined::MinedCrops;
 use super::net::{init_varmap, ClsNet};
 use crate::base::camera::Intrinsics;
 use crate::base::modality::Modality;
@@ -71,6 +72,14 @@ pub struct ClsSample {
 pub struct ClsSource {
     gens: Vec<Generator>,
     backgrounds: Backgrounds,
+    /// Mined hard negatives ([`super::mined`]): inputs `[3, S, S]`, drawn for
+    /// `mined_share` of the background samples; empty without them.
+    negatives: Vec<Vec<f32>>,
+    mined_share: f64,
+    /// Mined positives (input, class), drawn for `mined_positive_share` of the object
+    /// samples; empty without them.
+    positives: Vec<(Vec<f32>, u32)>,
+    mined_positive_share: f64,
     size: usize,
     background_share: f64,
     seed: u64,
@@ -120,11 +129,53 @@ impl ClsSource {
         Ok(Self {
             gens,
             backgrounds,
+            negatives: Vec::new(),
+            mined_share: cfg.train.mined_share,
+            positives: Vec::new(),
+            mined_positive_share: cfg.train.mined_positive_share,
             size: cfg.net.input_size,
             background_share: cfg.train.background_share,
             seed,
             queue: cfg.stream.queue,
         })
+    }
+
+    /// The source with `negatives` as the background class's hard negatives (each an input
+    /// `[3, S, S]` of this source's side, [`super::mined::mine_detections`]).
+    pub fn with_negatives(mut self, negatives: Vec<Vec<f32>>) -> Result<Self> {
+        let len = 3 * self.size * self.size;
+        if let Some(bad) = negatives.iter().position(|x| x.len() != len) {
+            bail!(
+                "mined negative {bad} has {} values, the second look's {n}×{n} input {len}",
+                negatives[bad].len(),
+                n = self.size
+            );
+        }
+        self.negatives = negatives;
+        Ok(self)
+    }
+
+    /// The source with `positives` (input `[3, S, S]`, class index) among the object samples.
+    pub fn with_positives(mut self, positives: Vec<(Vec<f32>, u32)>) -> Result<Self> {
+        let len = 3 * self.size * self.size;
+        if let Some(bad) = positives
+            .iter()
+            .position(|(x, c)| x.len() != len || *c as usize >= self.gens.len())
+        {
+            bail!(
+                "mined positive {bad}: {} values of class {}, the second look's input has {len} and {} objects",
+                positives[bad].0.len(),
+                positives[bad].1,
+                self.gens.len()
+            );
+        }
+        self.positives = positives;
+        Ok(self)
+    }
+
+    /// Mined negatives the background class draws from.
+    pub fn negatives(&self) -> usize {
+        self.negatives.len()
     }
 
     /// Objects (the background class is this index).
@@ -148,6 +199,13 @@ impl ClsSource {
         if rng.random::<f64>() < self.background_share {
             return Ok(self.background(&mut rng));
         }
+        if !val && !self.positives.is_empty() && rng.random::<f64>() < self.mined_positive_share {
+            let (x, c) = &self.positives[rng.random_range(0..self.positives.len())];
+            return Ok(ClsSample {
+                input: x.clone(),
+                label: *c,
+            });
+        }
         let c = rng.random_range(0..self.gens.len());
         let s = if val {
             self.gens[c].validation_sample(i, i % 2 == 1)?
@@ -160,10 +218,22 @@ impl ClsSource {
         })
     }
 
-    /// A background crop: a photo patch (a procedural texture without photos) cut by a blob
-    /// of 1–3 random ellipses, as a detection on clutter is cut by its mask.
+    /// A background crop: for `mined_share` of them (with mined negatives) a mined one,
+    /// mirrored left to right half of the time; else a photo patch (a procedural texture
+    /// without photos) cut by a blob of 1–3 random ellipses, as a detection on clutter is cut
+    /// by its mask.
     fn background(&self, rng: &mut StdRng) -> ClsSample {
         let n = self.size;
+        let label = self.gens.len() as u32;
+        if !self.negatives.is_empty() && rng.random::<f64>() < self.mined_share {
+            let x = &self.negatives[rng.random_range(0..self.negatives.len())];
+            let input = if rng.random::<bool>() {
+                mirror(x, n)
+            } else {
+                x.clone()
+            };
+            return ClsSample { input, label };
+        }
         let side = rng.random_range(BACKGROUND_SIDE_PX[0]..=BACKGROUND_SIDE_PX[1]);
         let patch = self.backgrounds.sample_patch(n, side, rng);
         let mask = blob_mask(n, rng);
@@ -176,11 +246,17 @@ impl ClsSource {
                 }
             }
         }
-        ClsSample {
-            input,
-            label: self.gens.len() as u32,
-        }
+        ClsSample { input, label }
     }
+}
+
+/// `x` (`[C, n, n]`, row-major) mirrored left to right.
+pub fn mirror(x: &[f32], n: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(x.len());
+    for row in x.chunks(n) {
+        out.extend(row.iter().rev());
+    }
+    out
 }
 
 /// An `n × n` mask: the union of 1–3 random ellipses around the middle (never empty: the
@@ -234,6 +310,25 @@ pub struct ClsMeta {
     pub val_accuracy: Option<f64>,
     /// The same per class (objects, then background).
     pub val_class_accuracy: Vec<Option<f64>>,
+    /// The hard negatives it trained with, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mined: Option<MinedInfo>,
+}
+
+/// Where a second look's mined negatives came from ([`super::mined`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MinedInfo {
+    /// The BOP dataset and split of the training images.
+    pub dataset: String,
+    /// The detections file.
+    pub detections: String,
+    /// Detections looked at, those on the background, and the negatives kept.
+    pub detections_seen: usize,
+    pub on_background: usize,
+    pub negatives: usize,
+    /// Detections that match an instance of one of the objects, kept as positives.
+    #[serde(default)]
+    pub positives: usize,
 }
 
 /// What a run did.
@@ -279,7 +374,30 @@ impl ClsTrainer {
         backgrounds: Backgrounds,
         seed: u64,
     ) -> Result<Self> {
-        let src = Arc::new(ClsSource::new(cfg, models, k, backgrounds, seed)?);
+        Self::with_negatives(cfg, models, k, backgrounds, seed, None)
+    }
+
+    /// [`Self::new`] with mined hard negatives for the background class (`[train]
+    /// mined_share` of its samples) and their record.
+    pub fn with_negatives(
+        cfg: &ClsConfig,
+        models: &[ObjectModel],
+        k: Intrinsics,
+        backgrounds: Backgrounds,
+        seed: u64,
+        mined: Option<(MinedCrops, MinedInfo)>,
+    ) -> Result<Self> {
+        let mut src = ClsSource::new(cfg, models, k, backgrounds, seed)?;
+        let info = match mined {
+            Some((m, info)) => {
+                src = src
+                    .with_negatives(m.negatives)?
+                    .with_positives(m.positives)?;
+                Some(info)
+            }
+            None => None,
+        };
+        let src = Arc::new(src);
         let classes = src.objects() + 1;
         let in_ch = MODALITY.channels();
         let vm = init_varmap(&cfg.net, in_ch, classes, seed)?;
@@ -306,6 +424,7 @@ impl ClsTrainer {
                 total_steps: t.steps,
                 val_accuracy: None,
                 val_class_accuracy: Vec::new(),
+                mined: info,
             },
             vm,
             net,
