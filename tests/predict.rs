@@ -860,6 +860,29 @@ fn the_second_look_runs_by_default_in_colour_and_changes_the_detections() {
     assert!(!ok && err.contains("--second-look-weight"), "{err}");
 }
 
+/// `ipose eval` of the test split with the colour segmentation network of `ck` (its second
+/// look left out), true coordinates and RANSAC, `extra` flags, into `out`.
+fn eval_detector(s: &Setup, ck: &Path, extra: &[&str], out: &str) -> std::process::Output {
+    ipose()
+        .args(["eval", "--dataset"])
+        .arg(&s.data)
+        .args([
+            "--modality",
+            "rgb",
+            "--seg",
+            "net",
+            "--second-look",
+            "false",
+        ])
+        .args(["--coords", "gt", "--stages", "ransac", "--checkpoints"])
+        .arg(ck)
+        .args(extra)
+        .arg("--out")
+        .arg(s.dir.join(out))
+        .output()
+        .unwrap()
+}
+
 /// `ipose train-cls --dataset` without a detections file has the colour segmentation network
 /// of its folder detect the dataset's images: the detections it writes are those `eval --seg
 /// net` gives (apart from the timing), the second look trains on what they mine and records
@@ -890,23 +913,7 @@ fn train_cls_mines_the_segmentation_networks_own_detections() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(err.contains("hard negatives"), "{err}");
-    let o = ipose()
-        .args(["eval", "--dataset"])
-        .arg(&s.data)
-        .args([
-            "--modality",
-            "rgb",
-            "--seg",
-            "net",
-            "--second-look",
-            "false",
-        ])
-        .args(["--coords", "gt", "--stages", "ransac", "--checkpoints"])
-        .arg(&ck)
-        .arg("--out")
-        .arg(s.dir.join("mine-eval"))
-        .output()
-        .unwrap();
+    let o = eval_detector(s, &ck, &[], "mine-eval");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let records = |p: PathBuf| -> Vec<serde_json::Value> {
         let v: serde_json::Value =
@@ -941,6 +948,42 @@ fn train_cls_mines_the_segmentation_networks_own_detections() {
         !o.status.success()
             && err.contains("segmentation network")
             && err.contains("--dataset-detections"),
+        "{err}"
+    );
+}
+
+/// `--seg-max-detections N` caps the segmentation network's detections per image (the tiny
+/// network's checkpoint keeps 4): with 1, no image has more than one detection before the
+/// second look, and 0 is an error naming the setting.
+#[test]
+fn seg_max_detections_caps_the_detections_per_image() {
+    let s = setup();
+    let eval = |n: &str, out: &str| eval_detector(s, &s.ck, &["--seg-max-detections", n], out);
+    let per_image = |out: &str| {
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(s.dir.join(out).join("detections.json")).unwrap(),
+        )
+        .unwrap();
+        let mut n = std::collections::BTreeMap::new();
+        for r in v.as_array().unwrap() {
+            *n.entry((r["scene_id"].as_u64(), r["image_id"].as_u64()))
+                .or_insert(0) += 1;
+        }
+        n.values().copied().max().unwrap_or(0)
+    };
+    let o = eval("4", "cap4");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        per_image("cap4") > 1,
+        "the tiny network gives more than one detection an image"
+    );
+    let o = eval("1", "cap1");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(per_image("cap1"), 1);
+    let o = eval("0", "cap0");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("max_detections"),
         "{err}"
     );
 }

@@ -481,6 +481,11 @@ fn the_second_look_learns_the_detectors_false_positives_as_background() {
         bg >= 8 && mirrored >= 1,
         "{bg} background samples, {mirrored} mirrored"
     );
+    // The held-out crops are never mined ones: those are training crops.
+    for i in 0..40 {
+        let v = src.validation_sample(i).unwrap();
+        assert!(!m.negatives.contains(&v.input) && !m.positives.iter().any(|(p, _)| *p == v.input));
+    }
     let e = source().with_negatives(vec![vec![0.0; 5]]).err().unwrap();
     assert!(format!("{e:#}").contains("mined negative 0"), "{e:#}");
     let e = source()

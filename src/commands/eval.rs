@@ -83,6 +83,10 @@ pub struct EvalArgs {
     /// detections`.
     #[arg(long)]
     pub seg_cross_class: Option<bool>,
+    /// Detections kept per image at most, best first (after the per-class NMS); default: the
+    /// checkpoint's `max_detections` (20; 40 in the RGB recipe).
+    #[arg(long)]
+    pub seg_max_detections: Option<usize>,
     /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
     /// the symmetric variant whose rendered colours agree best with the image (`true` or
     /// `false`): the variants share silhouette and depth, only the colours tell them apart.
@@ -235,6 +239,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         refine_score: args.seg_refine_score,
         mask_box: args.seg_mask_box,
         cross_class: args.seg_cross_class,
+        max_detections: args.seg_max_detections,
         ensemble: args.seg_ensemble.clone(),
     };
     pipe.colour_turns = args.symmetry_colours;

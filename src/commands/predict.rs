@@ -109,6 +109,10 @@ pub struct PredictArgs {
     /// checkpoint's `infer_cross_class`. Not applied to `--detections`.
     #[arg(long)]
     pub seg_cross_class: Option<bool>,
+    /// Detections kept per image at most, best first (after the per-class NMS); default: the
+    /// checkpoint's `max_detections` (20; 40 in the RGB recipe).
+    #[arg(long)]
+    pub seg_max_detections: Option<usize>,
     /// Checkpoint folders of further segmentation networks of the same objects (comma-
     /// separated: runs of other seeds or recipes) whose detections are merged with those of
     /// `--checkpoints`' network: per-class NMS, each kept detection scored by the networks'
@@ -451,6 +455,7 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
             refine_score: args.seg_refine_score,
             mask_box: args.seg_mask_box,
             cross_class: args.seg_cross_class,
+            max_detections: args.seg_max_detections,
             ensemble: args.seg_ensemble.clone(),
             ..Default::default()
         },

@@ -118,6 +118,10 @@ pub struct SegmentArgs {
     /// checkpoint's `infer_cross_class`.
     #[arg(long)]
     pub cross_class: Option<bool>,
+    /// Detections kept per image at most, best first (after the per-class NMS); default: the
+    /// checkpoint's `max_detections` (20; 40 in the RGB recipe).
+    #[arg(long)]
+    pub max_detections: Option<usize>,
     /// Checkpoint folders of further segmentation networks of the same objects
     /// (comma-separated) whose detections are merged with those of `--checkpoints`' network
     /// (an ensemble: per-class NMS, each kept detection scored by the networks' mean score).
@@ -324,6 +328,7 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
         refine_score: args.refine_score,
         mask_box: args.mask_box,
         cross_class: args.cross_class,
+        max_detections: args.max_detections,
         ensemble: args.ensemble.clone(),
     };
     let p = SegPredictor::load_with(checkpoints, modality, &o)?;

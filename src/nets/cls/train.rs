@@ -197,7 +197,7 @@ impl ClsSource {
     fn draw(&self, i: u64, val: bool) -> Result<ClsSample> {
         let mut rng = sub_rng(self.seed, i, if val { CLS_VAL_SALT } else { CLS_SALT });
         if rng.random::<f64>() < self.background_share {
-            return Ok(self.background(&mut rng));
+            return Ok(self.background(&mut rng, val));
         }
         if !val && !self.positives.is_empty() && rng.random::<f64>() < self.mined_positive_share {
             let (x, c) = &self.positives[rng.random_range(0..self.positives.len())];
@@ -218,14 +218,14 @@ impl ClsSource {
         })
     }
 
-    /// A background crop: for `mined_share` of them (with mined negatives) a mined one,
-    /// mirrored left to right half of the time; else a photo patch (a procedural texture
-    /// without photos) cut by a blob of 1–3 random ellipses, as a detection on clutter is cut
-    /// by its mask.
-    fn background(&self, rng: &mut StdRng) -> ClsSample {
+    /// A background crop: for `mined_share` of them (with mined negatives; never in the
+    /// held-out `val` crops, as the mined ones are training crops) a mined one, mirrored left
+    /// to right half of the time; else a photo patch (a procedural texture without photos)
+    /// cut by a blob of 1–3 random ellipses, as a detection on clutter is cut by its mask.
+    fn background(&self, rng: &mut StdRng, val: bool) -> ClsSample {
         let n = self.size;
         let label = self.gens.len() as u32;
-        if !self.negatives.is_empty() && rng.random::<f64>() < self.mined_share {
+        if !val && !self.negatives.is_empty() && rng.random::<f64>() < self.mined_share {
             let x = &self.negatives[rng.random_range(0..self.negatives.len())];
             let input = if rng.random::<bool>() {
                 mirror(x, n)

@@ -271,6 +271,8 @@ pub struct SegOverrides {
     pub mask_box: Option<bool>,
     /// Soft suppression across classes (`infer_cross_class`).
     pub cross_class: Option<bool>,
+    /// Detections kept per image at most (`max_detections`).
+    pub max_detections: Option<usize>,
     /// Checkpoint folders of further networks of the same objects whose detections are
     /// merged with the network's ([`SegPredictor::add_member`]: an ensemble); empty: one
     /// network.
@@ -332,6 +334,9 @@ impl SegPredictor {
         }
         if let Some(on) = o.cross_class {
             p.set_cross_class(on);
+        }
+        if let Some(n) = o.max_detections {
+            p.set_max_detections(n)?;
         }
         Ok(p)
     }
@@ -449,6 +454,13 @@ impl SegPredictor {
     /// (the checkpoint's `infer_cross_class` otherwise; [`suppress_across_classes`]).
     pub fn set_cross_class(&mut self, on: bool) {
         self.for_all(&|t| t.infer_cross_class = on);
+    }
+
+    /// Keeps at most `n` detections per image instead of the checkpoint's `max_detections`
+    /// (the cap applies after the per-class NMS, to the network's and to an ensemble's merged
+    /// list); an error for 0.
+    pub fn set_max_detections(&mut self, n: usize) -> Result<()> {
+        self.set_checked("segmentation max_detections", |t| t.max_detections = n)
     }
 
     /// Decodes the images by this power instead of the checkpoint's `infer_gamma` (1: as
