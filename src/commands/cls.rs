@@ -113,7 +113,7 @@ pub fn train(args: &TrainClsArgs) -> Result<ClsReport> {
         Some(root) => Some(mine(args, &cfg, &models, root)?),
         None => None,
     };
-    let mut tr = ClsTrainer::with_negatives(
+    let mut tr = ClsTrainer::with_mined(
         &cfg,
         &models,
         Intrinsics::default(),
@@ -144,8 +144,9 @@ pub fn train(args: &TrainClsArgs) -> Result<ClsReport> {
     Ok(report)
 }
 
-/// The hard negatives of `--dataset` and `--dataset-detections`, said on stderr unless
-/// quiet.
+/// The crops mined from `--dataset` (its detections by the folder's segmentation network,
+/// or `--dataset-detections`), said on stderr unless quiet; no positives where none are drawn
+/// (`mined_positive_share = 0`).
 fn mine(
     args: &TrainClsArgs,
     cfg: &ClsConfig,
@@ -159,12 +160,12 @@ fn mine(
     };
     let file = file.as_path();
     let dets = DetectionSet::load(file)?;
-    let ids: Vec<u32> = models.iter().map(|m| m.id).collect();
-    let mut m = mine_detections(&ds, &dets, &ids, cfg.net.input_size, cfg.train.crop_padding)?;
-    if cfg.train.mined_positive_share == 0.0 {
-        // Not drawn: not held.
-        m.positives.clear();
-    }
+    let ids: Vec<u32> = if cfg.train.mined_positive_share > 0.0 {
+        models.iter().map(|m| m.id).collect()
+    } else {
+        Vec::new()
+    };
+    let m = mine_detections(&ds, &dets, &ids, cfg.net.input_size, cfg.train.crop_padding)?;
     if m.negatives.is_empty() && !args.quiet {
         eprintln!(
             "note: none of the {} detections in {} lies off the annotated objects of {}: the background class keeps its photo patches alone",

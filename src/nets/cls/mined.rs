@@ -66,9 +66,9 @@ pub fn on_object_share(det: &Mask, objects: &[Mask]) -> f64 {
 
 /// The detections `dets` of `ds`'s images cut as the second look's input of side `size` with
 /// `padding`: those on the background (at most [`MAX_NEGATIVES`], best-scored first) and those
-/// that match an instance of an object of `obj_ids` (class `c` is `obj_ids[c]`; at most
-/// [`MAX_POSITIVES`], worst-scored first). An error names the image, or the file whose detections fit no image of the
-/// dataset.
+/// that match an instance of an object of `obj_ids` (class `c` is `obj_ids[c]`; none for an
+/// empty list; at most [`MAX_POSITIVES`], worst-scored first). An error names the image, or
+/// the file whose detections fit no image of the dataset.
 pub fn mine_detections(
     ds: &BopDataset,
     dets: &DetectionSet,
@@ -76,7 +76,7 @@ pub fn mine_detections(
     size: usize,
     padding: f64,
 ) -> Result<MinedCrops> {
-    let mut found: Vec<(f64, Vec<f32>)> = Vec::new();
+    let mut negatives: Vec<(f64, Vec<f32>)> = Vec::new();
     let mut positives: Vec<(f64, Vec<f32>, u32)> = Vec::new();
     let (mut looked, mut matched_images) = (0usize, 0usize);
     for s in &ds.scenes {
@@ -102,7 +102,7 @@ pub fn mine_detections(
                 looked += 1;
                 if on_object_share(&d.mask, &objects) <= MAX_ON_OBJECT {
                     if let Some(x) = look_input(&frame.rgb, &d.mask, size, padding) {
-                        found.push((d.score, x));
+                        negatives.push((d.score, x));
                     }
                     continue;
                 }
@@ -131,15 +131,15 @@ pub fn mine_detections(
             ds.split
         );
     }
-    let on_background = found.len();
+    let on_background = negatives.len();
     // The hardest first; ties keep the file's order (a stable sort), so the pool is the same
     // on every run.
-    found.sort_by(|a, b| b.0.total_cmp(&a.0));
-    found.truncate(MAX_NEGATIVES);
+    negatives.sort_by(|a, b| b.0.total_cmp(&a.0));
+    negatives.truncate(MAX_NEGATIVES);
     positives.sort_by(|a, b| a.0.total_cmp(&b.0));
     positives.truncate(MAX_POSITIVES);
     Ok(MinedCrops {
-        negatives: found.into_iter().map(|(_, x)| x).collect(),
+        negatives: negatives.into_iter().map(|(_, x)| x).collect(),
         positives: positives.into_iter().map(|(_, x, c)| (x, c)).collect(),
         detections: looked,
         on_background,

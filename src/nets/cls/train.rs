@@ -173,11 +173,6 @@ impl ClsSource {
         Ok(self)
     }
 
-    /// Mined negatives the background class draws from.
-    pub fn negatives(&self) -> usize {
-        self.negatives.len()
-    }
-
     /// Objects (the background class is this index).
     pub fn objects(&self) -> usize {
         self.gens.len()
@@ -374,12 +369,13 @@ impl ClsTrainer {
         backgrounds: Backgrounds,
         seed: u64,
     ) -> Result<Self> {
-        Self::with_negatives(cfg, models, k, backgrounds, seed, None)
+        Self::with_mined(cfg, models, k, backgrounds, seed, None)
     }
 
-    /// [`Self::new`] with mined hard negatives for the background class (`[train]
-    /// mined_share` of its samples) and their record.
-    pub fn with_negatives(
+    /// [`Self::new`] with crops mined from the detector's own detections ([`super::mined`]):
+    /// its negatives for `[train] mined_share` of the background samples, its positives for
+    /// `mined_positive_share` of the object samples, and their record.
+    pub fn with_mined(
         cfg: &ClsConfig,
         models: &[ObjectModel],
         k: Intrinsics,
