@@ -56,8 +56,9 @@ pub fn encode(mask: &Mask) -> Rle {
     }
 }
 
-/// The mask of an RLE; the counts must cover the image exactly.
-pub fn decode(rle: &Rle) -> Result<Mask, RleError> {
+/// An error unless the RLE's counts cover its image exactly and the image is at most
+/// [`MAX_RLE_PIXELS`]: what [`decode`] needs, checked without decoding.
+pub fn check(rle: &Rle) -> Result<(), RleError> {
     let (w, h) = (rle.width, rle.height);
     let want = w as u64 * h as u64;
     if want > MAX_RLE_PIXELS {
@@ -67,6 +68,13 @@ pub fn decode(rle: &Rle) -> Result<Mask, RleError> {
     if got != want {
         return Err(RleError::Length { got, want, w, h });
     }
+    Ok(())
+}
+
+/// The mask of an RLE; the counts must cover the image exactly ([`check`]).
+pub fn decode(rle: &Rle) -> Result<Mask, RleError> {
+    check(rle)?;
+    let (w, h) = (rle.width, rle.height);
     let mut m = Mask::new(w, h);
     let mut i = 0usize;
     let mut v = false;
@@ -178,14 +186,21 @@ impl RleJson {
         }
     }
     pub fn to_mask(&self) -> Result<Mask, RleError> {
+        decode(&self.to_rle()?)
+    }
+
+    /// The run lengths, checked to cover the mask's size ([`check`]), not decoded.
+    pub fn to_rle(&self) -> Result<Rle, RleError> {
         let counts = match &self.counts {
             RleCounts::Compressed(s) => counts_from_string(s)?,
             RleCounts::Plain(v) => v.clone(),
         };
-        decode(&Rle {
+        let r = Rle {
             height: self.size[0],
             width: self.size[1],
             counts,
-        })
+        };
+        check(&r)?;
+        Ok(r)
     }
 }

@@ -58,11 +58,24 @@ pub struct ExternalDetection {
     pub mask: Mask,
 }
 
-/// A detections file, decoded and grouped by `(scene_id, image_id)`.
+/// A detection as [`DetectionSet`] holds it: the mask as its checked run lengths, decoded one
+/// image at a time by [`DetectionSet::image`] (a file of 24 000 detections decoded at once
+/// would take 7 GB at 640×480).
+#[derive(Debug, Clone)]
+pub struct StoredDetection {
+    pub obj_id: u32,
+    pub score: f64,
+    /// `[x0, y0, x1, y1]` in pixels.
+    pub bbox: [f32; 4],
+    /// The mask's run lengths (they cover its size); `None` for a box-only entry.
+    pub rle: Option<crate::base::rle::Rle>,
+}
+
+/// A detections file, checked and grouped by `(scene_id, image_id)`.
 #[derive(Debug, Clone)]
 pub struct DetectionSet {
     pub path: PathBuf,
-    pub by_image: BTreeMap<(u32, u32), Vec<ExternalDetection>>,
+    pub by_image: BTreeMap<(u32, u32), Vec<StoredDetection>>,
 }
 
 impl DetectionRecord {
@@ -93,7 +106,8 @@ impl DetectionRecord {
 }
 
 impl DetectionSet {
-    /// Reads and decodes a detections file.
+    /// Reads a detections file and checks every entry (finite score and box, run lengths that
+    /// cover their mask); the masks are decoded by [`Self::image`].
     pub fn load(path: &Path) -> Result<Self, DetectionsError> {
         let text = std::fs::read_to_string(path).map_err(|e| DetectionsError::Io {
             path: path.to_path_buf(),
@@ -105,7 +119,7 @@ impl DetectionSet {
         };
         let recs: Vec<DetectionRecord> = serde_json::from_str(&text)
             .map_err(|e| bad(format!("not a BOP detections list: {e}")))?;
-        let mut by_image: BTreeMap<(u32, u32), Vec<ExternalDetection>> = BTreeMap::new();
+        let mut by_image: BTreeMap<(u32, u32), Vec<StoredDetection>> = BTreeMap::new();
         for (i, r) in recs.iter().enumerate() {
             let what = format!(
                 "entry {i} (scene {}, image {}, object {})",
@@ -117,19 +131,19 @@ impl DetectionSet {
             if r.bbox[2] < 0.0 || r.bbox[3] < 0.0 {
                 return Err(bad(format!("{what}: bbox has a negative size")));
             }
-            let mask = match &r.segmentation {
-                Some(s) => s.to_mask().map_err(|e| bad(format!("{what}: {e}")))?,
-                None => Mask::new(0, 0),
+            let rle = match &r.segmentation {
+                Some(s) => Some(s.to_rle().map_err(|e| bad(format!("{what}: {e}")))?),
+                None => None,
             };
             let [x, y, w, h] = r.bbox;
             by_image
                 .entry((r.scene_id, r.image_id))
                 .or_default()
-                .push(ExternalDetection {
+                .push(StoredDetection {
                     obj_id: r.category_id,
                     score: r.score,
                     bbox: [x as f32, y as f32, (x + w) as f32, (y + h) as f32],
-                    mask,
+                    rle,
                 });
         }
         Ok(Self {
@@ -152,27 +166,41 @@ impl DetectionSet {
         };
         v.iter()
             .map(|d| {
-                let mut d = d.clone();
-                if d.mask.width == 0 && d.mask.height == 0 {
-                    let mut m = Mask::new(width, height);
-                    let b = d.bbox;
-                    m.fill_rect(
-                        b[0].max(0.0) as i64,
-                        b[1].max(0.0) as i64,
-                        b[2].ceil() as i64,
-                        b[3].ceil() as i64,
-                    );
-                    d.mask = m;
-                } else if d.mask.width != width || d.mask.height != height {
-                    return Err(DetectionsError::Invalid {
-                        path: self.path.clone(),
-                        msg: format!(
-                            "scene {scene_id}, image {image_id}: a mask of {}×{} for an image of {width}×{height}",
-                            d.mask.width, d.mask.height
-                        ),
-                    });
-                }
-                Ok(d)
+                let mask = match &d.rle {
+                    Some(r) if r.width != 0 || r.height != 0 => {
+                        if r.width != width || r.height != height {
+                            return Err(DetectionsError::Invalid {
+                                path: self.path.clone(),
+                                msg: format!(
+                                    "scene {scene_id}, image {image_id}: a mask of {}×{} for an image of {width}×{height}",
+                                    r.width, r.height
+                                ),
+                            });
+                        }
+                        crate::base::rle::decode(r).map_err(|e| DetectionsError::Invalid {
+                            path: self.path.clone(),
+                            msg: format!("scene {scene_id}, image {image_id}: {e}"),
+                        })?
+                    }
+                    // A box-only entry (or an empty size): its box as the mask.
+                    _ => {
+                        let mut m = Mask::new(width, height);
+                        let b = d.bbox;
+                        m.fill_rect(
+                            b[0].max(0.0) as i64,
+                            b[1].max(0.0) as i64,
+                            b[2].ceil() as i64,
+                            b[3].ceil() as i64,
+                        );
+                        m
+                    }
+                };
+                Ok(ExternalDetection {
+                    obj_id: d.obj_id,
+                    score: d.score,
+                    bbox: d.bbox,
+                    mask,
+                })
             })
             .collect()
     }
