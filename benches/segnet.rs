@@ -113,6 +113,7 @@ fn main() {
         "segnet suppression across classes of 20 overlapping detections in a 640×480 image (with their copy): median {:.2} ms",
         median(&t)
     );
+    recipe_inference(&photo);
     stream(&SegNetConfig::default(), Default::default(), "the defaults");
     // The RGB recipe's cluttered stream (configs/recipes/segnet_rgb_30min.toml).
     stream(
@@ -281,6 +282,36 @@ fn network(cfg: &SegNetConfig) {
         "segnet ({variant}) inference at scale 1.5 with test-time flipping: median {:.1} ms per image",
         median(&t)
     );
+}
+
+/// The RGB recipe's whole inference on one 640×480 image (`nets::seg::predict::predict`: the
+/// decoding, both flipped views, up to 40 detections with the masks refined by colour and
+/// scored by their agreement, their boxes from their masks, the suppression across classes;
+/// an untrained network with the score threshold at 0, so that every image fills the cap as
+/// every `ood` image does): at 1.5 alone, the recipe's one scale before, and at its three
+/// scales averaged (`infer_scales = [1.25, 1.5, 1.75]`, `infer_scale_merge = "mean"`).
+fn recipe_inference(photo: &image::RgbImage) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("configs/recipes/segnet_rgb_30min.toml");
+    let mut cfg: ipose::nets::seg::config::SegConfig =
+        toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    cfg.train.score_threshold = 0.0;
+    let vm = init_varmap(&cfg.net, 8, 0).unwrap();
+    let net = build(&cfg.net, 8, &vm).unwrap();
+    let recipe = cfg.train.infer_scales.clone();
+    for (what, scales) in [("1.5 alone", vec![1.5]), ("the recipe's, averaged", recipe)] {
+        cfg.train.infer_scales = scales.clone();
+        let mut n = 0;
+        let t = time_ms(1, 5, || {
+            n = ipose::nets::seg::predict::predict(&net, &cfg, photo, None)
+                .unwrap()
+                .len();
+        });
+        println!(
+            "segnet RGB recipe inference, scales {scales:?} ({what}), 640×480 image: median {:.1} ms ({n} detections)",
+            median(&t)
+        );
+    }
 }
 
 /// The image stream's speed on one thread.

@@ -46,16 +46,21 @@ fn the_rgbd_stage1_recipe_parses_to_a_valid_depth_network_with_fine_masks_run_at
     assert_eq!(cfg.train.infer_scales, vec![1.5]);
 }
 
-/// The RGB stage-1 recipe parses to a colour-only network with fine masks run at 1.5, trained
-/// on a cluttered stream.
+/// The RGB stage-1 recipe parses to a colour-only network with fine masks run at 1.25, 1.5 and
+/// 1.75 with their detections averaged, trained on a cluttered stream.
 #[test]
-fn the_rgb_stage1_recipe_parses_to_a_colour_network_with_fine_masks_run_at_1_5() {
+fn the_rgb_stage1_recipe_parses_to_a_colour_network_with_fine_masks_run_at_three_scales_averaged() {
     let cfg = seg_recipe("segnet_rgb_30min.toml");
     assert!(!cfg.net.depth && cfg.net.mask_fine);
     assert!(cfg.net.validate().is_ok());
     assert_eq!(cfg.net.in_channels(), 3);
     assert!(cfg.train.validate().is_ok());
-    assert_eq!(cfg.train.infer_scales, vec![1.5]);
+    assert_eq!(cfg.train.infer_scales, vec![1.25, 1.5, 1.75]);
+    assert_eq!(
+        cfg.train.infer_scale_merge,
+        ipose::nets::seg::config::ScaleMerge::Mean
+    );
+    assert_eq!(cfg.train.max_detections, 40);
     assert!(cfg.train.infer_refine && cfg.train.infer_refine_score && cfg.train.infer_mask_box);
     assert!(cfg.train.infer_cross_class);
     assert!(cfg.stream.validate().is_ok());

@@ -987,3 +987,80 @@ fn seg_max_detections_caps_the_detections_per_image() {
         "{err}"
     );
 }
+
+/// `infer_scale_merge = "mean"` (`--seg-scale-merge mean`): each scale runs the whole
+/// inference on its own and a detection is scored by the mean over the scales of their best
+/// same-class detection overlapping it (box IoU above the NMS threshold; 0 for a scale
+/// without one). Two runs of one scale give that scale's own detections; two scales give
+/// the mean of what each alone gives; with a scale split it is an error naming both keys.
+#[test]
+fn the_scales_merged_by_their_mean_score_are_an_ensemble_of_the_scales() {
+    use ipose::nets::common::roi::iou_xyxy;
+    use ipose::nets::seg::config::ScaleMerge;
+    use ipose::nets::seg::predict::{SegOverrides, SegPredictor};
+    let s = setup();
+    let img = image::open(s.data.join("test/000000/rgb/000000.png"))
+        .unwrap()
+        .to_rgb8();
+    let run = |scales: &[f32], merge: ScaleMerge| {
+        let o = SegOverrides {
+            scales: Some(scales.to_vec()),
+            scale_merge: Some(merge),
+            ..Default::default()
+        };
+        let p = SegPredictor::load_with(&s.ck, Modality::Rgb, &o).unwrap();
+        let nms_iou = p.meta.config.train.nms_iou;
+        (p.predict(&img, None).unwrap(), nms_iou)
+    };
+    let key = |d: &ipose::base::detection::Instance| (d.class, d.bbox, d.score);
+    let (one, _) = run(&[1.0], ScaleMerge::Nms);
+    let (twice, _) = run(&[1.0, 1.0], ScaleMerge::Mean);
+    assert!(!one.is_empty(), "the tiny network detects something");
+    assert_eq!(
+        one.iter().map(key).collect::<Vec<_>>(),
+        twice.iter().map(key).collect::<Vec<_>>(),
+        "one scale run twice and averaged is that scale"
+    );
+    let (a, _) = run(&[1.0], ScaleMerge::Nms);
+    let (b, _) = run(&[1.5], ScaleMerge::Nms);
+    let (m, iou) = run(&[1.0, 1.5], ScaleMerge::Mean);
+    assert!(!m.is_empty());
+    let best = |list: &[ipose::base::detection::Instance], d: &ipose::base::detection::Instance| {
+        list.iter()
+            .filter(|e| {
+                e.class == d.class && (e.bbox == d.bbox || iou_xyxy(&e.bbox, &d.bbox) > iou)
+            })
+            .map(|e| e.score)
+            .fold(0.0f32, f32::max)
+    };
+    let mut halved = 0;
+    for d in &m {
+        let (sa, sb) = (best(&a, d), best(&b, d));
+        assert!(
+            (d.score - 0.5 * (sa + sb)).abs() < 1e-5,
+            "{} is not the mean of {sa} and {sb}",
+            d.score
+        );
+        halved += (sa == 0.0 || sb == 0.0) as usize;
+    }
+    eprintln!(
+        "scale 1: {}, 1.5: {}, merged: {} detections ({halved} found at one scale only)",
+        a.len(),
+        b.len(),
+        m.len()
+    );
+    let o = SegOverrides {
+        scales: Some(vec![1.0, 1.5]),
+        split_px: Some(30.0),
+        scale_merge: Some(ScaleMerge::Mean),
+        ..Default::default()
+    };
+    let err = SegPredictor::load_with(&s.ck, Modality::Rgb, &o)
+        .err()
+        .map(|e| format!("{e:#}"))
+        .unwrap_or_default();
+    assert!(
+        err.contains("infer_scale_merge") && err.contains("infer_split_px"),
+        "{err}"
+    );
+}

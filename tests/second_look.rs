@@ -534,3 +534,79 @@ fn the_second_look_learns_the_detectors_false_positives_as_background() {
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&ck);
 }
+
+/// The second looks of an ensemble's members: their class probabilities are averaged
+/// (`ClsPredictor::add_member`), `second_look_wanted` adds the one of each `--seg-ensemble`
+/// folder that holds one and skips a folder without, and a classifier of other objects is
+/// an error.
+#[test]
+fn an_ensembles_second_looks_average_their_probabilities() {
+    let models = objects();
+    let cfg = tiny();
+    let bg = || Backgrounds::load(None).unwrap();
+    let train = |seed: u64, name: &str| {
+        let mut tr = ClsTrainer::new(&cfg, &models, Intrinsics::linemod(), bg(), seed).unwrap();
+        let dir = scratch(name);
+        run(&mut tr, Budget::Steps(40), &dir, &mut |_| {}).unwrap();
+        dir
+    };
+    let (da, db) = (train(3, "ens-a"), train(4, "ens-b"));
+    let empty = scratch("ens-none");
+    let (a, b) = (
+        ClsPredictor::load(&da).unwrap(),
+        ClsPredictor::load(&db).unwrap(),
+    );
+    let masks: Vec<ipose::base::mask::Mask> = models
+        .iter()
+        .map(|m| ipose::base::mask::Mask {
+            width: 640,
+            height: 480,
+            data: frame_of(m, 60.0).1,
+        })
+        .collect();
+    let (img, _) = frame_of(&models[0], 60.0);
+    let (pa, pb) = (
+        a.probabilities(&img, &masks).unwrap(),
+        b.probabilities(&img, &masks).unwrap(),
+    );
+    let both = ipose::nets::cls::predict::second_look_wanted(
+        Some(true),
+        true,
+        ipose::base::modality::Modality::Rgb,
+        &da,
+        &[db.clone(), empty.clone()],
+        true,
+    )
+    .unwrap()
+    .unwrap();
+    assert_eq!(
+        both.networks(),
+        2,
+        "the folder without a second look is skipped"
+    );
+    let pm = both.probabilities(&img, &masks).unwrap();
+    let mut apart = 0.0f32;
+    for ((m, a), b) in pm.iter().zip(&pa).zip(&pb) {
+        let (m, a, b) = (
+            m.as_ref().unwrap(),
+            a.as_ref().unwrap(),
+            b.as_ref().unwrap(),
+        );
+        for ((m, a), b) in m.iter().zip(a).zip(b) {
+            assert!(
+                (m - 0.5 * (a + b)).abs() < 1e-5,
+                "{m} is not the mean of {a} and {b}"
+            );
+            apart = apart.max((a - b).abs());
+        }
+    }
+    assert!(apart > 1e-3, "two seeds give two classifiers ({apart})");
+    let mut alone = ClsPredictor::load(&da).unwrap();
+    let mut other = ClsPredictor::load(&db).unwrap();
+    other.meta.obj_ids.reverse();
+    let err = alone.add_member(other).unwrap_err().to_string();
+    assert!(err.contains("same models"), "{err}");
+    for d in [da, db, empty] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}

@@ -12,6 +12,7 @@ use crate::data::detections::{write_detections, DetectionSet};
 use crate::eval::bop_results::{write_csv, BopResult};
 use crate::eval::draw::{bar_chart, box3d, outline};
 use crate::eval::runner::{summarize, EvalOptions, Record, Summary};
+use crate::nets::seg::config::ScaleMerge;
 use crate::pipeline::verified::ClassVerification;
 use crate::pipeline::{CoordSource, Pipeline, SegOverrides, SegSource, Stages, Variant};
 use crate::render::Renderer;
@@ -41,10 +42,17 @@ pub struct EvalArgs {
     /// 0: every scale's detections merged by NMS); default: the checkpoint's `infer_split_px`.
     #[arg(long)]
     pub seg_split_px: Option<f32>,
+    /// With several `--seg-scales`, how their detections are merged: `nms` (the best-scored
+    /// kept) or `mean` (each scale run on its own, each detection scored by the mean over the
+    /// scales of their best detection of it, as an ensemble's networks); default: the
+    /// checkpoint's `infer_scale_merge`.
+    #[arg(long, value_enum)]
+    pub seg_scale_merge: Option<ScaleMerge>,
     /// Checkpoint folders of further segmentation networks (comma-separated: runs of other
     /// seeds or recipes, of the same objects) whose detections are merged with those of
     /// `--checkpoints`' network: per-class NMS, each kept detection scored by the networks'
-    /// mean score (an ensemble; one network's inference time each).
+    /// mean score (an ensemble; one network's inference time each). With the second look,
+    /// each member folder that holds one adds its classifier (their probabilities averaged).
     #[arg(long, value_delimiter = ',')]
     pub seg_ensemble: Vec<PathBuf>,
     /// Re-label the detections with the segmentation network's RoI classifier (`true` or
@@ -232,6 +240,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
     pipe.seg = SegOverrides {
         scales: (!args.seg_scales.is_empty()).then(|| args.seg_scales.clone()),
         split_px: args.seg_split_px,
+        scale_merge: args.seg_scale_merge,
         roi_rescore: args.seg_rescore,
         flip: args.seg_flip,
         gamma: args.seg_gamma,
@@ -248,6 +257,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport> {
         args.seg == SegSource::Net,
         args.modality,
         &args.checkpoints,
+        &args.seg_ensemble,
         args.quiet,
     )?;
     if let Some(w) = args.second_look_weight {

@@ -17,6 +17,7 @@ use crate::data::model_info::find_model;
 use crate::data::models::load_models;
 use crate::eval::bop_results::BopResult;
 use crate::nets::common::model_set::ModelSet;
+use crate::nets::seg::config::ScaleMerge;
 use crate::pipeline::estimator::{
     Estimator, EstimatorOptions, ImagePoses, Stage1, DEFAULT_MIN_SCORE,
 };
@@ -89,6 +90,16 @@ pub struct PredictArgs {
     /// ipose renders it; 1: as it is); default: the checkpoint's `infer_gamma`.
     #[arg(long)]
     pub seg_gamma: Option<f32>,
+    /// Inference scales of the segmentation network (comma-separated, e.g. `1.25,1.5,1.75`);
+    /// default: the checkpoint's `infer_scales`. Not applied to `--detections`.
+    #[arg(long, value_delimiter = ',')]
+    pub seg_scales: Vec<f32>,
+    /// With several scales, how their detections are merged: `nms` (the best-scored kept) or
+    /// `mean` (each scale run on its own, each detection scored by the mean over the scales
+    /// of their best detection of it); default: the checkpoint's `infer_scale_merge`. Not
+    /// applied to `--detections`.
+    #[arg(long, value_enum)]
+    pub seg_scale_merge: Option<ScaleMerge>,
     /// Refine the segmentation network's masks by the photo's colours (`true` or `false`:
     /// each mask re-drawn within a band around its outline, so that it follows the photo's
     /// edges); default: the checkpoint's `infer_refine`. Not applied to `--detections`.
@@ -116,8 +127,9 @@ pub struct PredictArgs {
     /// Checkpoint folders of further segmentation networks of the same objects (comma-
     /// separated: runs of other seeds or recipes) whose detections are merged with those of
     /// `--checkpoints`' network: per-class NMS, each kept detection scored by the networks'
-    /// mean score (an ensemble; one network's segmentation time each). Not applied to
-    /// `--detections`.
+    /// mean score (an ensemble; one network's segmentation time each). With the second
+    /// look, each member folder that holds one adds its classifier (their probabilities
+    /// averaged). Not applied to `--detections`.
     #[arg(long, value_delimiter = ',')]
     pub seg_ensemble: Vec<PathBuf>,
     /// Stage 3 turns the pose of an object with discrete symmetries (`models_info.json`) to
@@ -450,6 +462,8 @@ pub fn run(args: &PredictArgs) -> Result<PosesFile> {
         seed: args.seed,
         verify_classes: args.verify_classes,
         seg: SegOverrides {
+            scales: (!args.seg_scales.is_empty()).then(|| args.seg_scales.clone()),
+            scale_merge: args.seg_scale_merge,
             gamma: args.seg_gamma,
             refine: args.seg_refine,
             refine_score: args.seg_refine_score,

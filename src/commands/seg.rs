@@ -8,7 +8,7 @@ use image::{Rgb, RgbImage};
 use crate::base::modality::Modality;
 use crate::data::bop::{load_image, Mask};
 use crate::data::model_info::find_model;
-use crate::nets::seg::config::SegConfig;
+use crate::nets::seg::config::{ScaleMerge, SegConfig};
 use crate::nets::seg::predict::{SegOverrides, SegPredictor};
 use crate::nets::seg::run::SegTrainReport;
 use crate::nets::seg::train::{prepare, SegTrainer};
@@ -91,6 +91,11 @@ pub struct SegmentArgs {
     /// checkpoint's `infer_split_px`.
     #[arg(long)]
     pub split_px: Option<f32>,
+    /// With several scales, how their detections are merged: `nms` (the best-scored kept) or
+    /// `mean` (each scale run on its own, each detection scored by the mean over the scales
+    /// of their best detection of it); default: the checkpoint's `infer_scale_merge`.
+    #[arg(long, value_enum)]
+    pub scale_merge: Option<ScaleMerge>,
     /// Test-time flipping (`true` or `false`: also run on the mirrored image and average the
     /// two views); default: the checkpoint's `infer_flip`.
     #[arg(long)]
@@ -321,6 +326,7 @@ pub fn segment(args: &SegmentArgs) -> Result<serde_json::Value> {
     let o = SegOverrides {
         scales: (!args.scales.is_empty()).then(|| args.scales.clone()),
         split_px: args.split_px,
+        scale_merge: args.scale_merge,
         roi_rescore: None,
         flip: args.flip,
         gamma: args.gamma,

@@ -195,6 +195,7 @@ pub fn ablation(
             .any(|v| v.seg == SegSource::Net && v.modality == Modality::Rgb),
         Modality::Rgb,
         checkpoints,
+        &[],
         true,
     )?
     .map(std::sync::Arc::new);

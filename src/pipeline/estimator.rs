@@ -238,6 +238,7 @@ impl<'a> Estimator<'a> {
             seg == SegSource::Net,
             modality,
             checkpoints,
+            &opts.seg.ensemble,
             true,
         )?
         .map(std::sync::Arc::new);

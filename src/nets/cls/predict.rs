@@ -26,6 +26,10 @@ pub struct ClsPredictor {
     pub meta: ClsMeta,
     net: ClsNet,
     _vm: VarMap,
+    /// Further classifiers of the same objects whose probabilities are averaged with this
+    /// one's ([`Self::add_member`]: the second looks of an ensemble's members); empty: this
+    /// classifier alone.
+    members: Vec<ClsPredictor>,
 }
 
 impl ClsPredictor {
@@ -55,7 +59,32 @@ impl ClsPredictor {
             )
         })?;
         let net = ClsNet::from_varmap(&meta.config.net, MODALITY.channels(), classes, &vm)?;
-        Ok(Self { meta, net, _vm: vm })
+        Ok(Self {
+            meta,
+            net,
+            _vm: vm,
+            members: Vec::new(),
+        })
+    }
+
+    /// Adds a classifier whose class probabilities are averaged with this one's (the second
+    /// look of an ensemble member: another seed's); it must know the same objects in the same
+    /// order. Its own crop size and padding are kept; this one's weight and thresholds decide.
+    pub fn add_member(&mut self, other: ClsPredictor) -> Result<()> {
+        if other.meta.obj_ids != self.meta.obj_ids {
+            bail!(
+                "second look of objects {:?} cannot be merged with one of {:?}: train both on the same models",
+                other.meta.obj_ids,
+                self.meta.obj_ids
+            );
+        }
+        self.members.push(other);
+        Ok(())
+    }
+
+    /// Number of classifiers whose probabilities are averaged (1 without members).
+    pub fn networks(&self) -> usize {
+        1 + self.members.len()
     }
 
     /// Sets the classifier's weight `a` in a detection's score `s^(1−a) · p^a`
@@ -67,8 +96,26 @@ impl ClsPredictor {
     }
 
     /// The class probabilities (objects, then background) of each mask's instance-aware
-    /// crop of `rgb`; `None` for a mask of fewer than [`MIN_LOOK_PIXELS`] pixels.
+    /// crop of `rgb`, averaged over the members ([`Self::add_member`]); `None` for a mask of
+    /// fewer than [`MIN_LOOK_PIXELS`] pixels.
     pub fn probabilities(&self, rgb: &RgbImage, masks: &[Mask]) -> Result<Vec<Option<Vec<f32>>>> {
+        let mut sum = self.own_probabilities(rgb, masks)?;
+        for m in &self.members {
+            for (acc, p) in sum.iter_mut().zip(m.own_probabilities(rgb, masks)?) {
+                if let (Some(acc), Some(p)) = (acc.as_mut(), p) {
+                    acc.iter_mut().zip(p).for_each(|(a, v)| *a += v);
+                }
+            }
+        }
+        let n = self.networks() as f32;
+        for p in sum.iter_mut().flatten() {
+            p.iter_mut().for_each(|v| *v /= n);
+        }
+        Ok(sum)
+    }
+
+    /// [`Self::probabilities`] of this classifier alone.
+    fn own_probabilities(&self, rgb: &RgbImage, masks: &[Mask]) -> Result<Vec<Option<Vec<f32>>>> {
         let s = self.meta.config.net.input_size;
         let pad = self.meta.config.train.crop_padding;
         let mut x = Vec::new();
@@ -142,21 +189,25 @@ pub fn detector_score(d: &Instance, k: usize) -> f32 {
 /// The second look a command runs, loaded: `asked` (`--second-look`), else by default the
 /// one of a colour pipeline (`modality` RGB) of the segmentation network (`seg_net`) whose
 /// `checkpoints` hold one — said on stderr unless `quiet`. Asked for, it must load: an error
-/// says what is missing, or that the masks do not come from the segmentation network.
+/// says what is missing, or that the masks do not come from the segmentation network. The
+/// segmentation network's ensemble members (`ensemble`, `--seg-ensemble`) that hold a second
+/// look of their own add it ([`ClsPredictor::add_member`]: the classifiers' probabilities
+/// averaged); one that holds none is said on stderr unless `quiet`.
 pub fn second_look_wanted(
     asked: Option<bool>,
     seg_net: bool,
     modality: crate::base::modality::Modality,
     checkpoints: &Path,
+    ensemble: &[std::path::PathBuf],
     quiet: bool,
 ) -> Result<Option<ClsPredictor>> {
-    match asked {
-        Some(false) => Ok(None),
+    let mut p = match asked {
+        Some(false) => return Ok(None),
         Some(true) => {
             if !seg_net {
                 bail!("--second-look decides the segmentation network's detections again: it needs the network's masks (--seg net, no --detections)");
             }
-            ClsPredictor::load(checkpoints).map(Some)
+            ClsPredictor::load(checkpoints)?
         }
         None => {
             if !(seg_net && modality == MODALITY && checkpoint_paths(checkpoints).0.exists()) {
@@ -169,9 +220,25 @@ pub fn second_look_wanted(
                     checkpoints.display()
                 );
             }
-            Ok(Some(p))
+            p
         }
+    };
+    for dir in ensemble {
+        if !checkpoint_paths(dir).0.exists() {
+            if !quiet {
+                eprintln!(
+                    "ensemble member {} holds no second look: the others' decide",
+                    dir.display()
+                );
+            }
+            continue;
+        }
+        let m = ClsPredictor::load(dir)
+            .with_context(|| format!("ensemble member {}", dir.display()))?;
+        p.add_member(m)
+            .with_context(|| format!("ensemble member {}", dir.display()))?;
     }
+    Ok(Some(p))
 }
 
 /// A frame's detections (object id, instance; `seg_ids` maps an instance's class index to

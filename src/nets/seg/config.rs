@@ -15,6 +15,18 @@ use crate::nets::seg::stream::SegStreamConfig;
 
 /// Most inference scales a config may list.
 pub const MAX_INFER_SCALES: usize = 4;
+/// How several inference scales' detections are merged (`[train] infer_scale_merge`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ScaleMerge {
+    /// Per-class NMS over every scale's detections: the best-scored is kept.
+    #[default]
+    Nms,
+    /// As an ensemble's networks: each detection scored by the mean over the scales of their
+    /// best detection of it (0 for a scale without one).
+    Mean,
+}
+
 /// Largest `infer_split_px` (network pixels).
 pub const MAX_INFER_SPLIT_PX: f32 = 4096.0;
 /// Smallest and largest inference scale.
@@ -53,6 +65,13 @@ pub struct SegTrainConfig {
     /// heatmap's reach, while a small one run at a small scale has too few pixels. 0: every
     /// scale's detections merged by NMS alone. A sidecar without the key reads as 0.
     pub infer_split_px: f32,
+    /// How the inference scales' detections are merged: `nms` (per-class NMS over all of
+    /// them, the best-scored kept) or `mean` (as an ensemble's networks,
+    /// `predict::merge_ensemble`: each scale run through the whole inference on its own, and
+    /// each kept detection scored by the mean over the scales of their best same-class
+    /// detection overlapping it, so that what one scale alone finds counts for less). With
+    /// one scale both are the same. A sidecar without the key reads as `nms`.
+    pub infer_scale_merge: ScaleMerge,
     /// Test-time flipping: each scale also runs on the image mirrored left-right, and the
     /// two views' heatmaps, box sizes, centre offsets and mask logits are averaged (twice
     /// the inference time). A sidecar without the key (an older checkpoint) flips too.
@@ -206,6 +225,14 @@ impl SegTrainConfig {
                 self.infer_split_px
             ));
         }
+        if self.infer_scale_merge == ScaleMerge::Mean && self.infer_split_px > 0.0 {
+            return Err(format!(
+                "train.infer_scale_merge = \"mean\" scores each detection by every scale, \
+                 train.infer_split_px = {} takes it from one: set infer_split_px = 0 or \
+                 infer_scale_merge = \"nms\"",
+                self.infer_split_px
+            ));
+        }
         if !(self.mixstyle_alpha > 0.0 && self.mixstyle_alpha.is_finite()) {
             return Err(format!(
                 "train.mixstyle_alpha = {}: needs a positive number",
@@ -237,6 +264,7 @@ impl Default for SegTrainConfig {
             max_detections: 20,
             infer_scales: vec![1.0],
             infer_split_px: 0.0,
+            infer_scale_merge: ScaleMerge::Nms,
             infer_flip: true,
             infer_gamma: 1.0,
             infer_refine: false,

@@ -1,6 +1,6 @@
 //! A trained segmentation network for inference: loaded from its checkpoint set (the one a
 //! pipeline of a modality uses, [`seg_for`]), run at the config's inference scales with
-//! test-time flipping, detections merged by NMS.
+//! test-time flipping, the scales' detections merged by NMS or by their mean score.
 
 use std::path::{Path, PathBuf};
 
@@ -11,7 +11,7 @@ use image::RgbImage;
 use crate::base::detection::{mask_box, mask_iou_within};
 use crate::base::modality::Modality;
 use crate::nets::seg::config::{
-    net_input, seg_for, seg_refusal, SegCheckpointMeta, SegConfig, SegTrainConfig,
+    net_input, seg_for, seg_refusal, ScaleMerge, SegCheckpointMeta, SegConfig, SegTrainConfig,
 };
 use crate::nets::seg::decode::{detect_flipped, Instance};
 use crate::nets::seg::net::{build, init_varmap, mirror_w, SegNet, SegNetConfig, DEEP_STRIDE};
@@ -26,6 +26,9 @@ use crate::nets::seg::refine::{refine_instances, RefineParams};
 /// class is scored down ([`suppress_across_classes`]). `depth` (mm, row-major
 /// at the image's size, 0 = missing) is needed by a network with depth input and ignored by
 /// the others.
+///
+/// With several scales and `infer_scale_merge = "mean"`, each scale runs through all of this
+/// on its own and their detections are merged as an ensemble's ([`merge_ensemble`]).
 pub fn predict(
     net: &SegNet,
     cfg: &SegConfig,
@@ -44,10 +47,19 @@ pub fn predict_decoded(
     depth: Option<&[f32]>,
     gamma: f32,
 ) -> Result<Vec<Instance>> {
+    let t = &cfg.train;
+    if t.infer_scales.len() > 1 && t.infer_scale_merge == ScaleMerge::Mean {
+        let mut one = cfg.clone();
+        let mut lists = Vec::with_capacity(t.infer_scales.len());
+        for &s in &t.infer_scales {
+            one.train.infer_scales = vec![s];
+            lists.push(predict_decoded(net, &one, rgb, depth, gamma)?);
+        }
+        return Ok(merge_ensemble(lists, t.nms_iou, t.max_detections));
+    }
     let image = rgb;
     let decoded = (gamma != 1.0).then(|| decode_image(rgb, gamma));
     let rgb = decoded.as_ref().unwrap_or(rgb);
-    let t = &cfg.train;
     let scales = &t.infer_scales;
     // Network pixels per image pixel at each scale.
     let ratios: Vec<f32> = scales
@@ -255,6 +267,8 @@ pub struct SegOverrides {
     pub scales: Option<Vec<f32>>,
     /// Each object from one scale by its size (`infer_split_px`, network pixels; 0 off).
     pub split_px: Option<f32>,
+    /// How the scales' detections are merged (`infer_scale_merge`).
+    pub scale_merge: Option<ScaleMerge>,
     /// The RoI classifier's re-labelling (`roi_rescore`).
     pub roi_rescore: Option<bool>,
     /// Test-time flipping (`infer_flip`).
@@ -313,6 +327,9 @@ impl SegPredictor {
         }
         if let Some(m) = o.split_px {
             p.set_split_px(m)?;
+        }
+        if let Some(m) = o.scale_merge {
+            p.set_scale_merge(m)?;
         }
         if let Some(on) = o.roi_rescore {
             p.set_roi_rescore(on);
@@ -418,6 +435,13 @@ impl SegPredictor {
     /// the allowed range.
     pub fn set_split_px(&mut self, max_px: f32) -> Result<()> {
         self.set_checked("segmentation scale split", |t| t.infer_split_px = max_px)
+    }
+
+    /// Merges the inference scales' detections by NMS or by their mean score
+    /// ([`ScaleMerge`]; the checkpoint's `infer_scale_merge` otherwise); an error for `mean`
+    /// with a scale split (`infer_split_px` > 0).
+    pub fn set_scale_merge(&mut self, m: ScaleMerge) -> Result<()> {
+        self.set_checked("segmentation scale merge", |t| t.infer_scale_merge = m)
     }
 
     /// Turns the RoI classifier's re-labelling at inference on or off (the checkpoint's
