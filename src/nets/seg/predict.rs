@@ -325,6 +325,11 @@ impl SegPredictor {
         if let Some(s) = &o.scales {
             p.set_scales(s)?;
         }
+        // The merge and the split are checked together (`mean` takes no split): the one asked
+        // for that lifts the conflict with the checkpoint's other goes first.
+        if o.scale_merge == Some(ScaleMerge::Nms) {
+            p.set_scale_merge(ScaleMerge::Nms)?;
+        }
         if let Some(m) = o.split_px {
             p.set_split_px(m)?;
         }
