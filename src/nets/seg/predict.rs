@@ -325,16 +325,8 @@ impl SegPredictor {
         if let Some(s) = &o.scales {
             p.set_scales(s)?;
         }
-        // The merge and the split are checked together (`mean` takes no split): the one asked
-        // for that lifts the conflict with the checkpoint's other goes first.
-        if o.scale_merge == Some(ScaleMerge::Nms) {
-            p.set_scale_merge(ScaleMerge::Nms)?;
-        }
-        if let Some(m) = o.split_px {
-            p.set_split_px(m)?;
-        }
-        if let Some(m) = o.scale_merge {
-            p.set_scale_merge(m)?;
+        if o.split_px.is_some() || o.scale_merge.is_some() {
+            p.set_scale_split_and_merge(o.split_px, o.scale_merge)?;
         }
         if let Some(on) = o.roi_rescore {
             p.set_roi_rescore(on);
@@ -442,11 +434,23 @@ impl SegPredictor {
         self.set_checked("segmentation scale split", |t| t.infer_split_px = max_px)
     }
 
-    /// Merges the inference scales' detections by NMS or by their mean score
-    /// ([`ScaleMerge`]; the checkpoint's `infer_scale_merge` otherwise); an error for `mean`
-    /// with a scale split (`infer_split_px` > 0).
-    pub fn set_scale_merge(&mut self, m: ScaleMerge) -> Result<()> {
-        self.set_checked("segmentation scale merge", |t| t.infer_scale_merge = m)
+    /// Sets the scale split ([`Self::set_split_px`]) and how the scales' detections are
+    /// merged ([`ScaleMerge`]; the checkpoint's `infer_scale_merge` otherwise), each where
+    /// given, checked together: `mean` takes no split, and one asked for with the other may
+    /// lift the checkpoint's conflict; an error for `mean` with a split left above 0.
+    pub fn set_scale_split_and_merge(
+        &mut self,
+        split_px: Option<f32>,
+        merge: Option<ScaleMerge>,
+    ) -> Result<()> {
+        self.set_checked("segmentation scale split and merge", |t| {
+            if let Some(m) = split_px {
+                t.infer_split_px = m;
+            }
+            if let Some(m) = merge {
+                t.infer_scale_merge = m;
+            }
+        })
     }
 
     /// Turns the RoI classifier's re-labelling at inference on or off (the checkpoint's
